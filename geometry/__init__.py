@@ -1,0 +1,4 @@
+"""Stereo geometry in numpy: KITTI formats, 3D boxes, the box estimator, dense alignment, evaluation.
+
+This package imports numpy and OpenCV only, and no other package of the project.
+"""

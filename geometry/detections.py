@@ -1,0 +1,84 @@
+"""``Detections``: the network's per-object outputs as numpy arrays, one field per ONNX output.
+
+Field names, dtypes and shapes (N objects, N may be 0); pixels are those of the images the
+fields refer to (network input pixels straight out of the graph, submitted-image pixels after
+:meth:`Detections.rescaled`):
+
+- ``scores``          (N,)   float32, class probability
+- ``labels``          (N,)   int64, 1-based index into the model's ``classes`` (0 is background)
+- ``boxes_left``      (N, 4) float32, left image, x1 y1 x2 y2
+- ``boxes_right``     (N, 4) float32, right image, x1 y1 x2 y2
+- ``dimensions``      (N, 3) float32, h w l metres
+- ``alpha``           (N,)   float32, viewpoint (observation angle) radians
+- ``keypoint_u``      (N,)   float32, u of the perspective keypoint, left image
+- ``keypoint_corner`` (N,)   int64, which bottom corner (0-3, :mod:`geometry.boxes3d` order)
+- ``boundary_u``      (N, 2) float32, u of the left and right boundary keypoints, left image
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from geometry.errors import ShapeError
+
+OUTPUT_NAMES = ("scores", "labels", "boxes_left", "boxes_right", "dimensions", "alpha",
+                "keypoint_u", "keypoint_corner", "boundary_u")
+_TRAILING = {"scores": (), "labels": (), "boxes_left": (4,), "boxes_right": (4,), "dimensions": (3,),
+             "alpha": (), "keypoint_u": (), "keypoint_corner": (), "boundary_u": (2,)}
+_DTYPES = {"labels": np.int64, "keypoint_corner": np.int64}
+
+
+@dataclass(frozen=True)
+class Detections:
+    scores: np.ndarray
+    labels: np.ndarray
+    boxes_left: np.ndarray
+    boxes_right: np.ndarray
+    dimensions: np.ndarray
+    alpha: np.ndarray
+    keypoint_u: np.ndarray
+    keypoint_corner: np.ndarray
+    boundary_u: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = None
+        for f in fields(self):
+            arr = np.asarray(getattr(self, f.name), dtype=_DTYPES.get(f.name, np.float32))
+            if arr.ndim == 0 or arr.shape[1:] != _TRAILING[f.name]:
+                raise ShapeError(f"Detections.{f.name}: expected (N, {_TRAILING[f.name]}), got {arr.shape}")
+            if n is None:
+                n = arr.shape[0]
+            elif arr.shape[0] != n:
+                raise ShapeError(f"Detections.{f.name}: {arr.shape[0]} rows, other fields have {n}")
+            object.__setattr__(self, f.name, arr)
+
+    @classmethod
+    def from_outputs(cls, outputs: dict[str, np.ndarray]) -> "Detections":
+        """Build from a dict keyed by ONNX output name (extra keys ignored)."""
+        missing = [k for k in OUTPUT_NAMES if k not in outputs]
+        if missing:
+            raise ShapeError(f"model outputs lack {missing}")
+        return cls(**{k: outputs[k] for k in OUTPUT_NAMES})
+
+    @classmethod
+    def empty(cls) -> "Detections":
+        return cls(**{k: np.zeros((0, *_TRAILING[k])) for k in OUTPUT_NAMES})
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+    def __getitem__(self, index) -> "Detections":
+        """Index every field at once (a boolean mask, an index array or a slice)."""
+        return Detections(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    def rescaled(self, scale_x: float, scale_y: float) -> "Detections":
+        """Map pixel fields to another image size: u' = u * scale_x, v' = v * scale_y."""
+        box_scale = np.array([scale_x, scale_y, scale_x, scale_y], dtype=np.float32)
+        return Detections(
+            scores=self.scores, labels=self.labels,
+            boxes_left=self.boxes_left * box_scale, boxes_right=self.boxes_right * box_scale,
+            dimensions=self.dimensions, alpha=self.alpha,
+            keypoint_u=self.keypoint_u * np.float32(scale_x), keypoint_corner=self.keypoint_corner,
+            boundary_u=self.boundary_u * np.float32(scale_x))

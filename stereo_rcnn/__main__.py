@@ -1,0 +1,3 @@
+from stereo_rcnn.cli import main
+
+raise SystemExit(main())

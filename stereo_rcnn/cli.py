@@ -1,0 +1,86 @@
+"""The ``stereo-rcnn`` console script.
+
+Each subcommand lives in the package that owns it, as a module with two functions:
+``add_arguments(parser)`` and ``run(args) -> int``. This file imports a subcommand's module only
+when that subcommand runs, so ``serve``/``detect``/``evaluate``/``oracle``/``synth`` work in an
+install without torch.
+
+Errors: any ``ValueError`` (the project's input errors derive from it), ``FileNotFoundError`` or
+``UsageError`` raised by a subcommand is printed as one line and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("model.data.synth_cli", "render a synthetic stereo dataset in KITTI layout"),
+    "train": ("model.train", "train a Stereo R-CNN preset"),
+    "predict": ("stereo_rcnn.predict_cli", "run the whole pipeline over a KITTI-layout folder"),
+    "evaluate": ("geometry.evaluate_cli", "KITTI metrics (AP 2D/AOS/BEV/3D, R11 and R40)"),
+    "oracle": ("geometry.oracle", "geometry alone on measurements derived from ground truth"),
+    "export": ("export.cli", "checkpoint to one ONNX graph (optionally int8)"),
+    "serve": ("service.cli_serve", "serve the REST API"),
+    "detect": ("service.cli_detect", "detect 3D boxes in one stereo pair (local or via --url)"),
+}
+
+
+class UsageError(Exception):
+    """Bad command-line input detected by a subcommand after parsing."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit code 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _peek_subcommand(argv: list[str]) -> str | None:
+    for tok in argv:
+        if not tok.startswith("-"):
+            return tok
+    return None
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    parser = _Parser(prog="stereo-rcnn", description="Stereo R-CNN: 3D car detection from a stereo pair")
+    from stereo_rcnn import __version__
+
+    parser.add_argument("--version", action="version", version=f"stereo-rcnn {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    chosen = _peek_subcommand(argv)
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            try:
+                mod = importlib.import_module(module)
+            except ImportError as exc:
+                parser.exit(2, f"stereo-rcnn {name}: unavailable in this install ({exc}); "
+                               f"install the extra it needs, e.g. pip install 'stereo-rcnn[train]'\n")
+            mod.add_arguments(p)
+            p.set_defaults(_module=mod)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._module.run(args) or 0)
+    except (UsageError, ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"stereo-rcnn {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"stereo-rcnn {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

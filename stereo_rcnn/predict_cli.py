@@ -1,0 +1,27 @@
+"""``stereo-rcnn predict``: the same pipeline with a PyTorch checkpoint or an exported ONNX model.
+
+``--checkpoint`` runs the network in torch (``model.predict``); ``--model`` runs it in
+onnxruntime exactly as the service does (``service.predict``). Both write the same files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="a checkpoint written by `stereo-rcnn train` (needs torch)")
+    src.add_argument("--model", help="an ONNX model written by `stereo-rcnn export`")
+    p.add_argument("--data", required=True, help="KITTI-layout folder (training/image_2, image_3, calib)")
+    p.add_argument("--split", default="val", help="ImageSets name (val, train) or a path to a list file")
+    p.add_argument("--out", required=True, help="output folder for NNNNNN.txt and NNNNNN.json")
+    p.add_argument("--no-align", action="store_true", help="skip dense alignment")
+    p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
+    p.add_argument("--limit", type=int, default=None, help="only the first N frames of the split")
+
+
+def run(args: argparse.Namespace) -> int:
+    module = "model.predict" if args.checkpoint else "service.predict"
+    return int(importlib.import_module(module).run(args) or 0)
