@@ -1,0 +1,1 @@
+"""Datasets: the synthetic stereo scene renderer (numpy only) and the torch datasets."""

@@ -1,0 +1,1 @@
+"""FastAPI service on onnxruntime and the geometry package (no torch)."""
