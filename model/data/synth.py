@@ -1,0 +1,828 @@
+"""Synthetic stereo scenes in KITTI layout, rendered by vectorised ray casting (numpy only, no torch).
+
+A scene is a textured ground plane at the camera height, a textured far wall, and 0 to
+``max_objects`` car-like objects (a body box with a narrower, shorter cabin on top; a few larger
+``Van`` objects as distractors). Each camera casts one ray per pixel centre from its true centre
+``C = -M^-1 p4`` (``P = [M | p4]``), so the left and right images are exactly the projections of
+one 3D scene through KITTI's full P2 and P3 (P2's small translation included). Textures are
+functions of the 3D surface point, never of the pixel, so both views see the same texture at the
+same surface point.
+
+API (used by other packages' tests to make small datasets)::
+
+    settings = SynthSettings(image_scale=0.5)          # defaults: 1242x375, KITTI's P2/P3
+    frame = render_frame(np.random.default_rng(0), settings)
+    frame.left, frame.right          # (H, W, 3) uint8 RGB
+    frame.labels                     # list[KittiObject], label_2 lines of the left image
+    frame.calib                      # KittiCalib (P0-P3, R0_rect = I, Tr_velo_to_cam, Tr_imu_to_velo)
+    frame.left_buffers.depth_m       # (H, W) float32 per-pixel buffers, see ViewBuffers
+    frame.depth_left                 # same as frame.left_buffers.depth_m
+
+    scene = sample_scene(rng, settings)                 # or Scene.from_boxes(...) by hand
+    frame = render_scene(scene, settings)
+    hits = trace_rays(scene, settings, P, uv)           # arbitrary sub-pixel rays, float64
+
+    generate_dataset(out, count, seed, val_fraction=0.5, progress=True, settings=None,
+                     overwrite=False) -> dict   # writes the folder; returns the synth.json record
+
+Layout written by :func:`generate_dataset` (KITTI object benchmark)::
+
+    OUT/training/{image_2,image_3}/NNNNNN.png, OUT/training/{label_2,calib}/NNNNNN.txt,
+    OUT/ImageSets/{train,val}.txt, OUT/synth.json (seed, count, settings, statistics)
+
+Frame ``i`` of seed ``s`` is drawn from ``np.random.default_rng([s, i])``: it does not depend
+on ``count``, and the same seed gives identical bytes.
+
+Labelling rules (documented choices):
+
+- ``bbox``: tight box of the object's visible pixel centres in the left image (x1 y1 x2 y2).
+- ``truncated``: fraction of the object's own silhouette (body and cabin, rendered alone and
+  sampled on a 48x48 grid over its projected 3D box) that falls outside the image.
+- ``occluded``: from the visible fraction of the object's own in-image pixels (rendered with and
+  without the other objects): >= 0.95 -> 0, >= 0.5 -> 1, else 2.
+- ``DontCare``: objects whose visible bbox is less than ``dontcare_min_height_px`` (25 px at
+  full resolution, scaled with the image) high. Objects with no visible pixel get no line.
+- location, dimensions, rotation_y are rounded to 0.01 (as KITTI writes them) *before* rendering,
+  so the labels describe the rendered geometry exactly; alpha = ry - arctan2(x, z), rounded.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
+from geometry.calib import KITTI_P2, KITTI_P3, KittiCalib, RectifiedStereo
+from geometry.errors import GeometryError
+from geometry.kitti_labels import KittiObject, write_labels
+from geometry.shapes import check_shape
+
+FORMAT_VERSION = 1
+BASE_WIDTH, BASE_HEIGHT = 1242, 375
+
+# Object ids in the per-pixel buffers for what is not an object.
+GROUND_ID = -1
+WALL_ID = -2
+
+# KITTI's P0/P1 and velodyne/IMU extrinsics of the same recordings, written to the calib files so
+# that they look like KITTI's (P2/P3 are what the renderer uses).
+_KITTI_P0 = np.array([[7.215377e02, 0.0, 6.095593e02, 0.0],
+                      [0.0, 7.215377e02, 1.728540e02, 0.0],
+                      [0.0, 0.0, 1.0, 0.0]])
+_KITTI_P1 = np.array([[7.215377e02, 0.0, 6.095593e02, -3.875744e02],
+                      [0.0, 7.215377e02, 1.728540e02, 0.0],
+                      [0.0, 0.0, 1.0, 0.0]])
+_TR_VELO_TO_CAM = np.array([[7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
+                            [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],
+                            [9.998621e-01, 7.523790e-03, 1.480755e-02, -2.717806e-01]])
+_TR_IMU_TO_VELO = np.array([[9.999976e-01, 7.553071e-04, -2.035826e-03, -8.086759e-01],
+                            [-7.854027e-04, 9.998898e-01, -1.482298e-02, 3.195559e-01],
+                            [2.024406e-03, 1.482454e-02, 9.998881e-01, -7.997231e-01]])
+
+# Unit vector towards the light, in rect (y down): from above, a little from the left and front.
+_LIGHT_DIR = np.array([-0.35, -1.0, -0.45]) / np.linalg.norm([-0.35, -1.0, -0.45])
+_AMBIENT = 0.38
+# Car paints (RGB 0-1): white, silver, gray, black, red, blue, dark green, beige.
+_PALETTE = np.array([[0.85, 0.85, 0.83], [0.66, 0.67, 0.70], [0.42, 0.43, 0.45], [0.12, 0.12, 0.13],
+                     [0.62, 0.10, 0.09], [0.12, 0.22, 0.52], [0.14, 0.30, 0.20], [0.70, 0.63, 0.48]])
+# Car statistics of KITTI's training labels (mean, std), metres; Vans are our own guess.
+_CAR_HWL = (np.array([1.53, 1.63, 3.88]), np.array([0.14, 0.10, 0.43]))
+_VAN_HWL = (np.array([2.20, 1.90, 5.10]), np.array([0.15, 0.10, 0.40]))
+
+
+class SynthError(GeometryError):
+    """Bad settings, a bad scene or an output folder that cannot be written."""
+
+
+# ---------------------------------------------------------------------------------------------
+# settings and scenes
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SynthSettings:
+    """Everything that shapes a dataset besides the seed (recorded in ``synth.json``).
+
+    ``image_scale`` scales the 1242x375 image and KITTI's P2/P3 together (``diag(s, s, 1) P``), so
+    small test datasets keep KITTI's field of view. Pixel thresholds are given at full resolution.
+    """
+
+    image_scale: float = 1.0
+    camera_height_m: float = 1.65
+    max_objects: int = 10
+    van_probability: float = 0.12
+    x_limit_m: float = 20.0
+    z_range_m: tuple[float, float] = (4.0, 60.0)
+    wall_distance_m: float = 200.0
+    brightness_diff_probability: float = 0.3
+    brightness_diff_max: float = 0.08
+    noise_sigma: float = 1.5
+    dontcare_min_height_px: float = 25.0
+    occlusion_visible_thresholds: tuple[float, float] = (0.95, 0.5)
+    truncation_grid: int = 48
+    png_compression: int = 3
+
+    def __post_init__(self) -> None:
+        if not (0.05 <= self.image_scale <= 4.0):
+            raise SynthError(f"image_scale must be in [0.05, 4], got {self.image_scale}")
+        if not (0 <= self.max_objects <= 50):
+            raise SynthError(f"max_objects must be in [0, 50], got {self.max_objects}")
+        z0, z1 = self.z_range_m
+        if not (1.0 <= z0 < z1 < self.wall_distance_m - 10):
+            raise SynthError(f"z_range_m must satisfy 1 <= z0 < z1 < wall - 10, got {self.z_range_m}")
+
+    @property
+    def width(self) -> int:
+        return int(round(BASE_WIDTH * self.image_scale))
+
+    @property
+    def height(self) -> int:
+        return int(round(BASE_HEIGHT * self.image_scale))
+
+    def _scaled(self, P: np.ndarray) -> np.ndarray:
+        return np.diag([self.image_scale, self.image_scale, 1.0]) @ P
+
+    @property
+    def P2(self) -> np.ndarray:
+        """(3, 4) float64 left projection matrix (KITTI's, scaled to the image)."""
+        return self._scaled(KITTI_P2)
+
+    @property
+    def P3(self) -> np.ndarray:
+        """(3, 4) float64 right projection matrix (KITTI's, scaled to the image)."""
+        return self._scaled(KITTI_P3)
+
+    @property
+    def stereo(self) -> RectifiedStereo:
+        return RectifiedStereo(self.P2, self.P3)
+
+    def calib(self) -> KittiCalib:
+        """The calib file's content: P0-P3, R0_rect = I, KITTI's Tr_velo_to_cam and Tr_imu_to_velo."""
+        return KittiCalib(P0=self._scaled(_KITTI_P0), P1=self._scaled(_KITTI_P1), P2=self.P2, P3=self.P3,
+                          R0_rect=np.eye(3), Tr_velo_to_cam=_TR_VELO_TO_CAM.copy(),
+                          Tr_imu_to_velo=_TR_IMU_TO_VELO.copy())
+
+
+@dataclass(frozen=True)
+class Scene:
+    """N objects and the per-frame appearance parameters (all in ``rect``, metres, radians).
+
+    types: (N,) str ``Car`` or ``Van``; location: (N, 3) bottom centre; dimensions: (N, 3) h w l;
+    rotation_y: (N,); colour_rgb: (N, 3) paint in [0, 1]; texture_key: (N,) int64 keys of the
+    procedural textures; ground_key, wall_key: texture keys; right_gain: brightness factor of the
+    right image; noise_seed: seed of the sensor noise.
+    """
+
+    types: np.ndarray
+    location: np.ndarray
+    dimensions: np.ndarray
+    rotation_y: np.ndarray
+    colour_rgb: np.ndarray
+    texture_key: np.ndarray
+    ground_key: int = 1
+    wall_key: int = 2
+    right_gain: float = 1.0
+    noise_seed: int = 0
+
+    @property
+    def num_objects(self) -> int:
+        return int(self.location.shape[0])
+
+    @classmethod
+    def from_boxes(cls, location: np.ndarray, dimensions: np.ndarray, rotation_y: np.ndarray,
+                   types: list[str] | None = None, *, seed: int = 0, right_gain: float = 1.0) -> "Scene":
+        """A hand-made scene: (N, 3) bottom centres, (N, 3) h w l, (N,) yaw; colours drawn from ``seed``."""
+        location = np.asarray(location, dtype=np.float64).reshape(-1, 3)
+        n = location.shape[0]
+        dimensions = np.asarray(dimensions, dtype=np.float64)
+        check_shape(dimensions, (n, 3), "dimensions")
+        rotation_y = np.asarray(rotation_y, dtype=np.float64).reshape(n)
+        rng = np.random.default_rng(seed)
+        types_arr = np.array(types if types is not None else ["Car"] * n, dtype=object)
+        if types_arr.shape != (n,) or not set(types_arr) <= {"Car", "Van"}:
+            raise SynthError("types must be N names, each 'Car' or 'Van'")
+        return cls(types=types_arr, location=location, dimensions=dimensions, rotation_y=rotation_y,
+                   colour_rgb=_PALETTE[rng.integers(0, len(_PALETTE), n)],
+                   texture_key=rng.integers(1, 2**40, n), ground_key=int(rng.integers(1, 2**40)),
+                   wall_key=int(rng.integers(1, 2**40)), right_gain=right_gain,
+                   noise_seed=int(rng.integers(0, 2**31)))
+
+
+@dataclass(frozen=True)
+class _Boxes:
+    """The part boxes of the objects (2 per object): B = 2N boxes."""
+
+    centre: np.ndarray    # (B, 3) geometric centre in rect
+    half: np.ndarray      # (B, 3) half extents along the object's x (length), y, z (width)
+    cos: np.ndarray       # (B,) cos(ry) of the owning object
+    sin: np.ndarray       # (B,)
+    offset: np.ndarray    # (B, 3) box centre in the object frame (origin at the bottom centre)
+    obj: np.ndarray       # (B,) owning object index
+    part: np.ndarray      # (B,) 0 body / lower part, 1 cabin / hood
+
+
+def _part_boxes(scene: Scene) -> _Boxes:
+    n = scene.num_objects
+    h, w, l = (scene.dimensions[:, k] for k in range(3))
+    is_van = scene.types == "Van"
+    zeros = np.zeros(n)
+    # Car: body (lower 55 %, full size) + cabin (upper 45 %, 50 % long, 86 % wide, set back).
+    # Van: box (full height, rear 78 %) + hood (lower 50 %, front 22 %). Both unions are exactly h w l.
+    body_len = np.where(is_van, 0.78 * l, l)
+    body_h = np.where(is_van, h, 0.55 * h)
+    body_x = np.where(is_van, -0.11 * l, zeros)
+    top_len = np.where(is_van, 0.22 * l, 0.5 * l)
+    top_h = np.where(is_van, 0.5 * h, 0.45 * h)
+    top_w = np.where(is_van, w, 0.86 * w)
+    top_x = np.where(is_van, 0.39 * l, -0.06 * l)
+    top_y = np.where(is_van, -0.25 * h, -(0.55 * h + 0.45 * h / 2))
+    half = np.stack([np.stack([body_len / 2, body_h / 2, w / 2], -1),
+                     np.stack([top_len / 2, top_h / 2, top_w / 2], -1)], 1).reshape(2 * n, 3)
+    offset = np.stack([np.stack([body_x, -body_h / 2, zeros], -1),
+                       np.stack([top_x, top_y, zeros], -1)], 1).reshape(2 * n, 3)
+    obj = np.repeat(np.arange(n), 2)
+    c, s = np.cos(scene.rotation_y)[obj], np.sin(scene.rotation_y)[obj]
+    # object frame -> rect: x' = c x + s z, z' = -s x + c z (geometry.boxes3d.matrix_from_ry)
+    centre = scene.location[obj] + np.stack([c * offset[:, 0] + s * offset[:, 2], offset[:, 1],
+                                             -s * offset[:, 0] + c * offset[:, 2]], -1)
+    return _Boxes(centre=centre, half=half, cos=c, sin=s, offset=offset, obj=obj,
+                  part=np.tile([0, 1], n))
+
+
+def _bev_overlaps(xz: np.ndarray, half_lw: np.ndarray, ry: np.ndarray) -> np.ndarray:
+    """(K, 2) centres, (K, 2) half length/width, (K,) yaw -> (K, K) bool, rectangles overlap (SAT)."""
+    c, s = np.cos(ry), np.sin(ry)
+    axes = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], 1)  # (K, 2, 2): heading, lateral in (x, z)
+    cand = np.concatenate([np.broadcast_to(axes[:, None], (len(ry), len(ry), 2, 2)),
+                           np.broadcast_to(axes[None, :], (len(ry), len(ry), 2, 2))], 2)  # (K, K, 4, 2)
+    d = xz[None, :, :] - xz[:, None, :]  # (K, K, 2)
+    dist = np.abs(np.einsum("ijad,ijd->ija", cand, d))
+    # radius of rectangle k on axis a: hl |a . u_k| + hw |a . v_k|
+    proj_i = np.abs(np.einsum("ijad,ibd->ijab", cand, axes))  # (K, K, 4, 2)
+    proj_j = np.abs(np.einsum("ijad,jbd->ijab", cand, axes))
+    rad_i = (proj_i * half_lw[:, None, None, :]).sum(-1)
+    rad_j = (proj_j * half_lw[None, :, None, :]).sum(-1)
+    separated = np.any(dist > rad_i + rad_j, axis=-1)
+    return ~separated
+
+
+def sample_scene(rng: np.random.Generator, settings: SynthSettings) -> Scene:
+    """Draw a scene: 0..max_objects non-interpenetrating cars/vans in front of the camera."""
+    n_target = int(rng.integers(0, settings.max_objects + 1))
+    k = 3 * n_target + 6
+    is_van = rng.random(k) < settings.van_probability
+    mean = np.where(is_van[:, None], _VAN_HWL[0], _CAR_HWL[0])
+    std = np.where(is_van[:, None], _VAN_HWL[1], _CAR_HWL[1])
+    hwl = mean + std * np.clip(rng.standard_normal((k, 3)), -2.5, 2.5)
+    z0, z1 = settings.z_range_m
+    # slightly more near than far objects; x spread over the field of view plus a margin, so that
+    # some objects are cut by the image border
+    z = z0 + (z1 - z0) * rng.random(k) ** 1.2
+    x_lim = np.minimum(settings.x_limit_m, 0.87 * z + 2.5)
+    x = (2.0 * rng.random(k) - 1.0) * x_lim
+    ry = rng.uniform(-np.pi, np.pi, k)
+    y = np.full(k, settings.camera_height_m)
+    loc = np.round(np.stack([x, y, z], -1), 2)
+    hwl = np.round(hwl, 2)
+    ry = np.round(wrap_angle(ry), 2)
+    # 0.3 m of free space between objects; the first candidate wins a conflict
+    overlap = _bev_overlaps(loc[:, [0, 2]], hwl[:, [2, 1]] / 2 + 0.15, ry)
+    earlier = np.tril(overlap, -1)
+    corners = corners_from_boxes(loc, hwl, ry)
+    in_front = corners[:, :, 2].min(axis=1) > 1.5
+    keep = np.flatnonzero(~earlier.any(axis=1) & in_front)
+    # a conflict with a rejected earlier candidate also rejects: conservative, but loop-free
+    keep = keep[:n_target]
+    n = len(keep)
+    return Scene(types=np.where(is_van[keep], "Van", "Car").astype(object), location=loc[keep],
+                 dimensions=hwl[keep], rotation_y=ry[keep],
+                 colour_rgb=np.clip(_PALETTE[rng.integers(0, len(_PALETTE), n)]
+                                    + rng.normal(0, 0.03, (n, 3)), 0, 1),
+                 texture_key=rng.integers(1, 2**40, n), ground_key=int(rng.integers(1, 2**40)),
+                 wall_key=int(rng.integers(1, 2**40)),
+                 right_gain=float(1.0 + rng.uniform(-1, 1) * settings.brightness_diff_max
+                                  if rng.random() < settings.brightness_diff_probability else 1.0),
+                 noise_seed=int(rng.integers(0, 2**31)))
+
+
+# ---------------------------------------------------------------------------------------------
+# procedural textures: functions of the 3D surface point
+# ---------------------------------------------------------------------------------------------
+_M1 = np.uint64(0xFF51AFD7ED558CCD)
+_M2 = np.uint64(0xC4CEB9FE1A85EC53)
+_PRIMES = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F), np.uint64(0x165667B19E3779F9))
+
+
+def _mix64(h: np.ndarray) -> np.ndarray:
+    h = h ^ (h >> np.uint64(33))
+    h = h * _M1
+    h = h ^ (h >> np.uint64(33))
+    h = h * _M2
+    return h ^ (h >> np.uint64(33))
+
+
+def _hash01(cells: np.ndarray, key: np.ndarray | int) -> np.ndarray:
+    """(M, D) int64 lattice cells, key (M,) or scalar -> (M,) float64 in [0, 1)."""
+    h = np.asarray(key, dtype=np.int64).astype(np.uint64) * _PRIMES[0]
+    for d in range(cells.shape[1]):
+        h = _mix64(h ^ (cells[:, d].astype(np.uint64) * _PRIMES[(d + 1) % 3]))
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 2.0**53)
+
+
+def _value_noise(p: np.ndarray, key: np.ndarray | int) -> np.ndarray:
+    """(M, D) coordinates (lattice units) -> (M,) smooth value noise in [0, 1)."""
+    cell = np.floor(p)
+    f = p - cell
+    s = f * f * (3.0 - 2.0 * f)
+    cell = cell.astype(np.int64)
+    out = np.zeros(p.shape[0])
+    for corner in itertools.product((0, 1), repeat=p.shape[1]):  # 2^D lattice corners
+        weight = np.prod(np.where(np.array(corner, dtype=bool), s, 1.0 - s), axis=1)
+        out += weight * _hash01(cell + np.array(corner), key)
+    return out
+
+
+def _fbm(p: np.ndarray, key: np.ndarray | int, cell_sizes_m: tuple[float, ...]) -> np.ndarray:
+    """Sum of value-noise octaves (cell sizes in metres), mean about 0.5, in [0, 1)."""
+    total = np.zeros(p.shape[0])
+    weights = 0.0
+    for octave, size in enumerate(cell_sizes_m):
+        w = 1.0 / (octave + 1)
+        total += w * _value_noise(p / size, np.asarray(key) + 7919 * octave)
+        weights += w
+    return total / weights
+
+
+def _ground_albedo(xz: np.ndarray, key: int) -> np.ndarray:
+    """(M, 2) ground points (x, z) in rect -> (M, 3) RGB albedo: asphalt with lane markings."""
+    tone = _fbm(xz, key, (0.25, 1.0, 4.0))
+    grit = _hash01(np.floor(xz / 0.06).astype(np.int64), key + 17)
+    lum = 0.22 + 0.30 * tone + 0.10 * grit
+    lane = (np.abs(np.abs(xz[:, 0]) - 1.9) < 0.08) & (np.mod(xz[:, 1], 9.0) < 4.0)
+    lum = np.where(lane, 0.85, lum)
+    return lum[:, None] * np.array([1.0, 0.97, 0.92])
+
+
+def _wall_albedo(xy: np.ndarray, key: int) -> np.ndarray:
+    """(M, 2) wall points (x, y) in rect -> (M, 3) RGB albedo: coloured blocks (buildings) + noise."""
+    block = np.floor(xy / np.array([9.0, 7.0])).astype(np.int64)
+    hue = np.stack([_hash01(block, key + c) for c in range(3)], -1)
+    detail = _fbm(xy, key + 5, (0.8, 3.0))
+    return np.clip(0.25 + 0.45 * hue * (0.6 + 0.8 * detail[:, None]), 0, 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# ray casting
+# ---------------------------------------------------------------------------------------------
+def camera_centre(P: np.ndarray) -> np.ndarray:
+    """(3, 4) projection matrix -> (3,) camera centre in rect: ``C = -M^-1 p4``."""
+    return -np.linalg.solve(P[:, :3], P[:, 3])
+
+
+def ray_directions(P: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(M, 2) pixels -> (M, 3) directions ``M^-1 (u, v, 1)`` (z component 1: ``t`` is depth)."""
+    uv1 = np.concatenate([uv, np.ones((uv.shape[0], 1))], axis=1)
+    return uv1 @ np.linalg.inv(P[:, :3]).T
+
+
+def backproject(P: np.ndarray, uv: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+    """(M, 2) pixels of camera P and (M,) depths along its optical axis -> (M, 3) points in rect."""
+    uv = np.asarray(uv, dtype=np.float64)
+    check_shape(uv, ("M", 2), "uv")
+    return camera_centre(P) + np.asarray(depth_m, dtype=np.float64)[:, None] * ray_directions(P, uv)
+
+
+@dataclass
+class RayHits:
+    """What each of M rays hits first (float64).
+
+    depth_m: (M,) distance along the camera's optical axis; object_id: (M,) int64, object index,
+    ``GROUND_ID`` or ``WALL_ID``; face: (M,) int64, ``2 * axis + (normal > 0)`` in the object frame
+    (axis 0 length, 1 height, 2 width), -1 for ground and wall; xyz_in_rect: (M, 3);
+    surface_xyz: (M, 3) hit point in the object frame (origin at the bottom centre, x heading,
+    y down) for objects, in rect for ground and wall; part: (M,) 0 body, 1 cabin/hood, -1 none.
+    """
+
+    depth_m: np.ndarray
+    object_id: np.ndarray
+    face: np.ndarray
+    xyz_in_rect: np.ndarray
+    surface_xyz: np.ndarray
+    part: np.ndarray
+    pair_ray: np.ndarray = field(repr=False)     # (K,) rays of all (ray, object) hits, any depth
+    pair_object: np.ndarray = field(repr=False)  # (K,)
+
+
+def _cast(origin: np.ndarray, dirs: np.ndarray, pair_ray: np.ndarray, pair_box: np.ndarray,
+          boxes: _Boxes, settings: SynthSettings) -> RayHits:
+    """Cast M rays ``origin + t dirs`` against ground, wall and the (ray, box) candidate pairs."""
+    m = dirs.shape[0]
+    # background: ground plane y = camera height (rays going down), else the wall z = wall_distance
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ground = np.where(dirs[:, 1] > 1e-9, (settings.camera_height_m - origin[1]) / dirs[:, 1], np.inf)
+    t_wall = (settings.wall_distance_m - origin[2]) / dirs[:, 2]
+    is_ground = t_ground < t_wall
+    depth = np.where(is_ground, t_ground, t_wall)
+    object_id = np.where(is_ground, GROUND_ID, WALL_ID).astype(np.int64)
+    face = np.full(m, -1, dtype=np.int64)
+    part = np.full(m, -1, dtype=np.int64)
+
+    # slab test in each box's frame; rotation about y only: local = R^T p
+    c, s = boxes.cos[pair_box], boxes.sin[pair_box]
+    o = origin[None, :] - boxes.centre[pair_box]
+    d = dirs[pair_ray]
+    o_loc = np.stack([c * o[:, 0] - s * o[:, 2], o[:, 1], s * o[:, 0] + c * o[:, 2]], -1)
+    d_loc = np.stack([c * d[:, 0] - s * d[:, 2], d[:, 1], s * d[:, 0] + c * d[:, 2]], -1)
+    d_loc = np.where(np.abs(d_loc) < 1e-12, 1e-12, d_loc)
+    inv = 1.0 / d_loc
+    half = boxes.half[pair_box]
+    t1 = (-half - o_loc) * inv
+    t2 = (half - o_loc) * inv
+    t_near_axes = np.minimum(t1, t2)
+    t_near = t_near_axes.max(axis=1)
+    t_far = np.maximum(t1, t2).min(axis=1)
+    hit = (t_far >= t_near) & (t_near > 1e-6)
+    hit_idx = np.flatnonzero(hit)
+    hr = pair_ray[hit_idx]
+    ht = t_near[hit_idx]
+    pair_object = boxes.obj[pair_box[hit_idx]]
+    if hit_idx.size:
+        order = np.lexsort((ht, hr))
+        sorted_ray = hr[order]
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = sorted_ray[1:] != sorted_ray[:-1]
+        win = hit_idx[order[first]]          # nearest pair per ray
+        win_ray = pair_ray[win]
+        closer = t_near[win] < depth[win_ray]
+        win, win_ray = win[closer], win_ray[closer]
+        depth[win_ray] = t_near[win]
+        b = pair_box[win]
+        object_id[win_ray] = boxes.obj[b]
+        part[win_ray] = boxes.part[b]
+        axis = t_near_axes[win].argmax(axis=1)
+        positive = np.take_along_axis(d_loc[win], axis[:, None], 1)[:, 0] < 0  # entering face faces the ray
+        face[win_ray] = 2 * axis + positive
+    xyz = origin[None, :] + depth[:, None] * dirs
+    surface = xyz.copy()
+    is_obj = object_id >= 0
+    if np.any(is_obj):
+        # object frame of the winning object: R^T (xyz - location)
+        oid = object_id[is_obj]
+        co, so = boxes.cos[2 * oid], boxes.sin[2 * oid]
+        rel = xyz[is_obj] - (boxes.centre[2 * oid] - _rotate(boxes.offset[2 * oid], co, so))
+        surface[is_obj] = np.stack([co * rel[:, 0] - so * rel[:, 2], rel[:, 1],
+                                    so * rel[:, 0] + co * rel[:, 2]], -1)
+    return RayHits(depth_m=depth, object_id=object_id, face=face, xyz_in_rect=xyz, surface_xyz=surface,
+                   part=part, pair_ray=hr, pair_object=pair_object)
+
+
+def _rotate(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Object frame -> rect rotation of (M, 3) vectors."""
+    return np.stack([c * v[:, 0] + s * v[:, 2], v[:, 1], -s * v[:, 0] + c * v[:, 2]], -1)
+
+
+def trace_rays(scene: Scene, settings: SynthSettings, P: np.ndarray, uv: np.ndarray) -> RayHits:
+    """Cast rays of camera ``P`` ((3, 4), e.g. ``settings.P3``) through (M, 2) sub-pixel points.
+
+    Tests every ray against every box (fine for a few thousand rays); the renderer itself only tests
+    the pixels inside each box's projected rectangle.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    check_shape(uv, ("M", 2), "uv")
+    boxes = _part_boxes(scene)
+    nb = boxes.obj.size
+    pair_ray = np.repeat(np.arange(uv.shape[0]), nb)
+    pair_box = np.tile(np.arange(nb), uv.shape[0])
+    return _cast(camera_centre(P), ray_directions(P, uv), pair_ray, pair_box, boxes, settings)
+
+
+def _box_corners(boxes: _Boxes) -> np.ndarray:
+    """(B, 8, 3) corners of the part boxes in rect."""
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))  # (8, 3)
+    local = boxes.half[:, None, :] * signs[None]
+    c, s = boxes.cos[:, None], boxes.sin[:, None]
+    return boxes.centre[:, None, :] + np.stack([c * local[..., 0] + s * local[..., 2], local[..., 1],
+                                                -s * local[..., 0] + c * local[..., 2]], -1)
+
+
+def _project_rects(P: np.ndarray, corners: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(B, 8, 3) corners -> (B, 4) int64 pixel rectangles u0 v0 u1 v1 (inclusive, clipped; empty if u1 < u0)."""
+    uvw = corners @ P[:, :3].T + P[:, 3]
+    depth_ok = np.all(uvw[..., 2] > 1e-3, axis=1)
+    uv = uvw[..., :2] / np.where(uvw[..., 2:3] > 1e-3, uvw[..., 2:3], 1.0)
+    lo = np.floor(uv.min(axis=1))
+    hi = np.ceil(uv.max(axis=1))
+    # a box reaching behind the camera may cover any pixel
+    lo = np.where(depth_ok[:, None], lo, 0)
+    hi = np.where(depth_ok[:, None], hi, [width - 1, height - 1])
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [width - 1, height - 1])
+    return np.concatenate([lo, hi], axis=1).astype(np.int64)
+
+
+def _rect_pairs(rects: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 4) inclusive pixel rectangles -> (K,) flat pixel index and (K,) box index of every pixel in each."""
+    w = np.maximum(rects[:, 2] - rects[:, 0] + 1, 0)
+    h = np.maximum(rects[:, 3] - rects[:, 1] + 1, 0)
+    n = w * h
+    box = np.repeat(np.arange(rects.shape[0]), n)
+    start = np.cumsum(n) - n
+    k = np.arange(n.sum()) - start[box]
+    u = rects[box, 0] + k % np.maximum(w[box], 1)
+    v = rects[box, 1] + k // np.maximum(w[box], 1)
+    return v * width + u, box
+
+
+# ---------------------------------------------------------------------------------------------
+# rendering
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class ViewBuffers:
+    """Per-pixel truth of one rendered view (pixel centres at integer coordinates).
+
+    depth_m: (H, W) float32, depth along this camera's optical axis from its centre, metres;
+    object_id: (H, W) int16, index into the scene's objects, ``GROUND_ID`` (-1) or ``WALL_ID`` (-2);
+    face: (H, W) int8, ``2 * axis + (normal > 0)`` of the object face hit, -1 elsewhere;
+    surface_xyz: (H, W, 3) float32, the hit point in the object frame (objects) or rect (ground, wall);
+    xyz_in_rect: (H, W, 3) float32, the hit point in rect.
+    """
+
+    depth_m: np.ndarray
+    object_id: np.ndarray
+    face: np.ndarray
+    surface_xyz: np.ndarray
+    xyz_in_rect: np.ndarray
+
+
+@dataclass
+class Frame:
+    """One rendered stereo pair with its labels and per-pixel truth.
+
+    left, right: (H, W, 3) uint8 RGB; labels: label_2 lines (left image); label_object: (L,) int64,
+    the scene object of each label line; visible_fraction, truncation: (N,) per scene object
+    (truncation 1 and visible fraction 0 for objects outside the image); calib: what the calib file
+    holds; stereo: the RectifiedStereo of P2/P3.
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    labels: list[KittiObject]
+    label_object: np.ndarray
+    calib: KittiCalib
+    scene: Scene
+    left_buffers: ViewBuffers
+    right_buffers: ViewBuffers
+    visible_fraction: np.ndarray
+    truncation: np.ndarray
+
+    @property
+    def stereo(self) -> RectifiedStereo:
+        return self.calib.stereo
+
+    @property
+    def depth_left(self) -> np.ndarray:
+        return self.left_buffers.depth_m
+
+    @property
+    def depth_right(self) -> np.ndarray:
+        return self.right_buffers.depth_m
+
+
+def _shade(scene: Scene, hits: RayHits) -> np.ndarray:
+    """(M, 3) float64 linear RGB in [0, 1] of the hit points."""
+    m = hits.depth_m.size
+    rgb = np.zeros((m, 3))
+    g = hits.object_id == GROUND_ID
+    rgb[g] = _ground_albedo(hits.xyz_in_rect[g][:, [0, 2]], scene.ground_key) * 0.95
+    wmask = hits.object_id == WALL_ID
+    rgb[wmask] = _wall_albedo(hits.xyz_in_rect[wmask][:, :2], scene.wall_key) * 0.85
+    om = hits.object_id >= 0
+    if np.any(om):
+        oid = hits.object_id[om]
+        face = hits.face[om]
+        part = hits.part[om]
+        p = hits.surface_xyz[om]
+        axis = face // 2
+        # texture on the face's own two coordinates, a different pattern per face
+        keep = np.ones((p.shape[0], 3), dtype=bool)
+        keep[np.arange(p.shape[0]), axis] = False
+        uv_face = p[keep].reshape(-1, 2)
+        key = scene.texture_key[oid] * 13 + face
+        tex = _fbm(uv_face, key, (0.12, 0.5))
+        albedo = scene.colour_rgb[oid] * (0.7 + 0.6 * tex[:, None])
+        # cabin windows (side faces of a car's cabin): dark glass, still textured
+        is_car = scene.types[oid] == "Car"
+        glass = is_car & (part == 1) & (axis != 1)
+        albedo = np.where(glass[:, None], 0.10 + 0.25 * tex[:, None] + 0.15 * albedo, albedo)
+        normal_obj = np.zeros((p.shape[0], 3))
+        normal_obj[np.arange(p.shape[0]), axis] = np.where(face % 2 == 1, 1.0, -1.0)
+        ry = scene.rotation_y[oid]
+        normal = _rotate(normal_obj, np.cos(ry), np.sin(ry))
+        light = _AMBIENT + (1.0 - _AMBIENT) * np.clip(normal @ _LIGHT_DIR, 0.0, None)
+        rgb[om] = albedo * light[:, None]
+    return rgb
+
+
+def _to_uint8(rgb: np.ndarray, gain: float, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    img = rgb * (255.0 * gain)
+    if sigma > 0:
+        img = img + rng.normal(0.0, sigma, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _render_view(scene: Scene, boxes: _Boxes, settings: SynthSettings, P: np.ndarray) -> RayHits:
+    w, h = settings.width, settings.height
+    vv, uu = np.mgrid[0:h, 0:w]
+    uv = np.stack([uu.ravel(), vv.ravel()], -1).astype(np.float64)
+    rects = _project_rects(P, _box_corners(boxes), w, h)
+    pair_ray, pair_box = _rect_pairs(rects, w)
+    return _cast(camera_centre(P), ray_directions(P, uv), pair_ray, pair_box, boxes, settings)
+
+
+def _buffers(hits: RayHits, w: int, h: int) -> ViewBuffers:
+    return ViewBuffers(depth_m=hits.depth_m.reshape(h, w).astype(np.float32),
+                       object_id=hits.object_id.reshape(h, w).astype(np.int16),
+                       face=hits.face.reshape(h, w).astype(np.int8),
+                       surface_xyz=hits.surface_xyz.reshape(h, w, 3).astype(np.float32),
+                       xyz_in_rect=hits.xyz_in_rect.reshape(h, w, 3).astype(np.float32))
+
+
+def _truncation(scene: Scene, boxes: _Boxes, settings: SynthSettings) -> np.ndarray:
+    """(N,) fraction of each object's own silhouette outside the left image (1 if wholly outside)."""
+    n = scene.num_objects
+    if n == 0:
+        return np.zeros(0)
+    w, h, g = settings.width, settings.height, settings.truncation_grid
+    P = settings.P2
+    corners = corners_from_boxes(scene.location, scene.dimensions, scene.rotation_y)
+    uvw = corners @ P[:, :3].T + P[:, 3]
+    uv = uvw[..., :2] / uvw[..., 2:3]
+    lo, hi = uv.min(axis=1), uv.max(axis=1)  # (N, 2)
+    frac = (np.arange(g) + 0.5) / g
+    gu, gv = np.meshgrid(frac, frac)
+    samples = lo[:, None, :] + (hi - lo)[:, None, :] * np.stack([gu.ravel(), gv.ravel()], -1)[None]
+    samples = samples.reshape(-1, 2)  # (N*g*g, 2)
+    ray_obj = np.repeat(np.arange(n), g * g)
+    pair_ray = np.repeat(np.arange(samples.shape[0]), 2)
+    pair_box = 2 * ray_obj[pair_ray] + np.tile([0, 1], samples.shape[0])
+    hits = _cast(camera_centre(P), ray_directions(P, samples), pair_ray, pair_box, boxes, settings)
+    on_object = np.zeros(samples.shape[0], dtype=bool)
+    on_object[hits.pair_ray] = True
+    inside = ((samples[:, 0] >= -0.5) & (samples[:, 0] <= w - 0.5)
+              & (samples[:, 1] >= -0.5) & (samples[:, 1] <= h - 0.5))
+    total = np.bincount(ray_obj[on_object], minlength=n)
+    kept = np.bincount(ray_obj[on_object & inside], minlength=n)
+    return np.where(total > 0, 1.0 - kept / np.maximum(total, 1), 1.0)
+
+
+def _labels(scene: Scene, hits: RayHits, truncation: np.ndarray, settings: SynthSettings
+            ) -> tuple[list[KittiObject], np.ndarray, np.ndarray]:
+    n = scene.num_objects
+    w = settings.width
+    # own pixels: every (pixel, object) the object's boxes cover, whatever is in front
+    own_keys = np.unique(hits.pair_ray * max(n, 1) + hits.pair_object)
+    own = np.bincount(own_keys % max(n, 1), minlength=n)
+    pix = np.flatnonzero(hits.object_id >= 0)
+    oid = hits.object_id[pix]
+    visible = np.bincount(oid, minlength=n)
+    vis_frac = np.where(own > 0, visible / np.maximum(own, 1), 0.0)
+    u, v = pix % w, pix // w
+    x1 = np.full(n, np.inf)
+    y1 = np.full(n, np.inf)
+    x2 = np.full(n, -np.inf)
+    y2 = np.full(n, -np.inf)
+    np.minimum.at(x1, oid, u)
+    np.minimum.at(y1, oid, v)
+    np.maximum.at(x2, oid, u)
+    np.maximum.at(y2, oid, v)
+    t0, t1 = settings.occlusion_visible_thresholds
+    occlusion = np.where(vis_frac >= t0, 0, np.where(vis_frac >= t1, 1, 2))
+    min_h = settings.dontcare_min_height_px * settings.image_scale
+    alpha = np.round(alpha_from_ry(scene.rotation_y, scene.location[:, 0], scene.location[:, 2]), 2)
+    labels: list[KittiObject] = []
+    label_object = np.flatnonzero(visible > 0)
+    for i in label_object:  # one KittiObject per labelled object: building the text records
+        bbox = (float(x1[i]), float(y1[i]), float(x2[i]), float(y2[i]))
+        if y2[i] - y1[i] < min_h:
+            labels.append(KittiObject("DontCare", -1.0, -1, -10.0, bbox, (-1.0, -1.0, -1.0),
+                                      (-1000.0, -1000.0, -1000.0), -10.0))
+        else:
+            labels.append(KittiObject(
+                str(scene.types[i]), float(np.round(truncation[i], 2)), int(occlusion[i]), float(alpha[i]), bbox,
+                tuple(float(x) for x in scene.dimensions[i]), tuple(float(x) for x in scene.location[i]),
+                float(scene.rotation_y[i])))
+    return labels, label_object, vis_frac
+
+
+def render_scene(scene: Scene, settings: SynthSettings) -> Frame:
+    """Render both views of ``scene``, its labels and its per-pixel buffers."""
+    w, h = settings.width, settings.height
+    boxes = _part_boxes(scene)
+    left_hits = _render_view(scene, boxes, settings, settings.P2)
+    right_hits = _render_view(scene, boxes, settings, settings.P3)
+    noise_rng = np.random.default_rng(scene.noise_seed)
+    left = _to_uint8(_shade(scene, left_hits), 1.0, settings.noise_sigma, noise_rng).reshape(h, w, 3)
+    right = _to_uint8(_shade(scene, right_hits), scene.right_gain, settings.noise_sigma,
+                      noise_rng).reshape(h, w, 3)
+    truncation = _truncation(scene, boxes, settings)
+    labels, label_object, vis_frac = _labels(scene, left_hits, truncation, settings)
+    return Frame(left=left, right=right, labels=labels, label_object=label_object, calib=settings.calib(),
+                 scene=scene, left_buffers=_buffers(left_hits, w, h), right_buffers=_buffers(right_hits, w, h),
+                 visible_fraction=vis_frac, truncation=truncation)
+
+
+def render_frame(rng: np.random.Generator, settings: SynthSettings | None = None) -> Frame:
+    """Draw a scene from ``rng`` and render it."""
+    settings = settings or SynthSettings()
+    return render_scene(sample_scene(rng, settings), settings)
+
+
+# ---------------------------------------------------------------------------------------------
+# datasets
+# ---------------------------------------------------------------------------------------------
+_SUBDIRS = ("image_2", "image_3", "label_2", "calib")
+
+
+def split_ids(count: int, seed: int, val_fraction: float) -> tuple[list[str], list[str]]:
+    """Deterministic train/val split of frame ids ``000000..`` (both non-empty when possible)."""
+    n_val = int(round(count * val_fraction))
+    if count >= 2 and 0.0 < val_fraction < 1.0:
+        n_val = min(max(n_val, 1), count - 1)
+    perm = np.random.default_rng([seed, 0x5E11]).permutation(count)
+    val = set(perm[:n_val].tolist())
+    ids = [f"{i:06d}" for i in range(count)]
+    return [f for i, f in enumerate(ids) if i not in val], [f for i, f in enumerate(ids) if i in val]
+
+
+def _prepare_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise SynthError(f"{out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise SynthError(f"{out} is not empty (pass overwrite=True / --overwrite to replace a synth dataset)")
+        if not (out / "synth.json").is_file():
+            raise SynthError(f"{out} is not empty and holds no synth.json: refusing to overwrite it")
+        for sub in ("training", "ImageSets"):
+            if (out / sub).is_dir():
+                shutil.rmtree(out / sub)
+        (out / "synth.json").unlink()
+    for sub in _SUBDIRS:
+        (out / "training" / sub).mkdir(parents=True, exist_ok=True)
+    (out / "ImageSets").mkdir(parents=True, exist_ok=True)
+
+
+def write_frame(root: str | Path, frame_id: str, frame: Frame, png_compression: int = 3) -> None:
+    """Write one frame's four files under ``root/training``."""
+    t = Path(root) / "training"
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
+    for sub, img in (("image_2", frame.left), ("image_3", frame.right)):
+        if not cv2.imwrite(str(t / sub / f"{frame_id}.png"), np.ascontiguousarray(img[:, :, ::-1]), params):
+            raise SynthError(f"cannot write {t / sub / frame_id}.png")
+    write_labels(t / "label_2" / f"{frame_id}.txt", frame.labels)
+    (t / "calib" / f"{frame_id}.txt").write_text(frame.calib.to_text())
+
+
+def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: float = 0.5,
+                     progress: bool = True, settings: SynthSettings | None = None,
+                     overwrite: bool = False) -> dict:
+    """Render ``count`` frames into ``out`` (KITTI layout) and return the ``synth.json`` record.
+
+    Raises :class:`SynthError` for a bad count/fraction or a non-empty folder (unless ``overwrite``
+    and it is a synth dataset).
+    """
+    from tqdm import tqdm
+
+    settings = settings or SynthSettings()
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise SynthError(f"count must be a positive integer, got {count!r}")
+    if not (0.0 <= float(val_fraction) <= 1.0):
+        raise SynthError(f"val_fraction must be in [0, 1], got {val_fraction}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SynthError(f"seed must be a non-negative integer, got {seed!r}")
+    out = Path(out)
+    _prepare_out(out, overwrite)
+    train, val = split_ids(int(count), int(seed), float(val_fraction))
+    stats = {"Car": 0, "Van": 0, "DontCare": 0, "objects": 0, "frames_with_brightness_diff": 0,
+             "truncated_labels": 0, "occluded_labels": 0}
+    for i in tqdm(range(int(count)), desc="synth", unit="frame", disable=not progress):
+        frame = render_frame(np.random.default_rng([int(seed), i]), settings)
+        write_frame(out, f"{i:06d}", frame, settings.png_compression)
+        stats["objects"] += frame.scene.num_objects
+        stats["frames_with_brightness_diff"] += int(frame.scene.right_gain != 1.0)
+        for lab in frame.labels:
+            stats[lab.type] += 1
+            if lab.type != "DontCare":
+                stats["truncated_labels"] += int(lab.truncated > 0)
+                stats["occluded_labels"] += int(lab.occluded > 0)
+    (out / "ImageSets" / "train.txt").write_text("".join(f + "\n" for f in train))
+    (out / "ImageSets" / "val.txt").write_text("".join(f + "\n" for f in val))
+    record = {"generator": "stereo-rcnn synth", "format_version": FORMAT_VERSION, "seed": int(seed),
+              "count": int(count), "val_fraction": float(val_fraction), "settings": asdict(settings),
+              "image_size": [settings.width, settings.height], "train": len(train), "val": len(val),
+              "stats": stats}
+    (out / "synth.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    return record
