@@ -312,66 +312,89 @@ def sample_scene(rng: np.random.Generator, settings: SynthSettings) -> Scene:
 # ---------------------------------------------------------------------------------------------
 # procedural textures: functions of the 3D surface point
 # ---------------------------------------------------------------------------------------------
+_LATTICE_BITS = 10
+_LATTICE_SIZE = 1 << _LATTICE_BITS  # lattice coordinates wrap with a bit mask
+_LATTICE_MASK = _LATTICE_SIZE - 1
 _M1 = np.uint64(0xFF51AFD7ED558CCD)
 _M2 = np.uint64(0xC4CEB9FE1A85EC53)
-_PRIMES = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F), np.uint64(0x165667B19E3779F9))
+
+
+def lattice_table() -> np.ndarray:
+    """(T*T,) float32 random lattice values in [0, 1), T = 1024: a constant of the renderer.
+
+    Built from a fixed seed for each render (a few ms) rather than kept as module state; the
+    texture keys pick a different window of it for every surface.
+    """
+    return np.random.default_rng(0x5EED).random(_LATTICE_SIZE * _LATTICE_SIZE, dtype=np.float32)
 
 
 def _mix64(h: np.ndarray) -> np.ndarray:
-    h = h ^ (h >> np.uint64(33))
-    h = h * _M1
-    h = h ^ (h >> np.uint64(33))
-    h = h * _M2
-    return h ^ (h >> np.uint64(33))
+    """murmur3's 64-bit finaliser (wrapping uint64 arithmetic is intended)."""
+    with np.errstate(over="ignore"):
+        h = h ^ (h >> np.uint64(33))
+        h = h * _M1
+        h = h ^ (h >> np.uint64(33))
+        h = h * _M2
+        return h ^ (h >> np.uint64(33))
 
 
-def _hash01(cells: np.ndarray, key: np.ndarray | int) -> np.ndarray:
-    """(M, D) int64 lattice cells, key (M,) or scalar -> (M,) float64 in [0, 1)."""
-    h = np.asarray(key, dtype=np.int64).astype(np.uint64) * _PRIMES[0]
-    for d in range(cells.shape[1]):
-        h = _mix64(h ^ (cells[:, d].astype(np.uint64) * _PRIMES[(d + 1) % 3]))
-    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 2.0**53)
+def _key_offsets(key: np.ndarray | int) -> tuple[np.ndarray, np.ndarray]:
+    """Texture key(s) -> lattice offsets (ox, oy), int64, scalar or per point."""
+    h = _mix64(np.asarray(key, dtype=np.int64).astype(np.uint64))
+    return ((h & np.uint64(_LATTICE_MASK)).astype(np.int64),
+            ((h >> np.uint64(32)) & np.uint64(_LATTICE_MASK)).astype(np.int64))
 
 
-def _value_noise(p: np.ndarray, key: np.ndarray | int) -> np.ndarray:
-    """(M, D) coordinates (lattice units) -> (M,) smooth value noise in [0, 1)."""
+def _cell_value(table: np.ndarray, cells: np.ndarray, key: np.ndarray | int) -> np.ndarray:
+    """(M, 2) int64 lattice cells -> (M,) float32 in [0, 1), a random value per cell and key."""
+    ox, oy = _key_offsets(key)
+    return table[(((cells[:, 1] + oy) & _LATTICE_MASK) << _LATTICE_BITS) | ((cells[:, 0] + ox) & _LATTICE_MASK)]
+
+
+def _value_noise(table: np.ndarray, p: np.ndarray, key: np.ndarray | int) -> np.ndarray:
+    """(M, 2) coordinates in lattice units -> (M,) smooth (smoothstep-bilinear) value noise in [0, 1)."""
     cell = np.floor(p)
     f = p - cell
     s = f * f * (3.0 - 2.0 * f)
-    cell = cell.astype(np.int64)
-    out = np.zeros(p.shape[0])
-    for corner in itertools.product((0, 1), repeat=p.shape[1]):  # 2^D lattice corners
-        weight = np.prod(np.where(np.array(corner, dtype=bool), s, 1.0 - s), axis=1)
-        out += weight * _hash01(cell + np.array(corner), key)
-    return out
+    ox, oy = _key_offsets(key)
+    ix = cell[:, 0].astype(np.int64) + ox
+    iy = cell[:, 1].astype(np.int64) + oy
+    r0 = (iy & _LATTICE_MASK) << _LATTICE_BITS
+    r1 = ((iy + 1) & _LATTICE_MASK) << _LATTICE_BITS
+    c0 = ix & _LATTICE_MASK
+    c1 = (ix + 1) & _LATTICE_MASK
+    v00, v01, v10, v11 = table[r0 | c0], table[r0 | c1], table[r1 | c0], table[r1 | c1]
+    a = v00 + (v01 - v00) * s[:, 0]
+    b = v10 + (v11 - v10) * s[:, 0]
+    return a + (b - a) * s[:, 1]
 
 
-def _fbm(p: np.ndarray, key: np.ndarray | int, cell_sizes_m: tuple[float, ...]) -> np.ndarray:
+def _fbm(table: np.ndarray, p: np.ndarray, key: np.ndarray | int, cell_sizes_m: tuple[float, ...]) -> np.ndarray:
     """Sum of value-noise octaves (cell sizes in metres), mean about 0.5, in [0, 1)."""
     total = np.zeros(p.shape[0])
     weights = 0.0
     for octave, size in enumerate(cell_sizes_m):
         w = 1.0 / (octave + 1)
-        total += w * _value_noise(p / size, np.asarray(key) + 7919 * octave)
+        total += w * _value_noise(table, p * (1.0 / size), np.asarray(key) + 7919 * octave)
         weights += w
     return total / weights
 
 
-def _ground_albedo(xz: np.ndarray, key: int) -> np.ndarray:
+def _ground_albedo(table: np.ndarray, xz: np.ndarray, key: int) -> np.ndarray:
     """(M, 2) ground points (x, z) in rect -> (M, 3) RGB albedo: asphalt with lane markings."""
-    tone = _fbm(xz, key, (0.25, 1.0, 4.0))
-    grit = _hash01(np.floor(xz / 0.06).astype(np.int64), key + 17)
+    tone = _fbm(table, xz, key, (0.25, 1.0, 4.0))
+    grit = _cell_value(table, np.floor(xz * 10.0).astype(np.int64), key + 17)
     lum = 0.22 + 0.30 * tone + 0.10 * grit
     lane = (np.abs(np.abs(xz[:, 0]) - 1.9) < 0.08) & (np.mod(xz[:, 1], 9.0) < 4.0)
     lum = np.where(lane, 0.85, lum)
     return lum[:, None] * np.array([1.0, 0.97, 0.92])
 
 
-def _wall_albedo(xy: np.ndarray, key: int) -> np.ndarray:
+def _wall_albedo(table: np.ndarray, xy: np.ndarray, key: int) -> np.ndarray:
     """(M, 2) wall points (x, y) in rect -> (M, 3) RGB albedo: coloured blocks (buildings) + noise."""
-    block = np.floor(xy / np.array([9.0, 7.0])).astype(np.int64)
-    hue = np.stack([_hash01(block, key + c) for c in range(3)], -1)
-    detail = _fbm(xy, key + 5, (0.8, 3.0))
+    block = np.floor(xy * np.array([1 / 9.0, 1 / 7.0])).astype(np.int64)
+    hue = np.stack([_cell_value(table, block, key + c) for c in range(3)], -1)
+    detail = _fbm(table, xy, key + 5, (0.8, 3.0))
     return np.clip(0.25 + 0.45 * hue * (0.6 + 0.8 * detail[:, None]), 0, 1)
 
 
@@ -592,14 +615,14 @@ class Frame:
         return self.right_buffers.depth_m
 
 
-def _shade(scene: Scene, hits: RayHits) -> np.ndarray:
-    """(M, 3) float64 linear RGB in [0, 1] of the hit points."""
+def _shade(scene: Scene, hits: RayHits, table: np.ndarray) -> np.ndarray:
+    """(M, 3) float64 linear RGB in [0, 1] of the hit points (``table``: :func:`lattice_table`)."""
     m = hits.depth_m.size
     rgb = np.zeros((m, 3))
     g = hits.object_id == GROUND_ID
-    rgb[g] = _ground_albedo(hits.xyz_in_rect[g][:, [0, 2]], scene.ground_key) * 0.95
+    rgb[g] = _ground_albedo(table, hits.xyz_in_rect[g][:, [0, 2]], scene.ground_key) * 0.95
     wmask = hits.object_id == WALL_ID
-    rgb[wmask] = _wall_albedo(hits.xyz_in_rect[wmask][:, :2], scene.wall_key) * 0.85
+    rgb[wmask] = _wall_albedo(table, hits.xyz_in_rect[wmask][:, :2], scene.wall_key) * 0.85
     om = hits.object_id >= 0
     if np.any(om):
         oid = hits.object_id[om]
@@ -612,7 +635,7 @@ def _shade(scene: Scene, hits: RayHits) -> np.ndarray:
         keep[np.arange(p.shape[0]), axis] = False
         uv_face = p[keep].reshape(-1, 2)
         key = scene.texture_key[oid] * 13 + face
-        tex = _fbm(uv_face, key, (0.12, 0.5))
+        tex = _fbm(table, uv_face, key, (0.12, 0.5))
         albedo = scene.colour_rgb[oid] * (0.7 + 0.6 * tex[:, None])
         # cabin windows (side faces of a car's cabin): dark glass, still textured
         is_car = scene.types[oid] == "Car"
@@ -630,7 +653,7 @@ def _shade(scene: Scene, hits: RayHits) -> np.ndarray:
 def _to_uint8(rgb: np.ndarray, gain: float, sigma: float, rng: np.random.Generator) -> np.ndarray:
     img = rgb * (255.0 * gain)
     if sigma > 0:
-        img = img + rng.normal(0.0, sigma, img.shape)
+        img = img + sigma * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
@@ -725,8 +748,9 @@ def render_scene(scene: Scene, settings: SynthSettings) -> Frame:
     left_hits = _render_view(scene, boxes, settings, settings.P2)
     right_hits = _render_view(scene, boxes, settings, settings.P3)
     noise_rng = np.random.default_rng(scene.noise_seed)
-    left = _to_uint8(_shade(scene, left_hits), 1.0, settings.noise_sigma, noise_rng).reshape(h, w, 3)
-    right = _to_uint8(_shade(scene, right_hits), scene.right_gain, settings.noise_sigma,
+    table = lattice_table()
+    left = _to_uint8(_shade(scene, left_hits, table), 1.0, settings.noise_sigma, noise_rng).reshape(h, w, 3)
+    right = _to_uint8(_shade(scene, right_hits, table), scene.right_gain, settings.noise_sigma,
                       noise_rng).reshape(h, w, 3)
     truncation = _truncation(scene, boxes, settings)
     labels, label_object, vis_frac = _labels(scene, left_hits, truncation, settings)
