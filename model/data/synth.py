@@ -394,8 +394,8 @@ def _wall_albedo(table: np.ndarray, xy: np.ndarray, key: int) -> np.ndarray:
     """(M, 2) wall points (x, y) in rect -> (M, 3) RGB albedo: coloured blocks (buildings) + noise."""
     block = np.floor(xy * np.array([1 / 9.0, 1 / 7.0])).astype(np.int64)
     hue = np.stack([_cell_value(table, block, key + c) for c in range(3)], -1)
-    detail = _fbm(table, xy, key + 5, (0.8, 3.0))
-    return np.clip(0.25 + 0.45 * hue * (0.6 + 0.8 * detail[:, None]), 0, 1)
+    detail = _fbm(table, xy, key + 5, (0.6, 1.5, 4.0))
+    return np.clip(0.2 + 0.5 * hue * (0.3 + 1.4 * detail[:, None]), 0, 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -635,8 +635,9 @@ def _shade(scene: Scene, hits: RayHits, table: np.ndarray) -> np.ndarray:
         keep[np.arange(p.shape[0]), axis] = False
         uv_face = p[keep].reshape(-1, 2)
         key = scene.texture_key[oid] * 13 + face
-        tex = _fbm(table, uv_face, key, (0.12, 0.5))
-        albedo = scene.colour_rgb[oid] * (0.7 + 0.6 * tex[:, None])
+        tex = _fbm(table, uv_face, key, (0.04, 0.12, 0.5))
+        # multiplicative (paint) and additive (dirt) texture: dark paints need signal too
+        albedo = np.clip(scene.colour_rgb[oid] * (0.5 + 1.0 * tex[:, None]) + 0.25 * (tex[:, None] - 0.5), 0, 1)
         # cabin windows (side faces of a car's cabin): dark glass, still textured
         is_car = scene.types[oid] == "Car"
         glass = is_car & (part == 1) & (axis != 1)
