@@ -43,13 +43,17 @@ def roi_align_onnx(features, rois, output_h: int, output_w: int, spatial_scale: 
         sampling_ratio=sampling_ratio, spatial_scale=spatial_scale)
 
 
-def nms_onnx(boxes, scores, iou_threshold: float, score_threshold: float, max_output: int):
+def nms_onnx(boxes, scores, iou_threshold: float, score_threshold: float, max_output):
     """boxes (N, 4) x1 y1 x2 y2, scores (N,) -> kept indices (M,) int64, by decreasing score."""
     boxes_3d = op.Unsqueeze(boxes, op.Constant(value_ints=[0]))             # (1, N, 4)
     scores_3d = op.Unsqueeze(scores, op.Constant(value_ints=[0, 1]))       # (1, 1, N)
+    # max_output may be symbolic (e.g. "all N boxes"): then it is already a graph value
+    if isinstance(max_output, int):
+        max_count = op.Constant(value_int=max_output)
+    else:
+        max_count = op.Reshape(op.Cast(max_output, to=INT64.dtype), op.Constant(value_ints=[1]))
     selected = op.NonMaxSuppression(
-        boxes_3d, scores_3d,
-        op.Constant(value_int=max_output),
+        boxes_3d, scores_3d, max_count,
         op.Constant(value_float=iou_threshold),
         op.Constant(value_float=score_threshold),
         center_point_box=0)                                                 # (M, 3)
