@@ -1,0 +1,97 @@
+"""The FastAPI application factory.
+
+``create_app(settings)`` wires the routers, the error handlers and the middleware, and gives the app
+a lifespan that loads one onnxruntime session (a :class:`service.detector.Detector`) onto
+``app.state.detector`` in a worker thread: /healthz answers at once, /readyz says 503 until the
+session is loaded. ``create_app_from_env`` is the zero-argument factory that uvicorn's worker
+processes call (``uvicorn service.app:create_app_from_env --factory``).
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import logging
+from contextlib import asynccontextmanager
+from typing import AsyncIterator, Callable
+
+import anyio.to_thread
+from fastapi import FastAPI
+
+from service.detector import Detector
+from service.errors import install_error_handlers
+from service.limits import InferenceLimiter
+from service.middleware import BodyLimitMiddleware, MetricsMiddleware
+from service.routers import detect, health, metrics
+from service.settings import ServiceSettings, get_settings
+from service.telemetry import ServiceMetrics
+
+log = logging.getLogger("service")
+
+DetectorFactory = Callable[[ServiceSettings], Detector]
+
+
+def load_detector(settings: ServiceSettings) -> Detector:
+    """The default factory: one session on ``settings.model`` with the configured thread pools."""
+    return Detector(settings.model, intra_op_threads=settings.threads, inter_op_threads=settings.inter_op_threads)
+
+
+def create_app(settings: ServiceSettings | None = None, *,
+               detector_factory: DetectorFactory | None = None) -> FastAPI:
+    """Build the app. ``detector_factory`` (tests) replaces :func:`load_detector`."""
+    settings = settings if settings is not None else get_settings()
+    factory = detector_factory or load_detector
+    service_metrics = ServiceMetrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(_load, app)
+            yield
+            tg.cancel_scope.cancel()  # a load still running is waited for, not abandoned
+        app.state.detector = None
+
+    async def _load(app: FastAPI) -> None:
+        try:
+            detector = await anyio.to_thread.run_sync(factory, settings)
+        except Exception as exc:  # keep serving /healthz and report the failure on /readyz
+            app.state.load_error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            log.error("model load failed: %s", app.state.load_error)
+            return
+        app.state.detector = detector
+        info = detector.info
+        service_metrics.model_info.info({"name": info.name, "version": info.version, "preset": info.preset,
+                                         "sha256": info.sha256, "file": str(info.path)})
+        service_metrics.model_loaded.set(1)
+        log.info("model %s %s (%s) loaded from %s", info.name, info.version, info.preset, info.path)
+
+    app = FastAPI(
+        title="stereo-rcnn", version=_version(),
+        description="3D car detection from a rectified stereo pair (Stereo R-CNN, onnxruntime on CPU). "
+                    "Errors are {\"error\": {\"code\", \"message\", \"field\"}}.",
+        lifespan=lifespan)
+    app.state.settings = settings
+    app.state.metrics = service_metrics
+    app.state.detector = None
+    app.state.load_error = None
+    app.state.limiter = InferenceLimiter(settings.max_concurrent, settings.max_queue, settings.retry_after_s,
+                                         service_metrics)
+    install_error_handlers(app)
+    app.include_router(health.router)
+    app.include_router(metrics.router)
+    app.include_router(detect.router)
+    # added last = outermost: metrics also see the 413s that the body limit sends itself
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=service_metrics)
+    return app
+
+
+def create_app_from_env() -> FastAPI:
+    """Factory for uvicorn worker processes: settings from the ``STEREO_RCNN_*`` environment."""
+    return create_app(get_settings())
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("stereo-rcnn")
+    except importlib.metadata.PackageNotFoundError:
+        return "0+unknown"

@@ -1,0 +1,110 @@
+"""``stereo-rcnn detect``: 3D boxes in one stereo pair, locally or through a running server.
+
+Local mode loads the model (``--model``, default the packaged one) and runs the same code path as
+POST /detect: header check, OpenCV decode, :class:`service.detector.Detector`, the same result
+document. ``--url`` posts the files to a server with httpx instead. Both print the same objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from geometry.calib import read_calib
+from service.imageio import decode_rgb8, read_header
+from service.settings import default_model_path
+
+_FORMATS = ("json", "kitti")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--left", required=True, help="left image (PNG or JPEG)")
+    p.add_argument("--right", required=True, help="right image, same size")
+    p.add_argument("--calib", required=True, help="KITTI calib file with P2 and P3")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--model", help="ONNX model to run locally (default: the packaged model)")
+    src.add_argument("--url", help="base URL of a running `stereo-rcnn serve` (e.g. http://127.0.0.1:8000)")
+    p.add_argument("--format", choices=_FORMATS, default="json", help="json document or KITTI result lines")
+    p.add_argument("--visualize", metavar="OUT.png", help="draw the 3D boxes and a bird's-eye view")
+    p.add_argument("--no-align", action="store_true", help="skip dense alignment")
+    p.add_argument("--score-threshold", type=float, default=None, help="drop objects below this score")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (local mode)")
+    p.add_argument("--timeout", type=float, default=60.0, help="HTTP timeout in seconds (--url)")
+    p.add_argument("--output", "-o", help="write the result here instead of stdout")
+
+
+def _read(path: str) -> bytes:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no such file: {p}")
+    return p.read_bytes()
+
+
+def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes, stereo) -> tuple[dict, str]:
+    """(JSON document, KITTI text) from running the model in this process."""
+    from service.detector import Detector
+    from service.results import result_document, result_kitti_text
+
+    detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads)
+    t0 = time.perf_counter()
+    left = decode_rgb8(left_bytes, read_header(left_bytes, "left"), "left")
+    right = decode_rgb8(right_bytes, read_header(right_bytes, "right"), "right")
+    decode_ms = (time.perf_counter() - t0) * 1e3
+    if left.shape != right.shape:
+        raise ValueError(f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
+    result = detector.detect(left, right, stereo, align=not args.no_align, score_threshold=args.score_threshold)
+    timing = {"decode": decode_ms, **result.timing_ms, "total": (time.perf_counter() - t0) * 1e3}
+    return result_document(result, detector.info, timing), result_kitti_text(result, detector.info)
+
+
+def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
+    """POST the files to ``--url``/detect; the parsed JSON document, or the KITTI text."""
+    import httpx
+
+    params: dict[str, Any] = {"format": fmt, "align": "false" if args.no_align else "true"}
+    if args.score_threshold is not None:
+        params["score_threshold"] = args.score_threshold
+    files = {
+        "left": (Path(args.left).name, _read(args.left), "application/octet-stream"),
+        "right": (Path(args.right).name, _read(args.right), "application/octet-stream"),
+        "calib": (Path(args.calib).name, _read(args.calib), "text/plain"),
+    }
+    url = args.url.rstrip("/") + "/detect"
+    try:
+        resp = httpx.post(url, params=params, files=files, timeout=args.timeout)
+    except httpx.HTTPError as exc:
+        raise ValueError(f"cannot reach {url}: {exc}") from None
+    if resp.status_code != 200:
+        try:
+            err = resp.json()["error"]
+            detail = f"{err['code']}: {err['message']}"
+        except (ValueError, KeyError, TypeError):
+            detail = resp.text[:200]
+        raise ValueError(f"{url} answered {resp.status_code} ({detail})")
+    return resp.json() if fmt == "json" else resp.text
+
+
+def run(args: argparse.Namespace) -> int:
+    calib = read_calib(args.calib)
+    stereo = calib.stereo
+    if args.url:
+        doc = detect_remote(args, "json") if (args.format == "json" or args.visualize) else None
+        text = json.dumps(doc, indent=2) if args.format == "json" else detect_remote(args, "kitti")
+    else:
+        doc, kitti = detect_local(args, _read(args.left), _read(args.right), stereo)
+        text = json.dumps(doc, indent=2) if args.format == "json" else kitti
+    if args.visualize:
+        from service.visualize import write_visualization
+
+        left_bytes = _read(args.left)
+        left = decode_rgb8(left_bytes, read_header(left_bytes, "left"), "left")
+        write_visualization(args.visualize, left, doc, stereo)
+    if args.output:
+        Path(args.output).write_text(text if text.endswith("\n") or not text else text + "\n")
+    else:
+        sys.stdout.write(text if text.endswith("\n") or not text else text + "\n")
+    return 0

@@ -1,0 +1,75 @@
+"""``stereo-rcnn serve``: the REST API under uvicorn.
+
+Command-line values override the ``STEREO_RCNN_*`` environment, which overrides the defaults of
+:class:`service.settings.ServiceSettings`. One worker serves an app built here; ``--workers N``
+(N > 1) makes uvicorn start N processes that each build their app from the environment through the
+import string ``service.app:create_app_from_env`` (uvicorn needs an import string to spawn them),
+so the settings are exported to the environment first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from typing import Any
+
+from pydantic import ValidationError
+
+from service.settings import ServiceSettings, get_settings
+
+# CLI option dest -> settings field (None values are left to the environment / defaults)
+_OPTIONS = ("model", "host", "port", "workers", "threads", "inter_op_threads", "max_concurrent", "max_queue",
+            "max_upload_bytes", "max_pixels", "max_side", "score_threshold", "log_level")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="ONNX model (default: $STEREO_RCNN_MODEL or the packaged lite model)")
+    p.add_argument("--host", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="TCP port (default 8000; 0 picks a free one)")
+    p.add_argument("--workers", type=int, help="uvicorn worker processes (default 1)")
+    p.add_argument("--threads", type=int, help="onnxruntime intra-op threads per worker (default 2)")
+    p.add_argument("--inter-op-threads", type=int, help="onnxruntime inter-op threads (default 1)")
+    p.add_argument("--max-concurrent", type=int, help="inferences running at once per worker (default 1)")
+    p.add_argument("--max-queue", type=int, help="requests waiting for a slot before 503 (default 8)")
+    p.add_argument("--max-upload-bytes", type=int, help="request body limit in bytes (default 32 MiB)")
+    p.add_argument("--max-pixels", type=int, help="pixel limit per image (default 16e6)")
+    p.add_argument("--max-side", type=int, help="side limit per image in pixels (default 8192)")
+    p.add_argument("--score-threshold", type=float, help="default minimum score")
+    p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"), help="uvicorn log level")
+
+
+def settings_from_args(args: argparse.Namespace) -> ServiceSettings:
+    """Settings from the environment with the options given on the command line on top.
+
+    Raises ValueError naming the first invalid option."""
+    overrides: dict[str, Any] = {k: getattr(args, k) for k in _OPTIONS if getattr(args, k, None) is not None}
+    try:
+        return ServiceSettings(**overrides)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        name = ".".join(str(p) for p in err.get("loc", ())) or "settings"
+        raise ValueError(f"--{name.replace('_', '-')}: {err.get('msg')}") from None
+
+
+def uvicorn_kwargs(settings: ServiceSettings) -> tuple[Any, dict[str, Any]]:
+    """(app or import string, keyword arguments) for ``uvicorn.run``; exports the env for workers > 1."""
+    common = {"host": settings.host, "port": settings.port, "log_level": settings.log_level}
+    if settings.workers == 1:
+        from service.app import create_app
+
+        return create_app(settings), common
+    # worker processes rebuild the settings from the environment; a cached object from before is stale
+    os.environ.update(settings.to_env())
+    get_settings.cache_clear()
+    return "service.app:create_app_from_env", {**common, "factory": True, "workers": settings.workers}
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = settings_from_args(args)
+    if not settings.model.is_file():
+        raise FileNotFoundError(f"model file not found: {settings.model} (use --model or STEREO_RCNN_MODEL)")
+    import uvicorn
+
+    app, kwargs = uvicorn_kwargs(settings)
+    uvicorn.run(app, **kwargs)
+    return 0

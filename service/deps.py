@@ -1,0 +1,49 @@
+"""FastAPI dependencies: the app's settings, detector, metrics and limiter, all from ``app.state``.
+
+Handlers get them through ``Depends`` so that tests can swap any of them with
+``app.dependency_overrides`` (for example a slow or failing detector).
+"""
+
+from __future__ import annotations
+
+from fastapi import Request
+
+from service.detector import Detector
+from service.errors import ServiceError
+from service.limits import InferenceLimiter
+from service.settings import ServiceSettings
+from service.telemetry import ServiceMetrics
+
+
+def get_app_settings(request: Request) -> ServiceSettings:
+    return request.app.state.settings
+
+
+def get_metrics(request: Request) -> ServiceMetrics:
+    return request.app.state.metrics
+
+
+def get_limiter(request: Request) -> InferenceLimiter:
+    return request.app.state.limiter
+
+
+def get_detector(request: Request) -> Detector:
+    """The loaded detector, or 503 while the model is still loading (or failed to load)."""
+    detector = getattr(request.app.state, "detector", None)
+    if detector is None:
+        settings: ServiceSettings = request.app.state.settings
+        raise ServiceError(503, "model_not_ready", "the model is not loaded yet", None,
+                           headers={"Retry-After": str(settings.retry_after_s)})
+    return detector
+
+
+_MULTIPART = "multipart/form-data"
+
+
+def require_multipart(request: Request) -> None:
+    """415 unless the request is multipart/form-data (the only encoding that carries the images)."""
+    content_type = request.headers.get("content-type", "")
+    if content_type.split(";", 1)[0].strip().lower() != _MULTIPART:
+        raise ServiceError(415, "unsupported_media_type",
+                           f"expected {_MULTIPART} with the fields left, right and calib "
+                           f"(or fx, fy, cx, cy, baseline), got {content_type or 'no content type'!r}")

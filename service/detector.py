@@ -1,0 +1,261 @@
+"""The onnxruntime detector: preprocess per the model's input policy, run, 3D boxes from geometry/.
+
+One :class:`Detector` wraps one ``onnxruntime.InferenceSession`` (thread-safe ``run``; the service
+bounds concurrency outside). :meth:`Detector.detect` is the whole /detect pipeline after decoding:
+
+1. resize both images by the factor of the model's ``stereo_rcnn.input_policy`` and pad bottom/right
+   with zeros to ``pad_multiple`` (:class:`InputPolicy`);
+2. the network (ONNX outputs of docs/CONTRACTS.md, in network-input pixels);
+3. :meth:`geometry.detections.Detections.rescaled` back to the submitted images' pixels;
+4. :func:`geometry.pipeline.estimate_objects` (estimator, dense alignment, rectify).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from geometry.calib import RectifiedStereo
+from geometry.detections import OUTPUT_NAMES, Detections
+from geometry.errors import GeometryError
+from geometry.pipeline import Objects3D, estimate_objects
+
+INPUT_NAMES = ("left", "right")
+META_PREFIX = "stereo_rcnn."
+
+
+class ModelError(GeometryError):
+    """The ONNX file is missing, unreadable or does not follow the contract of docs/CONTRACTS.md."""
+
+
+@dataclass(frozen=True)
+class InputPolicy:
+    """How images enter the network (metadata ``stereo_rcnn.input_policy``).
+
+    Resize by the fixed factor ``scale``, or so that the short side is ``short_side`` px (capped so
+    that the long side is at most ``max_side``); then pad bottom/right with zeros to a multiple of
+    ``pad_multiple``. ``color`` "RGB" or "BGR"; ``range`` (0, 255) or (0, 1).
+    """
+
+    scale: float | None = None
+    short_side: int | None = None
+    max_side: int | None = None
+    pad_multiple: int = 32
+    color: str = "RGB"
+    value_range: tuple[float, float] = (0.0, 255.0)
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, Any]) -> "InputPolicy":
+        try:
+            rng = meta.get("range", [0, 255])
+            policy = cls(scale=None if meta.get("scale") is None else float(meta["scale"]),
+                         short_side=None if meta.get("short_side") is None else int(meta["short_side"]),
+                         max_side=None if meta.get("max_side") is None else int(meta["max_side"]),
+                         pad_multiple=int(meta.get("pad_multiple") or 1),
+                         color=str(meta.get("color", "RGB")).upper(),
+                         value_range=(float(rng[0]), float(rng[1])))
+        except (TypeError, ValueError, IndexError, KeyError) as exc:
+            raise ModelError(f"malformed stereo_rcnn.input_policy {meta!r}: {exc}") from None
+        if policy.color not in ("RGB", "BGR") or policy.pad_multiple < 1:
+            raise ModelError(f"unsupported stereo_rcnn.input_policy {meta!r}")
+        if policy.scale is not None and not policy.scale > 0:
+            raise ModelError(f"input_policy scale must be positive, got {policy.scale}")
+        return policy
+
+    def resize_factor(self, width: int, height: int) -> float:
+        """The factor applied to a (width, height) image (same rule as ``model.config``)."""
+        if self.scale is not None:
+            return float(self.scale)
+        if self.short_side is None:
+            return 1.0
+        s = self.short_side / min(width, height)
+        if self.max_side is not None and s * max(width, height) > self.max_side:
+            s = self.max_side / max(width, height)
+        return float(s)
+
+    def resized_size(self, width: int, height: int) -> tuple[int, int]:
+        """(width, height) of the resized image before padding."""
+        s = self.resize_factor(width, height)
+        return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+    def padded_size(self, width: int, height: int) -> tuple[int, int]:
+        """(width, height) after padding a resized image of (width, height)."""
+        m = self.pad_multiple
+        return -(-width // m) * m, -(-height // m) * m
+
+    def to_tensor(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB -> (1, 3, Hp, Wp) float32 network input (resized, padded)."""
+        height, width = rgb.shape[:2]
+        new_w, new_h = self.resized_size(width, height)
+        if (new_w, new_h) != (width, height):
+            interp = cv2.INTER_AREA if new_w < width else cv2.INTER_LINEAR
+            rgb = cv2.resize(rgb, (new_w, new_h), interpolation=interp)
+        pad_w, pad_h = self.padded_size(new_w, new_h)
+        out = np.zeros((1, 3, pad_h, pad_w), dtype=np.float32)
+        channels = rgb[:, :, ::-1] if self.color == "BGR" else rgb
+        lo, hi = self.value_range
+        out[0, :, :new_h, :new_w] = np.moveaxis(channels, 2, 0).astype(np.float32) * ((hi - lo) / 255.0) + lo
+        return out
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the service knows about its model: the ONNX metadata, parsed."""
+
+    path: str
+    name: str
+    version: str
+    preset: str
+    classes: list[str]
+    input_policy: InputPolicy
+    dimension_priors: dict[str, list[float]]
+    config: dict[str, Any]
+    training: dict[str, Any]
+    exporter_version: str
+    sha256: str
+    size_bytes: int
+    metadata: dict[str, str] = field(repr=False)
+
+    def public(self) -> dict[str, Any]:
+        """The /v1/model document."""
+        pol = self.input_policy
+        return {"name": self.name, "version": self.version, "preset": self.preset, "classes": self.classes,
+                "input_policy": {"scale": pol.scale, "short_side": pol.short_side, "max_side": pol.max_side,
+                                 "pad_multiple": pol.pad_multiple, "color": pol.color,
+                                 "range": list(pol.value_range)},
+                "dimension_priors": self.dimension_priors, "config": self.config, "training": self.training,
+                "exporter_version": self.exporter_version, "sha256": self.sha256,
+                "size_bytes": self.size_bytes, "file": Path(self.path).name}
+
+
+def _json_meta(meta: dict[str, str], key: str, default: Any) -> Any:
+    text = meta.get(META_PREFIX + key)
+    if text is None:
+        return default
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"metadata {META_PREFIX + key} is not JSON: {exc}") from None
+
+
+def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes) -> ModelInfo:
+    config = _json_meta(meta, "config", {})
+    classes = _json_meta(meta, "classes", None)
+    policy = _json_meta(meta, "input_policy", None)
+    if not isinstance(classes, list) or not classes or not all(isinstance(c, str) for c in classes):
+        raise ModelError(f"{path}: metadata stereo_rcnn.classes must be a non-empty JSON list of names")
+    if not isinstance(policy, dict):
+        raise ModelError(f"{path}: metadata stereo_rcnn.input_policy is missing")
+    preset = str(config.get("preset") or config.get("name") or "unknown") if isinstance(config, dict) else "unknown"
+    return ModelInfo(
+        path=str(path), name=meta.get(META_PREFIX + "name", path.stem),
+        version=meta.get(META_PREFIX + "version", "unknown"), preset=preset, classes=classes,
+        input_policy=InputPolicy.from_metadata(policy),
+        dimension_priors=_json_meta(meta, "dimension_priors", {}),
+        config=config if isinstance(config, dict) else {}, training=_json_meta(meta, "training", {}),
+        exporter_version=meta.get(META_PREFIX + "exporter_version", "unknown"),
+        sha256=hashlib.sha256(data).hexdigest(), size_bytes=len(data), metadata=dict(meta))
+
+
+def session_options(intra_op_threads: int, inter_op_threads: int) -> ort.SessionOptions:
+    """CPU session options: fixed thread pools that sleep instead of spinning when idle."""
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = intra_op_threads
+    so.inter_op_num_threads = inter_op_threads
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Spinning threads burn the cores that the decode, the geometry and other requests need.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    return so
+
+
+@dataclass
+class DetectResult:
+    """One pair's result: detections and 3D objects in the submitted images' frame, stage times."""
+
+    detections: Detections
+    objects: Objects3D
+    image_size: tuple[int, int]  # (width, height) of the submitted images
+    timing_ms: dict[str, float]
+
+
+class Detector:
+    """One ONNX session and its metadata. ``detect`` may be called from several threads."""
+
+    def __init__(self, model_path: str | Path, *, intra_op_threads: int = 2, inter_op_threads: int = 1) -> None:
+        path = Path(model_path)
+        if not path.is_file():
+            raise ModelError(f"model file not found: {path}")
+        data = path.read_bytes()
+        try:
+            self.session = ort.InferenceSession(data, session_options(intra_op_threads, inter_op_threads),
+                                                providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types on malformed files
+            raise ModelError(f"{path}: onnxruntime cannot load it: {str(exc).splitlines()[0]}") from None
+        inputs = [i.name for i in self.session.get_inputs()]
+        outputs = [o.name for o in self.session.get_outputs()]
+        if sorted(inputs) != sorted(INPUT_NAMES):
+            raise ModelError(f"{path}: inputs must be {list(INPUT_NAMES)}, got {inputs}")
+        missing = [n for n in OUTPUT_NAMES if n not in outputs]
+        if missing:
+            raise ModelError(f"{path}: outputs lack {missing}")
+        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.info = model_info_from_metadata(path, meta, data)
+
+    @property
+    def class_names(self) -> list[str]:
+        return self.info.classes
+
+    def run_network(self, left_in: np.ndarray, right_in: np.ndarray) -> Detections:
+        """Network inputs (1, 3, Hp, Wp) float32 -> Detections in network-input pixels."""
+        values = self.session.run(list(OUTPUT_NAMES), {"left": left_in, "right": right_in})
+        return Detections.from_outputs(dict(zip(OUTPUT_NAMES, values)))
+
+    def detect(self, left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedStereo, *,
+               align: bool = True, score_threshold: float | None = None) -> DetectResult:
+        """The pipeline on one decoded pair.
+
+        left_rgb, right_rgb: (H, W, 3) uint8 RGB, same size. stereo: the pair's calibration in the
+        submitted images' pixels. Returns detections rescaled to those pixels and 3D objects in
+        the calibration's ``rect`` frame.
+        """
+        if left_rgb.shape != right_rgb.shape:
+            raise GeometryError(f"left {left_rgb.shape[1]}x{left_rgb.shape[0]} and right "
+                                f"{right_rgb.shape[1]}x{right_rgb.shape[0]} differ in size")
+        height, width = left_rgb.shape[:2]
+        timing: dict[str, float] = {}
+        t0 = time.perf_counter()
+        policy = self.info.input_policy
+        left_in = policy.to_tensor(left_rgb)
+        right_in = policy.to_tensor(right_rgb)
+        new_w, new_h = policy.resized_size(width, height)
+        t1 = time.perf_counter()
+        dets = self.run_network(left_in, right_in)
+        t2 = time.perf_counter()
+        dets = dets.rescaled(width / new_w, height / new_h)
+        if score_threshold is not None and len(dets):
+            dets = dets[dets.scores >= score_threshold]
+        objects, geo_timing = run_geometry(dets, stereo, left_rgb, right_rgb, align=align,
+                                           image_size=(width, height))
+        t3 = time.perf_counter()
+        timing["preprocess"] = (t1 - t0) * 1e3
+        timing["network"] = (t2 - t1) * 1e3
+        timing.update(geo_timing if geo_timing else {"estimate": (t3 - t2) * 1e3, "align": 0.0})
+        return DetectResult(dets, objects, (width, height), timing)
+
+
+def run_geometry(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray, right_rgb: np.ndarray, *,
+                 align: bool, image_size: tuple[int, int]) -> tuple[Objects3D, dict[str, float]]:
+    """:func:`geometry.pipeline.estimate_objects` and its stage times in ms (estimate, align)."""
+    objects = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=image_size)
+    return objects, dict(getattr(objects, "timing_ms", {}) or {})

@@ -1,0 +1,47 @@
+"""``stereo-rcnn predict --model MODEL.onnx``: the /detect pipeline over a KITTI-layout folder.
+
+For each frame of the split: ``OUT/NNNNNN.txt`` (KITTI result lines, 16 fields; an empty file when
+nothing is found, so evaluators count the frame) and ``OUT/NNNNNN.json`` (the section-5 document
+of /detect, plus ``frame_id``). Images are read with the same OpenCV flags and converted by the
+same :func:`geometry.dataset.to_rgb8` as uploads, and the same :class:`service.detector.Detector`
+runs them, so ``stereo-rcnn evaluate`` scores an exported model exactly as it is served.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tqdm import tqdm
+
+from geometry.dataset import KittiFolder
+from service.detector import Detector
+from service.results import result_document, result_kitti_text
+
+
+def run(args: argparse.Namespace) -> int:
+    folder = KittiFolder(args.data)
+    frame_ids = folder.split_ids(args.split)
+    if getattr(args, "limit", None) is not None:
+        if args.limit < 1:
+            raise ValueError(f"--limit must be >= 1, got {args.limit}")
+        frame_ids = frame_ids[: args.limit]
+    if not frame_ids:
+        raise ValueError(f"split {args.split!r} of {args.data} has no frames")
+    detector = Detector(args.model, intra_op_threads=getattr(args, "threads", None) or 2)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    n_objects = 0
+    for frame_id in tqdm(frame_ids, desc="predict", unit="frame"):
+        left = folder.read_left(frame_id)
+        right = folder.read_right(frame_id)
+        stereo = folder.calib(frame_id).stereo
+        result = detector.detect(left, right, stereo, align=not args.no_align,
+                                 score_threshold=args.score_threshold)
+        n_objects += len(result.detections)
+        (out / f"{frame_id}.txt").write_text(result_kitti_text(result, detector.info))
+        doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms)}
+        (out / f"{frame_id}.json").write_text(json.dumps(doc, indent=1))
+    print(f"predict: {len(frame_ids)} frames, {n_objects} objects -> {out}")
+    return 0

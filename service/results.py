@@ -1,0 +1,43 @@
+"""The /detect result document, shared by the HTTP route, ``detect`` (local mode) and ``predict``.
+
+One function builds it so that a pair gives the same objects whichever way it is run.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from geometry.records import kitti_lines, object_records
+from service.detector import DetectResult, ModelInfo
+
+
+def _finite(value: Any) -> Any:
+    """Non-finite floats have no JSON spelling: they become null (a failed estimate, not a number)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, float] | None = None
+                    ) -> dict[str, Any]:
+    """The DESIGN.md section 5 JSON document of one pair (``timing_ms`` omitted when None)."""
+    records = object_records(result.detections, result.objects, info.classes)
+    doc: dict[str, Any] = {
+        "objects": _finite(records),
+        "image": {"width": int(result.image_size[0]), "height": int(result.image_size[1])},
+        "model": {"name": info.name, "version": info.version, "preset": info.preset},
+    }
+    if timing_ms is not None:
+        doc["timing_ms"] = {k: round(float(v), 3) for k, v in timing_ms.items()}
+    return doc
+
+
+def result_kitti_text(result: DetectResult, info: ModelInfo) -> str:
+    """KITTI result lines (16 fields, with the score), one per object; empty when nothing."""
+    lines = kitti_lines(result.detections, result.objects, info.classes)
+    return "".join(line.rstrip("\n") + "\n" for line in lines)

@@ -1,0 +1,143 @@
+"""POST /detect: a stereo pair and its calibration in, 3D objects out (DESIGN.md section 5).
+
+Checks run cheapest first, and all of them before any pixel is decoded: content type (415), the
+body limit (413, in :class:`service.middleware.BodyLimitMiddleware`), missing fields (422), empty
+or non-image uploads (400), sizes from the PNG/JPEG headers against the limits (413), left/right
+size mismatch and the calibration (422). Then a slot in the bounded inference queue (503 when
+full), and decode + network + geometry in a worker thread.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
+from fastapi.responses import PlainTextResponse
+
+from geometry.calib import RectifiedStereo, parse_calib
+from geometry.errors import CalibrationError, KittiFormatError
+from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
+from service.detector import Detector
+from service.errors import ServiceError, calibration_error
+from service.imageio import ImageHeader, check_limits, decode_rgb8, read_header
+from service.limits import InferenceLimiter
+from service.results import result_document, result_kitti_text
+from service.schemas import ERROR_RESPONSES, DetectResponse
+from service.settings import ServiceSettings
+from service.telemetry import ServiceMetrics
+
+router = APIRouter(tags=["detect"])
+
+_IMAGE_TYPES = {"image/png", "image/jpeg", "image/jpg", "image/pjpeg", "application/octet-stream", ""}
+_INTRINSICS = ("fx", "fy", "cx", "cy", "baseline")
+
+
+def _check_part_type(upload: UploadFile, field: str) -> None:
+    ctype = (upload.content_type or "").split(";", 1)[0].strip().lower()
+    if ctype not in _IMAGE_TYPES:
+        raise ServiceError(415, "unsupported_media_type",
+                           f"{field}: expected image/png or image/jpeg, got {ctype!r}", field)
+
+
+def stereo_from_form(calib_text: str | None, intrinsics: dict[str, float | None]) -> RectifiedStereo:
+    """The pair's camera from a KITTI calib text, or from fx, fy, cx, cy, baseline (422 otherwise)."""
+    given = [k for k, v in intrinsics.items() if v is not None]
+    if calib_text is not None:
+        if given:
+            raise ServiceError(422, "invalid_field",
+                               f"give either calib or {', '.join(_INTRINSICS)}, not both", given[0])
+        try:
+            return parse_calib(calib_text, "calib").stereo
+        except (CalibrationError, KittiFormatError) as exc:
+            raise calibration_error(exc, "calib") from None
+    if not given:
+        raise ServiceError(422, "missing_field",
+                           f"calib (a KITTI calib file with P2 and P3) or {', '.join(_INTRINSICS)} is required",
+                           "calib")
+    missing = [k for k in _INTRINSICS if intrinsics[k] is None]
+    if missing:
+        raise ServiceError(422, "missing_field", f"{missing[0]}: required with the other intrinsics",
+                           missing[0])
+    try:
+        return RectifiedStereo.from_intrinsics(intrinsics["fx"], intrinsics["fy"], intrinsics["cx"],
+                                               intrinsics["cy"], intrinsics["baseline"])
+    except CalibrationError as exc:
+        bad = next((k for k in _INTRINSICS if not np.isfinite(intrinsics[k])
+                    or intrinsics[k] < 0 or (intrinsics[k] == 0 and k in ("fx", "fy", "baseline"))), "fx")
+        raise calibration_error(exc, bad) from None
+
+
+async def _read_calib(calib: UploadFile | str | None) -> str | None:
+    if calib is None:
+        return None
+    raw = calib.encode() if isinstance(calib, str) else await calib.read()
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ServiceError(422, "invalid_calibration", "calib: not a UTF-8 text file", "calib") from None
+
+
+def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
+              right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None):
+    """Decode and detect (runs in a worker thread). Returns (DetectResult, stage times in ms)."""
+    t0 = time.perf_counter()
+    left = decode_rgb8(left_bytes, left_header, "left")
+    right = decode_rgb8(right_bytes, right_header, "right")
+    decode_ms = (time.perf_counter() - t0) * 1e3
+    result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
+    return result, {"decode": decode_ms, **result.timing_ms}
+
+
+@router.post(
+    "/detect", response_model=DetectResponse, responses={**ERROR_RESPONSES, 200: {
+        "content": {"text/plain": {"example": "Car -1 -1 -1.57 478 180 555 252 1.5 1.6 3.9 -2 1.65 15 -1.7 0.8"}},
+        "description": "the objects (format=json) or KITTI result lines (format=kitti)"}},
+    summary="3D objects in a rectified stereo pair",
+    dependencies=[Depends(require_multipart)])
+async def detect(
+    request: Request,
+    left: UploadFile = File(..., description="left image, PNG or JPEG (8/16 bit, gray/RGB/RGBA)"),
+    right: UploadFile = File(..., description="right image, same size as left"),
+    calib: UploadFile | str | None = File(None, description="KITTI calib file with P2 and P3"),
+    fx: float | None = Form(None, description="focal length x, pixels (instead of calib)"),
+    fy: float | None = Form(None, description="focal length y, pixels"),
+    cx: float | None = Form(None, description="principal point x, pixels"),
+    cy: float | None = Form(None, description="principal point y, pixels"),
+    baseline: float | None = Form(None, description="stereo baseline, metres"),
+    score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="drop objects below this score"),
+    align: bool | None = Query(None, description="dense alignment (default true)"),
+    format: Literal["json", "kitti"] = Query("json", description="json document or KITTI result lines"),
+    detector: Detector = Depends(get_detector),
+    settings: ServiceSettings = Depends(get_app_settings),
+    limiter: InferenceLimiter = Depends(get_limiter),
+    metrics: ServiceMetrics = Depends(get_metrics),
+):
+    t_start = time.perf_counter()
+    _check_part_type(left, "left")
+    _check_part_type(right, "right")
+    calib_text = await _read_calib(calib)
+    stereo = stereo_from_form(calib_text, {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline})
+    left_bytes = await left.read()
+    right_bytes = await right.read()
+    headers = {}
+    for field, data in (("left", left_bytes), ("right", right_bytes)):
+        headers[field] = read_header(data, field)
+        check_limits(headers[field], field, max_pixels=settings.max_pixels, max_side=settings.max_side)
+    lh, rh = headers["left"], headers["right"]
+    if (lh.width, lh.height) != (rh.width, rh.height):
+        raise ServiceError(422, "size_mismatch", f"left is {lh.width}x{lh.height} but right is "
+                                                 f"{rh.width}x{rh.height}; they must be the same size", "right")
+    do_align = settings.align if align is None else align
+    threshold = settings.score_threshold if score_threshold is None else score_threshold
+    async with limiter.admit():
+        result, timing = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
+                                           do_align, threshold)
+    timing["total"] = (time.perf_counter() - t_start) * 1e3
+    metrics.observe_timing(timing)
+    metrics.objects.inc(int(result.objects.valid.sum()))
+    if format == "kitti":
+        server_timing = ", ".join(f"{k};dur={v:.1f}" for k, v in timing.items())
+        return PlainTextResponse(result_kitti_text(result, detector.info), headers={"Server-Timing": server_timing})
+    return result_document(result, detector.info, timing)

@@ -1,0 +1,119 @@
+"""Pydantic models of the HTTP JSON contract (DESIGN.md section 5); they also feed the OpenAPI page."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Keypoints(BaseModel):
+    perspective_u: float = Field(description="u of the perspective keypoint, left-image pixels")
+    perspective_corner: int = Field(ge=0, le=3, description="bottom corner index (geometry.boxes3d order)")
+    boundary_u: list[float] = Field(min_length=2, max_length=2,
+                                    description="u of the left and right boundary keypoints, left-image pixels")
+
+
+class Dimensions(BaseModel):
+    height: float = Field(description="metres")
+    width: float = Field(description="metres")
+    length: float = Field(description="metres")
+
+
+class DetectedObject(BaseModel):
+    """One 3D object; pixels are the submitted images', 3D values in the calibration's ``rect`` frame."""
+
+    model_config = ConfigDict(populate_by_name=True, extra="allow")
+
+    class_: str = Field(alias="class", description="class name from the model's metadata")
+    score: float
+    box_left: list[float] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, left-image pixels")
+    box_right: list[float] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, right-image pixels")
+    keypoints: Keypoints
+    dimensions: Dimensions
+    location: list[float] = Field(min_length=3, max_length=3,
+                                  description="bottom centre x y z (m) in rect (KITTI label convention)")
+    rotation_y: float = Field(description="yaw about the rect y axis, radians")
+    alpha: float = Field(description="observation angle, radians")
+    depth_coarse: float = Field(description="z of the estimator before dense alignment, metres")
+    aligned: bool = Field(description="whether dense alignment refined the depth")
+    corners: list[list[float]] = Field(min_length=8, max_length=8,
+                                       description="8 corners in rect, metres (0-3 bottom, 4-7 top)")
+
+
+class ImageSize(BaseModel):
+    width: int
+    height: int
+
+
+class ModelSummary(BaseModel):
+    name: str
+    version: str
+    preset: str
+
+
+class Timing(BaseModel):
+    """Milliseconds per stage of this request."""
+
+    model_config = ConfigDict(extra="allow")
+
+    decode: float
+    preprocess: float
+    network: float
+    estimate: float
+    align: float
+    total: float
+
+
+class DetectResponse(BaseModel):
+    objects: list[DetectedObject]
+    image: ImageSize
+    model: ModelSummary
+    timing_ms: Timing
+
+
+class ErrorDetail(BaseModel):
+    code: str
+    message: str
+    field: Optional[str] = None
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorDetail
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Ready(BaseModel):
+    status: str
+    model: Optional[str] = None
+
+
+class ModelDocument(BaseModel):
+    """GET /v1/model: the model's metadata."""
+
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+    version: str
+    preset: str
+    classes: list[str]
+    input_policy: dict
+    dimension_priors: dict
+    config: dict
+    training: dict
+    exporter_version: str
+    sha256: str
+    size_bytes: int
+    file: str
+
+
+ERROR_RESPONSES = {
+    400: {"model": ErrorResponse, "description": "an upload is not a decodable PNG/JPEG or is empty"},
+    413: {"model": ErrorResponse, "description": "body, image byte or pixel limit exceeded"},
+    415: {"model": ErrorResponse, "description": "not multipart/form-data, or a part is not an image"},
+    422: {"model": ErrorResponse, "description": "missing/invalid field or calibration, size mismatch"},
+    503: {"model": ErrorResponse, "description": "model not loaded yet, or saturated (see Retry-After)"},
+}

@@ -1,0 +1,67 @@
+"""Service settings: one pydantic-settings class read from ``STEREO_RCNN_*`` environment variables.
+
+Nothing else in ``service/`` reads ``os.environ``. ``stereo-rcnn serve`` builds a
+:class:`ServiceSettings` from its command line; with ``--workers N`` it exports the same values as
+environment variables (:meth:`ServiceSettings.to_env`) so that each uvicorn worker process rebuilds
+them in :func:`service.app.create_app_from_env`.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "STEREO_RCNN_"
+
+
+def default_model_path() -> Path:
+    """The embedded default model shipped inside the package (``service/models/default.onnx``)."""
+    return Path(__file__).resolve().parent / "models" / "default.onnx"
+
+
+def demo_dir() -> Path:
+    """The demo stereo pair shipped inside the package (``left.png``, ``right.png``, ``calib.txt``)."""
+    return Path(__file__).resolve().parent / "demo"
+
+
+class ServiceSettings(BaseSettings):
+    """Every knob of the service; env var = ``STEREO_RCNN_`` + the upper-case field name."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", frozen=True)
+
+    model: Path = Field(default_factory=default_model_path,
+                        description="ONNX model path (default: the packaged lite model)")
+    host: str = Field("127.0.0.1", description="bind address of `serve`")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port of `serve`")
+    workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
+    threads: int = Field(2, ge=1, le=256, description="onnxruntime intra-op threads per session")
+    inter_op_threads: int = Field(1, ge=1, le=256, description="onnxruntime inter-op threads")
+    max_concurrent: int = Field(1, ge=1, le=256, description="inferences running at once per process")
+    max_queue: int = Field(8, ge=0, le=10_000,
+                           description="requests waiting for an inference slot; beyond this 503")
+    retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with a 503")
+    max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1, description="request body limit (413)")
+    max_pixels: int = Field(16_000_000, ge=1, description="width*height limit of each image (413)")
+    max_side: int = Field(8192, ge=1, description="limit on the width and the height of each image (413)")
+    score_threshold: float | None = Field(None, ge=0.0, le=1.0,
+                                          description="default minimum score (the query overrides it)")
+    align: bool = Field(True, description="default of the align query parameter")
+    log_level: str = Field("info", description="uvicorn log level")
+
+    def to_env(self) -> dict[str, str]:
+        """The settings as ``STEREO_RCNN_*`` variables that rebuild an equal object."""
+        out = {}
+        for name, value in self.model_dump().items():
+            if value is None:
+                continue
+            out[ENV_PREFIX + name.upper()] = str(value).lower() if isinstance(value, bool) else str(value)
+        return out
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> ServiceSettings:
+    """The settings of this process from its environment (cached; tests call ``cache_clear``)."""
+    return ServiceSettings()
