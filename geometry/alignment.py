@@ -1,0 +1,311 @@
+"""Dense 3D box alignment (paper section 5, DESIGN.md 1.6), batched as (N, K, P) arrays.
+
+Only the box's depth ``z`` is searched. For the pixels of the valid region (between the boundary
+keypoints, in the bottom half of the coarse 3D box) the depth of each pixel relative to the box
+centre, ``dz_i``, is read off the coarse box by intersecting the pixel's ray with it. A candidate
+depth ``z_k`` puts pixel i at depth ``z_k + dz_i`` on its own left ray; that point is projected into
+the right image with the full P3, the right image is sampled there bilinearly, and the cost is the
+SSD over RGB against the left pixel, averaged over the pixels that land inside the right image.
+
+Search: ``coarse_count`` depths ``coarse_step_m`` apart centred on the start, then ``fine_count``
+depths ``fine_step_m`` apart centred on the coarse best, then a parabola through the fine best and
+its two neighbours, so that the result is not quantised to the fine step.
+
+Arrays: N objects, K depth candidates, P pixels per object (padded; ``mask`` says which are real).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geometry.calib import RectifiedStereo
+from geometry.estimator import camera_offsets
+from geometry.boxes3d import matrix_from_ry
+from geometry.shapes import check_shape
+
+ALIGN_OK = "aligned"
+ALIGN_TOO_FEW_PIXELS = "too_few_pixels"
+
+
+@dataclass(frozen=True)
+class AlignmentOptions:
+    """coarse/fine: the enumerated depths (count, spacing in metres); max_pixels: at most this many
+    pixels per object (a regular grid with a per-object stride covers the whole valid region);
+    min_pixels: fewer valid pixels than this and the object keeps its coarse depth;
+    min_depth_m: candidates that would put any pixel nearer than this are skipped;
+    subpixel: "parabola" (refine between fine steps) or "none"."""
+
+    coarse_count: int = 50
+    coarse_step_m: float = 0.5
+    fine_count: int = 20
+    fine_step_m: float = 0.05
+    max_pixels: int = 600
+    min_pixels: int = 30
+    min_depth_m: float = 0.5
+    subpixel: str = "parabola"
+    edge_margin_px: float = 1.5
+    min_incidence_cos: float = 0.2
+
+
+@dataclass(frozen=True)
+class AlignmentResult:
+    """depth_m: (N,) aligned depth of the box centre (the start depth where not aligned).
+    aligned: (N,) bool. status: (N,) str, "aligned" or "too_few_pixels".
+    n_pixels: (N,) int valid pixels used. cost: (N,) mean SSD per pixel at the best fine candidate."""
+
+    depth_m: np.ndarray
+    aligned: np.ndarray
+    status: np.ndarray
+    n_pixels: np.ndarray
+    cost: np.ndarray
+
+
+def to_float_image(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 (or float) image -> (H, W, 3) C-contiguous float32, same values."""
+    img = np.ascontiguousarray(np.asarray(rgb), dtype=np.float32)
+    check_shape(img, ("H", "W", 3), "image")
+    return img
+
+
+def bilinear_sample(image: np.ndarray, u_px: np.ndarray, v_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sample an (H, W, C) float32 image at real pixel positions (pixel centres are integers).
+
+    u_px, v_px: any equal shapes S. Returns values S + (C,) float32 and inside S bool (positions
+    outside [0, W-1] x [0, H-1] are clamped to the border and reported as not inside).
+    """
+    h, w, c = image.shape
+    flat = image.reshape(h * w, c)
+    inside = (u_px >= 0) & (u_px <= w - 1) & (v_px >= 0) & (v_px <= h - 1)
+    u = np.clip(u_px, 0, w - 1).astype(np.float32)
+    v = np.clip(v_px, 0, h - 1).astype(np.float32)
+    # The last column/row is reached with weight 1 on the tap before it, so x0 <= W-2 stays in range.
+    x0 = np.minimum(u.astype(np.int32), w - 2)
+    y0 = np.minimum(v.astype(np.int32), h - 2)
+    ax = (u - x0)[..., None]
+    ay = (v - y0)[..., None]
+    idx = y0 * w + x0
+    top = flat[idx] * (1 - ax) + flat[idx + 1] * ax
+    bottom = flat[idx + w] * (1 - ax) + flat[idx + w + 1] * ax
+    return top * (1 - ay) + bottom * ay, inside
+
+
+def valid_region_pixels(boxes_left: np.ndarray, boundary_u: np.ndarray, image_size: tuple[int, int],
+                        max_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate pixels of each object: integer pixels of the left box between the boundary
+    keypoints and below the box's middle row, on a grid whose stride keeps at most ``max_pixels``.
+
+    boxes_left: (N, 4) x1 y1 x2 y2 pixels; boundary_u: (N, 2) pixels (NaN = the box edges).
+    Returns uv (N, P, 2) float64 pixel coordinates and mask (N, P) bool, P = max_pixels.
+    (The 3D bottom-half test comes later, in :func:`ray_box_depth`.)
+    """
+    boxes = np.asarray(boxes_left, dtype=np.float64)
+    check_shape(boxes, ("N", 4), "boxes_left")
+    bnd = np.asarray(boundary_u, dtype=np.float64)
+    check_shape(bnd, (boxes.shape[0], 2), "boundary_u")
+    width, height = image_size
+    lo_u = np.fmax(boxes[:, 0], np.where(np.isfinite(bnd[:, 0]), bnd[:, 0], -np.inf))
+    hi_u = np.fmin(boxes[:, 2], np.where(np.isfinite(bnd[:, 1]), bnd[:, 1], np.inf))
+    u0 = np.ceil(np.clip(lo_u, 0, width - 1))
+    u1 = np.floor(np.clip(hi_u, 0, width - 1))
+    v0 = np.ceil(np.clip(0.5 * (boxes[:, 1] + boxes[:, 3]), 0, height - 1))
+    v1 = np.floor(np.clip(boxes[:, 3], 0, height - 1))
+    span_u = np.maximum(u1 - u0 + 1, 0)
+    span_v = np.maximum(v1 - v0 + 1, 0)
+    stride = np.maximum(1.0, np.ceil(np.sqrt(span_u * span_v / max_pixels)))
+    nu = np.ceil(span_u / stride)
+    nv = np.ceil(span_v / stride)
+    # Enlarge the stride until the grid fits (the ceil above can overshoot by a row or column).
+    over = nu * nv > max_pixels
+    while np.any(over):
+        stride = np.where(over, stride + 1, stride)
+        nu, nv = np.ceil(span_u / stride), np.ceil(span_v / stride)
+        over = nu * nv > max_pixels
+    p = np.arange(max_pixels)
+    nu_safe = np.maximum(nu, 1)[:, None]
+    col = p[None, :] % nu_safe
+    row = p[None, :] // nu_safe
+    mask = (row < nv[:, None]) & (nu[:, None] > 0)
+    # Centre the grid in the region so the leftover margin is shared by both sides.
+    off_u = 0.5 * (span_u - ((nu - 1) * stride + 1))
+    off_v = 0.5 * (span_v - ((nv - 1) * stride + 1))
+    u = u0[:, None] + np.floor(off_u)[:, None] + col * stride[:, None]
+    v = v0[:, None] + np.floor(off_v)[:, None] + row * stride[:, None]
+    uv = np.stack([np.where(mask, u, 0.0), np.where(mask, v, 0.0)], axis=-1)
+    return uv, mask
+
+
+def left_rays(uv_px: np.ndarray, stereo: RectifiedStereo) -> tuple[np.ndarray, np.ndarray]:
+    """Left-camera rays of pixels: (..., 2) pixels -> origin (3,) and directions (..., 3) in ``rect``.
+
+    A point at ``rect`` depth Z on the ray is ``origin + direction * (Z - origin_z)``; the
+    direction has z = 1.
+    """
+    left, _ = camera_offsets(stereo)
+    un = (uv_px[..., 0] - left.cx) / left.fx
+    vn = (uv_px[..., 1] - left.cy) / left.fy
+    return -left.offset, np.stack([un, vn, np.ones_like(un)], axis=-1)
+
+
+def ray_box_depth(uv_px: np.ndarray, mask: np.ndarray, stereo: RectifiedStereo, location: np.ndarray,
+                  dimensions_hwl: np.ndarray, rotation_y: np.ndarray, edge_margin_px: float = 0.0,
+                  min_incidence_cos: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Depth at which each pixel's left ray enters the object's 3D box (slab test, object frame).
+
+    uv_px: (N, P, 2); mask: (N, P); location: (N, 3) bottom centre; dimensions_hwl: (N, 3);
+    rotation_y: (N,). Returns depth_m (N, P) ``rect`` z of the entry point, and hit (N, P) bool:
+    masked in, the ray hits the box, the entry point lies in the box's bottom half, at least
+    ``edge_margin_px`` (image pixels) from the edges of its face, on a face whose normal makes a
+    cosine of at least ``min_incidence_cos`` with the ray.
+    """
+    origin, direction = left_rays(uv_px, stereo)
+    loc = np.asarray(location, dtype=np.float64)
+    hwl = np.asarray(dimensions_hwl, dtype=np.float64)
+    rot = matrix_from_ry(np.asarray(rotation_y, dtype=np.float64))  # object -> rect
+    # Object frame: x along the heading, y down (0 at the bottom, -h at the top), z lateral.
+    o_obj = np.einsum("nji,nj->ni", rot, origin[None, :] - loc)  # (N, 3)
+    d_obj = np.einsum("nji,npj->npi", rot, direction)  # (N, P, 3)
+    lo = np.stack([-hwl[:, 2] / 2, -hwl[:, 0], -hwl[:, 1] / 2], axis=1)[:, None, :]
+    hi = np.stack([hwl[:, 2] / 2, np.zeros(len(hwl)), hwl[:, 1] / 2], axis=1)[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d_obj
+        t1 = (lo - o_obj[:, None, :]) * inv
+        t2 = (hi - o_obj[:, None, :]) * inv
+    t_entry = np.minimum(t1, t2)
+    face_axis = np.argmax(np.nan_to_num(t_entry, nan=-np.inf), axis=-1)  # (N, P) axis of the face hit
+    t_near = np.nanmax(t_entry, axis=-1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
+    hit = mask & (t_near <= t_far) & (t_near > 0)
+    p_obj = o_obj[:, None, :] + t_near[..., None] * d_obj  # (N, P, 3) entry point, object frame
+    hit &= p_obj[..., 1] >= -hwl[:, 0:1] / 2
+    # The direction has z = 1 in rect, so the ray parameter is the depth offset from the origin.
+    depth = origin[2] + t_near
+    if edge_margin_px > 0 or min_incidence_cos > 0:
+        left, _ = camera_offsets(stereo)
+        to_border = np.minimum(p_obj - lo, hi - p_obj)  # (N, P, 3) distance to each slab's faces
+        on_face = np.arange(3) == face_axis[..., None]
+        border_m = np.min(np.where(on_face, np.inf, to_border), axis=-1)
+        border_px = border_m * left.fx / np.maximum(depth + left.offset[2], 1e-6)
+        d_norm = np.linalg.norm(d_obj, axis=-1)
+        incidence = np.abs(np.take_along_axis(d_obj, face_axis[..., None], -1)[..., 0]) / d_norm
+        hit &= (border_px >= edge_margin_px) & (incidence >= min_incidence_cos)
+    return np.where(hit, depth, np.nan), hit
+
+
+def photometric_cost(left_img: np.ndarray, right_img: np.ndarray, uv_px: np.ndarray, dz_m: np.ndarray,
+                     mask: np.ndarray, z_candidates_m: np.ndarray, stereo: RectifiedStereo,
+                     min_pixels: int = 1, min_depth_m: float = 0.5,
+                     left_values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean SSD over RGB for each object and candidate depth.
+
+    left_img, right_img: (H, W, 3) float32 (see :func:`to_float_image`). uv_px: (N, P, 2) left
+    pixels; dz_m: (N, P) depth of each pixel relative to the object's depth; mask: (N, P);
+    z_candidates_m: (N, K) object depths. left_values: optional (N, P, 3) left samples (reused
+    between calls). Returns cost (N, K) float64 (inf where fewer than ``min_pixels`` pixels land
+    inside the right image or a pixel would be nearer than ``min_depth_m``) and count (N, K) int.
+    """
+    left, right = camera_offsets(stereo)
+    if left_values is None:
+        left_values, _ = bilinear_sample(left_img, uv_px[..., 0], uv_px[..., 1])
+    dz = np.where(mask, dz_m, 0.0)
+    z_pix = z_candidates_m[:, :, None] + dz[:, None, :]  # (N, K, P) rect depth of each pixel
+    un = (uv_px[..., 0] - left.cx) / left.fx
+    vn = (uv_px[..., 1] - left.cy) / left.fy
+    zl = z_pix + left.offset[2]
+    x = un[:, None, :] * zl - left.offset[0]
+    y = vn[:, None, :] * zl - left.offset[1]
+    zr = z_pix + right.offset[2]
+    u_r = right.fx * (x + right.offset[0]) / zr + right.cx
+    v_r = right.fy * (y + right.offset[1]) / zr + right.cy
+    samples, inside = bilinear_sample(right_img, u_r, v_r)
+    diff = samples - left_values[:, None, :, :]
+    ssd = np.einsum("nkpc,nkpc->nkp", diff, diff)
+    valid = inside & mask[:, None, :]
+    count = valid.sum(axis=-1)
+    cost = np.where(valid, ssd, 0.0).sum(axis=-1, dtype=np.float64) / np.maximum(count, 1)
+    too_near = np.any((z_pix < min_depth_m) & mask[:, None, :], axis=-1)
+    return np.where((count >= max(min_pixels, 1)) & ~too_near, cost, np.inf), count
+
+
+def _parabola_offset(c_minus: np.ndarray, c0: np.ndarray, c_plus: np.ndarray) -> np.ndarray:
+    """Vertex of the parabola through (-1, c-), (0, c0), (1, c+), in steps, clamped to [-0.5, 0.5]."""
+    denom = c_minus - 2 * c0 + c_plus
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = 0.5 * (c_minus - c_plus) / denom
+    ok = np.isfinite(off) & (denom > 0)
+    return np.where(ok, np.clip(off, -0.5, 0.5), 0.0)
+
+
+def search_depth(left_img: np.ndarray, right_img: np.ndarray, uv_px: np.ndarray, dz_m: np.ndarray,
+                 mask: np.ndarray, z_start_m: np.ndarray, stereo: RectifiedStereo,
+                 options: AlignmentOptions = AlignmentOptions()) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse grid, fine grid, then sub-step refinement of each object's depth.
+
+    Arguments as :func:`photometric_cost`; z_start_m: (N,) metres. Returns depth (N,) metres
+    (``z_start_m`` where no candidate could be scored) and the best fine cost (N,).
+    """
+    n = uv_px.shape[0]
+    z_start = np.asarray(z_start_m, dtype=np.float64)
+    left_values, _ = bilinear_sample(left_img, uv_px[..., 0], uv_px[..., 1])
+    kw = dict(min_pixels=options.min_pixels, min_depth_m=options.min_depth_m, left_values=left_values)
+    rows = np.arange(n)
+    coarse = z_start[:, None] + options.coarse_step_m * (np.arange(options.coarse_count) - options.coarse_count // 2)
+    cost_c, _ = photometric_cost(left_img, right_img, uv_px, dz_m, mask, coarse, stereo, **kw)
+    best_c = coarse[rows, np.argmin(cost_c, axis=1)]
+    fine = best_c[:, None] + options.fine_step_m * (np.arange(options.fine_count) - options.fine_count // 2)
+    cost_f, _ = photometric_cost(left_img, right_img, uv_px, dz_m, mask, fine, stereo, **kw)
+    j = np.argmin(cost_f, axis=1)
+    depth = fine[rows, j]
+    best = cost_f[rows, j]
+    if options.subpixel == "parabola":
+        interior = (j > 0) & (j < options.fine_count - 1)
+        jm, jp = np.clip(j - 1, 0, None), np.clip(j + 1, None, options.fine_count - 1)
+        off = _parabola_offset(cost_f[rows, jm], best, cost_f[rows, jp])
+        depth = depth + np.where(interior & np.isfinite(cost_f[rows, jm]) & np.isfinite(cost_f[rows, jp]),
+                                 off * options.fine_step_m, 0.0)
+    elif options.subpixel != "none":
+        raise ValueError(f"unknown subpixel method {options.subpixel!r}")
+    scored = np.isfinite(best)
+    return np.where(scored, depth, z_start), best
+
+
+def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedStereo,
+                location: np.ndarray, dimensions_hwl: np.ndarray, rotation_y: np.ndarray,
+                boxes_left: np.ndarray, boundary_u: np.ndarray, *, z_start_m: np.ndarray | None = None,
+                options: AlignmentOptions = AlignmentOptions()) -> AlignmentResult:
+    """Align the depth of N coarse 3D boxes to the stereo images.
+
+    left_rgb, right_rgb: (H, W, 3) images (uint8 or float32 RGB). location: (N, 3) bottom centres
+    in ``rect`` of the coarse boxes; dimensions_hwl: (N, 3); rotation_y: (N,); boxes_left: (N, 4)
+    left-image pixels; boundary_u: (N, 2) left-image pixels (NaN = use the box edges).
+    z_start_m: (N,) optional depth to start the search from (default: the coarse box's z; the
+    per-pixel offsets always come from the coarse box's own shape and pose).
+    """
+    left_img = left_rgb if left_rgb.dtype == np.float32 else to_float_image(left_rgb)
+    right_img = right_rgb if right_rgb.dtype == np.float32 else to_float_image(right_rgb)
+    if left_img.shape != right_img.shape:
+        raise ValueError(f"left and right images differ in size: {left_img.shape} vs {right_img.shape}")
+    loc = np.asarray(location, dtype=np.float64)
+    check_shape(loc, ("N", 3), "location")
+    n = loc.shape[0]
+    h, w = left_img.shape[:2]
+    uv, mask = valid_region_pixels(boxes_left, boundary_u, (w, h), options.max_pixels)
+    depth_px, hit = ray_box_depth(uv, mask, stereo, loc, dimensions_hwl, rotation_y,
+                                  options.edge_margin_px, options.min_incidence_cos)
+    dz = np.where(hit, depth_px - loc[:, 2:3], 0.0)
+    n_pixels = hit.sum(axis=1)
+    start = loc[:, 2] if z_start_m is None else np.asarray(z_start_m, dtype=np.float64)
+    check_shape(start, (n,), "z_start_m")
+    enough = (n_pixels >= options.min_pixels) & np.isfinite(start)
+    depth = start.copy()
+    cost = np.full(n, np.inf)
+    if enough.any():
+        sel = np.flatnonzero(enough)
+        d, c = search_depth(left_img, right_img, uv[sel], dz[sel], hit[sel], start[sel], stereo, options)
+        depth[sel] = d
+        cost[sel] = c
+    aligned = enough & np.isfinite(cost)
+    status = np.where(aligned, ALIGN_OK, ALIGN_TOO_FEW_PIXELS).astype(str)
+    return AlignmentResult(depth_m=np.where(aligned, depth, start), aligned=aligned, status=status,
+                           n_pixels=n_pixels, cost=cost)

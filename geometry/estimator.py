@@ -1,0 +1,463 @@
+"""The 3D box estimator (paper section 4, DESIGN.md 1.5), batched over objects.
+
+State per object: ``(x, y, z, theta)``: the KITTI bottom centre in ``rect`` (metres) and the yaw
+``rotation_y`` (radians). Seven measurements per object, in normalised image coordinates
+(``(u - cx) / fx``, ``(v - cy) / fy``):
+
+====  =====================  ===============================================
+slot  measurement            model
+====  =====================  ===============================================
+0     ``u_l``  left box x1    u of the corner that is leftmost in the left image
+1     ``v_t``  left box y1    v of the top corner that is highest in the left image
+2     ``u_r``  left box x2    u of the corner that is rightmost in the left image
+3     ``v_b``  left box y2    v of the bottom corner that is lowest in the left image
+4     ``u'_l`` right box x1   as slot 0, in the right image
+5     ``u'_r`` right box x2   as slot 2, in the right image
+6     ``u_p``  keypoint u     u of the keypoint's bottom corner, left image; **or**, when the
+                              object has no keypoint, the angle-wrapped viewpoint residual
+                              ``wrap(theta - arctan2(x, z) - alpha)`` times ``alpha_weight``
+====  =====================  ===============================================
+
+Both cameras are modelled with their full projection matrices: P2 = K [I | t2] is not a pure
+intrinsic matrix in KITTI, so the normalised projection of a point X is
+``(X + o) / (Z + o_z)`` with each camera's own offset ``o`` (see :func:`camera_offsets`).
+
+Correspondences (which box corner each edge measures) come from the perspective keypoint when
+there is one (corner ``k`` lies inside the box, so the leftmost/rightmost corners are its
+neighbours ``k+1`` / ``k-1`` (mod 4) and the lowest bottom corner is ``k``), otherwise from the
+viewpoint: the box posed at the initial guess with ``theta = alpha + arctan2(x, z)``, its
+extreme corners read off. After Levenberg-Marquardt converges, the correspondences are re-read
+from the solved box and, where any active one changed (an edge-on face, a keypoint that
+disagrees with the boxes), the solve is repeated from there, so exact measurements give the exact
+pose.
+
+Keypoint "none": ``keypoint_corner`` outside 0-3, a non-finite ``keypoint_u``, or a ``keypoint_u``
+within ``keypoint_edge_margin_px`` of either left-box edge (a bottom corner that projects on the
+box edge is a boundary corner, not a perspective keypoint: it carries no information beyond the
+edge itself).
+
+Truncation: an edge within ``truncation_margin_px`` of its image's border is dropped (its
+measurement slot is masked out).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
+from geometry.calib import RectifiedStereo
+from geometry.shapes import check_shape
+
+NUM_MEASUREMENTS = 7
+SLOT_NAMES = ("u_l", "v_t", "u_r", "v_b", "u_l_right", "u_r_right", "u_p_or_alpha")
+
+STATUS_OK = "ok"
+STATUS_NOT_CONVERGED = "not_converged"
+STATUS_INVALID = "invalid_input"
+
+# Local corner coordinates (object frame, before yaw) as multiples of (l/2, h, w/2); see boxes3d.
+_SX = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
+_SZ = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+_SY = np.array([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class EstimatorOptions:
+    """Solver settings.
+
+    truncation_margin_px: an edge this close to the image border (pixels) is treated as truncated.
+    keypoint_edge_margin_px: a keypoint u this close to a left-box edge counts as no keypoint.
+    alpha_weight: normalised-coordinate residual per radian of viewpoint error (0.05 ~ 36 px/rad at
+        KITTI's focal length: a 0.1 rad viewpoint error weighs like a 3.6 px edge error).
+    max_iterations: Levenberg-Marquardt iterations per pass; correspondence_passes: how many times
+        the correspondences may be re-read from the solved box.
+    step_tolerance: convergence when the update is below this (metres and radians).
+    use_right_box: False drops slots 4 and 5 (monocular estimate; used to measure what the right
+        box adds).
+    """
+
+    truncation_margin_px: float = 2.0
+    keypoint_edge_margin_px: float = 2.0
+    alpha_weight: float = 0.05
+    max_iterations: int = 30
+    correspondence_passes: int = 2
+    step_tolerance: float = 1e-8
+    use_right_box: bool = True
+
+
+@dataclass(frozen=True)
+class BoxEstimate:
+    """Estimator output for N objects (float64 unless said otherwise).
+
+    location: (N, 3) bottom centre in ``rect``, metres. rotation_y, alpha: (N,) radians (alpha is
+    recomputed from the solved pose). corners: (N, 8, 3) in ``rect``, boxes3d order.
+    status: (N,) str, ``"ok"``, ``"not_converged"`` or ``"invalid_input"``; reason: (N,) str, why
+    (empty when ok). used: (N, 7) bool, the measurement slots that took part (slot 6 holds the
+    viewpoint residual where has_keypoint is False). has_keypoint: (N,) bool after the "none" rule.
+    rms_px: (N,) root-mean-square residual of the active box/keypoint slots, in pixels.
+    iterations: (N,) int, LM iterations spent (all passes).
+    Rows with status ``invalid_input`` hold NaN poses.
+    """
+
+    location: np.ndarray
+    rotation_y: np.ndarray
+    alpha: np.ndarray
+    corners: np.ndarray
+    status: np.ndarray
+    reason: np.ndarray
+    used: np.ndarray
+    has_keypoint: np.ndarray
+    rms_px: np.ndarray
+    iterations: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Camera:
+    """One rectified camera as seen by the estimator: normalisation and its offset in ``rect``."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    offset: np.ndarray  # (3,): normalised projection is (X + ox, Y + oy) / (Z + oz)
+
+
+def camera_offsets(stereo: RectifiedStereo) -> tuple[_Camera, _Camera]:
+    """The left and right cameras of ``stereo`` with their ``rect``-frame offsets.
+
+    For P = [[fx, 0, cx, t0], [0, fy, cy, t1], [0, 0, 1, t2]], the pixel of X is
+    ``u = (fx X + cx Z + t0) / (Z + t2)``, so ``(u - cx) / fx = (X + (t0 - cx t2) / fx) / (Z + t2)``.
+    """
+    cams = []
+    for P in (stereo.P2, stereo.P3):
+        fx, fy, cx, cy = P[0, 0], P[1, 1], P[0, 2], P[1, 2]
+        t = P[:, 3]
+        cams.append(_Camera(float(fx), float(fy), float(cx), float(cy),
+                            np.array([(t[0] - cx * t[2]) / fx, (t[1] - cy * t[2]) / fy, t[2]])))
+    return cams[0], cams[1]
+
+
+def _local_corners(hwl: np.ndarray) -> np.ndarray:
+    """(N, 3) h w l -> (N, 8, 3) corner offsets in the object frame (before yaw)."""
+    h, w, l = hwl[:, 0:1], hwl[:, 1:2], hwl[:, 2:3]
+    return np.stack([l / 2 * _SX, h * _SY, w / 2 * _SZ], axis=-1)
+
+
+def _pose_corners(state: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """State (N, 4) and local corners (N, 8, 3) -> corners (N, 8, 3) in rect and d(corner)/d(theta)."""
+    c = np.cos(state[:, 3:4])
+    s = np.sin(state[:, 3:4])
+    a, b, d = local[..., 0], local[..., 1], local[..., 2]
+    xyz = np.stack([state[:, 0:1] + c * a + s * d,
+                    state[:, 1:2] + b,
+                    state[:, 2:3] - s * a + c * d], axis=-1)
+    dxyz_dtheta = np.stack([-s * a + c * d, np.zeros_like(a), -c * a - s * d], axis=-1)
+    return xyz, dxyz_dtheta
+
+
+def _project_norm(xyz: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """(..., 3) rect points -> (..., 2) normalised image coordinates of one camera."""
+    zc = xyz[..., 2] + offset[2]
+    return np.stack([(xyz[..., 0] + offset[0]) / zc, (xyz[..., 1] + offset[1]) / zc], axis=-1)
+
+
+def _extremes_from_corners(uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+    """(N, 8, 2) normalised corner projections, left and right -> (N, 6) corner of slots 0-5."""
+    return np.stack([np.argmin(uv_l[..., 0], 1),
+                     4 + np.argmin(uv_l[:, 4:, 1], 1),
+                     np.argmax(uv_l[..., 0], 1),
+                     np.argmax(uv_l[:, :4, 1], 1),
+                     np.argmin(uv_r[..., 0], 1),
+                     np.argmax(uv_r[..., 0], 1)], axis=1)
+
+
+def _extreme_corners(state: np.ndarray, local: np.ndarray, left: _Camera, right: _Camera) -> np.ndarray:
+    """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes)."""
+    xyz, _ = _pose_corners(state, local)
+    return _extremes_from_corners(_project_norm(xyz, left.offset), _project_norm(xyz, right.offset))
+
+
+_IS_RIGHT = np.array([False, False, False, False, True, True, False])
+_IS_V = np.array([False, True, False, True, False, False, False])
+
+
+def _residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.ndarray, dynamic: bool,
+                            meas: np.ndarray, used: np.ndarray, use_alpha: np.ndarray, alpha: np.ndarray,
+                            left: _Camera, right: _Camera, alpha_weight: float
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (N, 8) and Jacobian (N, 8, 4) w.r.t. (x, y, z, theta); unused slots are zero.
+
+    Slots 0-6 are the measurements (normalised coordinates), slot 7 the viewpoint residual.
+    corner_idx: (N, 7) corner per slot; with ``dynamic`` slots 0-5 use the extreme corners of the
+    box posed at ``state`` instead (the exact "box = extent of the projected corners" model).
+    meas: (N, 7) normalised measurements.
+    """
+    n = state.shape[0]
+    xyz, dtheta = _pose_corners(state, local)
+    if dynamic:
+        corner_idx = corner_idx.copy()
+        corner_idx[:, :6] = _extremes_from_corners(_project_norm(xyz, left.offset),
+                                                   _project_norm(xyz, right.offset))
+    rows = np.arange(n)[:, None]
+    pts = xyz[rows, corner_idx]  # (N, 7, 3)
+    dpts = dtheta[rows, corner_idx]
+    offs = np.where(_IS_RIGHT[:, None], right.offset[None, :], left.offset[None, :])  # (7, 3)
+    inv_z = 1.0 / (pts[..., 2] + offs[:, 2])
+    u = (pts[..., 0] + offs[:, 0]) * inv_z
+    v = (pts[..., 1] + offs[:, 1]) * inv_z
+    pred = np.where(_IS_V, v, u)
+    jac = np.zeros((n, NUM_MEASUREMENTS + 1, 4))
+    # du/dx = 1/Z, du/dz = -u/Z, du/dtheta = (dX - u dZ)/Z; dv/dy = 1/Z, dv/dz = -v/Z, dv/dtheta = -v dZ/Z
+    jac[:, :7, 0] = np.where(_IS_V, 0.0, inv_z)
+    jac[:, :7, 1] = np.where(_IS_V, inv_z, 0.0)
+    jac[:, :7, 2] = -pred * inv_z
+    jac[:, :7, 3] = np.where(_IS_V, -v * dpts[..., 2], dpts[..., 0] - u * dpts[..., 2]) * inv_z
+    res = np.zeros((n, NUM_MEASUREMENTS + 1))
+    res[:, :7] = pred - meas
+    # Slot 7: the viewpoint residual alpha_pred - alpha, wrapped to [-pi, pi).
+    x, z = state[:, 0], state[:, 2]
+    r2 = x * x + z * z
+    res[:, 7] = alpha_weight * wrap_angle(state[:, 3] - np.arctan2(x, z) - alpha)
+    jac[:, 7] = alpha_weight * np.stack([-z / r2, np.zeros(n), x / r2, np.ones(n)], axis=1)
+    mask = np.concatenate([used, use_alpha[:, None]], axis=1)
+    return np.where(mask, res, 0.0), np.where(mask[..., None], jac, 0.0)
+
+
+def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray, corner_idx: np.ndarray,
+                         dynamic: bool, args: tuple, options: EstimatorOptions
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched LM. state (N, 4); active (N,) bool rows to solve; free (4,) bool state components.
+
+    Returns the new state, converged (N,) bool and the iterations (N,) int spent.
+    """
+    n = state.shape[0]
+    local, left = args[0], args[5]
+    rest = args[1:]
+    state = state.copy()
+    lam = np.full(n, 1e-3)
+    converged = np.zeros(n, dtype=bool)
+    iters = np.zeros(n, dtype=np.int64)
+    fixed_diag = np.diag((~free).astype(np.float64))  # pins fixed components: their step is 0
+    res, jac = _residuals_and_jacobian(state, local, corner_idx, dynamic, *rest)
+    cost = np.einsum("ni,ni->n", res, res)
+    running = active.copy()
+    for _ in range(options.max_iterations):
+        if not running.any():
+            break
+        jac_f = jac * free
+        jtj = np.einsum("nik,nil->nkl", jac_f, jac_f)
+        jtr = np.einsum("nik,ni->nk", jac_f, res)
+        diag = np.einsum("nkk->nk", jtj)
+        damp = lam[:, None] * np.maximum(diag, 1e-12)
+        a = jtj + damp[:, :, None] * np.eye(4) + fixed_diag
+        step = -np.linalg.solve(a, jtr[..., None])[..., 0]
+        step = np.where(running[:, None], step, 0.0)
+        trial = state + step
+        trial[:, 3] = wrap_angle(trial[:, 3])
+        res_t, jac_t = _residuals_and_jacobian(trial, local, corner_idx, dynamic, *rest)
+        cost_t = np.einsum("ni,ni->n", res_t, res_t)
+        better = running & np.isfinite(cost_t) & (cost_t <= cost) & (trial[:, 2] + left.offset[2] > 0.1)
+        state = np.where(better[:, None], trial, state)
+        res = np.where(better[:, None], res_t, res)
+        jac = np.where(better[:, None, None], jac_t, jac)
+        small = np.max(np.abs(step), axis=1) < options.step_tolerance
+        converged |= running & (small | (better & (cost_t < 1e-30)))
+        lam = np.where(better, lam * 0.3, lam * 10.0)
+        # A damping this large means no descent direction is left: the cost is at its minimum.
+        converged |= running & (lam > 1e10)
+        iters += running
+        cost = np.where(better, cost_t, cost)
+        running &= ~converged
+    return state, converged, iters
+
+
+def _take_args(args: tuple, rows: np.ndarray) -> tuple:
+    local, meas, used, use_alpha, alpha, left, right, weight = args
+    return (local[rows], meas[rows], used[rows], use_alpha[rows], alpha[rows], left, right, weight)
+
+
+def _solve(state: np.ndarray, active: np.ndarray, has_kp: np.ndarray, kp_corner: np.ndarray,
+           free: np.ndarray, args: tuple, options: EstimatorOptions
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One start: correspondences from the keypoint or the posed box, LM, then polish passes.
+
+    Returns state (N, 4), converged (N,), iterations (N,), final cost (N,), corners (N, 7).
+    """
+    local, left, right = args[0], args[5], args[6]
+    n = state.shape[0]
+    corner_idx = np.zeros((n, NUM_MEASUREMENTS), dtype=np.int64)
+    corner_idx[:, :6] = _extreme_corners(state, local, left, right)
+    # Corner k inside the box: its neighbours are the extremes, k+1 on the left and k-1 on the
+    # right in both images (corners 0-3 run clockwise seen from above), and k is the lowest.
+    k = kp_corner
+    for slot, corner in ((0, (k + 1) % 4), (4, (k + 1) % 4), (2, (k + 3) % 4), (5, (k + 3) % 4), (3, k)):
+        corner_idx[:, slot] = np.where(has_kp, corner, corner_idx[:, slot])
+    corner_idx[:, 6] = k
+    used = args[2]
+    # Pass 0 keeps these correspondences; later passes polish with the exact extent model
+    # (correspondences re-read from the box at every evaluation), where they turned out wrong.
+    state, converged, total_iters = _levenberg_marquardt(state, active, free, corner_idx, False, args, options)
+    for _pass in range(options.correspondence_passes):
+        new_idx = corner_idx.copy()
+        new_idx[:, :6] = _extreme_corners(state, local, left, right)
+        changed = np.any((new_idx != corner_idx) & used, axis=1) & active
+        if not changed.any():
+            break
+        state, conv, iters = _levenberg_marquardt(state, changed, free, new_idx, True, args, options)
+        corner_idx = np.where(changed[:, None], new_idx, corner_idx)
+        converged = np.where(changed, conv, converged)
+        total_iters += iters
+    corner_idx[:, :6] = _extreme_corners(state, local, left, right)
+    res, _ = _residuals_and_jacobian(state, local, corner_idx, False, *args[1:])
+    cost = np.einsum("ni,ni->n", res, res)
+    return state, converged, total_iters, np.where(active, cost, np.inf), corner_idx
+
+
+def _as_float(arr: np.ndarray, spec: tuple, name: str) -> np.ndarray:
+    out = np.asarray(arr, dtype=np.float64)
+    check_shape(out, spec, name)
+    return out
+
+
+def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.ndarray,
+                   keypoint_corner: np.ndarray, dimensions_hwl: np.ndarray, alpha_rad: np.ndarray,
+                   stereo: RectifiedStereo, image_size: tuple[int, int], *,
+                   z_init: np.ndarray | None = None, z_fixed: np.ndarray | None = None,
+                   state_init: np.ndarray | None = None,
+                   options: EstimatorOptions = EstimatorOptions()) -> BoxEstimate:
+    """Solve N 3D boxes from their stereo boxes, keypoints, dimensions and viewpoints.
+
+    boxes_left, boxes_right: (N, 4) pixels of the left / right image, x1 y1 x2 y2.
+    keypoint_u: (N,) left-image pixels (NaN = none); keypoint_corner: (N,) int, bottom corner 0-3 of
+        :mod:`geometry.boxes3d` (-1 = none). dimensions_hwl: (N, 3) metres. alpha_rad: (N,) viewpoint.
+    image_size: (W, H) of both images, for the truncation test.
+    z_init: (N,) metres, optional initial depth (default: from the box disparity).
+    z_fixed: (N,) metres: solve x, y, theta only with z held (the "rectify" step after alignment).
+    state_init: (N, 4) optional full initial state (x, y, z, theta), e.g. the scaled aligned box.
+    """
+    bl = _as_float(boxes_left, ("N", 4), "boxes_left")
+    br = _as_float(boxes_right, ("N", 4), "boxes_right")
+    n = bl.shape[0]
+    kp_u = _as_float(keypoint_u, (n,), "keypoint_u")
+    kp_c = np.asarray(keypoint_corner)
+    check_shape(kp_c, (n,), "keypoint_corner")
+    kp_c = np.where(np.isfinite(kp_c.astype(np.float64)), kp_c, -1).astype(np.int64)
+    hwl = _as_float(dimensions_hwl, (n, 3), "dimensions_hwl")
+    alpha = _as_float(alpha_rad, (n,), "alpha_rad")
+    width, height = float(image_size[0]), float(image_size[1])
+    left, right = camera_offsets(stereo)
+    opt = options
+
+    # --- validity ------------------------------------------------------------------------------
+    reason = np.full(n, "", dtype=object)
+
+    def flag(mask: np.ndarray, why: str) -> None:
+        reason[mask & (reason == "")] = why
+
+    flag(~np.all(np.isfinite(bl), 1) | ~np.all(np.isfinite(br), 1), "non-finite box")
+    flag(~np.all(np.isfinite(hwl), 1) | ~np.isfinite(alpha), "non-finite dimensions or alpha")
+    flag((bl[:, 2] <= bl[:, 0]) | (bl[:, 3] <= bl[:, 1]), "empty left box")
+    flag((br[:, 2] <= br[:, 0]) | (br[:, 3] <= br[:, 1]), "empty right box")
+    flag(np.any(hwl <= 0, axis=1), "non-positive dimensions")
+    disparity_px = (bl[:, 0] + bl[:, 2] - br[:, 0] - br[:, 2]) / 2.0 - (left.cx - right.cx)
+    if opt.use_right_box:
+        flag(~(disparity_px > 0), "non-positive box disparity")
+    if z_fixed is not None:
+        z_fixed = _as_float(z_fixed, (n,), "z_fixed")
+        flag(~(z_fixed > 0), "non-positive fixed depth")
+    valid = reason == ""
+    safe = lambda arr, fill: np.where(valid.reshape(-1, *([1] * (arr.ndim - 1))), arr, fill)  # noqa: E731
+    bl = safe(bl, np.array([0.0, 0.0, 10.0, 10.0]))
+    br = safe(br, np.array([0.0, 0.0, 9.0, 10.0]))
+    hwl = safe(hwl, 1.0)
+    alpha = safe(alpha, 0.0)
+    disparity_px = safe(disparity_px, 1.0)
+
+    # --- measurements and masks -------------------------------------------------------------
+    has_kp = (kp_c >= 0) & (kp_c <= 3) & np.isfinite(kp_u)
+    has_kp &= (kp_u > bl[:, 0] + opt.keypoint_edge_margin_px) & (kp_u < bl[:, 2] - opt.keypoint_edge_margin_px)
+    m = opt.truncation_margin_px
+    used = np.ones((n, NUM_MEASUREMENTS), dtype=bool)
+    used[:, 0] = bl[:, 0] > m
+    used[:, 1] = bl[:, 1] > m
+    used[:, 2] = bl[:, 2] < width - 1 - m
+    used[:, 3] = bl[:, 3] < height - 1 - m
+    used[:, 4] = (br[:, 0] > m) & opt.use_right_box
+    used[:, 5] = (br[:, 2] < width - 1 - m) & opt.use_right_box
+    meas = np.stack([(bl[:, 0] - left.cx) / left.fx, (bl[:, 1] - left.cy) / left.fy,
+                     (bl[:, 2] - left.cx) / left.fx, (bl[:, 3] - left.cy) / left.fy,
+                     (br[:, 0] - right.cx) / right.fx, (br[:, 2] - right.cx) / right.fx,
+                     np.where(has_kp, (kp_u - left.cx) / left.fx, 0.0)], axis=1)
+    n_geometric = used[:, :6].sum(1) + has_kp
+    flag(valid & (n_geometric + (z_fixed is not None) < 3), "fewer than 3 usable measurements")
+    valid = reason == ""
+
+    # --- initial guess ------------------------------------------------------------------------
+    local = _local_corners(hwl)
+    if state_init is not None:
+        state = _as_float(state_init, (n, 4), "state_init").copy()
+        state = np.where(valid[:, None] & np.all(np.isfinite(state), 1, keepdims=True), state, 0.0)
+        state[:, 2] = np.where(state[:, 2] > 0.5, state[:, 2], 10.0)
+    else:
+        baseline_norm = (left.offset[0] - right.offset[0])
+        z_disp = left.fx * baseline_norm / np.maximum(disparity_px, 1e-3)
+        # The box edges are corners nearer than the centre: push back by a quarter of the footprint.
+        z_disp = z_disp + 0.25 * np.hypot(hwl[:, 1], hwl[:, 2])
+        z_size = left.fy * hwl[:, 0] / np.maximum(bl[:, 3] - bl[:, 1], 1.0)
+        z0 = z_disp if opt.use_right_box else z_size
+        if z_init is not None:
+            z0 = np.where(np.isfinite(z_init), _as_float(z_init, (n,), "z_init"), z0)
+        if z_fixed is not None:
+            z0 = z_fixed
+        z0 = np.clip(np.where(np.isfinite(z0), z0, 10.0), 0.5, 500.0)
+        u_c = (0.5 * (bl[:, 0] + bl[:, 2]) - left.cx) / left.fx
+        x0 = u_c * (z0 + left.offset[2]) - left.offset[0]
+        y0 = meas[:, 3] * (z0 + left.offset[2]) - left.offset[1]
+        theta0 = wrap_angle(alpha + np.arctan2(x0, z0))
+        state = np.stack([x0, y0, z0, theta0], axis=1)
+    if z_fixed is not None:
+        state[:, 2] = np.where(valid, z_fixed, state[:, 2])
+    state0 = state.copy()
+
+    # --- correspondences: keypoint or viewpoint -------------------------------------------------
+    k = np.clip(kp_c, 0, 3)
+    # The viewpoint residual where the geometry leaves theta unobservable: no keypoint (fewer than
+    # two faces seen, or truncated), or no more measurements than unknowns.
+    n_unknowns = 3 if z_fixed is not None else 4
+    use_alpha = ~has_kp | (used[:, :6].sum(1) + has_kp <= n_unknowns)
+    used[:, 6] = has_kp
+    free = np.array([True, True, z_fixed is None, True])
+    args = (local, meas, used, use_alpha, alpha, left, right, opt.alpha_weight)
+    state, converged, total_iters, cost, corner_idx = _solve(state, valid, has_kp, k, free, args, opt)
+    # Without a keypoint the viewpoint alone picks the corners, and near an edge-on face a small
+    # yaw error picks the wrong one; the solve is retried from yaws +-0.15 rad and the best kept.
+    retry = np.flatnonzero(valid & ~has_kp & (state_init is None))
+    if retry.size:
+        sub = _take_args(args, retry)
+        for dtheta in (0.15, -0.15):
+            start = state0[retry].copy()
+            start[:, 3] = wrap_angle(start[:, 3] + dtheta)
+            st_r, conv_r, it_r, cost_r, idx_r = _solve(start, np.ones(retry.size, bool), has_kp[retry],
+                                                      k[retry], free, sub, opt)
+            total_iters[retry] += it_r
+            better = cost_r < cost[retry] * (1 - 1e-9)
+            rows = retry[better]
+            state[rows], converged[rows], cost[rows], corner_idx[rows] = (
+                st_r[better], conv_r[better], cost_r[better], idx_r[better])
+
+    res, _ = _residuals_and_jacobian(state, local, corner_idx, True, *args[1:])
+    geo = np.concatenate([used, np.zeros((n, 1), bool)], axis=1)
+    rms_px = np.sqrt(np.sum((res * left.fx) ** 2 * geo, 1) / np.maximum(geo.sum(1), 1))
+    finite = np.all(np.isfinite(state), axis=1) & (state[:, 2] > 0)
+    status = np.where(valid, np.where(converged & finite, STATUS_OK, STATUS_NOT_CONVERGED), STATUS_INVALID)
+    reason = np.where((status == STATUS_NOT_CONVERGED) & (reason == ""), "iteration limit or bad geometry", reason)
+    state = np.where(valid[:, None], state, np.nan)
+    location = state[:, :3]
+    ry = wrap_angle(state[:, 3])
+    corners = corners_from_boxes(np.nan_to_num(location), hwl, np.nan_to_num(ry))
+    corners = np.where(valid[:, None, None], corners, np.nan)
+    return BoxEstimate(location=location, rotation_y=ry, alpha=alpha_from_ry(ry, location[:, 0], location[:, 2]),
+                       corners=corners, status=status.astype(str), reason=reason.astype(str), used=used,
+                       has_keypoint=has_kp, rms_px=np.where(valid, rms_px, np.nan), iterations=total_iters)

@@ -1,0 +1,79 @@
+"""Per-object output records: DESIGN.md section 5 dicts and KITTI result lines (16 fields).
+
+Both take the detections and the :class:`geometry.pipeline.Objects3D` of one image, row for row,
+and leave out the objects whose box could not be estimated (``status == "invalid_input"``).
+Pixel fields are those of the detections (the submitted images' pixels after ``rescaled``).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from geometry.detections import Detections
+from geometry.errors import ShapeError
+from geometry.kitti_labels import KittiObject
+from geometry.pipeline import Objects3D
+
+
+def _class_name(label: int, class_names: Sequence[str]) -> str:
+    if not 1 <= label <= len(class_names):
+        raise ShapeError(f"label {label} is outside the model's {len(class_names)} classes")
+    return str(class_names[label - 1])
+
+
+def _check_rows(dets: Detections, objs: Objects3D) -> None:
+    if len(dets) != len(objs):
+        raise ShapeError(f"{len(dets)} detections but {len(objs)} 3D objects")
+
+
+def _floats(values: np.ndarray, digits: int) -> list[float]:
+    return [round(float(v), digits) for v in np.asarray(values).ravel()]
+
+
+def object_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[dict]:
+    """The ``objects`` list of the /detect response (DESIGN.md section 5), JSON-ready.
+
+    Pixels are rounded to 0.01 px, metres to 1 mm, angles to 1e-4 rad, scores to 1e-4.
+    """
+    _check_rows(dets, objs)
+    out = []
+    for i in np.flatnonzero(objs.valid):  # building one dict per object: a loop over records
+        h, w, l = objs.dimensions[i]
+        out.append({
+            "class": _class_name(int(dets.labels[i]), class_names),
+            "score": round(float(dets.scores[i]), 4),
+            "box_left": _floats(dets.boxes_left[i], 2),
+            "box_right": _floats(dets.boxes_right[i], 2),
+            "keypoints": {"perspective_u": round(float(dets.keypoint_u[i]), 2),
+                          "perspective_corner": int(dets.keypoint_corner[i]),
+                          "boundary_u": _floats(dets.boundary_u[i], 2)},
+            "dimensions": {"height": round(float(h), 3), "width": round(float(w), 3), "length": round(float(l), 3)},
+            "location": _floats(objs.location[i], 3),
+            "rotation_y": round(float(objs.rotation_y[i]), 4),
+            "alpha": round(float(objs.alpha[i]), 4),
+            "depth_coarse": round(float(objs.depth_coarse[i]), 3),
+            "aligned": bool(objs.aligned[i]),
+            "corners": [_floats(c, 3) for c in objs.corners[i]],
+        })
+    return out
+
+
+def kitti_objects(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[KittiObject]:
+    """KITTI result objects (truncation and occlusion unknown: -1), with the detection score."""
+    _check_rows(dets, objs)
+    out = []
+    for i in np.flatnonzero(objs.valid):
+        out.append(KittiObject(
+            type=_class_name(int(dets.labels[i]), class_names), truncated=-1.0, occluded=-1,
+            alpha=float(objs.alpha[i]), bbox=tuple(float(v) for v in dets.boxes_left[i]),
+            dimensions=tuple(float(v) for v in objs.dimensions[i]),
+            location=tuple(float(v) for v in objs.location[i]), rotation_y=float(objs.rotation_y[i]),
+            score=float(dets.scores[i])))
+    return out
+
+
+def kitti_lines(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[str]:
+    """KITTI result-file lines (16 fields: type trunc occ alpha bbox4 h w l x y z ry score)."""
+    return [obj.to_line() for obj in kitti_objects(dets, objs, class_names)]
