@@ -320,12 +320,14 @@ _M2 = np.uint64(0xC4CEB9FE1A85EC53)
 
 
 def lattice_table() -> np.ndarray:
-    """(T*T,) float32 random lattice values in [0, 1), T = 1024: a constant of the renderer.
+    """((T+1)*(T+1),) float32 random lattice values in [0, 1), T = 1024: a constant of the renderer.
 
     Built from a fixed seed for each render (a few ms) rather than kept as module state; the
-    texture keys pick a different window of it for every surface.
+    texture keys pick a different window of it for every surface. Row T and column T repeat row
+    and column 0, so that a cell's four corners are ``i, i+1, i+T+1, i+T+2`` without wrapping.
     """
-    return np.random.default_rng(0x5EED).random(_LATTICE_SIZE * _LATTICE_SIZE, dtype=np.float32)
+    base = np.random.default_rng(0x5EED).random((_LATTICE_SIZE, _LATTICE_SIZE), dtype=np.float32)
+    return np.pad(base, ((0, 1), (0, 1)), mode="wrap").ravel()
 
 
 def _mix64(h: np.ndarray) -> np.ndarray:
@@ -348,30 +350,28 @@ def _key_offsets(key: np.ndarray | int) -> tuple[np.ndarray, np.ndarray]:
 def _cell_value(table: np.ndarray, cells: np.ndarray, key: np.ndarray | int) -> np.ndarray:
     """(M, 2) int64 lattice cells -> (M,) float32 in [0, 1), a random value per cell and key."""
     ox, oy = _key_offsets(key)
-    return table[(((cells[:, 1] + oy) & _LATTICE_MASK) << _LATTICE_BITS) | ((cells[:, 0] + ox) & _LATTICE_MASK)]
+    return table[((cells[:, 1] + oy) & _LATTICE_MASK) * (_LATTICE_SIZE + 1) + ((cells[:, 0] + ox) & _LATTICE_MASK)]
 
 
 def _value_noise(table: np.ndarray, p: np.ndarray, key: np.ndarray | int) -> np.ndarray:
-    """(M, 2) coordinates in lattice units -> (M,) smooth (smoothstep-bilinear) value noise in [0, 1)."""
+    """(M, 2) coordinates in lattice units -> (M,) float32 smooth (smoothstep-bilinear) value noise in [0, 1)."""
     cell = np.floor(p)
-    f = p - cell
-    s = f * f * (3.0 - 2.0 * f)
+    f = (p - cell).astype(np.float32)
+    s = f * f * (np.float32(3.0) - np.float32(2.0) * f)
     ox, oy = _key_offsets(key)
-    ix = cell[:, 0].astype(np.int64) + ox
-    iy = cell[:, 1].astype(np.int64) + oy
-    r0 = (iy & _LATTICE_MASK) << _LATTICE_BITS
-    r1 = ((iy + 1) & _LATTICE_MASK) << _LATTICE_BITS
-    c0 = ix & _LATTICE_MASK
-    c1 = (ix + 1) & _LATTICE_MASK
-    v00, v01, v10, v11 = table[r0 | c0], table[r0 | c1], table[r1 | c0], table[r1 | c1]
-    a = v00 + (v01 - v00) * s[:, 0]
-    b = v10 + (v11 - v10) * s[:, 0]
-    return a + (b - a) * s[:, 1]
+    idx = (((cell[:, 1].astype(np.int64) + oy) & _LATTICE_MASK) * (_LATTICE_SIZE + 1)
+           + ((cell[:, 0].astype(np.int64) + ox) & _LATTICE_MASK))
+    v00, v01 = table[idx], table[idx + 1]
+    v10, v11 = table[idx + (_LATTICE_SIZE + 1)], table[idx + (_LATTICE_SIZE + 2)]
+    sx, sy = s[:, 0], s[:, 1]
+    a = v00 + (v01 - v00) * sx
+    b = v10 + (v11 - v10) * sx
+    return a + (b - a) * sy
 
 
 def _fbm(table: np.ndarray, p: np.ndarray, key: np.ndarray | int, cell_sizes_m: tuple[float, ...]) -> np.ndarray:
     """Sum of value-noise octaves (cell sizes in metres), mean about 0.5, in [0, 1)."""
-    total = np.zeros(p.shape[0])
+    total = np.zeros(p.shape[0], dtype=np.float32)
     weights = 0.0
     for octave, size in enumerate(cell_sizes_m):
         w = 1.0 / (octave + 1)
@@ -387,7 +387,7 @@ def _ground_albedo(table: np.ndarray, xz: np.ndarray, key: int) -> np.ndarray:
     lum = 0.22 + 0.30 * tone + 0.10 * grit
     lane = (np.abs(np.abs(xz[:, 0]) - 1.9) < 0.08) & (np.mod(xz[:, 1], 9.0) < 4.0)
     lum = np.where(lane, 0.85, lum)
-    return lum[:, None] * np.array([1.0, 0.97, 0.92])
+    return lum[:, None] * np.array([1.0, 0.97, 0.92], dtype=np.float32)
 
 
 def _wall_albedo(table: np.ndarray, xy: np.ndarray, key: int) -> np.ndarray:
@@ -395,7 +395,7 @@ def _wall_albedo(table: np.ndarray, xy: np.ndarray, key: int) -> np.ndarray:
     block = np.floor(xy * np.array([1 / 9.0, 1 / 7.0])).astype(np.int64)
     hue = np.stack([_cell_value(table, block, key + c) for c in range(3)], -1)
     detail = _fbm(table, xy, key + 5, (0.6, 1.5, 4.0))
-    return np.clip(0.2 + 0.5 * hue * (0.3 + 1.4 * detail[:, None]), 0, 1)
+    return np.clip(0.2 + 0.5 * hue * (0.3 + 1.4 * detail[:, None]), 0, 1).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -440,14 +440,19 @@ class RayHits:
     pair_object: np.ndarray = field(repr=False)  # (K,)
 
 
-def _cast(origin: np.ndarray, dirs: np.ndarray, pair_ray: np.ndarray, pair_box: np.ndarray,
-          boxes: _Boxes, settings: SynthSettings) -> RayHits:
-    """Cast M rays ``origin + t dirs`` against ground, wall and the (ray, box) candidate pairs."""
-    m = dirs.shape[0]
+def _cast(origin: np.ndarray, dirs: tuple[np.ndarray, np.ndarray, np.ndarray], pair_ray: np.ndarray,
+          pair_box: np.ndarray, boxes: _Boxes, settings: SynthSettings) -> RayHits:
+    """Cast M rays ``origin + t (dx, dy, dz)`` against ground, wall and the (ray, box) candidate pairs.
+
+    ``dirs``: three (M,) float64 arrays, the direction components in rect (per component rather than
+    (M, 3), which keeps every step a flat vector operation).
+    """
+    dx, dy, dz = dirs
+    m = dx.size
     # background: ground plane y = camera height (rays going down), else the wall z = wall_distance
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_ground = np.where(dirs[:, 1] > 1e-9, (settings.camera_height_m - origin[1]) / dirs[:, 1], np.inf)
-    t_wall = (settings.wall_distance_m - origin[2]) / dirs[:, 2]
+        t_ground = np.where(dy > 1e-9, (settings.camera_height_m - origin[1]) / dy, np.inf)
+    t_wall = (settings.wall_distance_m - origin[2]) / dz
     is_ground = t_ground < t_wall
     depth = np.where(is_ground, t_ground, t_wall)
     object_id = np.where(is_ground, GROUND_ID, WALL_ID).astype(np.int64)
@@ -455,26 +460,29 @@ def _cast(origin: np.ndarray, dirs: np.ndarray, pair_ray: np.ndarray, pair_box: 
     part = np.full(m, -1, dtype=np.int64)
 
     # slab test in each box's frame; rotation about y only: local = R^T p
+    rel = origin[None, :] - boxes.centre  # (B, 3), per box, then gathered per pair
+    ox_b = boxes.cos * rel[:, 0] - boxes.sin * rel[:, 2]
+    oz_b = boxes.sin * rel[:, 0] + boxes.cos * rel[:, 2]
     c, s = boxes.cos[pair_box], boxes.sin[pair_box]
-    o = origin[None, :] - boxes.centre[pair_box]
-    d = dirs[pair_ray]
-    o_loc = np.stack([c * o[:, 0] - s * o[:, 2], o[:, 1], s * o[:, 0] + c * o[:, 2]], -1)
-    d_loc = np.stack([c * d[:, 0] - s * d[:, 2], d[:, 1], s * d[:, 0] + c * d[:, 2]], -1)
-    d_loc = np.where(np.abs(d_loc) < 1e-12, 1e-12, d_loc)
-    inv = 1.0 / d_loc
-    half = boxes.half[pair_box]
-    t1 = (-half - o_loc) * inv
-    t2 = (half - o_loc) * inv
-    t_near_axes = np.minimum(t1, t2)
-    t_near = t_near_axes.max(axis=1)
-    t_far = np.maximum(t1, t2).min(axis=1)
-    hit = (t_far >= t_near) & (t_near > 1e-6)
-    hit_idx = np.flatnonzero(hit)
+    rdx, rdy, rdz = dx[pair_ray], dy[pair_ray], dz[pair_ray]
+    local_dirs = (c * rdx - s * rdz, rdy, s * rdx + c * rdz)
+    local_origin = (ox_b[pair_box], rel[pair_box, 1], oz_b[pair_box])
+    near, far = [], []
+    for axis in range(3):  # three slabs
+        d_ax = local_dirs[axis]
+        inv = 1.0 / np.where(np.abs(d_ax) < 1e-12, 1e-12, d_ax)
+        half = boxes.half[pair_box, axis]
+        t1 = (-half - local_origin[axis]) * inv
+        t2 = (half - local_origin[axis]) * inv
+        near.append(np.minimum(t1, t2))
+        far.append(np.maximum(t1, t2))
+    t_near = np.maximum(np.maximum(near[0], near[1]), near[2])
+    t_far = np.minimum(np.minimum(far[0], far[1]), far[2])
+    hit_idx = np.flatnonzero((t_far >= t_near) & (t_near > 1e-6))
     hr = pair_ray[hit_idx]
-    ht = t_near[hit_idx]
     pair_object = boxes.obj[pair_box[hit_idx]]
     if hit_idx.size:
-        order = np.lexsort((ht, hr))
+        order = np.lexsort((t_near[hit_idx], hr))
         sorted_ray = hr[order]
         first = np.ones(order.size, dtype=bool)
         first[1:] = sorted_ray[1:] != sorted_ray[:-1]
@@ -486,21 +494,34 @@ def _cast(origin: np.ndarray, dirs: np.ndarray, pair_ray: np.ndarray, pair_box: 
         b = pair_box[win]
         object_id[win_ray] = boxes.obj[b]
         part[win_ray] = boxes.part[b]
-        axis = t_near_axes[win].argmax(axis=1)
-        positive = np.take_along_axis(d_loc[win], axis[:, None], 1)[:, 0] < 0  # entering face faces the ray
-        face[win_ray] = 2 * axis + positive
-    xyz = origin[None, :] + depth[:, None] * dirs
+        nx, ny, nz = near[0][win], near[1][win], near[2][win]
+        axis = np.where((nx >= ny) & (nx >= nz), 0, np.where(ny >= nz, 1, 2))
+        d_axis = np.choose(axis, [local_dirs[0][win], local_dirs[1][win], local_dirs[2][win]])
+        face[win_ray] = 2 * axis + (d_axis < 0)  # the face entered looks back along the ray
+    xyz = np.stack([origin[0] + depth * dx, origin[1] + depth * dy, origin[2] + depth * dz], -1)
     surface = xyz.copy()
-    is_obj = object_id >= 0
-    if np.any(is_obj):
+    obj_rays = np.flatnonzero(object_id >= 0)
+    if obj_rays.size:
         # object frame of the winning object: R^T (xyz - location)
-        oid = object_id[is_obj]
+        oid = object_id[obj_rays]
         co, so = boxes.cos[2 * oid], boxes.sin[2 * oid]
-        rel = xyz[is_obj] - (boxes.centre[2 * oid] - _rotate(boxes.offset[2 * oid], co, so))
-        surface[is_obj] = np.stack([co * rel[:, 0] - so * rel[:, 2], rel[:, 1],
-                                    so * rel[:, 0] + co * rel[:, 2]], -1)
+        rel = xyz[obj_rays] - (boxes.centre[2 * oid] - _rotate(boxes.offset[2 * oid], co, so))
+        surface[obj_rays] = np.stack([co * rel[:, 0] - so * rel[:, 2], rel[:, 1],
+                                      so * rel[:, 0] + co * rel[:, 2]], -1)
     return RayHits(depth_m=depth, object_id=object_id, face=face, xyz_in_rect=xyz, surface_xyz=surface,
                    part=part, pair_ray=hr, pair_object=pair_object)
+
+
+def _components(dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return (np.ascontiguousarray(dirs[:, 0]), np.ascontiguousarray(dirs[:, 1]), np.ascontiguousarray(dirs[:, 2]))
+
+
+def _grid_directions(P: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Directions ``M^-1 (u, v, 1)`` of every pixel centre, row-major, as three (H*W,) arrays."""
+    m_inv = np.linalg.inv(P[:, :3])
+    u = np.arange(width, dtype=np.float64)[None, :]
+    v = np.arange(height, dtype=np.float64)[:, None]
+    return tuple((m_inv[k, 0] * u + m_inv[k, 1] * v + m_inv[k, 2]).ravel() for k in range(3))
 
 
 def _rotate(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -520,7 +541,7 @@ def trace_rays(scene: Scene, settings: SynthSettings, P: np.ndarray, uv: np.ndar
     nb = boxes.obj.size
     pair_ray = np.repeat(np.arange(uv.shape[0]), nb)
     pair_box = np.tile(np.arange(nb), uv.shape[0])
-    return _cast(camera_centre(P), ray_directions(P, uv), pair_ray, pair_box, boxes, settings)
+    return _cast(camera_centre(P), _components(ray_directions(P, uv)), pair_ray, pair_box, boxes, settings)
 
 
 def _box_corners(boxes: _Boxes) -> np.ndarray:
@@ -615,39 +636,41 @@ class Frame:
         return self.right_buffers.depth_m
 
 
+def _face_light(scene: Scene) -> np.ndarray:
+    """(N, 6) float32 Lambert shading of each object face ``2 * axis + (normal > 0)``."""
+    normals_obj = np.zeros((6, 3))
+    normals_obj[np.arange(6), np.arange(6) // 2] = np.where(np.arange(6) % 2 == 1, 1.0, -1.0)
+    c, s = np.cos(scene.rotation_y)[:, None], np.sin(scene.rotation_y)[:, None]
+    n_rect = np.stack([c * normals_obj[:, 0] + s * normals_obj[:, 2], np.broadcast_to(normals_obj[:, 1], (c.shape[0], 6)),
+                       -s * normals_obj[:, 0] + c * normals_obj[:, 2]], -1)  # (N, 6, 3)
+    return (_AMBIENT + (1.0 - _AMBIENT) * np.clip(n_rect @ _LIGHT_DIR, 0.0, None)).astype(np.float32)
+
+
 def _shade(scene: Scene, hits: RayHits, table: np.ndarray) -> np.ndarray:
-    """(M, 3) float64 linear RGB in [0, 1] of the hit points (``table``: :func:`lattice_table`)."""
+    """(M, 3) float32 linear RGB in [0, 1] of the hit points (``table``: :func:`lattice_table`)."""
     m = hits.depth_m.size
-    rgb = np.zeros((m, 3))
-    g = hits.object_id == GROUND_ID
-    rgb[g] = _ground_albedo(table, hits.xyz_in_rect[g][:, [0, 2]], scene.ground_key) * 0.95
-    wmask = hits.object_id == WALL_ID
-    rgb[wmask] = _wall_albedo(table, hits.xyz_in_rect[wmask][:, :2], scene.wall_key) * 0.85
-    om = hits.object_id >= 0
-    if np.any(om):
+    rgb = np.zeros((m, 3), dtype=np.float32)
+    xyz = hits.xyz_in_rect
+    g = np.flatnonzero(hits.object_id == GROUND_ID)
+    rgb[g] = _ground_albedo(table, np.stack([xyz[g, 0], xyz[g, 2]], -1), scene.ground_key) * 0.95
+    wl = np.flatnonzero(hits.object_id == WALL_ID)
+    rgb[wl] = _wall_albedo(table, np.stack([xyz[wl, 0], xyz[wl, 1]], -1), scene.wall_key) * 0.85
+    om = np.flatnonzero(hits.object_id >= 0)
+    if om.size:
         oid = hits.object_id[om]
         face = hits.face[om]
-        part = hits.part[om]
-        p = hits.surface_xyz[om]
         axis = face // 2
+        p = hits.surface_xyz[om]
         # texture on the face's own two coordinates, a different pattern per face
-        keep = np.ones((p.shape[0], 3), dtype=bool)
-        keep[np.arange(p.shape[0]), axis] = False
-        uv_face = p[keep].reshape(-1, 2)
+        uv_face = np.stack([np.where(axis == 0, p[:, 1], p[:, 0]), np.where(axis == 2, p[:, 1], p[:, 2])], -1)
         key = scene.texture_key[oid] * 13 + face
-        tex = _fbm(table, uv_face, key, (0.04, 0.12, 0.5))
+        tex = _fbm(table, uv_face, key, (0.04, 0.12, 0.5))[:, None]
         # multiplicative (paint) and additive (dirt) texture: dark paints need signal too
-        albedo = np.clip(scene.colour_rgb[oid] * (0.5 + 1.0 * tex[:, None]) + 0.25 * (tex[:, None] - 0.5), 0, 1)
+        albedo = np.clip(scene.colour_rgb[oid].astype(np.float32) * (0.5 + tex) + 0.25 * (tex - 0.5), 0, 1)
         # cabin windows (side faces of a car's cabin): dark glass, still textured
-        is_car = scene.types[oid] == "Car"
-        glass = is_car & (part == 1) & (axis != 1)
-        albedo = np.where(glass[:, None], 0.10 + 0.25 * tex[:, None] + 0.15 * albedo, albedo)
-        normal_obj = np.zeros((p.shape[0], 3))
-        normal_obj[np.arange(p.shape[0]), axis] = np.where(face % 2 == 1, 1.0, -1.0)
-        ry = scene.rotation_y[oid]
-        normal = _rotate(normal_obj, np.cos(ry), np.sin(ry))
-        light = _AMBIENT + (1.0 - _AMBIENT) * np.clip(normal @ _LIGHT_DIR, 0.0, None)
-        rgb[om] = albedo * light[:, None]
+        glass = (scene.types == "Car")[oid] & (hits.part[om] == 1) & (axis != 1)
+        albedo = np.where(glass[:, None], 0.10 + 0.25 * tex + 0.15 * albedo, albedo)
+        rgb[om] = albedo * _face_light(scene)[oid, face][:, None]
     return rgb
 
 
@@ -660,11 +683,9 @@ def _to_uint8(rgb: np.ndarray, gain: float, sigma: float, rng: np.random.Generat
 
 def _render_view(scene: Scene, boxes: _Boxes, settings: SynthSettings, P: np.ndarray) -> RayHits:
     w, h = settings.width, settings.height
-    vv, uu = np.mgrid[0:h, 0:w]
-    uv = np.stack([uu.ravel(), vv.ravel()], -1).astype(np.float64)
     rects = _project_rects(P, _box_corners(boxes), w, h)
     pair_ray, pair_box = _rect_pairs(rects, w)
-    return _cast(camera_centre(P), ray_directions(P, uv), pair_ray, pair_box, boxes, settings)
+    return _cast(camera_centre(P), _grid_directions(P, w, h), pair_ray, pair_box, boxes, settings)
 
 
 def _buffers(hits: RayHits, w: int, h: int) -> ViewBuffers:
@@ -693,7 +714,7 @@ def _truncation(scene: Scene, boxes: _Boxes, settings: SynthSettings) -> np.ndar
     ray_obj = np.repeat(np.arange(n), g * g)
     pair_ray = np.repeat(np.arange(samples.shape[0]), 2)
     pair_box = 2 * ray_obj[pair_ray] + np.tile([0, 1], samples.shape[0])
-    hits = _cast(camera_centre(P), ray_directions(P, samples), pair_ray, pair_box, boxes, settings)
+    hits = _cast(camera_centre(P), _components(ray_directions(P, samples)), pair_ray, pair_box, boxes, settings)
     on_object = np.zeros(samples.shape[0], dtype=bool)
     on_object[hits.pair_ray] = True
     inside = ((samples[:, 0] >= -0.5) & (samples[:, 0] <= w - 0.5)
@@ -708,21 +729,20 @@ def _labels(scene: Scene, hits: RayHits, truncation: np.ndarray, settings: Synth
     n = scene.num_objects
     w = settings.width
     # own pixels: every (pixel, object) the object's boxes cover, whatever is in front
-    own_keys = np.unique(hits.pair_ray * max(n, 1) + hits.pair_object)
-    own = np.bincount(own_keys % max(n, 1), minlength=n)
+    own_mask = np.zeros((n, hits.depth_m.size), dtype=bool)
+    own_mask[hits.pair_object, hits.pair_ray] = True
+    own = own_mask.sum(axis=1)
     pix = np.flatnonzero(hits.object_id >= 0)
     oid = hits.object_id[pix]
     visible = np.bincount(oid, minlength=n)
     vis_frac = np.where(own > 0, visible / np.maximum(own, 1), 0.0)
-    u, v = pix % w, pix // w
-    x1 = np.full(n, np.inf)
-    y1 = np.full(n, np.inf)
-    x2 = np.full(n, -np.inf)
-    y2 = np.full(n, -np.inf)
-    np.minimum.at(x1, oid, u)
-    np.minimum.at(y1, oid, v)
-    np.maximum.at(x2, oid, u)
-    np.maximum.at(y2, oid, v)
+    # tight box of the visible pixels: which columns / rows each object occupies
+    cols = np.zeros((n, w), dtype=bool)
+    rows = np.zeros((n, settings.height), dtype=bool)
+    cols[oid, pix % w] = True
+    rows[oid, pix // w] = True
+    x1, x2 = cols.argmax(axis=1), w - 1 - cols[:, ::-1].argmax(axis=1)
+    y1, y2 = rows.argmax(axis=1), settings.height - 1 - rows[:, ::-1].argmax(axis=1)
     t0, t1 = settings.occlusion_visible_thresholds
     occlusion = np.where(vis_frac >= t0, 0, np.where(vis_frac >= t1, 1, 2))
     min_h = settings.dontcare_min_height_px * settings.image_scale
