@@ -465,6 +465,12 @@ def evaluate(gt_frames: Sequence[Sequence[KittiObject]], pred_frames: Sequence[S
             gt_right_boxes = [right_boxes_from_labels(list(gt_frames[f]), _p3_of(calibs[f]), sizes[f])
                               if len(pred_frames[f]) else np.zeros((len(gt_frames[f]), 4))
                               for f in range(n_frames)]
+        if len(gt_right_boxes) != n_frames:
+            raise GeometryError(f"gt_right_boxes has {len(gt_right_boxes)} frames, expected {n_frames}")
+        for f in range(n_frames):
+            rows = np.asarray(gt_right_boxes[f], dtype=np.float64).reshape(-1, 4).shape[0]
+            if rows != len(gt_frames[f]):
+                raise GeometryError(f"frame {f}: {rows} ground-truth right boxes for {len(gt_frames[f])} labels")
         pred_right = [np.zeros((0, 4)) if rb is None else rb for rb in pred_right_boxes]
     else:
         pred_right = None
@@ -599,6 +605,8 @@ def _right_boxes_of_records(records: list[dict], path: Path) -> np.ndarray | Non
     """(N, 4) right boxes of the records, or None when a record has no ``box_right``."""
     if any("box_right" not in r for r in records):
         return None
+    if not records:
+        return np.zeros((0, 4), dtype=np.float64)
     try:
         boxes = np.array([[float(v) for v in r["box_right"]] for r in records], dtype=np.float64)
     except (TypeError, ValueError):
