@@ -32,7 +32,7 @@ test: $(VENV)/.dev-installed
 
 # The Docker test builds a base image with debootstrap and the serving image (needs root).
 test-docker: $(VENV)/.dev-installed
-	$(PY) -m pytest -q -m docker -p no:xdist
+	$(PY) -m pytest -q -m docker -p no:xdist --durations=10 tests/docker
 
 bench: $(VENV)/.dev-installed
 	$(PY) bench/run_all.py

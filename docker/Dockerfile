@@ -44,6 +44,11 @@ RUN groupadd --system --gid 10001 stereo \
         --home-dir /nonexistent --shell /usr/sbin/nologin stereo
 COPY --from=build /opt/venv /opt/venv
 COPY docker/healthcheck.py /opt/stereo-rcnn/healthcheck.py
+# /models is the mount point for other models (STEREO_RCNN_MODEL=/models/NAME.onnx); it holds a link
+# to the packaged default, so that an empty named volume mounted there (compose.yml) serves it too.
+RUN mkdir /models \
+    && ln -s "$(/opt/venv/bin/python3 -c 'import service.settings as s; print(s.default_model_path())')" \
+        /models/default.onnx
 # Settings come from STEREO_RCNN_* variables (service/settings.py): STEREO_RCNN_MODEL (default: the
 # model inside the package), STEREO_RCNN_PORT, STEREO_RCNN_THREADS, STEREO_RCNN_WORKERS, ...
 ENV PATH=/opt/venv/bin:$PATH \

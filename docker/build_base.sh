@@ -7,6 +7,8 @@
 # Usage: docker/build_base.sh [TAG]          (default TAG: stereo-rcnn-base:local)
 # Env:   SUITE   Debian suite (default: the host's VERSION_CODENAME, e.g. bookworm)
 #        MIRROR  Debian mirror URL (default: the first one in /etc/apt/sources.list* serving SUITE)
+#        EXTRA_CA a PEM file appended to the image's CA bundle (e.g. the host pip's `cert` when it is
+#                 not the system bundle)
 # Needs root, debootstrap and a running Docker engine.
 set -euo pipefail
 
@@ -71,6 +73,9 @@ debootstrap --variant=minbase --include=python3,python3-venv,python3-pip,ca-cert
 install -m 0644 /etc/ssl/certs/ca-certificates.crt "$rootfs/etc/ssl/certs/ca-certificates.crt"
 if compgen -G "/usr/local/share/ca-certificates/*" >/dev/null; then
     cp -a /usr/local/share/ca-certificates/. "$rootfs/usr/local/share/ca-certificates/"
+fi
+if [[ -n ${EXTRA_CA:-} ]]; then
+    cat "$EXTRA_CA" >> "$rootfs/etc/ssl/certs/ca-certificates.crt"
 fi
 
 # Nothing here is needed at run time: package caches and indexes, docs, man pages, translations.
