@@ -1,0 +1,197 @@
+"""Presets: one frozen dataclass describes a whole Stereo R-CNN (network, targets, training defaults).
+
+``get_preset(name)`` returns ``tiny`` (tests; trains in minutes on a CPU), ``lite`` (the CPU
+serving default) or ``paper`` (ResNet-101, 600 px short side, as published).
+``dataclasses.asdict(cfg)`` is what checkpoints and ONNX metadata store; ``config_from_dict``
+rebuilds the frozen dataclass from it (JSON lists become tuples again, unknown keys are errors).
+
+Pixel quantities (anchor sizes, minimum box sizes, the RoI canonical size) are in *network-input*
+pixels, i.e. after the input policy's resize.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class StereoRCNNConfig:
+    # --- identity -------------------------------------------------------------------------------
+    name: str = "custom"
+    classes: tuple[str, ...] = ("Car",)
+    # (h, w, l) metres per class, same order as ``classes``; dimensions are regressed as
+    # log(d / prior).
+    dimension_priors: tuple[tuple[float, float, float], ...] = ((1.5, 1.6, 3.9),)
+
+    # --- input policy (docs/CONTRACTS.md): resize by ``input_scale`` or to ``short_side``
+    # (capped by ``max_side``), then pad bottom/right to ``pad_multiple``. RGB 0-255 enters the
+    # network; BGR mean subtraction happens inside it.
+    input_scale: float | None = None
+    short_side: int | None = 600
+    max_side: int | None = 2000
+    pad_multiple: int = 32
+    pixel_mean_bgr: tuple[float, float, float] = (102.9801, 115.9465, 122.7717)
+
+    # --- backbone + FPN -------------------------------------------------------------------------
+    backbone_depth: int = 101          # 18, 34, 50 or 101
+    width_multiplier: float = 1.0      # scales every ResNet stage's channels
+    norm: str = "frozen_bn"            # "frozen_bn" (ImageNet init), "gn" (from scratch), "bn"
+    fpn_channels: int = 256
+
+    # --- anchors / stereo RPN -------------------------------------------------------------------
+    anchor_sizes: tuple[int, ...] = (32, 64, 128, 256, 512)   # one per level P2..P6
+    anchor_ratios: tuple[float, ...] = (0.5, 1.0, 2.0)        # h / w
+    rpn_channels: int = 512            # per-image 3x3 conv; the 1x1 layers see 2x this
+    rpn_fg_iou: float = 0.7
+    rpn_bg_iou: float = 0.3
+    rpn_batch_per_image: int = 512
+    rpn_positive_fraction: float = 0.5
+    rpn_nms_iou: float = 0.7
+    rpn_pre_nms_top_n_train: int = 12000
+    rpn_pre_nms_top_n_test: int = 6000
+    rpn_post_nms_top_n_train: int = 2000
+    rpn_post_nms_top_n_test: int = 300
+    rpn_min_size: float = 1.0
+    # a negative anchor (or background RoI) covered more than this by an ignored region
+    # (DontCare, Van) is not used as a negative
+    ignore_ioa: float = 0.5
+
+    # --- R-CNN heads ----------------------------------------------------------------------------
+    box_roi_size: int = 7
+    roi_sampling_ratio: int = 2
+    roi_canonical_size: float = 224.0  # level k = floor(4 + log2(sqrt(wh) / canonical))
+    fc_dim: int = 2048
+    box_fg_iou: float = 0.5
+    box_bg_iou_lo: float = 0.1
+    box_batch_per_image: int = 512
+    box_positive_fraction: float = 0.25
+    box_coder_weights: tuple[float, float, float, float] = (10.0, 10.0, 5.0, 5.0)  # u, v, w, h
+    box_score_thresh: float = 0.05
+    box_nms_iou: float = 0.3
+    detections_per_image: int = 100
+    keypoint_roi_size: int = 14
+    keypoint_channels: int = 256
+    keypoint_num_convs: int = 6
+    keypoint_bins: int = 28            # 2 * 2x upsampling of the 14x14 RoI
+
+    # --- training defaults (CLI flags override) -------------------------------------------------
+    optimizer: str = "sgd"             # "sgd" (paper) or "adamw"
+    lr: float = 1e-3
+    momentum: float = 0.9
+    weight_decay: float = 5e-4
+    lr_step_epochs: int = 5            # lr x0.1 every this many epochs (SGD schedule)
+    epochs: int = 20
+    batch_size: int = 1
+    warmup_iters: int = 200
+    flip: bool = True
+    grad_clip: float = 10.0
+    min_box_height_px: float = 0.0     # in original pixels; smaller GT cars are ignored regions
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def num_classes(self) -> int:
+        """Foreground classes (labels are 1-based; 0 is background)."""
+        return len(self.classes)
+
+    @property
+    def input_policy(self) -> dict:
+        """The ``stereo_rcnn.input_policy`` metadata dict of docs/CONTRACTS.md."""
+        return {"scale": self.input_scale, "short_side": self.short_side, "max_side": self.max_side,
+                "pad_multiple": self.pad_multiple, "color": "RGB", "range": [0, 255]}
+
+    def resize_factor(self, width: int, height: int) -> float:
+        """The factor by which a (width, height) image is resized before entering the network."""
+        if self.input_scale is not None:
+            return float(self.input_scale)
+        if self.short_side is None:
+            return 1.0
+        s = self.short_side / min(width, height)
+        if self.max_side is not None and s * max(width, height) > self.max_side:
+            s = self.max_side / max(width, height)
+        return float(s)
+
+    def __post_init__(self) -> None:
+        if self.backbone_depth not in (18, 34, 50, 101):
+            raise ValueError(f"backbone_depth must be 18, 34, 50 or 101, got {self.backbone_depth}")
+        if self.norm not in ("frozen_bn", "gn", "bn"):
+            raise ValueError(f"norm must be frozen_bn, gn or bn, got {self.norm!r}")
+        if len(self.anchor_sizes) != 5:
+            raise ValueError("anchor_sizes needs one size per FPN level P2..P6 (5)")
+        if len(self.dimension_priors) != len(self.classes):
+            raise ValueError("dimension_priors needs one (h, w, l) per class")
+        if self.optimizer not in ("sgd", "adamw"):
+            raise ValueError(f"optimizer must be sgd or adamw, got {self.optimizer!r}")
+        if (self.input_scale is None) == (self.short_side is None):
+            raise ValueError("set exactly one of input_scale and short_side")
+
+
+PAPER = StereoRCNNConfig(name="paper")
+
+LITE = StereoRCNNConfig(
+    name="lite", input_scale=0.6, short_side=None, max_side=None,
+    backbone_depth=18, width_multiplier=0.5, norm="gn", fpn_channels=96,
+    anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=96,
+    rpn_pre_nms_top_n_train=600, rpn_pre_nms_top_n_test=400,
+    rpn_post_nms_top_n_train=512, rpn_post_nms_top_n_test=100,
+    rpn_batch_per_image=256, roi_canonical_size=134.4,
+    fc_dim=512, box_bg_iou_lo=0.0, box_batch_per_image=128, detections_per_image=50,
+    keypoint_channels=64, keypoint_num_convs=4,
+    optimizer="adamw", lr=1e-3, weight_decay=1e-4, epochs=20, warmup_iters=100, min_box_height_px=10.0)
+
+TINY = StereoRCNNConfig(
+    name="tiny", input_scale=0.5, short_side=None, max_side=None,
+    backbone_depth=18, width_multiplier=0.25, norm="gn", fpn_channels=64,
+    anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=64,
+    rpn_pre_nms_top_n_train=300, rpn_pre_nms_top_n_test=200,
+    rpn_post_nms_top_n_train=256, rpn_post_nms_top_n_test=100,
+    rpn_batch_per_image=256, roi_canonical_size=112.0,
+    fc_dim=256, box_bg_iou_lo=0.0, box_batch_per_image=128, detections_per_image=50,
+    keypoint_channels=32, keypoint_num_convs=2,
+    optimizer="adamw", lr=2e-3, weight_decay=1e-4, epochs=20, warmup_iters=50, min_box_height_px=10.0)
+
+PRESETS: dict[str, StereoRCNNConfig] = {"tiny": TINY, "lite": LITE, "paper": PAPER}
+
+
+def get_preset(name: str) -> StereoRCNNConfig:
+    """A preset by name; raises ``ValueError`` naming the known presets otherwise."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}") from None
+
+
+def config_to_dict(cfg: StereoRCNNConfig) -> dict:
+    """``dataclasses.asdict`` plus ``"preset"`` (the name), as stored in checkpoints."""
+    d = dataclasses.asdict(cfg)
+    d["preset"] = cfg.name
+    return d
+
+
+def config_from_dict(d: dict) -> StereoRCNNConfig:
+    """Rebuild a config from ``asdict`` output (possibly through JSON). ``"preset"`` is accepted and
+    ignored (it repeats ``name``); any other unknown key raises ``ValueError``."""
+    known = {f.name: f for f in dataclasses.fields(StereoRCNNConfig)}
+    unknown = sorted(set(d) - set(known) - {"preset"})
+    if unknown:
+        raise ValueError(f"unknown config keys {unknown}")
+    kwargs = {}
+    for key, value in d.items():
+        if key == "preset":
+            continue
+        kwargs[key] = _tupleize(value)
+    return StereoRCNNConfig(**kwargs)
+
+
+def replace(cfg: StereoRCNNConfig, **changes) -> StereoRCNNConfig:
+    """A copy with some fields changed (``dataclasses.replace``, re-validated)."""
+    return dataclasses.replace(cfg, **changes)
+
+
+def _tupleize(value):
+    if isinstance(value, list):
+        return tuple(_tupleize(v) for v in value)
+    return value
+
+
+__all__ = ["StereoRCNNConfig", "PRESETS", "get_preset", "config_to_dict", "config_from_dict", "replace"]

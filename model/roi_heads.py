@@ -1,0 +1,344 @@
+"""Stereo R-CNN heads: stereo RoIAlign, the box head (class, six stereo deltas, dimensions,
+viewpoint) and the keypoint head, with their targets, losses and the eval postprocessing.
+
+Tensors per head (K RoIs, C foreground classes, B keypoint bins):
+
+- box head: ``class_logits`` (K, C+1), ``box_deltas`` (K, 6C), ``dim_deltas`` (K, 3C) as
+  log(d / prior) for h w l, ``viewpoint`` (K, 2C) as (sin alpha, cos alpha) (not normalised).
+- keypoint head: ``keypoint_logits`` (K, 6, B) after summing the (K, 6, B, B) map over its height:
+  channels 0-3 the perspective keypoint (one softmax over the 4B values: which bottom corner and
+  at which u bin), channels 4, 5 the left and right boundary keypoints (a softmax over B each).
+  Bin b of a RoI ``x1..x2`` covers u in ``x1 + [b, b+1) * (x2 - x1) / B``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.box_coder import BalancedPositiveNegativeSampler, StereoBoxCoder
+from model.ops import nms, roi_align
+from model.structures import StereoBoxes, box_ioa, box_iou, clip_boxes
+
+
+class MultiScaleRoIAlign(nn.Module):
+    """RoIAlign on P2-P5 at the level chosen by the RoI size:
+    ``k = floor(4 + log2(sqrt(w h) / canonical_size))`` clamped to 2..5 (log2, not the original's ln).
+
+    In eval every RoI is pooled on every level and the right level is picked with a one-hot weight:
+    no data-dependent shapes, so the eval path exports as is (a few hundred RoIs: cheap next to the
+    backbone). In training, where RoIAlign's backward dominates the step time, each RoI is pooled on
+    its own level only; both give the same numbers (tests/model/test_roi_heads.py).
+    """
+
+    def __init__(self, output_size: int, sampling_ratio: int, canonical_size: float,
+                 strides: tuple[int, ...] = (4, 8, 16, 32)) -> None:
+        super().__init__()
+        self.output_size = output_size
+        self.sampling_ratio = sampling_ratio
+        self.canonical_size = canonical_size
+        self.strides = strides
+
+    def levels(self, boxes: Tensor) -> Tensor:
+        """(K, 4) -> (K,) int64 level index 0..len(strides)-1 (0 = P2)."""
+        wh = ((boxes[:, 2] - boxes[:, 0]).clamp(min=1e-3) * (boxes[:, 3] - boxes[:, 1]).clamp(min=1e-3))
+        k = torch.floor(4 + torch.log2(torch.sqrt(wh) / self.canonical_size + 1e-8))
+        return (k.clamp(min=2, max=1 + len(self.strides)) - 2).to(torch.int64)
+
+    def forward(self, feats: list[Tensor], boxes_per_image: list[Tensor],
+                level_boxes_per_image: list[Tensor] | None = None) -> Tensor:
+        """``feats``: per level (N, Ch, Hi, Wi); ``boxes_per_image``: N tensors (K_i, 4) in input
+        pixels; ``level_boxes_per_image``: boxes that choose the level (default: the boxes
+        themselves; the right RoIs use their left partners so a pair shares a level).
+        Returns (sum K_i, Ch, S, S)."""
+        rois = torch.cat([torch.cat([torch.full_like(b[:, :1], float(i)), b], dim=1)
+                          for i, b in enumerate(boxes_per_image)], dim=0)
+        ref = torch.cat(level_boxes_per_image if level_boxes_per_image is not None else boxes_per_image, dim=0)
+        levels = self.levels(ref)
+        if self.training:
+            return self._pool_selected(feats, rois, levels)
+        out = None
+        for lvl, stride in enumerate(self.strides):
+            pooled = roi_align(feats[lvl], rois, self.output_size, 1.0 / stride,
+                               self.sampling_ratio, True)
+            weight = (levels == lvl).to(pooled.dtype).reshape(-1, 1, 1, 1)
+            out = pooled * weight if out is None else out + pooled * weight
+        return out
+
+    def _pool_selected(self, feats: list[Tensor], rois: Tensor, levels: Tensor) -> Tensor:
+        chunks, order = [], []
+        for lvl, stride in enumerate(self.strides):
+            idx = torch.nonzero(levels == lvl).flatten()
+            chunks.append(roi_align(feats[lvl], rois[idx], self.output_size, 1.0 / stride, self.sampling_ratio, True))
+            order.append(idx)
+        inverse = torch.argsort(torch.cat(order))
+        return torch.cat(chunks)[inverse]
+
+
+class StereoBoxHead(nn.Module):
+    """Two FC layers (ReLU) on the concatenated left and right pooled features, then the four
+    sibling outputs."""
+
+    def __init__(self, in_channels: int, roi_size: int, fc_dim: int, num_classes: int) -> None:
+        super().__init__()
+        self.fc6 = nn.Linear(2 * in_channels * roi_size * roi_size, fc_dim)
+        self.fc7 = nn.Linear(fc_dim, fc_dim)
+        self.cls_score = nn.Linear(fc_dim, num_classes + 1)
+        self.bbox_pred = nn.Linear(fc_dim, 6 * num_classes)
+        self.dim_pred = nn.Linear(fc_dim, 3 * num_classes)
+        self.viewpoint_pred = nn.Linear(fc_dim, 2 * num_classes)
+        for layer, std in ((self.cls_score, 0.01), (self.bbox_pred, 0.001), (self.dim_pred, 0.001),
+                           (self.viewpoint_pred, 0.001)):
+            nn.init.normal_(layer.weight, std=std)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, pooled_left: Tensor, pooled_right: Tensor) -> dict[str, Tensor]:
+        x = torch.cat([pooled_left, pooled_right], dim=1).flatten(1)
+        x = F.relu(self.fc7(F.relu(self.fc6(x))))
+        return {"class_logits": self.cls_score(x), "box_deltas": self.bbox_pred(x),
+                "dim_deltas": self.dim_pred(x), "viewpoint": self.viewpoint_pred(x)}
+
+
+class KeypointHead(nn.Module):
+    """``num_convs`` 3x3 convs (ReLU) on the left RoI features, a 2x2 stride-2 deconvolution to 6
+    channels, summed over the height: (K, Ch, S, S) -> (K, 6, 2S)."""
+
+    def __init__(self, in_channels: int, channels: int, num_convs: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = in_channels
+        for _ in range(num_convs):
+            layers += [nn.Conv2d(c, channels, 3, padding=1), nn.ReLU(inplace=True)]
+            c = channels
+        self.convs = nn.Sequential(*layers)
+        self.deconv = nn.ConvTranspose2d(c, 6, 2, stride=2)
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+        # the height sum adds 2S values: start from near-uniform softmaxes
+        nn.init.normal_(self.deconv.weight, std=0.001)
+
+    def forward(self, pooled_left: Tensor) -> Tensor:
+        return self.deconv(self.convs(pooled_left)).sum(dim=2)
+
+
+def keypoint_bins(u: Tensor, boxes: Tensor, num_bins: int) -> Tensor:
+    """(K,) u and (K, 4) boxes -> (K,) int64 bin index (may fall outside 0..B-1)."""
+    w = (boxes[:, 2] - boxes[:, 0]).clamp(min=1e-3)
+    return torch.floor((u - boxes[:, 0]) / w * num_bins).to(torch.int64)
+
+
+def decode_keypoints(logits: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(K, 6, B) keypoint logits and (K, 4) left boxes -> keypoint_u (K,), keypoint_corner (K,)
+    int64, boundary_u (K, 2): bin centres of the argmax bins."""
+    num, _, bins = logits.shape
+    x1 = boxes[:, 0]
+    w = boxes[:, 2] - boxes[:, 0]
+    persp = logits[:, :4, :].reshape(num, 4 * bins).argmax(dim=1)
+    corner = torch.div(persp, bins, rounding_mode="floor")
+    pbin = persp - corner * bins
+    keypoint_u = x1 + (pbin.to(boxes.dtype) + 0.5) * w / bins
+    bbin = logits[:, 4:, :].argmax(dim=2).to(boxes.dtype)  # (K, 2)
+    boundary_u = x1[:, None] + (bbin + 0.5) * w[:, None] / bins
+    return keypoint_u, corner, boundary_u
+
+
+class StereoRoIHeads(nn.Module):
+    """Sampling, the box and keypoint heads, their losses and the eval postprocessing.
+
+    Args:
+        box_roi_pool, box_head, keypoint_roi_pool, keypoint_head: the parts above.
+        box_coder: :class:`StereoBoxCoder` (R-CNN deltas relative to the proposal's two boxes).
+        dimension_priors: (C, 3) h w l metres per foreground class.
+        fg_iou: a RoI pair is foreground when its left and its right box both have IoU >= this
+            with the same GT; bg_iou_lo: background when that pair IoU is in [bg_iou_lo, fg_iou).
+        batch_size_per_image, positive_fraction: RoI sampling.
+        score_thresh, nms_iou, detections_per_image: eval postprocessing (NMS on left boxes).
+        ignore_ioa: background RoIs inside ignored regions by more than this are not sampled.
+    """
+
+    def __init__(self, box_roi_pool: MultiScaleRoIAlign, box_head: StereoBoxHead,
+                 keypoint_roi_pool: MultiScaleRoIAlign, keypoint_head: KeypointHead,
+                 box_coder: StereoBoxCoder, *, dimension_priors: Tensor, fg_iou: float, bg_iou_lo: float,
+                 batch_size_per_image: int, positive_fraction: float, score_thresh: float, nms_iou: float,
+                 detections_per_image: int, ignore_ioa: float, keypoint_bins: int) -> None:
+        super().__init__()
+        self.box_roi_pool = box_roi_pool
+        self.box_head = box_head
+        self.keypoint_roi_pool = keypoint_roi_pool
+        self.keypoint_head = keypoint_head
+        self.box_coder = box_coder
+        self.register_buffer("dimension_priors", torch.as_tensor(dimension_priors, dtype=torch.float32))
+        self.fg_iou, self.bg_iou_lo = fg_iou, bg_iou_lo
+        self.sampler = BalancedPositiveNegativeSampler(batch_size_per_image, positive_fraction)
+        self.score_thresh, self.nms_iou = score_thresh, nms_iou
+        self.detections_per_image = detections_per_image
+        self.ignore_ioa = ignore_ioa
+        self.num_bins = keypoint_bins
+
+    @property
+    def num_classes(self) -> int:
+        return int(self.dimension_priors.shape[0])
+
+    # ------------------------------------------------------------------------------------------
+    def select_training_samples(self, proposals: list[StereoBoxes], targets: list[dict[str, Tensor]],
+                                generator: torch.Generator | None = None):
+        """Add the GT pairs to the proposals, match and sample. Returns per image the sampled
+        RoIs (StereoBoxes), their labels (K,) int64 (0 = background) and matched GT index (K,)."""
+        rois_out, labels_out, matched_out = [], [], []
+        for props, t in zip(proposals, targets):
+            gt = StereoBoxes(t["boxes_left"], t["boxes_right"])
+            rois = StereoBoxes.cat([props, gt])
+            if len(gt) > 0:
+                pair_iou = torch.minimum(box_iou(gt.left, rois.left), box_iou(gt.right, rois.right))  # (G, K)
+                best, matched = pair_iou.max(dim=0)
+                labels = t["labels"][matched].clone()
+            else:
+                best = torch.zeros(len(rois), device=rois.left.device)
+                matched = torch.zeros(len(rois), dtype=torch.int64, device=rois.left.device)
+                labels = torch.zeros(len(rois), dtype=torch.int64, device=rois.left.device)
+            fg = best >= self.fg_iou
+            bg = (best < self.fg_iou) & (best >= self.bg_iou_lo)
+            ignore = t.get("ignore_left")
+            if ignore is not None and ignore.shape[0] > 0:
+                bg &= ~(box_ioa(rois.left, ignore).max(dim=1).values > self.ignore_ioa)
+            sample_labels = torch.full_like(labels, -1)
+            sample_labels[bg] = 0
+            sample_labels[fg] = 1
+            pos, neg = self.sampler(sample_labels, generator)
+            keep = torch.nonzero(pos | neg).flatten()
+            labels = torch.where(pos, labels, torch.zeros_like(labels))
+            rois_out.append(rois[keep])
+            labels_out.append(labels[keep])
+            matched_out.append(matched[keep])
+        return rois_out, labels_out, matched_out
+
+    def forward(self, feats_left: list[Tensor], feats_right: list[Tensor], proposals: list[StereoBoxes],
+                image_size: tuple[int, int], targets: list[dict[str, Tensor]] | None = None,
+                generator: torch.Generator | None = None) -> tuple[list[dict[str, Tensor]], dict[str, Tensor]]:
+        if self.training:
+            if targets is None:
+                raise ValueError("targets are needed in training")
+            rois, labels, matched = self.select_training_samples(proposals, targets, generator)
+        else:
+            rois = proposals
+        left = [r.left for r in rois]
+        pooled_l = self.box_roi_pool(feats_left, left)
+        pooled_r = self.box_roi_pool(feats_right, [r.right for r in rois], left)
+        preds = self.box_head(pooled_l, pooled_r)
+        if self.training:
+            losses = self.box_losses(preds, rois, labels, matched, targets)
+            losses["keypoints"] = self.keypoint_loss(feats_left, rois, labels, matched, targets)
+            return [], losses
+        return self.postprocess(preds, rois, feats_left, image_size), {}
+
+    # ------------------------------------------------------------------------------------------
+    def box_losses(self, preds: dict[str, Tensor], rois: list[StereoBoxes], labels: list[Tensor],
+                   matched: list[Tensor], targets: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+        """``rcnn_cls`` CE over all sampled RoIs; ``rcnn_box`` smooth L1 of the class's six deltas
+        over foreground RoIs / number sampled; ``dimensions`` and ``viewpoint`` smooth L1 means
+        over foreground RoIs only (the original also trained them on background: a bug)."""
+        all_rois = StereoBoxes.cat(rois)
+        lab = torch.cat(labels)
+        gt_l = torch.cat([t["boxes_left"][m] for t, m in zip(targets, matched)])
+        gt_r = torch.cat([t["boxes_right"][m] for t, m in zip(targets, matched)])
+        gt_dim = torch.cat([t["dimensions"][m] for t, m in zip(targets, matched)])
+        gt_alpha = torch.cat([t["alpha"][m] for t, m in zip(targets, matched)])
+        num = max(1, lab.shape[0])
+        cls_loss = F.cross_entropy(preds["class_logits"], lab, reduction="sum") / num
+        fg = torch.nonzero(lab > 0).flatten()
+        cls_idx = lab[fg] - 1
+        zero = preds["class_logits"].sum() * 0.0
+        if fg.numel() == 0:
+            return {"rcnn_cls": cls_loss, "rcnn_box": zero, "dimensions": zero, "viewpoint": zero}
+        deltas = preds["box_deltas"].reshape(-1, self.num_classes, 6)[fg, cls_idx]
+        reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_l[fg], gt_r[fg])
+        box_loss = F.smooth_l1_loss(deltas, reg, beta=1.0, reduction="sum") / num
+        dims = preds["dim_deltas"].reshape(-1, self.num_classes, 3)[fg, cls_idx]
+        dim_target = torch.log(gt_dim[fg].clamp(min=1e-3) / self.dimension_priors[cls_idx])
+        dim_loss = F.smooth_l1_loss(dims, dim_target, beta=1.0 / 9, reduction="mean")
+        vp = preds["viewpoint"].reshape(-1, self.num_classes, 2)[fg, cls_idx]
+        vp_target = torch.stack([torch.sin(gt_alpha[fg]), torch.cos(gt_alpha[fg])], dim=1)
+        vp_loss = F.smooth_l1_loss(vp, vp_target, beta=1.0 / 9, reduction="mean")
+        return {"rcnn_cls": cls_loss, "rcnn_box": box_loss, "dimensions": dim_loss, "viewpoint": vp_loss}
+
+    def keypoint_loss(self, feats_left: list[Tensor], rois: list[StereoBoxes], labels: list[Tensor],
+                      matched: list[Tensor], targets: list[dict[str, Tensor]]) -> Tensor:
+        """Mean CE of the perspective keypoint (over 4B; RoIs whose GT has a corner inside the RoI)
+        plus the mean CE of the two boundary keypoints (bins clamped to the RoI)."""
+        fg_boxes, corner, ku, bu = [], [], [], []
+        for r, lab, m, t in zip(rois, labels, matched, targets):
+            fg = torch.nonzero(lab > 0).flatten()
+            fg_boxes.append(r.left[fg])
+            corner.append(t["keypoint_corner"][m[fg]])
+            ku.append(t["keypoint_u"][m[fg]])
+            bu.append(t["boundary_u"][m[fg]])
+        boxes = torch.cat(fg_boxes)
+        logits_dummy = sum(p.sum() for p in self.keypoint_head.parameters()) * 0.0
+        if boxes.shape[0] == 0:
+            return logits_dummy
+        logits = self.keypoint_head(self.keypoint_roi_pool(feats_left, fg_boxes))  # (K, 6, B)
+        bins = self.num_bins
+        corner, ku, bu = torch.cat(corner), torch.cat(ku), torch.cat(bu)
+        pbin = keypoint_bins(ku, boxes, bins)
+        valid = (corner >= 0) & (pbin >= 0) & (pbin < bins)
+        loss = logits_dummy
+        if bool(valid.any()):
+            target = corner[valid] * bins + pbin[valid]
+            loss = loss + F.cross_entropy(logits[valid, :4, :].reshape(-1, 4 * bins), target)
+        for j in range(2):
+            b = keypoint_bins(bu[:, j], boxes, bins).clamp(0, bins - 1)
+            loss = loss + 0.5 * F.cross_entropy(logits[:, 4 + j, :], b)
+        return loss
+
+    # ------------------------------------------------------------------------------------------
+    def postprocess(self, preds: dict[str, Tensor], proposals: list[StereoBoxes], feats_left: list[Tensor],
+                    image_size: tuple[int, int]) -> list[dict[str, Tensor]]:
+        """Per image: decoded detections after score threshold + NMS on the left boxes, with the
+        keypoint head run on the kept left boxes. Traceable: no value-dependent Python branches."""
+        probs = F.softmax(preds["class_logits"], dim=1)
+        counts = [len(p) for p in proposals]
+        C = self.num_classes
+        box_deltas = preds["box_deltas"].reshape(-1, C, 6)
+        dims_all = preds["dim_deltas"].reshape(-1, C, 3)
+        vp_all = preds["viewpoint"].reshape(-1, C, 2)
+        results = []
+        start = 0
+        for props, n in zip(proposals, counts):
+            sl = slice(start, start + n)
+            start += n
+            per_class = []
+            for c in range(C):
+                left, right = self.box_coder.decode(props.left, props.right, box_deltas[sl, c])
+                left, right = clip_boxes(left, image_size), clip_boxes(right, image_size)
+                scores = probs[sl, c + 1]
+                keep = nms(left, scores, self.nms_iou, self.score_thresh, self.detections_per_image)
+                dims = self.dimension_priors[c] * torch.exp(dims_all[sl, c][keep])
+                vp = vp_all[sl, c][keep]
+                per_class.append({
+                    "scores": scores[keep], "labels": torch.full_like(keep, c + 1),
+                    "boxes_left": left[keep], "boxes_right": right[keep], "dimensions": dims,
+                    "alpha": torch.atan2(vp[:, 0], vp[:, 1])})
+            det = {k: torch.cat([p[k] for p in per_class]) for k in per_class[0]}
+            if C > 1:
+                order = det["scores"].argsort(descending=True)[: self.detections_per_image]
+                det = {k: v[order] for k, v in det.items()}
+            results.append(det)
+        kp_logits = self.keypoint_head(self.keypoint_roi_pool(feats_left, [d["boxes_left"] for d in results]))
+        start = 0
+        for det in results:
+            n = det["scores"].shape[0]
+            ku, kc, bu = decode_keypoints(kp_logits[start:start + n], det["boxes_left"])
+            start += n
+            det["keypoint_u"], det["keypoint_corner"], det["boundary_u"] = ku, kc, bu
+        return results
+
+
+def dimension_prior_tensor(priors: tuple[tuple[float, float, float], ...]) -> Tensor:
+    return torch.tensor(priors, dtype=torch.float32).reshape(-1, 3)
+
+
+__all__ = ["MultiScaleRoIAlign", "StereoBoxHead", "KeypointHead", "StereoRoIHeads", "decode_keypoints",
+           "keypoint_bins", "dimension_prior_tensor"]

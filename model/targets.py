@@ -1,0 +1,164 @@
+"""Training targets of one frame from its KITTI labels and calib (numpy; KITTI and synthetic data
+alike). The keys are those of :mod:`model.structures` (both views), in original image pixels.
+
+Rules (documented choices):
+
+- Classes: objects whose type is in ``classes`` (default ``("Car",)``) are targets, label =
+  1-based index. ``Van`` objects and ``DontCare`` regions become **ignored regions** (neither
+  positives nor negatives); so do target-class objects that cannot be used: 2D box lower than
+  ``min_height_px``, a corner of the 3D box within 0.1 m of a camera plane or behind it, or an
+  empty right box. Other types (Pedestrian, Truck, ...) are plain background.
+- Left box: the label's 2D box. Right box: the 3D box's 8 corners projected with P3, u extent clipped
+  to the image; v taken from the left box (rectified images share rows; the head shares v/h).
+- Viewpoint per view: ``alpha = ry - arctan2(x_c, z_c)`` with ``(x_c, z_c)`` the location in that
+  camera's own frame (its centre from P's last column), so that mirroring the pair maps the
+  right view's alpha to ``pi - alpha`` of the new left view exactly.
+- Perspective keypoint per view: the bottom corner (0-3) nearest to that camera's centre, if its
+  projection lies strictly inside the 2D box (more than 1 px from both edges); otherwise -1 (only
+  one face visible). ``keypoint_u`` is its projected u (0 where the corner is -1).
+- Boundary keypoints per view: the first and last visible pixel column (centres at integer u) of
+  the 2D box after removing the
+  columns covered by nearer objects (types Car/Van/Truck/Misc, nearer by the location's distance
+  from that camera) whose 2D box overlaps it vertically by at least half its height; the box's
+  own edges when nothing is visible.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geometry.boxes3d import corners_from_boxes, wrap_angle
+from geometry.calib import KittiCalib, RectifiedStereo
+from geometry.kitti_labels import KittiObject
+
+OCCLUDER_TYPES = ("Car", "Van", "Truck", "Misc")
+IGNORE_TYPES = ("Van", "DontCare")
+_MIN_DEPTH_M = 0.1
+_EDGE_MARGIN_PX = 1.0
+
+
+def camera_offset(P: np.ndarray) -> np.ndarray:
+    """(3,) translation taking ``rect`` points into the frame of the camera of ``P`` (3, 4):
+    ``xyz_in_cam = xyz_in_rect + offset`` (P = K [I | offset])."""
+    fx, cx, fy, cy = P[0, 0], P[0, 2], P[1, 1], P[1, 2]
+    tz = P[2, 3]
+    return np.array([(P[0, 3] - cx * tz) / fx, (P[1, 3] - cy * tz) / fy, tz])
+
+
+def empty_targets() -> dict[str, np.ndarray]:
+    f = np.float32
+    return {"boxes_left": np.zeros((0, 4), f), "boxes_right": np.zeros((0, 4), f),
+            "labels": np.zeros(0, np.int64), "dimensions": np.zeros((0, 3), f), "alpha": np.zeros(0, f),
+            "alpha_right": np.zeros(0, f), "keypoint_corner": np.zeros(0, np.int64),
+            "keypoint_u": np.zeros(0, f), "keypoint_corner_right": np.zeros(0, np.int64),
+            "keypoint_u_right": np.zeros(0, f), "boundary_u": np.zeros((0, 2), f),
+            "boundary_u_right": np.zeros((0, 2), f), "ignore_left": np.zeros((0, 4), f),
+            "ignore_right": np.zeros((0, 4), f)}
+
+
+def _perspective_keypoint(uv_bottom: np.ndarray, dist: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """uv_bottom (N, 4, 2), dist (N, 4) corner distances, boxes (N, 4) -> corner (N,) int64, u (N,)."""
+    nearest = np.argmin(dist, axis=1)
+    u = np.take_along_axis(uv_bottom[..., 0], nearest[:, None], axis=1)[:, 0]
+    inside = (u > boxes[:, 0] + _EDGE_MARGIN_PX) & (u < boxes[:, 2] - _EDGE_MARGIN_PX)
+    return np.where(inside, nearest, -1).astype(np.int64), np.where(inside, u, 0.0).astype(np.float32)
+
+
+def _boundary_keypoints(boxes: np.ndarray, dist: np.ndarray, occ_boxes: np.ndarray, occ_dist: np.ndarray,
+                        width: int) -> np.ndarray:
+    """Visible u extent of each box (N, 4) after occlusion by nearer occluders (M, 4) -> (N, 2).
+
+    Pixel centres are at integer u (KITTI); a column is covered when its centre lies in an
+    occluder's u range. Vectorised as an (N, M, W) mask (N, M are tens, W about a thousand)."""
+    n = boxes.shape[0]
+    if n == 0:
+        return np.zeros((0, 2), np.float32)
+    cols = np.arange(width, dtype=np.float64)                           # (W,)
+    in_box = (cols[None] >= boxes[:, 0:1]) & (cols[None] <= boxes[:, 2:3])  # (N, W)
+    h = np.maximum(boxes[:, 3] - boxes[:, 1], 1e-6)
+    v_overlap = (np.minimum(boxes[:, None, 3], occ_boxes[None, :, 3])
+                 - np.maximum(boxes[:, None, 1], occ_boxes[None, :, 1]))   # (N, M)
+    occludes = (occ_dist[None, :] < dist[:, None] - 1e-6) & (v_overlap >= 0.5 * h[:, None])
+    in_occ = (cols[None] >= occ_boxes[:, 0:1]) & (cols[None] <= occ_boxes[:, 2:3])  # (M, W)
+    covered = (occludes[:, :, None] & in_occ[None]).any(axis=1)         # (N, W)
+    visible = in_box & ~covered
+    any_vis = visible.any(axis=1)
+    first = np.argmax(visible, axis=1).astype(np.float64)
+    last = (width - 1 - np.argmax(visible[:, ::-1], axis=1)).astype(np.float64)
+    left = np.where(any_vis, np.maximum(first, boxes[:, 0]), boxes[:, 0])
+    right = np.where(any_vis, np.minimum(last, boxes[:, 2]), boxes[:, 2])
+    return np.stack([left, right], axis=1).astype(np.float32)
+
+
+def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStereo, image_size: tuple[int, int], *,
+                  classes: tuple[str, ...] = ("Car",), min_height_px: float = 0.0) -> dict[str, np.ndarray]:
+    """Targets of one frame. ``image_size`` = (width, height) pixels of the left (and right) image.
+
+    Returns the dict of :mod:`model.structures` for both views (float32 / int64 arrays, original
+    pixels); G = 0 when the frame has no usable object (callers skip such frames in training).
+    """
+    stereo = calib.stereo if isinstance(calib, KittiCalib) else calib
+    width, height = int(image_size[0]), int(image_size[1])
+    out = empty_targets()
+    with3d = [o for o in objects if o.type != "DontCare"]
+    dontcare = np.array([o.bbox for o in objects if o.type == "DontCare"], np.float64).reshape(-1, 4)
+    if not with3d:
+        out["ignore_left"] = dontcare.astype(np.float32)
+        out["ignore_right"] = dontcare.astype(np.float32)
+        return out
+    types = np.array([o.type for o in with3d])
+    bbox = np.array([o.bbox for o in with3d], np.float64).reshape(-1, 4)
+    hwl = np.array([o.dimensions for o in with3d], np.float64).reshape(-1, 3)
+    loc = np.array([o.location for o in with3d], np.float64).reshape(-1, 3)
+    ry = np.array([o.rotation_y for o in with3d], np.float64)
+    corners = corners_from_boxes(loc, hwl, ry)                          # (N, 8, 3) rect
+    views = {}
+    for name, P in (("left", stereo.P2), ("right", stereo.P3)):
+        offset = camera_offset(P)
+        in_cam = corners + offset                                       # (N, 8, 3)
+        uvw = corners @ P[:, :3].T + P[:, 3]
+        depth_ok = np.all(uvw[..., 2] > _MIN_DEPTH_M, axis=1)
+        uv = uvw[..., :2] / np.where(uvw[..., 2:3] > _MIN_DEPTH_M, uvw[..., 2:3], 1.0)
+        loc_cam = loc + offset
+        views[name] = {"uv": uv, "depth_ok": depth_ok, "dist": np.linalg.norm(in_cam[:, :4], axis=2),
+                       "loc_dist": np.linalg.norm(loc_cam, axis=1),
+                       "alpha": wrap_angle(ry - np.arctan2(loc_cam[:, 0], loc_cam[:, 2]))}
+    uv_r = views["right"]["uv"]
+    right = np.stack([np.clip(uv_r[..., 0].min(1), 0, width - 1), bbox[:, 1],
+                      np.clip(uv_r[..., 0].max(1), 0, width - 1), bbox[:, 3]], axis=1)
+    boxes = {"left": bbox, "right": right}
+    usable = (np.isin(types, classes) & views["left"]["depth_ok"] & views["right"]["depth_ok"]
+              & (right[:, 2] - right[:, 0] > 1.0) & (bbox[:, 2] - bbox[:, 0] > 1.0)
+              & (bbox[:, 3] - bbox[:, 1] >= max(min_height_px, 1.0)))
+    ignored = ~usable & (np.isin(types, classes) | np.isin(types, IGNORE_TYPES))
+    occluder = np.isin(types, OCCLUDER_TYPES) & views["left"]["depth_ok"] & views["right"]["depth_ok"]
+    keep = np.flatnonzero(usable)
+    cls_index = {c: i + 1 for i, c in enumerate(classes)}
+    out["boxes_left"] = bbox[keep].astype(np.float32)
+    out["boxes_right"] = right[keep].astype(np.float32)
+    out["labels"] = np.array([cls_index[t] for t in types[keep]], np.int64)
+    out["dimensions"] = hwl[keep].astype(np.float32)
+    for name, suffix in (("left", ""), ("right", "_right")):
+        v = views[name]
+        b = boxes[name]
+        out["alpha" + suffix] = v["alpha"][keep].astype(np.float32)
+        corner, u = _perspective_keypoint(v["uv"][keep, :4], v["dist"][keep], b[keep])
+        out["keypoint_corner" + suffix] = corner
+        out["keypoint_u" + suffix] = u
+        out["boundary_u" + suffix] = _boundary_keypoints(
+            b[keep], v["loc_dist"][keep], b[occluder], v["loc_dist"][occluder], width)
+    out["ignore_left"] = np.concatenate([bbox[ignored], dontcare]).astype(np.float32)
+    # a DontCare region has no depth: its right-image position is unknown, the left box stands in
+    out["ignore_right"] = np.concatenate([right[ignored], dontcare]).astype(np.float32)
+    return out
+
+
+def scale_targets(targets: dict[str, np.ndarray], scale_x: float, scale_y: float) -> dict[str, np.ndarray]:
+    """Map the pixel fields to a resized image (u * scale_x, v * scale_y)."""
+    box = np.array([scale_x, scale_y, scale_x, scale_y], np.float32)
+    out = dict(targets)
+    for k in ("boxes_left", "boxes_right", "ignore_left", "ignore_right"):
+        out[k] = (targets[k] * box).astype(np.float32)
+    for k in ("keypoint_u", "keypoint_u_right", "boundary_u", "boundary_u_right"):
+        out[k] = (targets[k] * np.float32(scale_x)).astype(np.float32)
+    return out

@@ -1,0 +1,293 @@
+"""``stereo-rcnn train``: train a preset on a KITTI-layout folder (KITTI or synthetic).
+
+Python API: :func:`train` (the CLI is a thin wrapper). Output folder ``RUN``:
+
+- ``last.pt`` (written atomically every ``checkpoint_every`` iterations and at the end) and
+  ``step_NNNNNNN.pt`` at each validation and at the end: ``torch.save`` dicts with ``model``,
+  ``config`` (asdict + ``preset``), ``optimizer``, ``epoch``, ``step``, ``uncertainty``
+  (``{loss name: log-variance}``), ``metrics`` (the last validation result), as in DESIGN.md 3;
+- ``log.jsonl``: ``{"type": "train", "step", "epoch", "lr", "loss", <each loss>, "it_per_s"}``
+  lines and ``{"type": "val", "step", "epoch", "metrics": <geometry.kitti_eval JSON>}`` lines.
+
+Multi-GPU: run under ``torchrun`` (``WORLD_SIZE > 1``): the process group is initialised from the
+environment, each rank reads its share through a ``DistributedSampler``, rank 0 logs, validates
+and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from model.backbone import load_backbone_weights
+from model.config import StereoRCNNConfig, config_from_dict, config_to_dict, get_preset, replace
+from model.data.kitti import Collate, StereoKittiDataset
+from model.losses import LOSS_NAMES, UncertaintyWeighting
+from model.stereo_rcnn import StereoRCNN, build_model
+
+
+class TrainError(ValueError):
+    """Bad training input (folder, resume state, options)."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="KITTI-layout folder (training/..., ImageSets/...)")
+    p.add_argument("--preset", default="lite", help="tiny, lite or paper (default lite)")
+    p.add_argument("--out", required=True, help="run folder for checkpoints and log.jsonl")
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--iters", type=int, default=None, help="train this many iterations")
+    length.add_argument("--epochs", type=int, default=None, help="train this many epochs (default: preset's)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
+    p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: cuda when available")
+    p.add_argument("--backbone-weights", default=None,
+                   help="ImageNet ResNet state_dict file (torchvision layout) to start the backbone from")
+    p.add_argument("--val-every", type=int, default=None, help="validate every N iterations (and at the end)")
+    p.add_argument("--train-split", default="train", help="ImageSets name or list file (default train)")
+    p.add_argument("--val-split", default="val", help="ImageSets name or list file (default val)")
+    p.add_argument("--val-limit", type=int, default=None, help="validate on the first N frames only")
+    p.add_argument("--lr", type=float, default=None, help="base learning rate (default: preset's)")
+    p.add_argument("--batch-size", type=int, default=None, help="stereo pairs per iteration and GPU")
+    p.add_argument("--optimizer", choices=("sgd", "adamw"), default=None, help="default: preset's")
+    p.add_argument("--no-flip", action="store_true", help="disable stereo flip augmentation")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=200, help="write last.pt every N iterations")
+    p.add_argument("--log-every", type=int, default=10, help="log.jsonl line every N iterations")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    summary = train(args.data, args.preset, args.out, iters=args.iters, epochs=args.epochs, resume=args.resume,
+                    device=args.device, backbone_weights=args.backbone_weights, val_every=args.val_every,
+                    train_split=args.train_split, val_split=args.val_split, val_limit=args.val_limit,
+                    lr=args.lr, batch_size=args.batch_size, optimizer=args.optimizer, flip=not args.no_flip,
+                    num_workers=args.workers, seed=args.seed, checkpoint_every=args.checkpoint_every,
+                    log_every=args.log_every)
+    if summary.get("rank", 0) == 0:
+        print(f"train: {summary['step']} iterations, last loss {summary['loss']:.4f} -> {summary['checkpoint']}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+def _distributed() -> tuple[int, int, int]:
+    """(rank, world_size, local_rank); initialises the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, 0
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo", init_method="env://")
+    return dist.get_rank(), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _param_groups(model: torch.nn.Module, uncertainty: UncertaintyWeighting, weight_decay: float) -> list[dict]:
+    decay, no_decay = [], []
+    for p in model.parameters():
+        if p.requires_grad:
+            (decay if p.ndim > 1 else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay},
+            {"params": no_decay + list(uncertainty.parameters()), "weight_decay": 0.0}]
+
+
+def make_optimizer(cfg: StereoRCNNConfig, model: torch.nn.Module, uncertainty: UncertaintyWeighting
+                   ) -> torch.optim.Optimizer:
+    groups = _param_groups(model, uncertainty, cfg.weight_decay)
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(groups, lr=cfg.lr, momentum=cfg.momentum)
+    return torch.optim.AdamW(groups, lr=cfg.lr)
+
+
+def lr_at(cfg: StereoRCNNConfig, step: int, total_steps: int, iters_per_epoch: int) -> float:
+    """Linear warm-up, then SGD: x0.1 every ``lr_step_epochs`` epochs (paper); AdamW: cosine to 5 %."""
+    warm = min(1.0, (step + 1) / max(1, cfg.warmup_iters))
+    if cfg.optimizer == "sgd":
+        return cfg.lr * warm * 0.1 ** (step // max(1, cfg.lr_step_epochs * iters_per_epoch))
+    t = min(1.0, step / max(1, total_steps))
+    return cfg.lr * warm * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def save_checkpoint(path: Path, model: StereoRCNN, cfg: StereoRCNNConfig, optimizer: torch.optim.Optimizer,
+                    uncertainty: UncertaintyWeighting, epoch: int, step: int, metrics: dict) -> None:
+    """Write the DESIGN.md section 3 dict atomically (a temporary file, then ``os.replace``)."""
+    ckpt = {"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": optimizer.state_dict(),
+            "epoch": int(epoch), "step": int(step), "uncertainty": uncertainty.as_dict(), "metrics": metrics}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
+def validate(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, split: str | Path, out_dir: Path, *,
+             limit: int | None = None, device: str = "cpu", align: bool = False, progress: bool = False) -> dict:
+    """Predict a split into ``out_dir`` and evaluate it with ``geometry.kitti_eval`` (its JSON layout).
+
+    With ``limit`` the first frames are predicted and evaluated through a list file in ``out_dir``.
+    """
+    from geometry.dataset import KittiFolder
+    from geometry.kitti_eval import evaluate_folders
+    from model.predict import predict_folder
+
+    ids = KittiFolder(data).split_ids(split)
+    if limit is not None:
+        ids = ids[:limit]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    split_file = out_dir.parent / f"{out_dir.name}.split.txt"
+    split_file.write_text("".join(f"{i}\n" for i in ids))
+    predict_folder(model, cfg, data, out_dir, split=split_file, align=align, device=device, progress=progress)
+    return evaluate_folders(data, out_dir, split_file, classes=cfg.classes)
+
+
+def _headline(metrics: dict) -> dict:
+    """A few numbers of the evaluation JSON for the progress bar: moderate R40 2D/3D of class 0."""
+    try:
+        cls = next(iter(metrics.values()))
+        r40 = cls["R40"]
+        return {"ap2d_mod": r40["2d@0.7"][1], "ap3d_mod": r40.get("3d@0.7", [0, 0, 0])[1]}
+    except (StopIteration, KeyError, TypeError, IndexError):
+        return {}
+
+
+def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, iters: int | None = None,
+          epochs: int | None = None, resume: bool = False, device: str | None = None,
+          backbone_weights: str | Path | None = None, val_every: int | None = None,
+          train_split: str | Path | None = "train", val_split: str | Path | None = "val",
+          val_limit: int | None = None, val_align: bool = False, lr: float | None = None,
+          batch_size: int | None = None, optimizer: str | None = None, flip: bool = True,
+          num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200, log_every: int = 10,
+          progress: bool = True) -> dict:
+    """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
+    "it_per_s"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
+    ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint."""
+    rank, world, local_rank = _distributed()
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrainError("--device cuda: no CUDA device available")
+    dev = torch.device(f"cuda:{local_rank}" if device == "cuda" else "cpu")
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    last_path = out / "last.pt"
+    ckpt = None
+    if resume:
+        if not last_path.is_file():
+            raise TrainError(f"--resume: {last_path} does not exist")
+        ckpt = torch.load(last_path, map_location="cpu", weights_only=False)
+        cfg = config_from_dict(ckpt["config"])
+        if isinstance(preset, str) and preset != cfg.name:
+            raise TrainError(f"--resume: {last_path} was trained with preset {cfg.name!r}, not {preset!r}")
+    else:
+        cfg = get_preset(preset) if isinstance(preset, str) else preset
+        changes = {k: v for k, v in (("lr", lr), ("batch_size", batch_size), ("optimizer", optimizer)) if v is not None}
+        if not flip:
+            changes["flip"] = False
+        if changes:
+            cfg = replace(cfg, **changes)
+    if cfg.batch_size < 1 or (iters is not None and iters < 1) or (epochs is not None and epochs < 1):
+        raise TrainError("batch size, --iters and --epochs must be positive")
+
+    torch.manual_seed(seed + rank)
+    dataset = StereoKittiDataset(data, train_split, cfg, train=True, seed=seed)
+    sampler = None
+    if world > 1:
+        sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank, shuffle=True, seed=seed)
+    shuffle_gen = torch.Generator().manual_seed(seed)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler, num_workers=num_workers,
+        collate_fn=Collate(cfg.pad_multiple), drop_last=False, generator=shuffle_gen if sampler is None else None,
+        persistent_workers=num_workers > 0)
+    iters_per_epoch = len(loader)
+    total_steps = iters if iters is not None else (epochs if epochs is not None else cfg.epochs) * iters_per_epoch
+
+    model = build_model(cfg)
+    if backbone_weights is not None and ckpt is None:
+        load_backbone_weights(model.backbone, backbone_weights)
+    uncertainty = UncertaintyWeighting(LOSS_NAMES)
+    model.to(dev).train()
+    uncertainty.to(dev)
+    opt = make_optimizer(cfg, model, uncertainty)
+    step, epoch, metrics = 0, 0, {}
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        with torch.no_grad():
+            for i, name in enumerate(uncertainty.names):
+                uncertainty.log_vars[i] = float(ckpt["uncertainty"].get(name, 0.0))
+        step, epoch, metrics = int(ckpt["step"]), int(ckpt["epoch"]), dict(ckpt.get("metrics") or {})
+    net: torch.nn.Module = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    sample_gen = torch.Generator().manual_seed(seed * 1000 + rank + step)
+
+    log = open(out / "log.jsonl", "a") if rank == 0 else None
+    bar = tqdm(total=total_steps, initial=step, desc=f"train {cfg.name}", unit="it",
+               disable=not progress or rank != 0)
+    last_losses: dict[str, float] = {}
+    last_total = float("nan")
+    t_start, step_start = time.perf_counter(), step
+    it_per_s = 0.0
+    try:
+        while step < total_steps:
+            dataset.set_epoch(epoch)
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            for left, right, targets, _ in loader:
+                if step >= total_steps:
+                    break
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(cfg, step, total_steps, iters_per_epoch)
+                targets = [{k: v.to(dev) for k, v in t.items()} for t in targets]
+                _, losses = net(left.to(dev), right.to(dev), targets, sample_gen)
+                total, _weights = uncertainty(losses)
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                opt.step()
+                step += 1
+                last_total = float(total.detach())
+                last_losses = {k: float(v.detach()) for k, v in losses.items()}
+                it_per_s = (step - step_start) / max(1e-9, time.perf_counter() - t_start)
+                bar.update(1)
+                if rank == 0:
+                    bar.set_postfix(loss=f"{last_total:.3f}", **_headline(metrics))
+                    if step % log_every == 0 or step == total_steps:
+                        log.write(json.dumps({"type": "train", "step": step, "epoch": epoch,
+                                              "lr": opt.param_groups[0]["lr"], "loss": last_total,
+                                              **last_losses, "it_per_s": it_per_s}) + "\n")
+                        log.flush()
+                    do_val = val_every is not None and (step % val_every == 0 or step == total_steps)
+                    if do_val and val_split is not None:
+                        metrics = validate(model, cfg, data, val_split, out / f"val_{step:07d}", limit=val_limit,
+                                           device=str(dev), align=val_align)
+                        log.write(json.dumps({"type": "val", "step": step, "epoch": epoch, "metrics": metrics}) + "\n")
+                        log.flush()
+                        model.train()
+                        save_checkpoint(out / f"step_{step:07d}.pt", model, cfg, opt, uncertainty, epoch, step, metrics)
+                    if step % checkpoint_every == 0:
+                        save_checkpoint(last_path, model, cfg, opt, uncertainty, epoch, step, metrics)
+            else:
+                epoch += 1
+                continue
+            break
+        if rank == 0:
+            save_checkpoint(last_path, model, cfg, opt, uncertainty, epoch, step, metrics)
+            if not (out / f"step_{step:07d}.pt").exists():
+                save_checkpoint(out / f"step_{step:07d}.pt", model, cfg, opt, uncertainty, epoch, step, metrics)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    return {"step": step, "epoch": epoch, "loss": last_total, "losses": last_losses, "metrics": metrics,
+            "checkpoint": str(last_path), "rank": rank, "it_per_s": it_per_s}
