@@ -96,8 +96,8 @@ class InputPolicy:
         height, width = rgb.shape[:2]
         new_w, new_h = self.resized_size(width, height)
         if (new_w, new_h) != (width, height):
-            interp = cv2.INTER_AREA if new_w < width else cv2.INTER_LINEAR
-            rgb = cv2.resize(rgb, (new_w, new_h), interpolation=interp)
+            # INTER_LINEAR like model.data.kitti.resize_pair: the pixels the network was trained on
+            rgb = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
         pad_w, pad_h = self.padded_size(new_w, new_h)
         out = np.zeros((1, 3, pad_h, pad_w), dtype=np.float32)
         channels = rgb[:, :, ::-1] if self.color == "BGR" else rgb
