@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from geometry.errors import ShapeError
 from geometry.shapes import check_shape
 
 _SX = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
@@ -54,6 +55,9 @@ def corners_from_boxes(xyz_bottom: np.ndarray, hwl: np.ndarray, ry_rad: np.ndarr
     check_shape(xyz_bottom, ("N", 3), "xyz_bottom")
     check_shape(hwl, ("N", 3), "hwl")
     ry = np.asarray(ry_rad, dtype=np.float64).reshape(-1)
+    if ry.shape[0] != xyz_bottom.shape[0] or hwl.shape[0] != xyz_bottom.shape[0]:
+        raise ShapeError(f"corners_from_boxes: {xyz_bottom.shape[0]} locations, {hwl.shape[0]} dimensions "
+                         f"and {ry.shape[0]} yaws")
     h, w, l = hwl[:, 0:1], hwl[:, 1:2], hwl[:, 2:3]
     local = np.stack([l / 2 * _SX, h * _SY, w / 2 * _SZ], axis=-1)  # (N, 8, 3)
     rot = matrix_from_ry(ry)  # (N, 3, 3)

@@ -22,6 +22,8 @@ _CALIB_SHAPES = {
     "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4), "Tr_imu_to_velo": (3, 4),
 }
 _REQUIRED = ("P2", "P3")
+# Names used by KITTI's tracking and raw-data calib files for the same matrices.
+_ALIASES = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam", "Tr_imu_velo": "Tr_imu_to_velo"}
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,9 @@ def parse_calib(text: str, source: str = "<calib>") -> KittiCalib:
             raise KittiFormatError(source, lineno, f"expected 'KEY: values', got {line[:40]!r}")
         key, _, values = line.partition(":")
         key = key.strip()
+        if not key:
+            raise KittiFormatError(source, lineno, "empty key before ':'")
+        key = _ALIASES.get(key, key)
         try:
             nums = np.array([float(v) for v in values.split()], dtype=np.float64)
         except ValueError:
@@ -124,8 +129,9 @@ class RectifiedStereo:
     """
 
     def __init__(self, P2: np.ndarray, P3: np.ndarray) -> None:
-        P2 = np.asarray(P2, dtype=np.float64)
-        P3 = np.asarray(P3, dtype=np.float64)
+        # own copies: they are made read-only below, which must not freeze the caller's arrays
+        P2 = np.array(P2, dtype=np.float64, copy=True)
+        P3 = np.array(P3, dtype=np.float64, copy=True)
         check_shape(P2, (3, 4), "P2")
         check_shape(P3, (3, 4), "P3")
         if not (np.all(np.isfinite(P2)) and np.all(np.isfinite(P3))):

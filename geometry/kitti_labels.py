@@ -16,7 +16,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from geometry.errors import KittiFormatError
+from geometry.errors import KittiFormatError, ShapeError
 
 KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
 
@@ -38,6 +38,23 @@ class KittiObject:
     location: tuple[float, float, float]
     rotation_y: float
     score: float | None = None
+
+    def __post_init__(self) -> None:
+        # plain Python numbers whatever the caller passed (numpy scalars, arrays, lists), so that
+        # objects compare with == and lines print the same
+        for name, size in (("bbox", 4), ("dimensions", 3), ("location", 3)):
+            values = tuple(float(v) for v in np.asarray(getattr(self, name), dtype=np.float64).reshape(-1))
+            if len(values) != size:
+                raise ShapeError(f"KittiObject.{name} needs {size} values, got {len(values)}")
+            object.__setattr__(self, name, values)
+        for name in ("truncated", "alpha", "rotation_y"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if float(self.occluded) != int(self.occluded):
+            raise ShapeError(f"KittiObject.occluded must be an integer, got {self.occluded!r}")
+        object.__setattr__(self, "occluded", int(self.occluded))
+        object.__setattr__(self, "type", str(self.type))
+        if self.score is not None:
+            object.__setattr__(self, "score", float(self.score))
 
     def to_line(self) -> str:
         fields = [self.type, _fmt(self.truncated), str(int(self.occluded)), _fmt(self.alpha),
