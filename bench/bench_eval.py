@@ -60,10 +60,11 @@ def make_frame(rng: np.random.Generator, n_dets: int) -> tuple[list[KittiObject]
     det_loc, det_hwl, det_ry, det_type = [], [], [], []
     for i in range(n_obj):
         if len(det_loc) < n_dets and rng.random() < 0.85:
-            det_loc.append(loc[i] + rng.normal(0, [0.3, 0.05, 0.8]))
+            det_loc.append(loc[i] + rng.normal(0, [0.15, 0.05, 0.4]))
             det_hwl.append(hwl[i] * rng.uniform(0.9, 1.1, 3))
             det_ry.append(ry[i] + rng.normal(0, 0.2))
             det_type.append("Car" if types[i] != "Pedestrian" else "Pedestrian")
+    n_fp = n_dets - len(det_loc)
     while len(det_loc) < n_dets:
         det_loc.append(np.array([rng.uniform(-15, 15), 1.65, rng.uniform(5, 60)]))
         det_hwl.append(np.array([1.5, 1.6, 3.9]))
@@ -73,7 +74,8 @@ def make_frame(rng: np.random.Generator, n_dets: int) -> tuple[list[KittiObject]
     dbox = _project_boxes(KITTI_P2, dl, dh, dr)
     rbox = _project_boxes(KITTI_P3, dl, dh, dr)
     dalpha = alpha_from_ry(dr, dl[:, 0], dl[:, 2])
-    scores = rng.uniform(0.05, 1.0, n_dets)
+    # A plausible detector: true detections score higher than false positives on average.
+    scores = np.concatenate([rng.uniform(0.4, 1.0, len(det_loc) - n_fp), rng.uniform(0.05, 0.7, n_fp)])
     dets = [KittiObject(det_type[i], -1.0, -1, float(dalpha[i]), tuple(map(float, dbox[i])),
                         tuple(map(float, dh[i])), tuple(map(float, dl[i])), float(dr[i]), float(scores[i]))
             for i in range(n_dets)]
