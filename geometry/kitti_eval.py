@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -164,8 +164,9 @@ class _Objects:
     right: np.ndarray | None  # (N, 4) right-image pixels, or None
 
     @classmethod
-    def stack(cls, frames: Sequence[Sequence[KittiObject]], keep, right: Sequence[np.ndarray] | None
-              ) -> "_Objects":
+    def stack(cls, frames: Sequence[Sequence[KittiObject]], keep: Callable[[KittiObject], bool],
+              right: Sequence[np.ndarray] | None) -> "_Objects":
+        """Concatenate the objects for which ``keep`` holds; ``right[f]``: (len(frames[f]), 4)."""
         flat: list[KittiObject] = []
         counts = np.zeros(len(frames), dtype=np.int64)
         rights: list[np.ndarray] = []
@@ -185,7 +186,7 @@ class _Objects:
             type_lower=np.array([t.lower() for t in arr["type"]], dtype=object),
             truncated=arr["truncated"], occluded=arr["occluded"], alpha=arr["alpha"], bbox=arr["bbox"],
             box3d=box3d.reshape(-1, 7), score=arr["score"],
-            right=np.concatenate(rights, axis=0).reshape(-1, 4) if right is not None else None)
+            right=np.concatenate([np.zeros((0, 4)), *rights], axis=0) if right is not None else None)
 
     def __len__(self) -> int:
         return int(self.offsets[-1])

@@ -143,3 +143,15 @@ def test_matrix_shapes_and_errors():
     assert iou3d_matrix(np.zeros((0, 7)), np.zeros((4, 7))).shape == (0, 4)
     with pytest.raises(ShapeError):
         bev_iou_pairs(np.zeros((2, 4)), np.zeros((2, 4)))
+
+
+def test_criterion_zero_is_the_share_of_the_first_box():
+    small, big = bev(0.3, 10.1, 1.0, 1.0, 1.0), bev(0.0, 10.0, 4.0, 2.0, 0.2)
+    assert bev_iou_pairs(small, big, 0)[0] == pytest.approx(1.0)
+    assert bev_iou_pairs(big, small, 0)[0] == pytest.approx(1 / 8)
+    a = box3d(0.0, 1.5, 10.0, 1.5, 2.0, 4.0, 0.0)
+    b = box3d(1.0, 2.0, 10.0, 1.5, 2.0, 4.0, 0.0)
+    assert iou3d_matrix(a, b, 0)[0, 0] == pytest.approx(6 / 12)
+    # KITTI DontCare placeholder (dims -1 at -1000 m) overlaps nothing.
+    dc = box3d(-1000.0, -1000.0, -1000.0, -1.0, -1.0, -1.0, -10.0)
+    assert iou3d_matrix(a, dc, 0)[0, 0] == 0.0

@@ -516,3 +516,11 @@ def test_matches_a_transcription_of_the_devkit_on_random_scenes():
                     assert res["Car"][s]["aos"][d] == pytest.approx(ref_aos[s], abs=1e-9), (d, s)
             n_valid += ref_ap["R40"] > 5.0
     assert n_valid >= 10  # not degenerate: most (metric, difficulty) pairs have a non-trivial AP
+
+
+def test_no_frames_and_no_detections():
+    res = evaluate([], [])
+    assert res["Car"]["R40"]["2d@0.7"] == [0.0, 0.0, 0.0]
+    gts = scene(45)
+    res = evaluate(gts, [[] for _ in gts])
+    assert all(res["Car"]["R11"][k] == [0.0, 0.0, 0.0] for k in LOOSE_AND_STRICT)
