@@ -30,10 +30,17 @@ from geometry.pipeline import Objects3D, estimate_objects
 
 INPUT_NAMES = ("left", "right")
 META_PREFIX = "stereo_rcnn."
+# Smallest network-input side (after resize and padding) an exported graph accepts: below it the
+# coarsest FPN level (stride 64) is empty (export.onnx_export.MIN_SIDE; not imported: no torch here).
+MIN_INPUT_SIDE = 65
 
 
 class ModelError(GeometryError):
     """The ONNX file is missing, unreadable or does not follow the contract of docs/CONTRACTS.md."""
+
+
+class InputSizeError(GeometryError):
+    """An image too small for the network once resized per the input policy."""
 
 
 @dataclass(frozen=True)
@@ -216,6 +223,15 @@ class Detector:
     def class_names(self) -> list[str]:
         return self.info.classes
 
+    def check_input_size(self, width: int, height: int) -> None:
+        """Raise :class:`InputSizeError` unless a (width, height) image makes a valid network input."""
+        policy = self.info.input_policy
+        pad_w, pad_h = policy.padded_size(*policy.resized_size(width, height))
+        if min(pad_w, pad_h) < MIN_INPUT_SIDE:
+            raise InputSizeError(
+                f"{width}x{height} is too small for this model: resized and padded it is {pad_w}x{pad_h}, "
+                f"the network needs at least {MIN_INPUT_SIDE} px on each side")
+
     def run_network(self, left_in: np.ndarray, right_in: np.ndarray) -> Detections:
         """Network inputs (1, 3, Hp, Wp) float32 -> Detections in network-input pixels."""
         values = self.session.run(list(OUTPUT_NAMES), {"left": left_in, "right": right_in})
@@ -233,6 +249,7 @@ class Detector:
             raise GeometryError(f"left {left_rgb.shape[1]}x{left_rgb.shape[0]} and right "
                                 f"{right_rgb.shape[1]}x{right_rgb.shape[0]} differ in size")
         height, width = left_rgb.shape[:2]
+        self.check_input_size(width, height)
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
         policy = self.info.input_policy

@@ -19,7 +19,7 @@ from fastapi.responses import PlainTextResponse
 from geometry.calib import RectifiedStereo, parse_calib
 from geometry.errors import CalibrationError, KittiFormatError
 from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
-from service.detector import Detector
+from service.detector import Detector, InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.imageio import ImageHeader, check_limits, decode_rgb8, read_header
 from service.limits import InferenceLimiter
@@ -129,6 +129,10 @@ async def detect(
     if (lh.width, lh.height) != (rh.width, rh.height):
         raise ServiceError(422, "size_mismatch", f"left is {lh.width}x{lh.height} but right is "
                                                  f"{rh.width}x{rh.height}; they must be the same size", "right")
+    try:
+        detector.check_input_size(lh.width, lh.height)
+    except InputSizeError as exc:
+        raise ServiceError(422, "image_too_small", f"left: {exc}", "left") from None
     do_align = settings.align if align is None else align
     threshold = settings.score_threshold if score_threshold is None else score_threshold
     async with limiter.admit():

@@ -223,3 +223,13 @@ def test_unexpected_failure_is_a_json_500_without_traceback(contract_model, scen
         assert "secret" not in resp.text and "Traceback" not in resp.text
         c.app.dependency_overrides.clear()
         assert _post(c, scene).status_code == 200
+
+
+def test_image_too_small_for_the_network(client, scene) -> None:
+    """40 x 40 px at the model's 0.5 resize pads to 32 x 32: under the graph's minimum side."""
+    tiny = encode_png(scene["left"][:40, :40])
+    err = _assert_error(_post(client, scene, left=tiny, right=tiny), 422, "image_too_small", "left")
+    assert "65" in err["message"]
+    ok = encode_png(scene["left"][:130, :130])  # 65 px after the resize: accepted
+    assert _post(client, scene, left=ok, right=ok).status_code == 200
+    _still_healthy(client, scene)
