@@ -23,7 +23,7 @@ import numpy as np
 
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
-from geometry.kitti_eval import evaluate, evaluate_folders, right_boxes_from_labels
+from geometry.kitti_eval import evaluate, evaluate_folders
 from geometry.kitti_labels import KittiObject, format_labels
 
 IMAGE_SIZE = (1242, 375)
