@@ -1,5 +1,7 @@
 """FastAPI dependencies: the app's settings, detector, metrics and limiter, all from ``app.state``.
 
+All async: a plain ``def`` dependency would cost a thread-pool hop per request.
+
 Handlers get them through ``Depends`` so that tests can swap any of them with
 ``app.dependency_overrides`` (for example a slow or failing detector).
 """
@@ -15,19 +17,19 @@ from service.settings import ServiceSettings
 from service.telemetry import ServiceMetrics
 
 
-def get_app_settings(request: Request) -> ServiceSettings:
+async def get_app_settings(request: Request) -> ServiceSettings:
     return request.app.state.settings
 
 
-def get_metrics(request: Request) -> ServiceMetrics:
+async def get_metrics(request: Request) -> ServiceMetrics:
     return request.app.state.metrics
 
 
-def get_limiter(request: Request) -> InferenceLimiter:
+async def get_limiter(request: Request) -> InferenceLimiter:
     return request.app.state.limiter
 
 
-def get_detector(request: Request) -> Detector:
+async def get_detector(request: Request) -> Detector:
     """The loaded detector, or 503 while the model is still loading (or failed to load)."""
     detector = getattr(request.app.state, "detector", None)
     if detector is None:
@@ -40,7 +42,7 @@ def get_detector(request: Request) -> Detector:
 _MULTIPART = "multipart/form-data"
 
 
-def require_multipart(request: Request) -> None:
+async def require_multipart(request: Request) -> None:
     """415 unless the request is multipart/form-data (the only encoding that carries the images)."""
     content_type = request.headers.get("content-type", "")
     if content_type.split(";", 1)[0].strip().lower() != _MULTIPART:

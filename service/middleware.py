@@ -7,6 +7,7 @@ Starlette's multipart parser spools it, and so that nothing buffers a whole requ
 from __future__ import annotations
 
 import json
+import logging
 import time
 from typing import Any, Awaitable, Callable
 
@@ -17,6 +18,9 @@ Message = dict[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+
+log = logging.getLogger("service")
 
 
 class _BodyTooLarge(Exception):
@@ -126,3 +130,40 @@ class MetricsMiddleware:
             self.metrics.requests.labels(method=scope.get("method", ""), route=route_label,
                                          status=str(status)).inc()
             self.metrics.request_seconds.labels(route=route_label).observe(time.perf_counter() - t0)
+
+
+class CatchAllMiddleware:
+    """Turn any exception that escaped the handlers into the JSON 500, and swallow it.
+
+    Starlette's own catch-all (``ServerErrorMiddleware``) answers and then re-raises, and uvicorn
+    then closes the connection under a keep-alive client, whose next request fails with a reset.
+    Here the traceback goes to the log only; the client gets a generic message.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception:
+            log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
+            if started:
+                raise  # half a response is out: only closing the connection can signal the failure
+            body = json.dumps({"error": {"code": "internal_error", "message": "internal server error",
+                                         "field": None}}).encode()
+            await send({"type": "http.response.start", "status": 500,
+                        "headers": [(b"content-type", b"application/json"),
+                                    (b"content-length", str(len(body)).encode())]})
+            await send({"type": "http.response.body", "body": body})

@@ -233,3 +233,46 @@ def test_image_too_small_for_the_network(client, scene) -> None:
     ok = encode_png(scene["left"][:130, :130])  # 65 px after the resize: accepted
     assert _post(client, scene, left=ok, right=ok).status_code == 200
     _still_healthy(client, scene)
+
+
+def test_malformed_multipart_body(client, scene) -> None:
+    no_boundary = client.post("/detect", content=b"--x\r\n\r\n", headers={"content-type": "multipart/form-data"})
+    _assert_error(no_boundary, 400)
+    garbage = client.post("/detect", content=b"\x00\x01garbage without any part",
+                          headers={"content-type": "multipart/form-data; boundary=abc"})
+    assert garbage.status_code in (400, 422)
+    _assert_error(garbage, garbage.status_code)
+    _still_healthy(client, scene)
+
+
+def test_nan_score_threshold(client, scene) -> None:
+    _assert_error(_post(client, scene, params={"score_threshold": "nan"}), 422, "invalid_field", "score_threshold")
+
+
+def test_unexpected_failure_keeps_keep_alive_connections_usable(contract_model, scene) -> None:
+    """Under a real server, a 500 must not reset the client's pooled connection."""
+    import httpx
+    from conftest import live_server, wait_ready
+
+    from service.app import create_app, load_detector
+    from service.settings import ServiceSettings
+
+    class Exploding:
+        def __init__(self, real):
+            self.real = real
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+        def detect(self, *a, **k):
+            raise RuntimeError("secret internal detail")
+
+    app = create_app(ServiceSettings(model=contract_model), detector_factory=lambda s: Exploding(load_detector(s)))
+    files = detect_files(scene["left_png"], scene["right_png"], scene["calib"])
+    with live_server(app) as url, httpx.Client(base_url=url, timeout=30) as c:
+        wait_ready(c)
+        for _ in range(3):  # same pooled connection each time
+            resp = c.post("/detect", files=files)
+            _assert_error(resp, 500, "internal_error", None)
+            assert "secret" not in resp.text
+        assert c.get("/healthz").status_code == 200

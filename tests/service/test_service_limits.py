@@ -92,6 +92,9 @@ class _SlowDetector:
         self.running = 0
         self.max_running = 0
 
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
     def detect(self, *args, **kwargs):
         with self.lock:
             self.running += 1
