@@ -181,3 +181,18 @@ def test_limiter_state_returns_to_zero(contract_model, scene) -> None:
         c.post("/detect", files=detect_files(b"", b"", scene["calib"]))
         limiter = c.app.state.limiter
         assert limiter.admitted == 0 and limiter.running == 0
+
+
+def test_body_limit_over_a_real_socket(contract_model, scene) -> None:
+    """A 2.9 MB upload against a 50 kB limit: a clean 413 each time, and the server keeps serving."""
+    import numpy as np
+    from conftest import encode_png
+
+    big = encode_png(np.random.default_rng(0).integers(0, 255, (600, 800, 3), dtype=np.uint8))
+    app = create_app(ServiceSettings(model=contract_model, max_upload_bytes=50_000))
+    with live_server(app) as url, httpx.Client(base_url=url, timeout=30) as c:
+        wait_ready(c)
+        for _ in range(3):
+            resp = c.post("/detect", files=detect_files(big, big, scene["calib"]))
+            assert resp.status_code == 413 and resp.json()["error"]["code"] == "payload_too_large"
+        assert c.get("/healthz").status_code == 200
