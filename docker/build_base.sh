@@ -77,6 +77,8 @@ fi
 if [[ -n ${EXTRA_CA:-} ]]; then
     cat "$EXTRA_CA" >> "$rootfs/etc/ssl/certs/ca-certificates.crt"
 fi
+# pip trusts only its own certifi copy unless told otherwise; point it at that bundle.
+printf '[global]\ncert = /etc/ssl/certs/ca-certificates.crt\n' > "$rootfs/etc/pip.conf"
 
 # Nothing here is needed at run time: package caches and indexes, docs, man pages, translations.
 rm -rf "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/cache/apt/*.bin "$rootfs"/var/lib/apt/lists/* \
