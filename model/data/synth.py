@@ -37,7 +37,8 @@ Labelling rules (documented choices):
 
 - ``bbox``: tight box of the object's visible pixel centres in the left image (x1 y1 x2 y2).
 - ``truncated``: fraction of the object's own silhouette (body and cabin, rendered alone and
-  sampled on a 48x48 grid over its projected 3D box) that falls outside the image.
+  sampled on a 48x48 grid over its projected 3D box) that falls outside the image, rounded up to
+  0.01 steps: an object whose silhouette crosses the border has truncated >= 0.01, one inside 0.
 - ``occluded``: from the visible fraction of the object's own in-image pixels (rendered with and
   without the other objects): >= 0.95 -> 0, >= 0.5 -> 1, else 2.
 - ``DontCare``: objects whose visible bbox is less than ``dontcare_min_height_px`` (25 px at
@@ -281,7 +282,7 @@ def sample_scene(rng: np.random.Generator, settings: SynthSettings) -> Scene:
     z0, z1 = settings.z_range_m
     # slightly more near than far objects; x spread over the field of view plus a margin, so that
     # some objects are cut by the image border
-    z = z0 + (z1 - z0) * rng.random(k) ** 1.2
+    z = z0 + (z1 - z0) * rng.random(k) ** 1.4
     x_lim = np.minimum(settings.x_limit_m, 0.87 * z + 2.5)
     x = (2.0 * rng.random(k) - 1.0) * x_lim
     ry = rng.uniform(-np.pi, np.pi, k)
@@ -697,7 +698,8 @@ def _buffers(hits: RayHits, w: int, h: int) -> ViewBuffers:
 
 
 def _truncation(scene: Scene, boxes: _Boxes, settings: SynthSettings) -> np.ndarray:
-    """(N,) fraction of each object's own silhouette outside the left image (1 if wholly outside)."""
+    """(N,) fraction of each object's own silhouette outside the left image (1 if wholly outside),
+    rounded up to 0.01 steps."""
     n = scene.num_objects
     if n == 0:
         return np.zeros(0)
@@ -721,7 +723,14 @@ def _truncation(scene: Scene, boxes: _Boxes, settings: SynthSettings) -> np.ndar
               & (samples[:, 1] >= -0.5) & (samples[:, 1] <= h - 0.5))
     total = np.bincount(ray_obj[on_object], minlength=n)
     kept = np.bincount(ray_obj[on_object & inside], minlength=n)
-    return np.where(total > 0, 1.0 - kept / np.maximum(total, 1), 1.0)
+    frac_out = np.where(total > 0, 1.0 - kept / np.maximum(total, 1), 1.0)
+    # the silhouette's extremes are part-box corners: any corner outside means the object is cut,
+    # however thin the sliver the sampling grid saw (then at least 0.01, as written with 2 decimals)
+    part_uvw = _box_corners(boxes) @ P[:, :3].T + P[:, 3]
+    part_uv = (part_uvw[..., :2] / part_uvw[..., 2:3]).reshape(n, -1, 2)
+    cut = ((part_uv[..., 0] < -0.5) | (part_uv[..., 0] > w - 0.5)
+           | (part_uv[..., 1] < -0.5) | (part_uv[..., 1] > h - 0.5)).any(axis=1)
+    return np.where(cut, np.maximum(np.ceil(frac_out * 100.0 - 1e-9) / 100.0, 0.01), 0.0)
 
 
 def _labels(scene: Scene, hits: RayHits, truncation: np.ndarray, settings: SynthSettings
@@ -756,7 +765,7 @@ def _labels(scene: Scene, hits: RayHits, truncation: np.ndarray, settings: Synth
                                       (-1000.0, -1000.0, -1000.0), -10.0))
         else:
             labels.append(KittiObject(
-                str(scene.types[i]), float(np.round(truncation[i], 2)), int(occlusion[i]), float(alpha[i]), bbox,
+                str(scene.types[i]), float(truncation[i]), int(occlusion[i]), float(alpha[i]), bbox,
                 tuple(float(x) for x in scene.dimensions[i]), tuple(float(x) for x in scene.location[i]),
                 float(scene.rotation_y[i])))
     return labels, label_object, vis_frac
