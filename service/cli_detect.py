@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from geometry.calib import read_calib
-from service.imageio import decode_rgb8, read_header
+from service.imageio import decode_pair, decode_rgb8, read_header
 from service.settings import default_model_path
 
 _FORMATS = ("json", "kitti")
@@ -51,8 +51,8 @@ def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes
 
     detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads)
     t0 = time.perf_counter()
-    left = decode_rgb8(left_bytes, read_header(left_bytes, "left"), "left")
-    right = decode_rgb8(right_bytes, read_header(right_bytes, "right"), "right")
+    left, right = decode_pair(left_bytes, read_header(left_bytes, "left"), right_bytes,
+                              read_header(right_bytes, "right"))
     decode_ms = (time.perf_counter() - t0) * 1e3
     if left.shape != right.shape:
         raise ValueError(f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")

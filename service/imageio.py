@@ -8,6 +8,7 @@ oversized image before its pixels are allocated. :func:`decode_rgb8` then decode
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -116,3 +117,13 @@ def decode_rgb8(data: bytes, header: ImageHeader, field: str) -> np.ndarray:
         return to_rgb8(img)
     except DatasetError as exc:
         raise invalid_image(field, str(exc)) from None
+
+
+def decode_pair(left_data: bytes, left_header: ImageHeader, right_data: bytes, right_header: ImageHeader
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Decode left and right at once (OpenCV releases the GIL: the pair costs about one decode)."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode") as pool:
+        right_future = pool.submit(decode_rgb8, right_data, right_header, "right")
+        left = decode_rgb8(left_data, left_header, "left")
+        right = right_future.result()
+    return left, right

@@ -21,7 +21,7 @@ from geometry.errors import CalibrationError, KittiFormatError
 from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
 from service.detector import Detector, InputSizeError
 from service.errors import ServiceError, calibration_error
-from service.imageio import ImageHeader, check_limits, decode_rgb8, read_header
+from service.imageio import ImageHeader, check_limits, decode_pair, read_header
 from service.limits import InferenceLimiter
 from service.results import result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
@@ -83,8 +83,7 @@ def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, r
               right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None):
     """Decode and detect (runs in a worker thread). Returns (DetectResult, stage times in ms)."""
     t0 = time.perf_counter()
-    left = decode_rgb8(left_bytes, left_header, "left")
-    right = decode_rgb8(right_bytes, right_header, "right")
+    left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
     decode_ms = (time.perf_counter() - t0) * 1e3
     result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
     return result, {"decode": decode_ms, **result.timing_ms}
