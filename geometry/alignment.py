@@ -18,12 +18,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from geometry.calib import RectifiedStereo
-from geometry.estimator import camera_offsets
 from geometry.boxes3d import matrix_from_ry
+from geometry.estimator import camera_offsets
+from geometry.errors import ShapeError
 from geometry.shapes import check_shape
+
+# Rows converted above and below the left pixels used: covers the right view's row offset.
+_ROW_MARGIN = 6
 
 ALIGN_OK = "aligned"
 ALIGN_TOO_FEW_PIXELS = "too_few_pixels"
@@ -47,6 +52,7 @@ class AlignmentOptions:
     subpixel: str = "parabola"
     edge_margin_px: float = 1.5
     min_incidence_cos: float = 0.2
+    coarse_pixel_stride: int = 3
 
 
 @dataclass(frozen=True)
@@ -62,33 +68,63 @@ class AlignmentResult:
     cost: np.ndarray
 
 
-def to_float_image(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 (or float) image -> (H, W, 3) C-contiguous float32, same values."""
-    img = np.ascontiguousarray(np.asarray(rgb), dtype=np.float32)
+@dataclass(frozen=True)
+class RowImage:
+    """Rows ``row0 .. row0 + height - 1`` of an RGB image as (rows, W, 3) float32, for sampling."""
+
+    pixels: np.ndarray
+    row0: int = 0
+
+    @property
+    def width(self) -> int:
+        return int(self.pixels.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.pixels.shape[0])
+
+
+def row_image(rgb: np.ndarray, rows: tuple[int, int] | None = None) -> RowImage:
+    """(H, W, 3) uint8 (or float) RGB -> :class:`RowImage` of rows ``rows[0] .. rows[1] - 1``
+    (default all; clipped to the image, at least two rows)."""
+    img = np.asarray(rgb)
     check_shape(img, ("H", "W", 3), "image")
-    return img
+    h, w = img.shape[:2]
+    if h < 2 or w < 2:
+        raise ShapeError(f"image: expected at least 2x2 pixels, got {w}x{h}")
+    r0, r1 = (0, h) if rows is None else (max(int(rows[0]), 0), min(int(rows[1]), h))
+    if r1 - r0 < 2:
+        r0 = max(min(r0, h - 2), 0)
+        r1 = r0 + 2
+    return RowImage(pixels=np.ascontiguousarray(img[r0:r1], dtype=np.float32), row0=r0)
 
 
-def bilinear_sample(image: np.ndarray, u_px: np.ndarray, v_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sample an (H, W, C) float32 image at real pixel positions (pixel centres are integers).
+_MAP_COLS = 1024  # cv2.remap maps are 2D with sides < 32767: samples go in rows of this length
 
-    u_px, v_px: any equal shapes S. Returns values S + (C,) float32 and inside S bool (positions
-    outside [0, W-1] x [0, H-1] are clamped to the border and reported as not inside).
+
+def bilinear_sample(image: RowImage, u_px: np.ndarray, v_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sample an image bilinearly at real pixel positions (pixel centres at integer coordinates).
+
+    u_px, v_px: any equal shapes S, full-image pixels. Returns values S + (3,) float32 RGB and
+    inside S bool (positions outside the image's rows or [0, W-1] are clamped to the border and
+    reported as not inside). The interpolation is OpenCV's ``remap`` (INTER_LINEAR) with float
+    maps on a float image: exact bilinear weights, to float32 rounding.
     """
-    h, w, c = image.shape
-    flat = image.reshape(h * w, c)
-    inside = (u_px >= 0) & (u_px <= w - 1) & (v_px >= 0) & (v_px <= h - 1)
-    u = np.clip(u_px, 0, w - 1).astype(np.float32)
-    v = np.clip(v_px, 0, h - 1).astype(np.float32)
-    # The last column/row is reached with weight 1 on the tap before it, so x0 <= W-2 stays in range.
-    x0 = np.minimum(u.astype(np.int32), w - 2)
-    y0 = np.minimum(v.astype(np.int32), h - 2)
-    ax = (u - x0)[..., None]
-    ay = (v - y0)[..., None]
-    idx = y0 * w + x0
-    top = flat[idx] * (1 - ax) + flat[idx + 1] * ax
-    bottom = flat[idx + w] * (1 - ax) + flat[idx + w + 1] * ax
-    return top * (1 - ay) + bottom * ay, inside
+    shape = np.shape(u_px)
+    w, h = image.width, image.height
+    v_local = np.asarray(v_px) - image.row0
+    inside = (u_px >= 0) & (u_px <= w - 1) & (v_local >= 0) & (v_local <= h - 1)
+    m = int(np.prod(shape))
+    rows = max(-(-m // _MAP_COLS), 1)
+    if rows >= 32767:
+        raise ShapeError(f"bilinear_sample: {m} samples exceed one remap call")
+    map_u = np.zeros(rows * _MAP_COLS, dtype=np.float32)
+    map_v = np.zeros(rows * _MAP_COLS, dtype=np.float32)
+    map_u[:m] = np.ravel(u_px)
+    map_v[:m] = np.ravel(v_local)
+    out = cv2.remap(image.pixels, map_u.reshape(rows, _MAP_COLS), map_v.reshape(rows, _MAP_COLS),
+                    interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, 3)[:m].reshape(*shape, 3), inside
 
 
 def valid_region_pixels(boxes_left: np.ndarray, boundary_u: np.ndarray, image_size: tuple[int, int],
@@ -193,13 +229,13 @@ def ray_box_depth(uv_px: np.ndarray, mask: np.ndarray, stereo: RectifiedStereo, 
     return np.where(hit, depth, np.nan), hit
 
 
-def photometric_cost(left_img: np.ndarray, right_img: np.ndarray, uv_px: np.ndarray, dz_m: np.ndarray,
+def photometric_cost(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray, dz_m: np.ndarray,
                      mask: np.ndarray, z_candidates_m: np.ndarray, stereo: RectifiedStereo,
                      min_pixels: int = 1, min_depth_m: float = 0.5,
                      left_values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Mean SSD over RGB for each object and candidate depth.
 
-    left_img, right_img: (H, W, 3) float32 (see :func:`to_float_image`). uv_px: (N, P, 2) left
+    left_img, right_img: the images (see :func:`row_image`). uv_px: (N, P, 2) left
     pixels; dz_m: (N, P) depth of each pixel relative to the object's depth; mask: (N, P);
     z_candidates_m: (N, K) object depths. left_values: optional (N, P, 3) left samples (reused
     between calls). Returns cost (N, K) float64 (inf where fewer than ``min_pixels`` pixels land
@@ -237,7 +273,7 @@ def _parabola_offset(c_minus: np.ndarray, c0: np.ndarray, c_plus: np.ndarray) ->
     return np.where(ok, np.clip(off, -0.5, 0.5), 0.0)
 
 
-def search_depth(left_img: np.ndarray, right_img: np.ndarray, uv_px: np.ndarray, dz_m: np.ndarray,
+def search_depth(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray, dz_m: np.ndarray,
                  mask: np.ndarray, z_start_m: np.ndarray, stereo: RectifiedStereo,
                  options: AlignmentOptions = AlignmentOptions()) -> tuple[np.ndarray, np.ndarray]:
     """Coarse grid, fine grid, then sub-step refinement of each object's depth.
@@ -251,7 +287,10 @@ def search_depth(left_img: np.ndarray, right_img: np.ndarray, uv_px: np.ndarray,
     kw = dict(min_pixels=options.min_pixels, min_depth_m=options.min_depth_m, left_values=left_values)
     rows = np.arange(n)
     coarse = z_start[:, None] + options.coarse_step_m * (np.arange(options.coarse_count) - options.coarse_count // 2)
-    cost_c, _ = photometric_cost(left_img, right_img, uv_px, dz_m, mask, coarse, stereo, **kw)
+    k = max(int(options.coarse_pixel_stride), 1)
+    kw_c = dict(kw, left_values=left_values[:, ::k], min_pixels=max(options.min_pixels // k, 1))
+    cost_c, _ = photometric_cost(left_img, right_img, uv_px[:, ::k], dz_m[:, ::k], mask[:, ::k], coarse, stereo,
+                                 **kw_c)
     best_c = coarse[rows, np.argmin(cost_c, axis=1)]
     fine = best_c[:, None] + options.fine_step_m * (np.arange(options.fine_count) - options.fine_count // 2)
     cost_f, _ = photometric_cost(left_img, right_img, uv_px, dz_m, mask, fine, stereo, **kw)
@@ -276,21 +315,29 @@ def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedSt
                 options: AlignmentOptions = AlignmentOptions()) -> AlignmentResult:
     """Align the depth of N coarse 3D boxes to the stereo images.
 
-    left_rgb, right_rgb: (H, W, 3) images (uint8 or float32 RGB). location: (N, 3) bottom centres
+    left_rgb, right_rgb: (H, W, 3) uint8 RGB images. location: (N, 3) bottom centres
     in ``rect`` of the coarse boxes; dimensions_hwl: (N, 3); rotation_y: (N,); boxes_left: (N, 4)
     left-image pixels; boundary_u: (N, 2) left-image pixels (NaN = use the box edges).
     z_start_m: (N,) optional depth to start the search from (default: the coarse box's z; the
     per-pixel offsets always come from the coarse box's own shape and pose).
     """
-    left_img = left_rgb if left_rgb.dtype == np.float32 else to_float_image(left_rgb)
-    right_img = right_rgb if right_rgb.dtype == np.float32 else to_float_image(right_rgb)
-    if left_img.shape != right_img.shape:
-        raise ValueError(f"left and right images differ in size: {left_img.shape} vs {right_img.shape}")
+    check_shape(left_rgb, ("H", "W", 3), "left_rgb")
+    if np.shape(left_rgb) != np.shape(right_rgb):
+        raise ShapeError(f"left and right images differ in size: {np.shape(left_rgb)} vs {np.shape(right_rgb)}")
     loc = np.asarray(location, dtype=np.float64)
     check_shape(loc, ("N", 3), "location")
     n = loc.shape[0]
-    h, w = left_img.shape[:2]
+    h, w = left_rgb.shape[:2]
     uv, mask = valid_region_pixels(boxes_left, boundary_u, (w, h), options.max_pixels)
+    # Only the rows the valid regions span are converted (the right image's rows differ from
+    # the left's by a fraction of a pixel for KITTI's P2/P3; a margin covers it).
+    if mask.any():
+        v_used = uv[..., 1][mask]
+        rows = (int(v_used.min()) - _ROW_MARGIN, int(v_used.max()) + _ROW_MARGIN + 1)
+    else:
+        rows = (0, 2)
+    left_img = row_image(left_rgb, rows)
+    right_img = row_image(right_rgb, rows)
     depth_px, hit = ray_box_depth(uv, mask, stereo, loc, dimensions_hwl, rotation_y,
                                   options.edge_margin_px, options.min_incidence_cos)
     dz = np.where(hit, depth_px - loc[:, 2:3], 0.0)

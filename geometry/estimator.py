@@ -73,17 +73,22 @@ class EstimatorOptions:
         KITTI's focal length: a 0.1 rad viewpoint error weighs like a 3.6 px edge error).
     max_iterations: Levenberg-Marquardt iterations per pass; correspondence_passes: how many times
         the correspondences may be re-read from the solved box.
-    step_tolerance: convergence when the update is below this (metres and radians).
+    step_tolerance: convergence when the update is below this (metres and radians), or when an
+        accepted step lowers the cost by less than ``cost_rtol`` of it.
+    tie_px: objects without keypoint whose solved box has two corners this close (pixels) at one
+        edge are solved again from two other yaws (see ``estimate_boxes``).
     use_right_box: False drops slots 4 and 5 (monocular estimate; used to measure what the right
         box adds).
     """
 
     truncation_margin_px: float = 2.0
     keypoint_edge_margin_px: float = 2.0
+    tie_px: float = 1.5
     alpha_weight: float = 0.05
     max_iterations: int = 30
     correspondence_passes: int = 2
-    step_tolerance: float = 1e-8
+    step_tolerance: float = 1e-7
+    cost_rtol: float = 1e-9
     use_right_box: bool = True
 
 
@@ -181,6 +186,8 @@ def _extreme_corners(state: np.ndarray, local: np.ndarray, left: _Camera, right:
 
 _IS_RIGHT = np.array([False, False, False, False, True, True, False])
 _IS_V = np.array([False, True, False, True, False, False, False])
+_V_F = _IS_V.astype(np.float64)
+_U_F = 1.0 - _V_F
 
 
 def _residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.ndarray, dynamic: bool,
@@ -195,34 +202,44 @@ def _residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np
     meas: (N, 7) normalised measurements.
     """
     n = state.shape[0]
-    xyz, dtheta = _pose_corners(state, local)
     if dynamic:
+        xyz, _ = _pose_corners(state, local)
         corner_idx = corner_idx.copy()
         corner_idx[:, :6] = _extremes_from_corners(_project_norm(xyz, left.offset),
                                                    _project_norm(xyz, right.offset))
-    rows = np.arange(n)[:, None]
-    pts = xyz[rows, corner_idx]  # (N, 7, 3)
-    dpts = dtheta[rows, corner_idx]
+    sel = np.take_along_axis(local, corner_idx[..., None], axis=1)  # (N, 7, 3) object-frame corners
+    a, b, d = sel[..., 0], sel[..., 1], sel[..., 2]
+    c = np.cos(state[:, 3:4])
+    s = np.sin(state[:, 3:4])
     offs = np.where(_IS_RIGHT[:, None], right.offset[None, :], left.offset[None, :])  # (7, 3)
-    inv_z = 1.0 / (pts[..., 2] + offs[:, 2])
-    u = (pts[..., 0] + offs[:, 0]) * inv_z
-    v = (pts[..., 1] + offs[:, 1]) * inv_z
-    pred = np.where(_IS_V, v, u)
-    jac = np.zeros((n, NUM_MEASUREMENTS + 1, 4))
+    # X = x + c a + s d, Z = z - s a + c d, so dX/dtheta = Z - z and dZ/dtheta = -(X - x).
+    x_rel = a * c + d * s
+    z_rel = d * c - a * s
+    dx_dtheta, dz_dtheta = z_rel, -x_rel
+    inv_z = 1.0 / (state[:, 2:3] + z_rel + offs[:, 2])
+    u = (state[:, 0:1] + x_rel + offs[:, 0]) * inv_z
+    v = (state[:, 1:2] + b + offs[:, 1]) * inv_z
+    pred = u * _U_F + v * _V_F
+    jac = np.empty((n, NUM_MEASUREMENTS + 1, 4))
     # du/dx = 1/Z, du/dz = -u/Z, du/dtheta = (dX - u dZ)/Z; dv/dy = 1/Z, dv/dz = -v/Z, dv/dtheta = -v dZ/Z
-    jac[:, :7, 0] = np.where(_IS_V, 0.0, inv_z)
-    jac[:, :7, 1] = np.where(_IS_V, inv_z, 0.0)
+    jac[:, :7, 0] = inv_z * _U_F
+    jac[:, :7, 1] = inv_z * _V_F
     jac[:, :7, 2] = -pred * inv_z
-    jac[:, :7, 3] = np.where(_IS_V, -v * dpts[..., 2], dpts[..., 0] - u * dpts[..., 2]) * inv_z
-    res = np.zeros((n, NUM_MEASUREMENTS + 1))
+    jac[:, :7, 3] = (dx_dtheta * _U_F - pred * dz_dtheta) * inv_z
+    res = np.empty((n, NUM_MEASUREMENTS + 1))
     res[:, :7] = pred - meas
     # Slot 7: the viewpoint residual alpha_pred - alpha, wrapped to [-pi, pi).
     x, z = state[:, 0], state[:, 2]
     r2 = x * x + z * z
     res[:, 7] = alpha_weight * wrap_angle(state[:, 3] - np.arctan2(x, z) - alpha)
-    jac[:, 7] = alpha_weight * np.stack([-z / r2, np.zeros(n), x / r2, np.ones(n)], axis=1)
-    mask = np.concatenate([used, use_alpha[:, None]], axis=1)
-    return np.where(mask, res, 0.0), np.where(mask[..., None], jac, 0.0)
+    jac[:, 7, 0] = -alpha_weight * z / r2
+    jac[:, 7, 1] = 0.0
+    jac[:, 7, 2] = alpha_weight * x / r2
+    jac[:, 7, 3] = alpha_weight
+    mask = np.empty((n, NUM_MEASUREMENTS + 1))
+    mask[:, :7] = used
+    mask[:, 7] = use_alpha
+    return res * mask, jac * mask[..., None]
 
 
 def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray, corner_idx: np.ndarray,
@@ -236,7 +253,7 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
     local, left = args[0], args[5]
     rest = args[1:]
     state = state.copy()
-    lam = np.full(n, 1e-3)
+    lam = np.full(n, 1e-5)  # near Gauss-Newton: the start is usually in the quadratic basin
     converged = np.zeros(n, dtype=bool)
     iters = np.zeros(n, dtype=np.int64)
     fixed_diag = np.diag((~free).astype(np.float64))  # pins fixed components: their step is 0
@@ -247,8 +264,9 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
         if not running.any():
             break
         jac_f = jac * free
-        jtj = np.einsum("nik,nil->nkl", jac_f, jac_f)
-        jtr = np.einsum("nik,ni->nk", jac_f, res)
+        jac_t_f = jac_f.transpose(0, 2, 1)
+        jtj = jac_t_f @ jac_f
+        jtr = (jac_t_f @ res[..., None])[..., 0]
         diag = np.einsum("nkk->nk", jtj)
         damp = lam[:, None] * np.maximum(diag, 1e-12)
         a = jtj + damp[:, :, None] * np.eye(4) + fixed_diag
@@ -263,14 +281,32 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
         res = np.where(better[:, None], res_t, res)
         jac = np.where(better[:, None, None], jac_t, jac)
         small = np.max(np.abs(step), axis=1) < options.step_tolerance
-        converged |= running & (small | (better & (cost_t < 1e-30)))
-        lam = np.where(better, lam * 0.3, lam * 10.0)
+        flat = better & (cost - cost_t <= options.cost_rtol * cost)
+        converged |= running & (small | flat | (better & (cost_t < 1e-30)))
+        lam = np.where(better, lam * 0.1, lam * 10.0)
         # A damping this large means no descent direction is left: the cost is at its minimum.
         converged |= running & (lam > 1e10)
         iters += running
         cost = np.where(better, cost_t, cost)
         running &= ~converged
     return state, converged, iters
+
+
+def _near_ties(state: np.ndarray, local: np.ndarray, left: _Camera, right: _Camera, tol: float) -> np.ndarray:
+    """(N,) bool: some box edge of the posed box has a runner-up corner within ``tol`` (normalised).
+
+    Only bottom corners are compared for u (a top corner has its bottom corner's u) and only the
+    corners of the edge's own level for v.
+    """
+    xyz, _ = _pose_corners(state, local)
+    gaps = []
+    for uv, axis, sl in ((_project_norm(xyz, left.offset), 0, slice(0, 4)),
+                         (_project_norm(xyz, right.offset), 0, slice(0, 4)),
+                         (_project_norm(xyz, left.offset), 1, slice(0, 4)),
+                         (_project_norm(xyz, left.offset), 1, slice(4, 8))):
+        vals = np.sort(uv[:, sl, axis], axis=1)
+        gaps.append(np.minimum(vals[:, 1] - vals[:, 0], vals[:, -1] - vals[:, -2]))
+    return np.min(np.stack(gaps, axis=1), axis=1) < tol
 
 
 def _take_args(args: tuple, rows: np.ndarray) -> tuple:
@@ -431,9 +467,11 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     free = np.array([True, True, z_fixed is None, True])
     args = (local, meas, used, use_alpha, alpha, left, right, opt.alpha_weight)
     state, converged, total_iters, cost, corner_idx = _solve(state, valid, has_kp, k, free, args, opt)
-    # Without a keypoint the viewpoint alone picks the corners, and near an edge-on face a small
-    # yaw error picks the wrong one; the solve is retried from yaws +-0.15 rad and the best kept.
-    retry = np.flatnonzero(valid & ~has_kp & (state_init is None))
+    # Without a keypoint the viewpoint alone picks the corners, and near an edge-on face (two
+    # corners within ``tie_px`` of the same edge) a small yaw error picks the wrong one: those
+    # objects are solved again from yaws +-0.15 rad and the lowest cost is kept.
+    tie = _near_ties(state, local, left, right, opt.tie_px / left.fx)
+    retry = np.flatnonzero(valid & ~has_kp & tie & (state_init is None))
     if retry.size:
         sub = _take_args(args, retry)
         for dtheta in (0.15, -0.15):
