@@ -771,9 +771,30 @@ def _labels(scene: Scene, hits: RayHits, truncation: np.ndarray, settings: Synth
     return labels, label_object, vis_frac
 
 
+def _check_scene(scene: Scene, settings: SynthSettings) -> None:
+    """Objects must be finite, positive in size, and wholly in front of both cameras."""
+    n = scene.num_objects
+    for name, arr, shape in (("location", scene.location, (n, 3)), ("dimensions", scene.dimensions, (n, 3)),
+                             ("rotation_y", scene.rotation_y, (n,)), ("colour_rgb", scene.colour_rgb, (n, 3)),
+                             ("texture_key", scene.texture_key, (n,)), ("types", scene.types, (n,))):
+        if np.shape(arr) != shape:
+            raise SynthError(f"scene.{name} has shape {np.shape(arr)}, expected {shape}")
+    if not (np.all(np.isfinite(scene.location)) and np.all(np.isfinite(scene.dimensions))
+            and np.all(np.isfinite(scene.rotation_y))):
+        raise SynthError("scene objects must have finite locations, dimensions and yaws")
+    if np.any(scene.dimensions <= 0):
+        raise SynthError("scene objects must have positive dimensions")
+    if n:
+        corners = corners_from_boxes(scene.location, scene.dimensions, scene.rotation_y)
+        for P in (settings.P2, settings.P3):
+            if np.any(corners[..., 2] - camera_centre(P)[2] < 0.1):
+                raise SynthError("every scene object must lie wholly in front of both cameras (depth >= 0.1 m)")
+
+
 def render_scene(scene: Scene, settings: SynthSettings) -> Frame:
     """Render both views of ``scene``, its labels and its per-pixel buffers."""
     w, h = settings.width, settings.height
+    _check_scene(scene, settings)
     boxes = _part_boxes(scene)
     left_hits = _render_view(scene, boxes, settings, settings.P2)
     right_hits = _render_view(scene, boxes, settings, settings.P3)
@@ -860,6 +881,12 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
     out = Path(out)
     _prepare_out(out, overwrite)
     train, val = split_ids(int(count), int(seed), float(val_fraction))
+    record = {"generator": "stereo-rcnn synth", "format_version": FORMAT_VERSION, "seed": int(seed),
+              "count": int(count), "val_fraction": float(val_fraction), "settings": asdict(settings),
+              "image_size": [settings.width, settings.height], "train": len(train), "val": len(val),
+              "complete": False}
+    # written first, so that an interrupted run is still recognised (and replaced by --overwrite)
+    (out / "synth.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
     stats = {"Car": 0, "Van": 0, "DontCare": 0, "objects": 0, "frames_with_brightness_diff": 0,
              "truncated_labels": 0, "occluded_labels": 0}
     for i in tqdm(range(int(count)), desc="synth", unit="frame", disable=not progress):
@@ -874,9 +901,6 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
                 stats["occluded_labels"] += int(lab.occluded > 0)
     (out / "ImageSets" / "train.txt").write_text("".join(f + "\n" for f in train))
     (out / "ImageSets" / "val.txt").write_text("".join(f + "\n" for f in val))
-    record = {"generator": "stereo-rcnn synth", "format_version": FORMAT_VERSION, "seed": int(seed),
-              "count": int(count), "val_fraction": float(val_fraction), "settings": asdict(settings),
-              "image_size": [settings.width, settings.height], "train": len(train), "val": len(val),
-              "stats": stats}
+    record.update(complete=True, stats=stats)
     (out / "synth.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
     return record

@@ -235,6 +235,17 @@ def test_fully_hidden_objects_get_no_line() -> None:
     assert frame.visible_fraction[1] == 0.0
 
 
+def test_bad_scenes_are_refused() -> None:
+    with pytest.raises(SynthError, match="in front"):
+        render_scene(Scene.from_boxes([[0.0, 1.65, 0.5]], [[1.5, 1.6, 3.9]], [0.0]), HALF)
+    with pytest.raises(SynthError, match="positive"):
+        render_scene(Scene.from_boxes([[0.0, 1.65, 10.0]], [[1.5, 0.0, 3.9]], [0.0]), HALF)
+    with pytest.raises(SynthError):
+        Scene.from_boxes([[0.0, 1.65, 10.0]], [[1.5, 1.6, 3.9]], [0.0], types=["Truck"])
+    empty = render_scene(Scene.from_boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)), HALF)
+    assert empty.labels == [] and (empty.left_buffers.object_id < 0).all()
+
+
 def test_scenes_follow_the_spec() -> None:
     rng = np.random.default_rng(0)
     s = SynthSettings()
@@ -286,7 +297,8 @@ def test_generate_dataset_layout_and_round_trip(tmp_path: Path) -> None:
     kf = KittiFolder(tmp_path / "d")
     train, val = kf.split_ids("train"), kf.split_ids("val")
     assert sorted(train + val) == [f"{i:06d}" for i in range(6)] and len(val) == 3
-    assert record["seed"] == 3 and record["settings"]["image_scale"] == 0.5
+    assert record["seed"] == 3 and record["settings"]["image_scale"] == 0.5 and record["complete"]
+    assert record["stats"]["Car"] == sum(lab.type == "Car" for i in range(6) for lab in kf.labels(f"{i:06d}"))
     for i in range(6):
         fid = f"{i:06d}"
         frame = render_frame(np.random.default_rng([3, i]), HALF)
