@@ -141,8 +141,8 @@ LITE = StereoRCNNConfig(
 
 TINY = StereoRCNNConfig(
     name="tiny", input_scale=0.5, short_side=None, max_side=None,
-    backbone_depth=18, width_multiplier=0.25, norm="gn", fpn_channels=64,
-    anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=64,
+    backbone_depth=18, width_multiplier=0.25, norm="gn", fpn_channels=32,
+    anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=32,
     rpn_pre_nms_top_n_train=300, rpn_pre_nms_top_n_test=200,
     rpn_post_nms_top_n_train=256, rpn_post_nms_top_n_test=100,
     rpn_batch_per_image=256, roi_canonical_size=112.0,

@@ -242,10 +242,10 @@ class StereoRoIHeads(nn.Module):
         over foreground RoIs only (the original also trained them on background: a bug)."""
         all_rois = StereoBoxes.cat(rois)
         lab = torch.cat(labels)
-        gt_l = torch.cat([t["boxes_left"][m] for t, m in zip(targets, matched)])
-        gt_r = torch.cat([t["boxes_right"][m] for t, m in zip(targets, matched)])
-        gt_dim = torch.cat([t["dimensions"][m] for t, m in zip(targets, matched)])
-        gt_alpha = torch.cat([t["alpha"][m] for t, m in zip(targets, matched)])
+        # GT fields of the foreground RoIs, image by image (an image may have no GT at all)
+        fg_per_image = [torch.nonzero(l > 0).flatten() for l in labels]
+        def gt_field(key: str) -> Tensor:
+            return torch.cat([t[key][m[f]] for t, m, f in zip(targets, matched, fg_per_image)])
         num = max(1, lab.shape[0])
         cls_loss = F.cross_entropy(preds["class_logits"], lab, reduction="sum") / num
         fg = torch.nonzero(lab > 0).flatten()
@@ -253,14 +253,15 @@ class StereoRoIHeads(nn.Module):
         zero = preds["class_logits"].sum() * 0.0
         if fg.numel() == 0:
             return {"rcnn_cls": cls_loss, "rcnn_box": zero, "dimensions": zero, "viewpoint": zero}
+        gt_l, gt_r, gt_dim, gt_alpha = (gt_field(k) for k in ("boxes_left", "boxes_right", "dimensions", "alpha"))
         deltas = preds["box_deltas"].reshape(-1, self.num_classes, 6)[fg, cls_idx]
-        reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_l[fg], gt_r[fg])
+        reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_l, gt_r)
         box_loss = F.smooth_l1_loss(deltas, reg, beta=1.0, reduction="sum") / num
         dims = preds["dim_deltas"].reshape(-1, self.num_classes, 3)[fg, cls_idx]
-        dim_target = torch.log(gt_dim[fg].clamp(min=1e-3) / self.dimension_priors[cls_idx])
+        dim_target = torch.log(gt_dim.clamp(min=1e-3) / self.dimension_priors[cls_idx])
         dim_loss = F.smooth_l1_loss(dims, dim_target, beta=1.0 / 9, reduction="mean")
         vp = preds["viewpoint"].reshape(-1, self.num_classes, 2)[fg, cls_idx]
-        vp_target = torch.stack([torch.sin(gt_alpha[fg]), torch.cos(gt_alpha[fg])], dim=1)
+        vp_target = torch.stack([torch.sin(gt_alpha), torch.cos(gt_alpha)], dim=1)
         vp_loss = F.smooth_l1_loss(vp, vp_target, beta=1.0 / 9, reduction="mean")
         return {"rcnn_cls": cls_loss, "rcnn_box": box_loss, "dimensions": dim_loss, "viewpoint": vp_loss}
 

@@ -44,6 +44,20 @@ def _flatten(logits: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor]:
     return logits, deltas
 
 
+def kept_by_both_nms(boxes: StereoBoxes, scores: Tensor, iou_threshold: float, top_n: int) -> Tensor:
+    """NMS on the left boxes and, separately, on the right boxes; a pair survives when both runs keep
+    it. Returns (M,) int64 indices by decreasing score, M <= top_n; scores <= 0 are dropped."""
+    order = scores.argsort(descending=True)
+    sorted_boxes, sorted_scores = boxes[order], scores[order]
+    n = sorted_scores.shape[0]
+    keep_left = nms(sorted_boxes.left, sorted_scores, iou_threshold, 0.0, n)
+    keep_right = nms(sorted_boxes.right, sorted_scores, iou_threshold, 0.0, n)
+    kept = torch.zeros(n, dtype=torch.bool, device=scores.device)
+    both = kept.index_fill(0, keep_left, True) & kept.index_fill(0, keep_right, True)
+    # nonzero() lists positions in ascending order, i.e. by decreasing score
+    return order[torch.nonzero(both).flatten()[:top_n]]
+
+
 class StereoRPN(nn.Module):
     """Proposals (left/right box pairs from the same anchor) and, in training, the RPN losses.
 
@@ -121,17 +135,7 @@ class StereoRPN(nn.Module):
             # degenerate boxes get score -1: below NMS's score threshold, so dropped without a
             # data-dependent filter
             scores = torch.where(boxes.nonempty(self.min_size), scores, torch.full_like(scores, -1.0))
-            order = scores.argsort(descending=True)
-            scores, boxes = scores[order], boxes[order]
-            n = scores.shape[0]
-            keep_left = nms(boxes.left, scores, self.nms_iou, 0.0, n)
-            keep_right = nms(boxes.right, scores, self.nms_iou, 0.0, n)
-            kept = torch.zeros(n, dtype=torch.bool, device=scores.device)
-            kept_l = kept.index_fill(0, keep_left, True)
-            kept_r = kept.index_fill(0, keep_right, True)
-            # entries kept by both NMS runs, still in score order (scores were sorted above)
-            both = torch.nonzero(kept_l & kept_r).flatten()[: self.post_nms_top_n()]
-            out.append(boxes[both])
+            out.append(boxes[kept_by_both_nms(boxes, scores, self.nms_iou, self.post_nms_top_n())])
         return out
 
     # ------------------------------------------------------------------------------------------

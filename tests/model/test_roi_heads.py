@@ -1,0 +1,106 @@
+"""model.roi_heads: head shapes/dtypes, level assignment, RoI sampling rule, keypoint decoding and loss."""
+
+from __future__ import annotations
+
+import torch
+
+from model.config import get_preset
+from model.roi_heads import KeypointHead, MultiScaleRoIAlign, StereoBoxHead, decode_keypoints, keypoint_bins
+from model.stereo_rcnn import build_model
+from model.structures import StereoBoxes
+
+
+def test_box_head_output_shapes_and_dtypes():
+    head = StereoBoxHead(in_channels=8, roi_size=7, fc_dim=32, num_classes=2)
+    out = head(torch.randn(5, 8, 7, 7), torch.randn(5, 8, 7, 7))
+    assert {k: tuple(v.shape) for k, v in out.items()} == {
+        "class_logits": (5, 3), "box_deltas": (5, 12), "dim_deltas": (5, 6), "viewpoint": (5, 4)}
+    assert all(v.dtype == torch.float32 for v in out.values())
+    empty = head(torch.randn(0, 8, 7, 7), torch.randn(0, 8, 7, 7))
+    assert tuple(empty["box_deltas"].shape) == (0, 12)
+
+
+def test_keypoint_head_is_6_by_28_after_the_height_sum():
+    head = KeypointHead(in_channels=8, channels=16, num_convs=3)
+    out = head(torch.randn(4, 8, 14, 14))
+    assert tuple(out.shape) == (4, 6, 28) and out.dtype == torch.float32
+
+
+def test_level_assignment_uses_log2():
+    pool = MultiScaleRoIAlign(7, 2, canonical_size=224.0)
+    boxes = torch.tensor([[0, 0, 56.0, 56.0], [0, 0, 112.0, 112.0], [0, 0, 224.0, 224.0], [0, 0, 448.0, 448.0],
+                          [0, 0, 1000.0, 1000.0]])
+    # k = floor(4 + log2(s / 224)): 2, 3, 4, 5, 5 (clamped) -> indices 0..3
+    assert pool.levels(boxes).tolist() == [0, 1, 2, 3, 3]
+
+
+def test_training_and_eval_pooling_agree():
+    pool = MultiScaleRoIAlign(7, 2, canonical_size=56.0)
+    torch.manual_seed(0)
+    feats = [torch.randn(2, 4, 64 // s, 96 // s) for s in (4, 8, 16, 32)]
+    boxes = [torch.tensor([[5.0, 5, 30, 40], [10, 10, 90, 60]]), torch.tensor([[0.0, 0, 96, 64], [40, 20, 50, 30]])]
+    pool.eval()
+    a = pool(feats, boxes)
+    pool.train()
+    b = pool(feats, boxes)
+    assert tuple(a.shape) == (4, 4, 7, 7)
+    torch.testing.assert_close(a, b)
+
+
+def test_keypoint_decoding_and_bins():
+    boxes = torch.tensor([[100.0, 0, 128, 10]])   # 28 px wide: bin b covers u in [100 + b, 101 + b)
+    logits = torch.zeros(1, 6, 28)
+    logits[0, 2, 5] = 10.0      # corner 2, bin 5
+    logits[0, 4, 1] = 10.0
+    logits[0, 5, 26] = 10.0
+    ku, kc, bu = decode_keypoints(logits, boxes)
+    assert kc.tolist() == [2] and kc.dtype == torch.int64
+    torch.testing.assert_close(ku, torch.tensor([105.5]))
+    torch.testing.assert_close(bu, torch.tensor([[101.5, 126.5]]))
+    assert keypoint_bins(torch.tensor([105.5, 99.0, 128.5]), boxes.expand(3, 4), 28).tolist() == [5, -1, 28]
+
+
+def _heads():
+    model = build_model(get_preset("tiny"))
+    return model.roi_heads.train()
+
+
+def test_foreground_needs_both_views_to_match_the_same_gt():
+    heads = _heads()
+    heads.sampler.batch_size_per_image = 1000
+    gt_l = torch.tensor([[100.0, 50, 200, 120]])
+    gt_r = torch.tensor([[80.0, 50, 180, 120]])
+    props = StereoBoxes(torch.tensor([[102.0, 50, 200, 120], [102.0, 50, 200, 120], [400.0, 50, 450, 100]]),
+                        torch.tensor([[80.0, 50, 178, 120], [160.0, 50, 260, 120], [380.0, 50, 430, 100]]))
+    target = {"boxes_left": gt_l, "boxes_right": gt_r, "labels": torch.tensor([1]), "ignore_left": torch.zeros(0, 4)}
+    rois, labels, matched = heads.select_training_samples([props], [target], torch.Generator().manual_seed(0))
+    lab = {tuple(r.tolist()): int(l) for r, l in zip(rois[0].right, labels[0])}
+    assert lab[(80.0, 50.0, 178.0, 120.0)] == 1          # both views overlap: foreground
+    assert lab[(160.0, 50.0, 260.0, 120.0)] == 0         # left matches, right does not: background
+    assert lab[(380.0, 50.0, 430.0, 100.0)] == 0         # (bg_iou_lo = 0 in tiny)
+    assert lab[(80.0, 50.0, 180.0, 120.0)] == 1          # the GT pair itself is added
+
+
+def test_box_and_keypoint_losses_train_only_on_foreground():
+    heads = _heads()
+    torch.manual_seed(0)
+    feats = [torch.randn(1, 32, 96 // s, 160 // s) for s in (4, 8, 16, 32)]
+    target = {"boxes_left": torch.tensor([[40.0, 20, 100, 70]]), "boxes_right": torch.tensor([[30.0, 20, 90, 70]]),
+              "labels": torch.tensor([1]), "dimensions": torch.tensor([[1.5, 1.6, 3.9]]),
+              "alpha": torch.tensor([0.5]), "keypoint_corner": torch.tensor([1]),
+              "keypoint_u": torch.tensor([70.0]), "boundary_u": torch.tensor([[40.0, 100.0]]),
+              "ignore_left": torch.zeros(0, 4)}
+    # proposals far from the GT only: the only foreground is the GT pair that sampling adds
+    props = StereoBoxes(torch.tensor([[120.0, 10, 150, 40]]), torch.tensor([[110.0, 10, 140, 40]]))
+    _, losses = heads(feats, feats, [props], (96, 160), [target], torch.Generator().manual_seed(0))
+    assert set(losses) == {"rcnn_cls", "rcnn_box", "dimensions", "viewpoint", "keypoints"}
+    assert all(torch.isfinite(v) and v.ndim == 0 for v in losses.values())
+    # with dimension = prior and GT box = RoI, the dimension and box targets are zero; the head is
+    # initialised near zero, so both losses are tiny; viewpoint targets (sin, cos) are not
+    assert float(losses["dimensions"].detach()) < 1e-3 and float(losses["rcnn_box"].detach()) < 1e-3
+    assert float(losses["viewpoint"].detach()) > 0.1
+    # without any GT there is no foreground: the foreground-only losses are exactly 0
+    empty = {k: v[:0] for k, v in target.items()}
+    _, losses = heads(feats, feats, [props], (96, 160), [empty], torch.Generator().manual_seed(0))
+    assert float(losses["dimensions"].detach()) == 0.0 and float(losses["viewpoint"].detach()) == 0.0
+    assert float(losses["keypoints"].detach()) == 0.0 and float(losses["rcnn_cls"].detach()) > 0
