@@ -9,8 +9,7 @@ from geometry.alignment import (ALIGN_OK, ALIGN_TOO_FEW_PIXELS, AlignmentOptions
                                 ray_box_depth, row_image, valid_region_pixels)
 from geometry.boxes3d import corners_from_boxes
 from geometry.errors import ShapeError
-
-synth = pytest.importorskip("model.data.synth")  # numpy-only renderer of the model package
+from model.data import synth  # the numpy-only renderer of the model package
 
 LOC = np.array([[-4.0, 1.65, 8.0], [3.0, 1.65, 15.0], [-2.5, 1.65, 25.0], [-9.0, 1.65, 33.0]])
 HWL = np.array([[1.5, 1.7, 4.2], [1.45, 1.6, 3.9], [1.55, 1.75, 4.4], [1.5, 1.6, 4.0]])

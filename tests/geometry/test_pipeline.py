@@ -1,0 +1,137 @@
+"""The 3D pipeline (estimator -> alignment -> rectify) and its output records."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from geometry.boxes3d import corners_from_boxes, wrap_angle
+from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
+from geometry.detections import Detections
+from geometry.errors import ShapeError
+from geometry.estimator import estimate_boxes
+from geometry.kitti_labels import parse_label_line
+from geometry.oracle import oracle_measurements
+from geometry.pipeline import ALIGN_DISABLED, estimate_objects, scale_along_ray
+from geometry.records import kitti_lines, object_records
+from model.data import synth
+
+SECTION5_KEYS = {"class", "score", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
+                 "alpha", "depth_coarse", "aligned", "corners"}
+
+
+@pytest.fixture(scope="module")
+def frame():
+    loc = np.array([[-4.0, 1.65, 9.0], [3.5, 1.7, 16.0], [-3.0, 1.6, 27.0]])
+    hwl = np.array([[1.5, 1.7, 4.2], [1.45, 1.6, 3.9], [1.55, 1.75, 4.4]])
+    ry = np.array([0.4, -1.2, 2.5])
+    settings = synth.SynthSettings()
+    return synth.render_scene(synth.Scene.from_boxes(loc, hwl, ry, seed=5), settings)
+
+
+def detections_of(frame, rng=None, noise_px=0.0):
+    size = (frame.left.shape[1], frame.left.shape[0])
+    dets, truth = oracle_measurements(frame.labels, frame.stereo, size, rng or np.random.default_rng(0), noise_px)
+    return dets, truth
+
+
+def box_reprojection_px(stereo, loc, hwl, ry, dets):
+    """Mean |edge error| (px) of the boxes the 3D boxes project to, against the measured boxes."""
+    c = corners_from_boxes(loc, hwl, ry)
+    errs = []
+    for uv, meas in ((stereo.project_left(c), dets.boxes_left), (stereo.project_right(c), dets.boxes_right)):
+        box = np.concatenate([uv.min(1), uv.max(1)], 1)
+        errs.append(np.abs(box - meas))
+    return np.concatenate(errs, 1).mean(1)
+
+
+def test_pipeline_aligns_from_3m_off_and_rectifies(frame) -> None:
+    dets, truth = detections_of(frame)
+    assert len(dets) == 3
+    z_true = truth["location"][:, 2]
+    start = z_true + np.array([3.07, -3.07, 3.07])
+    objs = estimate_objects(dets, frame.stereo, frame.left, frame.right, z_init_m=start, z_start_m=start)
+    assert objs.aligned.all() and np.all(objs.status == "ok")
+    err = np.abs(objs.location[:, 2] - z_true)
+    assert err[:2].max() < 0.05 and err[2] < 0.4, err
+    # exact measurements: the coarse box is already right, and rectify keeps the pose consistent
+    np.testing.assert_allclose(objs.depth_coarse, z_true, atol=1e-3)
+    assert np.abs(wrap_angle(objs.rotation_y - truth["rotation_y"])).max() < 0.02
+    np.testing.assert_allclose(objs.corners, corners_from_boxes(objs.location, objs.dimensions, objs.rotation_y))
+    assert set(objs.timing_ms) == {"estimate", "align"}
+
+
+def test_rectify_keeps_z_and_improves_the_fit(frame) -> None:
+    """An aligned depth off the truth by 0.4 m: scaling x, y along the ray keeps the box centre's
+    projection; re-solving x, y, theta with z held fits the boxes better and leaves z alone."""
+    dets, truth = detections_of(frame, np.random.default_rng(1), noise_px=0.3)
+    stereo = frame.stereo
+    hwl = truth["dimensions"]
+    coarse = estimate_boxes(dets.boxes_left, dets.boxes_right, dets.keypoint_u, dets.keypoint_corner, hwl,
+                            dets.alpha, stereo, (frame.left.shape[1], frame.left.shape[0]))
+    z_al = coarse.location[:, 2] + np.array([0.4, -0.4, 0.4])
+    scaled = scale_along_ray(coarse.location, z_al, stereo)
+    state0 = np.concatenate([scaled, coarse.rotation_y[:, None]], 1)
+    rect = estimate_boxes(dets.boxes_left, dets.boxes_right, dets.keypoint_u, dets.keypoint_corner, hwl, dets.alpha,
+                          stereo, (frame.left.shape[1], frame.left.shape[0]), z_fixed=z_al, state_init=state0)
+    np.testing.assert_array_equal(rect.location[:, 2], z_al)
+    before = box_reprojection_px(stereo, scaled, hwl, coarse.rotation_y, dets)
+    after = box_reprojection_px(stereo, rect.location, hwl, rect.rotation_y, dets)
+    assert np.all(after < before), (before, after)
+    # scaling along the ray keeps where the bottom centre projects
+    np.testing.assert_allclose(stereo.project_left(scaled), stereo.project_left(coarse.location), atol=1e-9)
+
+
+def test_without_alignment_no_images_needed(frame) -> None:
+    dets, truth = detections_of(frame)
+    objs = estimate_objects(dets, frame.stereo, None, None, align=False, image_size=(1242, 375))
+    assert not objs.aligned.any() and np.all(objs.align_status == ALIGN_DISABLED)
+    np.testing.assert_allclose(objs.location, truth["location"], atol=1e-3)
+    np.testing.assert_array_equal(objs.depth_coarse, objs.location[:, 2])
+    with pytest.raises(ShapeError):
+        estimate_objects(dets, frame.stereo, None, None, align=True, image_size=(1242, 375))
+    with pytest.raises(ShapeError):
+        estimate_objects(dets, frame.stereo, frame.left, frame.right[:, :-2])
+
+
+def test_records_follow_section5_and_kitti_lines(frame) -> None:
+    dets, truth = detections_of(frame)
+    bad = Detections(**{**{k: getattr(dets, k) for k in dets.__dataclass_fields__},
+                        "boxes_left": np.concatenate([dets.boxes_left[:2], [[np.nan, 0, 10, 10]]])})
+    objs = estimate_objects(bad, frame.stereo, frame.left, frame.right)
+    recs = object_records(bad, objs, ["Car"])
+    assert len(recs) == 2  # the object with a NaN box is left out
+    for rec in recs:
+        assert set(rec) == SECTION5_KEYS
+        assert set(rec["keypoints"]) == {"perspective_u", "perspective_corner", "boundary_u"}
+        assert set(rec["dimensions"]) == {"height", "width", "length"}
+        assert len(rec["corners"]) == 8 and all(len(c) == 3 for c in rec["corners"])
+        assert rec["class"] == "Car" and isinstance(rec["aligned"], bool)
+    json.dumps(recs, allow_nan=False)
+    lines = kitti_lines(bad, objs, ["Car"])
+    assert len(lines) == 2
+    for line, i in zip(lines, range(2)):
+        assert len(line.split()) == 16
+        obj = parse_label_line(line)
+        np.testing.assert_allclose(obj.location, objs.location[i])
+        assert obj.score == pytest.approx(float(bad.scores[i]))
+        assert obj.rotation_y == pytest.approx(objs.rotation_y[i])
+    empty = estimate_objects(Detections.empty(), frame.stereo, frame.left, frame.right)
+    assert object_records(Detections.empty(), empty, ["Car"]) == [] and kitti_lines(Detections.empty(), empty, ["Car"]) == []
+    with pytest.raises(ShapeError):
+        object_records(dets[:1], objs, ["Car"])
+
+
+def test_full_calib_translation_changes_locations() -> None:
+    """P2's translation is used: the same pixels give locations ~6 cm apart with and without it."""
+    plain = RectifiedStereo(np.hstack([KITTI_P2[:, :3], np.zeros((3, 1))]),
+                            np.hstack([KITTI_P3[:, :3], (KITTI_P3[:, 3] - KITTI_P2[:, 3])[:, None]]))
+    kitti = RectifiedStereo(KITTI_P2, KITTI_P3)
+    dets = Detections(scores=[0.9], labels=[1], boxes_left=[[600, 170, 700, 230]], boxes_right=[[570, 170, 670, 230]],
+                      dimensions=[[1.5, 1.6, 3.9]], alpha=[-1.4], keypoint_u=[640.0], keypoint_corner=[1],
+                      boundary_u=[[600, 700]])
+    a = estimate_objects(dets, kitti, None, None, align=False, image_size=(1242, 375))
+    b = estimate_objects(dets, plain, None, None, align=False, image_size=(1242, 375))
+    assert 0.03 < np.linalg.norm(a.location - b.location) < 0.2
