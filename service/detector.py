@@ -66,7 +66,7 @@ class InputPolicy:
             policy = cls(scale=None if meta.get("scale") is None else float(meta["scale"]),
                          short_side=None if meta.get("short_side") is None else int(meta["short_side"]),
                          max_side=None if meta.get("max_side") is None else int(meta["max_side"]),
-                         pad_multiple=int(meta.get("pad_multiple") or 1),
+                         pad_multiple=1 if meta.get("pad_multiple") is None else int(meta["pad_multiple"]),
                          color=str(meta.get("color", "RGB")).upper(),
                          value_range=(float(rng[0]), float(rng[1])))
         except (TypeError, ValueError, IndexError, KeyError) as exc:
@@ -107,9 +107,14 @@ class InputPolicy:
             rgb = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
         pad_w, pad_h = self.padded_size(new_w, new_h)
         out = np.zeros((1, 3, pad_h, pad_w), dtype=np.float32)
-        channels = rgb[:, :, ::-1] if self.color == "BGR" else rgb
+        order = (2, 1, 0) if self.color == "BGR" else (0, 1, 2)
+        for c_out, c_in in enumerate(order):  # three strided copies, uint8 -> float32 on the way
+            out[0, c_out, :new_h, :new_w] = rgb[:, :, c_in]
         lo, hi = self.value_range
-        out[0, :, :new_h, :new_w] = np.moveaxis(channels, 2, 0).astype(np.float32) * ((hi - lo) / 255.0) + lo
+        if (lo, hi) != (0.0, 255.0):
+            valid = out[0, :, :new_h, :new_w]
+            valid *= (hi - lo) / 255.0
+            valid += lo
         return out
 
 

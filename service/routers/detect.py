@@ -1,10 +1,11 @@
 """POST /detect: a stereo pair and its calibration in, 3D objects out (DESIGN.md section 5).
 
 Checks run cheapest first, and all of them before any pixel is decoded: content type (415), the
-body limit (413, in :class:`service.middleware.BodyLimitMiddleware`), missing fields (422), empty
-or non-image uploads (400), sizes from the PNG/JPEG headers against the limits (413), left/right
-size mismatch and the calibration (422). Then a slot in the bounded inference queue (503 when
-full), and decode + network + geometry in a worker thread.
+body limit (413, in :class:`service.middleware.BodyLimitMiddleware`), missing or mistyped fields
+(422), the parts' content types (415), the calibration (422), empty or non-image uploads (400),
+sizes from the PNG/JPEG headers against the limits (413), left/right size mismatch and a size too
+small for the network (422). Then a place in the bounded inference queue (503 when full), and
+decode + network + geometry in a worker thread.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import time
 from typing import Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, UploadFile
 from fastapi.responses import PlainTextResponse
 
 from geometry.calib import RectifiedStereo, parse_calib
@@ -96,7 +97,6 @@ def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, r
     summary="3D objects in a rectified stereo pair",
     dependencies=[Depends(require_multipart)])
 async def detect(
-    request: Request,
     left: UploadFile = File(..., description="left image, PNG or JPEG (8/16 bit, gray/RGB/RGBA)"),
     right: UploadFile = File(..., description="right image, same size as left"),
     calib: UploadFile | str | None = File(None, description="KITTI calib file with P2 and P3"),
