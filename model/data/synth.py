@@ -175,7 +175,7 @@ class Scene:
     types: (N,) str ``Car`` or ``Van``; location: (N, 3) bottom centre; dimensions: (N, 3) h w l;
     rotation_y: (N,); colour_rgb: (N, 3) paint in [0, 1]; texture_key: (N,) int64 keys of the
     procedural textures; ground_key, wall_key: texture keys; right_gain: brightness factor of the
-    right image; noise_seed: seed of the sensor noise.
+    right image; noise_seed: seed of the sensor noise; exposure: brightness factor of both images.
     """
 
     types: np.ndarray
@@ -188,6 +188,7 @@ class Scene:
     wall_key: int = 2
     right_gain: float = 1.0
     noise_seed: int = 0
+    exposure: float = 1.0
 
     @property
     def num_objects(self) -> int:
@@ -307,7 +308,7 @@ def sample_scene(rng: np.random.Generator, settings: SynthSettings) -> Scene:
                  wall_key=int(rng.integers(1, 2**40)),
                  right_gain=float(1.0 + rng.uniform(-1, 1) * settings.brightness_diff_max
                                   if rng.random() < settings.brightness_diff_probability else 1.0),
-                 noise_seed=int(rng.integers(0, 2**31)))
+                 noise_seed=int(rng.integers(0, 2**31)), exposure=float(rng.uniform(0.85, 1.15)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -647,13 +648,41 @@ def _face_light(scene: Scene) -> np.ndarray:
     return (_AMBIENT + (1.0 - _AMBIENT) * np.clip(n_rect @ _LIGHT_DIR, 0.0, None)).astype(np.float32)
 
 
+def _ground_shadow(scene: Scene, xz: np.ndarray, reach_m: float = 2.0) -> np.ndarray:
+    """(G, 2) ground points (x, z) -> (G,) float32 darkening in (0, 1] under and around the objects.
+
+    A soft contact shadow, a function of the ground point only (so both views agree): 0.4 under a
+    footprint, fading with the distance to it over ~0.5 m.
+    """
+    n = scene.num_objects
+    out = np.ones(xz.shape[0], dtype=np.float32)
+    if n == 0 or xz.shape[0] == 0:
+        return out
+    half_l, half_w = scene.dimensions[:, 2] / 2, scene.dimensions[:, 1] / 2
+    radius = np.hypot(half_l, half_w) + reach_m
+    # (ground point, object) pairs within reach, by a cheap box test first
+    near = ((np.abs(xz[:, 0:1] - scene.location[None, :, 0]) < radius)
+            & (np.abs(xz[:, 1:2] - scene.location[None, :, 2]) < radius))
+    gi, oi = np.nonzero(near)
+    if gi.size == 0:
+        return out
+    dx = xz[gi, 0] - scene.location[oi, 0]
+    dz = xz[gi, 1] - scene.location[oi, 2]
+    c, s = np.cos(scene.rotation_y[oi]), np.sin(scene.rotation_y[oi])
+    lx, lz = c * dx - s * dz, s * dx + c * dz  # object frame
+    dist = np.hypot(np.maximum(np.abs(lx) - half_l[oi], 0.0), np.maximum(np.abs(lz) - half_w[oi], 0.0))
+    log_factor = np.log1p(-0.6 * np.exp(-dist / 0.5))
+    return np.exp(np.bincount(gi, weights=log_factor, minlength=xz.shape[0])).astype(np.float32)
+
+
 def _shade(scene: Scene, hits: RayHits, table: np.ndarray) -> np.ndarray:
     """(M, 3) float32 linear RGB in [0, 1] of the hit points (``table``: :func:`lattice_table`)."""
     m = hits.depth_m.size
     rgb = np.zeros((m, 3), dtype=np.float32)
     xyz = hits.xyz_in_rect
     g = np.flatnonzero(hits.object_id == GROUND_ID)
-    rgb[g] = _ground_albedo(table, np.stack([xyz[g, 0], xyz[g, 2]], -1), scene.ground_key) * 0.95
+    ground_xz = np.stack([xyz[g, 0], xyz[g, 2]], -1)
+    rgb[g] = _ground_albedo(table, ground_xz, scene.ground_key) * (0.95 * _ground_shadow(scene, ground_xz))[:, None]
     wl = np.flatnonzero(hits.object_id == WALL_ID)
     rgb[wl] = _wall_albedo(table, np.stack([xyz[wl, 0], xyz[wl, 1]], -1), scene.wall_key) * 0.85
     om = np.flatnonzero(hits.object_id >= 0)
@@ -800,8 +829,9 @@ def render_scene(scene: Scene, settings: SynthSettings) -> Frame:
     right_hits = _render_view(scene, boxes, settings, settings.P3)
     noise_rng = np.random.default_rng(scene.noise_seed)
     table = lattice_table()
-    left = _to_uint8(_shade(scene, left_hits, table), 1.0, settings.noise_sigma, noise_rng).reshape(h, w, 3)
-    right = _to_uint8(_shade(scene, right_hits, table), scene.right_gain, settings.noise_sigma,
+    left = _to_uint8(_shade(scene, left_hits, table), scene.exposure, settings.noise_sigma,
+                     noise_rng).reshape(h, w, 3)
+    right = _to_uint8(_shade(scene, right_hits, table), scene.exposure * scene.right_gain, settings.noise_sigma,
                       noise_rng).reshape(h, w, 3)
     truncation = _truncation(scene, boxes, settings)
     labels, label_object, vis_frac = _labels(scene, left_hits, truncation, settings)
