@@ -125,7 +125,7 @@ class SynthSettings:
     dontcare_min_height_px: float = 25.0
     occlusion_visible_thresholds: tuple[float, float] = (0.95, 0.5)
     truncation_grid: int = 48
-    png_compression: int = 3
+    png_compression: int = 1
 
     def __post_init__(self) -> None:
         if not (0.05 <= self.image_scale <= 4.0):
@@ -880,7 +880,7 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
     (out / "ImageSets").mkdir(parents=True, exist_ok=True)
 
 
-def write_frame(root: str | Path, frame_id: str, frame: Frame, png_compression: int = 3) -> None:
+def write_frame(root: str | Path, frame_id: str, frame: Frame, png_compression: int = 1) -> None:
     """Write one frame's four files under ``root/training``."""
     t = Path(root) / "training"
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
