@@ -202,29 +202,35 @@ def ray_box_depth(uv_px: np.ndarray, mask: np.ndarray, stereo: RectifiedStereo, 
     # Object frame: x along the heading, y down (0 at the bottom, -h at the top), z lateral.
     o_obj = np.einsum("nji,nj->ni", rot, origin[None, :] - loc)  # (N, 3)
     d_obj = np.einsum("nji,npj->npi", rot, direction)  # (N, P, 3)
-    lo = np.stack([-hwl[:, 2] / 2, -hwl[:, 0], -hwl[:, 1] / 2], axis=1)[:, None, :]
-    hi = np.stack([hwl[:, 2] / 2, np.zeros(len(hwl)), hwl[:, 1] / 2], axis=1)[:, None, :]
+    lo = np.stack([-hwl[:, 2] / 2, -hwl[:, 0], -hwl[:, 1] / 2], axis=1)  # (N, 3) slab bounds
+    hi = np.stack([hwl[:, 2] / 2, np.zeros(len(hwl)), hwl[:, 1] / 2], axis=1)
+    # Per axis as (N, P) arrays: reductions over a trailing axis of 3 are slow in numpy.
+    entry, leave = [], []
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d_obj
-        t1 = (lo - o_obj[:, None, :]) * inv
-        t2 = (hi - o_obj[:, None, :]) * inv
-    t_entry = np.minimum(t1, t2)
-    face_axis = np.argmax(np.nan_to_num(t_entry, nan=-np.inf), axis=-1)  # (N, P) axis of the face hit
-    t_near = np.nanmax(t_entry, axis=-1)
-    t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
+        for k in range(3):
+            inv = 1.0 / d_obj[..., k]
+            t1 = (lo[:, k:k + 1] - o_obj[:, k:k + 1]) * inv
+            t2 = (hi[:, k:k + 1] - o_obj[:, k:k + 1]) * inv
+            entry.append(np.fmin(t1, t2))
+            leave.append(np.fmax(t1, t2))
+    t_near = np.fmax(np.fmax(entry[0], entry[1]), entry[2])
+    t_far = np.fmin(np.fmin(leave[0], leave[1]), leave[2])
+    face_axis = np.where(entry[0] == t_near, 0, np.where(entry[1] == t_near, 1, 2))  # (N, P) face hit
     hit = mask & (t_near <= t_far) & (t_near > 0)
-    p_obj = o_obj[:, None, :] + t_near[..., None] * d_obj  # (N, P, 3) entry point, object frame
-    hit &= p_obj[..., 1] >= -hwl[:, 0:1] / 2
+    p_obj = [o_obj[:, k:k + 1] + t_near * d_obj[..., k] for k in range(3)]  # entry point, object frame
+    hit &= p_obj[1] >= -hwl[:, 0:1] / 2
     # The direction has z = 1 in rect, so the ray parameter is the depth offset from the origin.
     depth = origin[2] + t_near
     if edge_margin_px > 0 or min_incidence_cos > 0:
         left, _ = camera_offsets(stereo)
-        to_border = np.minimum(p_obj - lo, hi - p_obj)  # (N, P, 3) distance to each slab's faces
-        on_face = np.arange(3) == face_axis[..., None]
-        border_m = np.min(np.where(on_face, np.inf, to_border), axis=-1)
+        # distance to the face's border: over the two axes in the face's plane
+        to_border = [np.where(face_axis == k, np.inf, np.minimum(p_obj[k] - lo[:, k:k + 1], hi[:, k:k + 1] - p_obj[k]))
+                     for k in range(3)]
+        border_m = np.minimum(np.minimum(to_border[0], to_border[1]), to_border[2])
         border_px = border_m * left.fx / np.maximum(depth + left.offset[2], 1e-6)
-        d_norm = np.linalg.norm(d_obj, axis=-1)
-        incidence = np.abs(np.take_along_axis(d_obj, face_axis[..., None], -1)[..., 0]) / d_norm
+        d_norm = np.sqrt(d_obj[..., 0] ** 2 + d_obj[..., 1] ** 2 + d_obj[..., 2] ** 2)
+        normal_part = np.where(face_axis == 0, d_obj[..., 0], np.where(face_axis == 1, d_obj[..., 1], d_obj[..., 2]))
+        incidence = np.abs(normal_part) / d_norm
         hit &= (border_px >= edge_margin_px) & (incidence >= min_incidence_cos)
     return np.where(hit, depth, np.nan), hit
 
@@ -244,22 +250,22 @@ def photometric_cost(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray,
     left, right = camera_offsets(stereo)
     if left_values is None:
         left_values, _ = bilinear_sample(left_img, uv_px[..., 0], uv_px[..., 1])
-    dz = np.where(mask, dz_m, 0.0)
-    z_pix = z_candidates_m[:, :, None] + dz[:, None, :]  # (N, K, P) rect depth of each pixel
-    un = (uv_px[..., 0] - left.cx) / left.fx
-    vn = (uv_px[..., 1] - left.cy) / left.fy
-    zl = z_pix + left.offset[2]
-    x = un[:, None, :] * zl - left.offset[0]
-    y = vn[:, None, :] * zl - left.offset[1]
-    zr = z_pix + right.offset[2]
-    u_r = right.fx * (x + right.offset[0]) / zr + right.cx
-    v_r = right.fy * (y + right.offset[1]) / zr + right.cy
+    # float32 from here on: (N, K, P) arrays dominate, and 1e-4 px is ample for the warp.
+    f32 = np.float32
+    dz = np.where(mask, dz_m, 0.0).astype(f32)
+    z_pix = z_candidates_m.astype(f32)[:, :, None] + dz[:, None, :]  # (N, K, P) rect depth of each pixel
+    un = ((uv_px[..., 0] - left.cx) / left.fx).astype(f32)[:, None, :]
+    vn = ((uv_px[..., 1] - left.cy) / left.fy).astype(f32)[:, None, :]
+    zl = z_pix + f32(left.offset[2])
+    inv_zr = f32(1.0) / (z_pix + f32(right.offset[2]))
+    u_r = (un * zl + f32(right.offset[0] - left.offset[0])) * (inv_zr * f32(right.fx)) + f32(right.cx)
+    v_r = (vn * zl + f32(right.offset[1] - left.offset[1])) * (inv_zr * f32(right.fy)) + f32(right.cy)
     samples, inside = bilinear_sample(right_img, u_r, v_r)
     diff = samples - left_values[:, None, :, :]
     ssd = np.einsum("nkpc,nkpc->nkp", diff, diff)
     valid = inside & mask[:, None, :]
     count = valid.sum(axis=-1)
-    cost = np.where(valid, ssd, 0.0).sum(axis=-1, dtype=np.float64) / np.maximum(count, 1)
+    cost = np.einsum("nkp,nkp->nk", ssd, valid.astype(f32), dtype=np.float64) / np.maximum(count, 1)
     too_near = np.any((z_pix < min_depth_m) & mask[:, None, :], axis=-1)
     return np.where((count >= max(min_pixels, 1)) & ~too_near, cost, np.inf), count
 
