@@ -1,0 +1,569 @@
+"""``make bench``: every benchmark in one run on one machine; writes docs/BENCHMARKS.md and
+docs/benchmarks.png (and the raw figures to build/bench/results.json).
+
+Sections (issue 10): 1 end-to-end /detect over HTTP (lite fp32, lite int8, paper), 2 onnxruntime
+against PyTorch eager per preset, 3 efficiency against the measured GEMM peak, 4 non-network
+overhead, 5 load with 1 and 2 workers, 6 geometry, evaluation, synthetic data and model size (the
+scripts of the other engineers, run as subprocesses: bench_geometry.py, bench_eval.py,
+bench_synth.py, model_stats.py). The int8 accuracy check (AP_3d within 1 point) scores the
+synthetic pairs' /detect responses of fp32 and int8 against their labels.
+
+Models: ``--model`` (lite fp32; default the embedded service/models/default.onnx, else a
+random-weight lite export), ``--int8`` (default the embedded int8 model, else quantised here),
+``--paper`` (default a random-weight paper export). Random-weight graphs are exported once and
+cached in build/bench/models.
+
+    python bench/run_all.py [--quick] [--threads 2] [--model M] [--int8 M] [--paper M] [--skip SECTION ...]
+
+``--quick`` shrinks every section (a few minutes, for development); the full run is sized for
+about 15 minutes on 2 cores once the models are cached.
+"""
+
+from __future__ import annotations
+
+import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
+
+common.pin_threads(common.threads_from_argv())
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import traceback  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+SECTIONS = ("e2e", "ort_vs_torch", "efficiency", "load", "geometry", "eval", "synth", "model_stats")
+HAND_WRITTEN_MARK = "<!-- Everything below this line is hand-written; run_all.py keeps it. -->"
+
+TARGETS = {
+    "e2e_p50_ms": 250.0,
+    "ort_speedup": 1.5,
+    "efficiency": 0.60,
+    "overhead_share": 0.15,
+    "int8_speedup": 1.5,
+    "int8_ap_drop": 1.0,
+}
+
+
+def sizes(quick: bool) -> dict:
+    """How much each section does; ``quick`` is the development size."""
+    if quick:
+        return {"synthetic": 3, "demo_repeats": 2, "paper_synthetic": 1, "ort_pairs": 2, "ort_repeats": 1,
+                "paper_ort_pairs": 1, "paper_ort_repeats": 1, "eff_repeats": 2, "paper_eff_repeats": 1,
+                "load_clients": [1, 6], "load_duration_s": 4.0, "geometry_frames": 3, "eval_frames": 300,
+                "synth_frames": 2, "gemm_size": 1024}
+    return {"synthetic": 20, "demo_repeats": 10, "paper_synthetic": 4, "ort_pairs": 4, "ort_repeats": 3,
+            "paper_ort_pairs": 2, "paper_ort_repeats": 1, "eff_repeats": 10, "paper_eff_repeats": 2,
+            "load_clients": [1, 4, 12], "load_duration_s": 15.0, "geometry_frames": 20, "eval_frames": 3769,
+            "synth_frames": 5, "gemm_size": 2048}
+
+
+def _subprocess_json(args: list[str], env_threads: int, timeout_s: float) -> dict:
+    """Run another engineer's bench script with ``--json``; returns its JSON plus the wall time."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out.json"
+        env = dict(os.environ, PYTHONPATH=str(common.REPO))
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env[var] = str(env_threads)
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, *args, "--json", str(out)], cwd=common.REPO, env=env,
+                              capture_output=True, text=True, timeout=timeout_s)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(args)} exited {proc.returncode}: {proc.stderr.strip()[-600:]}")
+        data = json.loads(out.read_text())
+    return {"result": data, "wall_s": wall, "command": " ".join(["python", *args])}
+
+
+def int8_accuracy(e2e: dict, fp32_label: str, int8_label: str, gt_root: Path) -> dict:
+    """AP of the synthetic pairs' /detect responses (fp32 and int8) against their labels."""
+    from geometry.kitti_eval import evaluate_folders
+    from geometry.kitti_labels import KittiObject, format_labels
+
+    out = {}
+    for label in (fp32_label, int8_label):
+        rows = [r for r in e2e[label]["rows"] if r["group"] == "synthetic" and r["status"] == 200]
+        with tempfile.TemporaryDirectory() as tmp:
+            pred = Path(tmp)
+            ids = []
+            for r in rows:
+                frame_id = r["pair"].split("/")[-1]
+                ids.append(frame_id)
+                objs = [KittiObject(o["class"], -1.0, -1, o["alpha"], o["box_left"],
+                                    (o["dimensions"]["height"], o["dimensions"]["width"], o["dimensions"]["length"]),
+                                    o["location"], o["rotation_y"], o["score"]) for o in r["records"]]
+                (pred / f"{frame_id}.txt").write_text(format_labels(objs))
+            split = pred / "split.txt"
+            split.write_text("".join(i + "\n" for i in ids))
+            res = evaluate_folders(gt_root, pred, split=str(split))
+        car = res["Car"]["R40"]
+        out[label] = {"frames": len(rows), "3d@0.7": car["3d@0.7"], "3d@0.5": car["3d@0.5"], "bev@0.7": car["bev@0.7"],
+                      "2d@0.7": car["2d@0.7"]}
+    # moderate difficulty, R40, as the paper's headline figure
+    out["ap3d_moderate_drop"] = out[fp32_label]["3d@0.7"][1] - out[int8_label]["3d@0.7"][1]
+    out["ap3d05_moderate_drop"] = out[fp32_label]["3d@0.5"][1] - out[int8_label]["3d@0.5"][1]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the report
+
+def _get(d, *keys, default=None):
+    for k in keys:
+        if not isinstance(d, dict) or d.get(k) is None:
+            return default
+        d = d[k]
+    return d
+
+
+def _f(x, fmt="{:.1f}", none="-") -> str:
+    return none if x is None else fmt.format(x)
+
+
+def evaluate_targets(results: dict) -> list[dict]:
+    """One row per target: what, target, measured, status (pass / MISS / n/a / not run), command."""
+    rows = []
+
+    def row(name, target, measured, ok, command, note="", na=None):
+        status = "not run" if measured is None else ("n/a" if na else ("pass" if ok else "MISS"))
+        rows.append({"target": name, "goal": target, "measured": measured, "status": status, "command": command,
+                     "note": na or note})
+
+    e2e = results.get("e2e") or {}
+    lite = e2e.get("lite_fp32") or {}
+    p50 = _get(lite, "all", "client_ms", "p50")
+    row("lite fp32 end-to-end /detect p50 (client wall clock, demo + synthetic pairs)", "<= 250 ms",
+        _f(p50, "{:.0f} ms", None) if p50 is not None else None, p50 is not None and p50 <= TARGETS["e2e_p50_ms"],
+        "python bench/bench_e2e.py --model MODEL.onnx",
+        f"server-side total p50 {_f(_get(lite, 'all', 'stages_ms', 'total', 'p50'), '{:.0f}')} ms, "
+        f"network p50 {_f(_get(lite, 'all', 'stages_ms', 'network', 'p50'), '{:.0f}')} ms")
+    for preset, r in (results.get("ort_vs_torch") or {}).items():
+        ratio = r.get("ratio_torch_over_ort")
+        row(f"onnxruntime vs PyTorch eager, {preset} (same weights, inputs, {r.get('threads')} threads)", ">= 1.5x",
+            _f(ratio, "{:.2f}x", None) if ratio is not None else None, ratio is not None and ratio >= TARGETS["ort_speedup"],
+            f"python bench/bench_ort_vs_torch.py --presets {preset}",
+            f"torch p50 {_f(_get(r, 'torch_ms', 'p50'), '{:.0f}')} ms, onnxruntime p50 "
+            f"{_f(_get(r, 'onnxruntime_ms', 'p50'), '{:.0f}')} ms")
+    if not results.get("ort_vs_torch"):
+        row("onnxruntime vs PyTorch eager", ">= 1.5x", None, False, "python bench/bench_ort_vs_torch.py")
+    eff = results.get("efficiency") or {}
+    for label in ("lite_fp32", "paper_fp32"):
+        r = _get(eff, "models", label)
+        if r is None:
+            if label == "lite_fp32":
+                row("network FLOP/s as a share of the measured fp32 GEMM peak, lite", ">= 60 %", None, False,
+                    "python bench/bench_efficiency.py --model MODEL.onnx")
+            continue
+        e = r["efficiency"]
+        row(f"network FLOP/s as a share of the measured fp32 GEMM peak, {label.replace('_fp32', '')}", ">= 60 %",
+            f"{100 * e:.1f} %", e >= TARGETS["efficiency"], "python bench/bench_efficiency.py --model MODEL.onnx",
+            f"{r['flops']['gflops']:.2f} GFLOP/pair in {r['network_ms']['p50']:.0f} ms = {r['achieved_gflops']:.1f} "
+            f"GFLOP/s vs peak {r['peak_gflops']:.1f} GFLOP/s; inside the conv/GEMM kernels "
+            f"{100 * (r.get('conv_kernels_efficiency') or 0):.0f} % of peak")
+    share = _get(lite, "all", "overhead", "non_network_share")
+    row("non-network overhead share of the lite fp32 end-to-end time", "<= 15 %",
+        _f(None if share is None else 100 * share, "{:.1f} %", None) if share is not None else None,
+        share is not None and share <= TARGETS["overhead_share"], "python bench/bench_e2e.py --model MODEL.onnx")
+    i8 = e2e.get("lite_int8") or {}
+    n_fp, n_i8 = _get(lite, "all", "stages_ms", "network", "p50"), _get(i8, "all", "stages_ms", "network", "p50")
+    c_fp, c_i8 = _get(lite, "all", "client_ms", "p50"), _get(i8, "all", "client_ms", "p50")
+    speed = (n_fp / n_i8) if n_fp and n_i8 else None
+    row("int8 vs fp32 speed-up, lite (network stage p50)", ">= 1.5x", _f(speed, "{:.2f}x", None) if speed else None,
+        speed is not None and speed >= TARGETS["int8_speedup"],
+        "python bench/bench_e2e.py --model LITE.onnx --model LITE.int8.onnx",
+        f"end-to-end p50 ratio {_f(c_fp / c_i8 if c_fp and c_i8 else None, '{:.2f}')}x")
+    acc = results.get("int8_accuracy")
+    random_weights = _get(results, "models", "lite_fp32", "random_weights") or _get(results, "models", "lite_int8",
+                                                                                     "random_weights")
+    drop = _get(acc, "ap3d_moderate_drop")
+    row("int8 AP_3d@0.7 (Car, moderate, R40) within 1 point of fp32", "drop <= 1.0",
+        _f(drop, "{:+.2f} points", None) if drop is not None else None,
+        drop is not None and drop <= TARGETS["int8_ap_drop"], "python bench/run_all.py (int8 accuracy)",
+        f"on {_get(acc, 'lite_fp32', 'frames')} synthetic pairs",
+        na="random-weight model: AP is ~0 for both, the comparison says nothing" if random_weights else None)
+    return rows
+
+
+def target_lines(results: dict) -> list[str]:
+    return [f"[{r['status']:>7s}] {r['target']}: {r['measured']} (target {r['goal']})" for r in evaluate_targets(results)]
+
+
+def _stage_table(e2e: dict) -> list[str]:
+    stages = ("decode", "preprocess", "network", "estimate", "align", "total")
+    out = ["| model | group | requests | errors | objects/pair | client p50 / p95 | "
+           + " | ".join(f"{s} p50 / p95" for s in stages) + " |",
+           "|" + "---|" * (6 + len(stages))]
+    for label, r in e2e.items():
+        for group in ("demo", "synthetic", "all"):
+            g = r[group]
+            if not g["requests"]:
+                continue
+            cells = [label, group, str(g["requests"]), str(g["errors"]), _f(g["objects_mean"]),
+                     f"{_f(g['client_ms']['p50'], '{:.0f}')} / {_f(g['client_ms']['p95'], '{:.0f}')}"]
+            cells += [f"{_f(g['stages_ms'][s]['p50'], '{:.0f}')} / {_f(g['stages_ms'][s]['p95'], '{:.0f}')}"
+                      for s in stages]
+            out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def _profile_table(prof: dict, top: int = 12) -> list[str]:
+    out = ["| op type (onnxruntime kernel) | ms per run | share of node time | calls per run |", "|---|---|---|---|"]
+    for r in prof["by_op_type"][:top]:
+        out.append(f"| {r['op']} | {r['ms']:.1f} | {100 * r['share']:.1f} % | {r['calls_per_run']:.0f} |")
+    return out
+
+
+def render_report(results: dict) -> str:
+    m0, m1 = results.get("machine_start", {}), results.get("machine_end", {})
+    L = ["# Benchmarks", "",
+         f"Generated by `make bench` (`{results.get('command', 'python bench/run_all.py')}`) on "
+         f"{m0.get('time_utc', '?')} UTC{' in --quick mode (development sizes)' if results.get('quick') else ''}. "
+         "Every figure below comes from this one run on this one machine; raw numbers in "
+         "`build/bench/results.json`, chart in [benchmarks.png](benchmarks.png).", "",
+         f"- Machine: {m0.get('cpu', '?')}, {m0.get('cpu_count')} cores; every runtime uses "
+         f"{m0.get('threads')} threads (onnxruntime intra-op, torch.set_num_threads, BLAS); onnxruntime "
+         f"{m0.get('onnxruntime', '?')}, numpy {m0.get('numpy', '?')}, Python {m0.get('python', '?')}.",
+         f"- Load average (1, 5, 15 min) at the start {m0.get('load_average')}, at the end {m1.get('load_average')}; "
+         "each section also records its own (build/bench/results.json). The machine is shared with other "
+         "jobs, so absolute times are upper bounds of what the code does on an idle machine; ratios "
+         "measured in alternation (PyTorch vs onnxruntime) are less affected.",
+         f"- Total run time {_f(results.get('total_seconds'), '{:.0f}')} s."]
+    models = results.get("models", {})
+    for label, mm in models.items():
+        L.append(f"- Model `{label}`: `{Path(mm['path']).relative_to(common.REPO) if mm['path'].startswith(str(common.REPO)) else mm['path']}`"
+                 f" ({mm['bytes'] / 1e6:.1f} MB){', **random weights** (timing only)' if mm['random_weights'] else ''}.")
+    d = results.get("data", {})
+    L.append(f"- Pairs: the demo pair (`{d.get('demo_left')}`, 1242x375 KITTI) and {d.get('synthetic_pairs')} "
+             "synthetic 1242x375 pairs (`model.data.synth.generate_dataset`, seed 0).")
+    if any(mm.get("random_weights") for mm in models.values()):
+        L += ["", "> **Random weights.** At least one model above is a random-weight export (the trained default "
+              "model was not in the tree when this ran). Its timings are valid for the architecture, but an "
+              "untrained network keeps its full proposal budget and emits many low-quality objects, so the "
+              "geometry stages work on more objects than a trained model would, and AP figures mean nothing."]
+    if results.get("errors"):
+        L += ["", "**Sections that failed in this run:**", ""]
+        L += [f"- `{k}`: {v}" for k, v in results["errors"].items()]
+
+    L += ["", "## Targets", "", "| target | goal | measured | status | command | note |", "|---|---|---|---|---|---|"]
+    for r in evaluate_targets(results):
+        L.append(f"| {r['target']} | {r['goal']} | {r['measured'] or '-'} | **{r['status']}** | `{r['command']}` | "
+                 f"{r['note']} |")
+    L += ["", "`make bench` runs all of them (`python bench/run_all.py`, `--quick` for a short run); each script "
+          "also runs alone with `--help` for its options."]
+
+    e2e = results.get("e2e")
+    L += ["", "## 1. End-to-end POST /detect over HTTP", "",
+          "A real `stereo-rcnn serve` subprocess per model (1 worker, onnxruntime with "
+          f"{m0.get('threads')} threads) on a loopback port; one request at a time after one warm-up; client "
+          "wall clock (httpx) and the response's `timing_ms` (ms). `total` is measured by the server from "
+          "the handler's start to the result document; the client time adds multipart transfer and "
+          "parsing, JSON encoding and the HTTP round trip.", "",
+          "Command: `python bench/bench_e2e.py --model MODEL.onnx [--model ...] --synthetic 20 --demo-repeats 10`", ""]
+    L += _stage_table(e2e) if e2e else ["(not run)"]
+
+    ovt = results.get("ort_vs_torch")
+    L += ["", "## 2. onnxruntime against PyTorch eager", "",
+          "The same checkpoint (random weights unless `--lite-checkpoint` is given), the same network inputs "
+          "(demo + synthetic pairs resized and padded per the preset), the same thread count; the two "
+          "runtimes alternate pair by pair. Ratio = PyTorch p50 / onnxruntime p50.", "",
+          "Command: `python bench/bench_ort_vs_torch.py --presets tiny lite paper`", ""]
+    if ovt:
+        L += ["| preset | input (WxH) | runs | PyTorch p50 / p95 ms | onnxruntime p50 / p95 ms | ratio | same detection counts |",
+              "|---|---|---|---|---|---|---|"]
+        for preset, r in ovt.items():
+            L.append(f"| {preset} | {', '.join(r['input_sizes'])} | {r['torch_ms']['n']} | "
+                     f"{r['torch_ms']['p50']:.0f} / {r['torch_ms']['p95']:.0f} | {r['onnxruntime_ms']['p50']:.0f} / "
+                     f"{r['onnxruntime_ms']['p95']:.0f} | {r['ratio_torch_over_ort']:.2f}x | {r['same_detection_counts']} |")
+    else:
+        L.append("(not run)")
+
+    eff = results.get("efficiency")
+    L += ["", "## 3. Efficiency against the machine's GEMM peak", "",
+          "FLOPs (multiply-add = 2) of the Conv, ConvTranspose, Gemm and MatMul nodes of the exported graph, "
+          "shapes from ONNX shape inference on the demo pair's network input (data-dependent RoI counts read "
+          "from a run on that input). Peak: the best of numpy (OpenBLAS) and onnxruntime MatMul on square fp32 "
+          "matrices with the same thread count, measured in this run (before and after the models).", "",
+          "Command: `python bench/bench_efficiency.py --model MODEL.onnx`", ""]
+    if eff:
+        pk, pk2 = eff["gemm_peak"], eff.get("gemm_peak_after") or {}
+        L += [f"GEMM {pk['size']}x{pk['size']}, {pk['threads']} threads: numpy {pk['numpy_gflops']:.1f} GFLOP/s, "
+              f"onnxruntime {pk['onnxruntime_gflops']:.1f} GFLOP/s (best of 5; medians {pk['numpy_gflops_median']:.1f} / "
+              f"{pk['onnxruntime_gflops_median']:.1f}); again at the end: numpy {_f(pk2.get('numpy_gflops'))}, "
+              f"onnxruntime {_f(pk2.get('onnxruntime_gflops'))} GFLOP/s. Peak used: **{pk['peak_gflops']:.1f} GFLOP/s**.", "",
+              "| model | input | GFLOP/pair (Conv / ConvT / Gemm / MatMul) | network p50 ms (best) | GFLOP/s | % of peak (best) | "
+              "conv+GEMM kernels: % of node time, GFLOP/s inside them, % of peak |",
+              "|---|---|---|---|---|---|---|"]
+        for label, r in eff["models"].items():
+            by = r["flops"]["by_op_type_gflops"]
+            parts = " / ".join(_f(by.get(k), "{:.2f}", "0") for k in ("Conv", "ConvTranspose", "Gemm", "MatMul"))
+            shape = r["flops"]["input_shape"]
+            L.append(f"| {label} | {shape[3]}x{shape[2]} | {r['flops']['gflops']:.2f} ({parts}) | "
+                     f"{r['network_ms']['p50']:.0f} ({r['network_ms']['min']:.0f}) | {r['achieved_gflops']:.1f} | "
+                     f"{100 * r['efficiency']:.1f} % ({100 * r['efficiency_best']:.1f} %) | "
+                     f"{100 * (r['conv_kernels_time_share'] or 0):.0f} %, {_f(r['conv_kernels_gflops'])}, "
+                     f"{100 * (r['conv_kernels_efficiency'] or 0):.0f} % |")
+        for label, r in eff["models"].items():
+            L += ["", f"Profile of `{label}` (onnxruntime profiler, served session options, {r['profile']['runs']} runs, "
+                  f"node time {r['profile']['node_ms_per_run']:.0f} ms per run):", ""]
+            L += _profile_table(r["profile"])
+    else:
+        L.append("(not run)")
+
+    L += ["", "## 4. Overhead: everything that is not the network", "",
+          "Share of the summed client wall-clock time of all requests of section 1.", ""]
+    if e2e:
+        L += ["| model | network | non-network | decode | preprocess (resize, pad) | geometry (estimate + align) | "
+              "server other (multipart, checks, document) | transport (HTTP, JSON) |", "|---|---|---|---|---|---|---|---|"]
+        for label, r in e2e.items():
+            o = r["all"].get("overhead")
+            if not o:
+                continue
+            s = o["share_of_client_total"]
+            L.append(f"| {label} | {100 * o['network_share']:.1f} % | **{100 * o['non_network_share']:.1f} %** | "
+                     f"{100 * s['decode']:.1f} % | {100 * s['preprocess']:.1f} % | {100 * s['geometry']:.1f} % | "
+                     f"{100 * s['server_other']:.1f} % | {100 * s['transport']:.1f} % |")
+    else:
+        L.append("(not run)")
+
+    ld = results.get("load")
+    L += ["", "## 5. Load: concurrent clients against `serve` with 1 and 2 workers", "",
+          "Real `stereo-rcnn serve` subprocesses on a free loopback port, the demo pair posted back to back by N "
+          "client threads for a fixed time; the same cores either way (1 worker x 2 onnxruntime threads, 2 "
+          "workers x 1 thread), at most 1 inference running and 2 queued per worker, beyond that 503 with "
+          "Retry-After (clients then pause 0.2 s). The client threads run on the same 2 cores as the server.", "",
+          "Command: `python bench/bench_load.py --model MODEL.onnx --clients 1 4 12 --duration 15 --max-queue 2`", ""]
+    if ld:
+        L += ["| workers x threads | clients | seconds | ok | throughput req/s | p50 / p95 / max ms (200s) | 503s | "
+              "503 p50 / p95 ms | other errors | load avg after |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in ld["results"]:
+            lat, rl = r["latency_ms"], r["rejected_latency_ms"]
+            L.append(f"| {r['workers']} x {r['threads_per_worker']} | {r['clients']} | {r['duration_s']:.0f} | {r['ok']} | "
+                     f"{r['throughput_rps']:.2f} | {_f(lat['p50'], '{:.0f}')} / {_f(lat['p95'], '{:.0f}')} / "
+                     f"{_f(lat['p100'], '{:.0f}')} | {r['rejected_503']} | {_f(rl['p50'], '{:.0f}')} / "
+                     f"{_f(rl['p95'], '{:.0f}')} | {r['other_errors']}{' ' + ','.join(r['other_error_kinds']) if r['other_errors'] else ''} | "
+                     f"{r['load_average_after'][0]} |")
+    else:
+        L.append("(not run)")
+
+    L += ["", "## 6. Geometry, evaluation, synthetic data, model size", "",
+          "The benchmarks of the geometry, evaluation, data and model engineers, run by `run_all.py` as "
+          "subprocesses (one thread for the numpy-only ones).", ""]
+    g = _get(results, "geometry", "result")
+    if g:
+        L.append(f"- Geometry (`{results['geometry']['command']}`): {g['frames']} frames, {g['objects']} objects; "
+                 f"{g['ms_per_object']:.2f} ms per object wall ({g['cpu_ms_per_object']:.2f} ms CPU; target <= 3): "
+                 f"estimator {g['estimate_ms_per_object']:.2f} ms, alignment + rectify "
+                 f"{g['align_and_rectify_ms_per_object']:.2f} ms per object; {g['ms_per_frame']:.1f} ms per frame.")
+    ev = _get(results, "eval", "result")
+    if ev:
+        L.append(f"- Evaluation (`{results['eval']['command']}`): {ev['frames']} frames, {ev['detections']} detections "
+                 f"in {ev['seconds']:.1f} s ({ev['mode']}; target < 60 s for 3769 frames on one core).")
+    sy = _get(results, "synth", "result")
+    if sy:
+        L.append(f"- Synthetic data (`{results['synth']['command']}`): {sy['dataset_cpu_fps']:.2f} frames per CPU-second "
+                 f"incl. PNG writing (render alone {sy['render_ms_median']:.0f} ms median per pair; target >= 1 frame/s per core).")
+    ms = _get(results, "model_stats", "result")
+    if ms:
+        L += ["", f"Model size and FLOPs (`{results['model_stats']['command']}`, torch FlopCounterMode, 1242x375 resized "
+              "per preset; a cross-check of section 3's ONNX count):", "",
+              "| preset | input | params (M) | GFLOP/pair | backbone | RPN | heads |", "|---|---|---|---|---|---|---|"]
+        for r in ms:
+            L.append(f"| {r['preset']} | {r['input'][0]}x{r['input'][1]} | {r['params'] / 1e6:.2f} | "
+                     f"{r['gflops_per_pair']:.2f} | {r['gflops_backbone']:.2f} | {r['gflops_rpn']:.2f} | "
+                     f"{r['gflops_roi_heads']:.2f} |")
+    for name in ("geometry", "eval", "synth", "model_stats"):
+        if results.get(name) is None and name in results.get("errors", {}):
+            L.append(f"- {name}: failed, see above.")
+
+    acc = results.get("int8_accuracy")
+    L += ["", "## int8 accuracy", "",
+          "The synthetic pairs' /detect responses of section 1 (lite fp32 and lite int8, alignment on) scored "
+          "against their labels with `geometry.kitti_eval.evaluate_folders` (Car, R40, easy / moderate / hard).", ""]
+    if acc:
+        L += ["| model | frames | 2d@0.7 | bev@0.7 | 3d@0.7 | 3d@0.5 |", "|---|---|---|---|---|---|"]
+        for label in ("lite_fp32", "lite_int8"):
+            a = acc[label]
+            fmt = lambda v: " / ".join(_f(x) for x in v)  # noqa: E731
+            L.append(f"| {label} | {a['frames']} | {fmt(a['2d@0.7'])} | {fmt(a['bev@0.7'])} | {fmt(a['3d@0.7'])} | "
+                     f"{fmt(a['3d@0.5'])} |")
+        L.append(f"\nAP_3d@0.7 moderate drop fp32 - int8: {acc['ap3d_moderate_drop']:+.2f} points "
+                 f"(3d@0.5: {acc['ap3d05_moderate_drop']:+.2f}).")
+    else:
+        L.append("(not run)")
+    L += ["", "![benchmarks](benchmarks.png)", ""]
+    return "\n".join(L)
+
+
+DEFAULT_NOTES = """## How to read these numbers (hand-written)
+
+(Kept across runs: edit freely below the marker line.)
+"""
+
+
+def write_report(results: dict, out: Path) -> None:
+    """docs/BENCHMARKS.md: the generated part, then the hand-written part of the existing file."""
+    notes = DEFAULT_NOTES
+    if out.is_file():
+        text = out.read_text()
+        if HAND_WRITTEN_MARK in text:
+            notes = text.split(HAND_WRITTEN_MARK, 1)[1].lstrip("\n")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render_report(results) + "\n" + HAND_WRITTEN_MARK + "\n\n" + notes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small sizes: a few minutes, for development")
+    p.add_argument("--threads", type=int, default=2, help="threads for every runtime (default 2 = the cores)")
+    p.add_argument("--model", type=Path, help="lite fp32 ONNX (default: service/models/default.onnx or random lite)")
+    p.add_argument("--int8", type=Path, help="lite int8 ONNX (default: the embedded one, or quantised here)")
+    p.add_argument("--paper", type=Path, help="paper ONNX (default: random-weight paper export)")
+    p.add_argument("--lite-checkpoint", type=Path,
+                   help="checkpoint of --model for the PyTorch comparison (default: random lite weights)")
+    p.add_argument("--skip", nargs="*", default=[], choices=SECTIONS + ("paper",))
+    p.add_argument("--out", type=Path, default=common.REPO / "docs" / "BENCHMARKS.md")
+    p.add_argument("--chart", type=Path, default=common.REPO / "docs" / "benchmarks.png")
+    p.add_argument("--json", type=Path, default=common.CACHE / "results.json")
+    p.add_argument("--from-json", type=Path, help="only re-render the report from an earlier results.json")
+    args = p.parse_args(argv)
+
+    import make_chart
+
+    if args.from_json:
+        results = common.read_json(args.from_json)
+        write_report(results, args.out)
+        make_chart.chart(results, args.chart)
+        return 0
+
+    size = sizes(args.quick)
+    threads = args.threads
+    t_start = time.perf_counter()
+    results: dict = {"quick": args.quick, "sizes": size, "targets": TARGETS,
+                     "machine_start": common.machine_record(threads), "errors": {},
+                     "command": "python bench/run_all.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+    skip = set(args.skip)
+
+    def section(name: str, fn):
+        if name in skip:
+            results[name] = None
+            return
+        print(f"\n=== {name} (load average {common.load_average()}) ===", flush=True)
+        t0 = time.perf_counter()
+        try:
+            results[name] = fn()
+        except Exception as exc:  # noqa: BLE001 - a failed section is reported, not hidden
+            traceback.print_exc()
+            results[name] = None
+            results["errors"][name] = f"{type(exc).__name__}: {str(exc)[:800]}"
+        results.setdefault("section_seconds", {})[name] = time.perf_counter() - t0
+        common.write_json(args.json, results)  # partial results survive a crash later on
+
+    # ---- models and data -------------------------------------------------------------------
+    print("=== preparing models and data ===", flush=True)
+    lite = args.model or common.default_lite_onnx() or common.random_onnx("lite")
+    int8 = args.int8 or (common.default_int8_onnx() if args.model is None else None) or common.int8_onnx(lite)
+    with_paper = "paper" not in skip
+    paper = (args.paper or common.random_onnx("paper")) if with_paper else None
+    pairs = common.synthetic_pairs(size["synthetic"])
+    demo = common.demo_pair()
+    results["models"] = {
+        "lite_fp32": {"path": str(lite), "random_weights": common.onnx_is_random(lite), "bytes": lite.stat().st_size},
+        "lite_int8": {"path": str(int8), "random_weights": common.onnx_is_random(int8), "bytes": int8.stat().st_size},
+    }
+    if paper:
+        results["models"]["paper_fp32"] = {"path": str(paper), "random_weights": common.onnx_is_random(paper),
+                                           "bytes": paper.stat().st_size}
+    results["data"] = {"demo": demo.name, "demo_left": str(demo.left_path.relative_to(common.REPO)),
+                       "synthetic_pairs": len(pairs), "synthetic_root": str(common.synthetic_dataset(size["synthetic"]))}
+
+    # ---- 1 + 4: end to end, overhead -------------------------------------------------------
+    def e2e():
+        import bench_e2e
+
+        models = {"lite_fp32": lite, "lite_int8": int8}
+        caps = {}
+        if paper:
+            models["paper_fp32"] = paper
+            caps["paper_fp32"] = size["paper_synthetic"]
+        res = bench_e2e.run(models, pairs, demo, demo_repeats=size["demo_repeats"], threads=threads,
+                            pairs_per_model=caps)
+        return res
+
+    section("e2e", e2e)
+    if results.get("e2e") and "lite_int8" in results["e2e"]:
+        try:
+            results["int8_accuracy"] = int8_accuracy(results["e2e"], "lite_fp32", "lite_int8",
+                                                     common.synthetic_dataset(size["synthetic"]))
+        except Exception as exc:  # noqa: BLE001
+            traceback.print_exc()
+            results["errors"]["int8_accuracy"] = f"{type(exc).__name__}: {exc}"
+
+    # ---- 2: onnxruntime vs PyTorch ---------------------------------------------------------
+    def ort_vs_torch():
+        import bench_ort_vs_torch
+
+        presets = ["tiny", "lite"] + (["paper"] if with_paper else [])
+        ckpts, onnx = {}, {}
+        if args.lite_checkpoint:
+            ckpts["lite"], onnx["lite"] = args.lite_checkpoint, lite
+        ort_pairs = [demo] + pairs[: max(size["ort_pairs"] - 1, 0)]
+        return bench_ort_vs_torch.run(
+            presets, ort_pairs, repeats=size["ort_repeats"], threads=threads, checkpoints=ckpts, onnx=onnx,
+            repeats_per_preset={"paper": size["paper_ort_repeats"]},
+            pairs_per_preset={"paper": size["paper_ort_pairs"]})
+
+    section("ort_vs_torch", ort_vs_torch)
+
+    # ---- 3: efficiency ---------------------------------------------------------------------
+    def efficiency():
+        import bench_efficiency
+
+        peak = bench_efficiency.gemm_peak(threads, size["gemm_size"])
+        out = {"gemm_peak": peak, "models": {}}
+        out["models"]["lite_fp32"] = bench_efficiency.efficiency(lite, threads, size["eff_repeats"], peak)
+        out["models"]["lite_int8"] = bench_efficiency.efficiency(int8, threads, size["eff_repeats"], peak)
+        if paper:
+            out["models"]["paper_fp32"] = bench_efficiency.efficiency(paper, threads, size["paper_eff_repeats"], peak,
+                                                                      profile_runs=1)
+        # the peak once more at the end: the machine is shared, the spread says how much that matters
+        out["gemm_peak_after"] = bench_efficiency.gemm_peak(threads, size["gemm_size"])
+        return out
+
+    section("efficiency", efficiency)
+
+    # ---- 5: load ---------------------------------------------------------------------------
+    def load():
+        import bench_load
+
+        configs = ((1, threads), (2, max(1, threads // 2)))
+        return bench_load.run(lite, clients=size["load_clients"], duration_s=size["load_duration_s"], max_queue=2,
+                              configs=configs)
+
+    section("load", load)
+
+    # ---- 6: the other engineers' benchmarks ------------------------------------------------
+    section("geometry", lambda: _subprocess_json(
+        ["bench/bench_geometry.py", "--frames", str(size["geometry_frames"])], 1, 900))
+    section("eval", lambda: _subprocess_json(
+        ["bench/bench_eval.py", "--frames", str(size["eval_frames"])], 1, 900))
+    section("synth", lambda: _subprocess_json(
+        ["bench/bench_synth.py", "--frames", str(size["synth_frames"])], 1, 900))
+    section("model_stats", lambda: _subprocess_json(
+        ["bench/model_stats.py", "--presets", "tiny", "lite", *(["paper"] if with_paper else [])], threads, 900))
+
+    results["machine_end"] = common.machine_record(threads)
+    results["total_seconds"] = time.perf_counter() - t_start
+    common.write_json(args.json, results)
+    write_report(results, args.out)
+    make_chart.chart(results, args.chart)
+    print(f"\nwrote {args.out}, {args.chart} and {args.json} in {results['total_seconds']:.0f} s")
+    for line in target_lines(results):
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
