@@ -1,0 +1,152 @@
+"""`stereo-rcnn export` per preset: export time, file size, onnxruntime against PyTorch latency on
+the same pair, and the int8 graph's size, latency and (with a trained model) AP change.
+
+For each preset: a checkpoint (``--checkpoint PRESET=CKPT``; default the cached random-weight one
+of bench/common.py, fine for timing) is exported afresh with :func:`export.onnx_export.export_checkpoint`
+(timed: torch.export + ONNX conversion + metadata), then PyTorch (eval, no_grad) and onnxruntime
+(``intra_op_num_threads=T``) run the same network input (the demo pair resized and padded per the
+preset) alternately, ``--repeats`` times each after one warm-up. With ``--int8`` the graph is also
+quantised (Conv only, QDQ; calibrated on synthetic frames other than the timed pair) and timed the
+same way. With ``--ap-data DIR`` and a trained checkpoint, ``stereo-rcnn predict --model`` and
+``stereo-rcnn evaluate`` run on that folder's val split for the float32 and the int8 graph and the
+AP difference is reported.
+
+    python bench/bench_export.py [--presets tiny lite paper] [--repeats 5] [--threads 2] [--int8]
+        [--checkpoint lite=CKPT] [--ap-data DIR] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
+
+common.pin_threads(common.threads_from_argv())
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from tqdm import tqdm  # noqa: E402
+
+
+def _time_ms(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def _alternate(fns: dict, repeats: int) -> dict[str, list[float]]:
+    """Run each callable once (warm-up), then round-robin ``repeats`` times: load hits all alike."""
+    for fn in fns.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            times[name] += _time_ms(fn, 1)
+    return times
+
+
+def _ap(model: Path, data: Path, work: Path, threads: int) -> dict:
+    """Car R40 AP (moderate) of one graph through the user-facing predict + evaluate commands."""
+    pred, metrics = work / f"pred_{model.stem}", work / f"metrics_{model.stem}.json"
+    env_cmd = [sys.executable, "-m", "stereo_rcnn"]
+    subprocess.run(env_cmd + ["predict", "--model", str(model), "--data", str(data), "--split", "val",
+                              "--out", str(pred)], check=True, cwd=common.REPO)
+    subprocess.run(env_cmd + ["evaluate", "--gt", str(data), "--split", "val", "--pred", str(pred),
+                              "--json", str(metrics)], check=True, cwd=common.REPO)
+    r40 = json.loads(metrics.read_text())["Car"]["R40"]
+    return {k: r40[k] for k in ("2d@0.7", "bev@0.5", "3d@0.5", "3d@0.7") if k in r40}
+
+
+def bench_preset(preset: str, checkpoint: Path, args, work: Path) -> dict:
+    import numpy as np
+    import torch
+
+    from export.onnx_export import export_checkpoint
+    from export.parity import make_session, network_inputs, run_onnx, run_torch
+    from geometry.dataset import read_rgb
+
+    torch.set_num_threads(args.threads)
+    out = work / f"{preset}.onnx"
+    t0 = time.perf_counter()
+    record, model, cfg = export_checkpoint(checkpoint, out, name=f"bench-{preset}", version="bench")
+    export_s = time.perf_counter() - t0
+    pair = common.demo_pair()
+    left, right = network_inputs(read_rgb(pair.left_path), read_rgb(pair.right_path), cfg)
+    session = make_session(out, args.threads)
+    fns = {"torch": lambda: run_torch(model, left, right), "onnxruntime": lambda: run_onnx(session, left, right)}
+    result = {"preset": preset, "checkpoint": str(checkpoint), "export_s": export_s, "fp32_bytes": record["bytes"],
+              "params": int(sum(p.numel() for p in model.parameters())),
+              "input_hw": [int(left.shape[2]), int(left.shape[3])], "pair": pair.name,
+              "detections": {"torch": len(run_torch(model, left, right)),
+                             "onnxruntime": len(run_onnx(session, left, right))}}
+    if args.int8:
+        from export.quantize import calibration_pairs, quantize_int8
+
+        calib_data = common.synthetic_dataset(8, seed=1)
+        t0 = time.perf_counter()
+        q = quantize_int8(out, work / f"{preset}.int8.onnx", calibration_pairs(calib_data, cfg, args.calibration_count))
+        result["int8_quantize_s"] = time.perf_counter() - t0
+        result["int8_bytes"] = q["bytes"]
+        session8 = make_session(q["path"], args.threads)
+        fns["onnxruntime_int8"] = lambda: run_onnx(session8, left, right)
+        result["detections"]["onnxruntime_int8"] = len(run_onnx(session8, left, right))
+        if args.ap_data and preset in args.trained:
+            ap_work = work / "ap"
+            ap_work.mkdir(exist_ok=True)
+            ap32, ap8 = _ap(out, Path(args.ap_data), ap_work, args.threads), _ap(Path(q["path"]), Path(args.ap_data), ap_work, args.threads)
+            result["ap_fp32"], result["ap_int8"] = ap32, ap8
+            result["ap_change_int8_minus_fp32"] = {k: [float(b - a) for a, b in zip(ap32[k], ap8[k])] for k in ap32}
+    times = _alternate(fns, args.repeats)
+    result["latency_ms"] = {k: common.percentiles(v) for k, v in times.items()}
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    result["torch_over_onnxruntime"] = med["torch"] / med["onnxruntime"]
+    if "onnxruntime_int8" in med:
+        result["fp32_over_int8"] = med["onnxruntime"] / med["onnxruntime_int8"]
+    return result
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", nargs="+", default=["tiny", "lite", "paper"])
+    p.add_argument("--checkpoint", action="append", default=[], help="PRESET=CKPT (a trained checkpoint)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--int8", action="store_true", help="also quantise and time the int8 graph")
+    p.add_argument("--calibration-count", type=int, default=8)
+    p.add_argument("--ap-data", default=None, help="KITTI-layout folder with labels: AP fp32 vs int8 (trained only)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    given = dict(item.split("=", 1) for item in args.checkpoint)
+    args.trained = set(given)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="bench_export_") as tmp:
+        for preset in tqdm(args.presets, desc="bench export", unit="preset"):
+            ckpt = Path(given[preset]) if preset in given else common.random_checkpoint(preset)
+            work = Path(tmp) / preset
+            work.mkdir()
+            results.append(bench_preset(preset, ckpt, args, work))
+    for r in results:
+        lat = r["latency_ms"]
+        line = (f"{r['preset']:>5}: export {r['export_s']:.1f} s, {r['fp32_bytes'] / 1e6:.1f} MB fp32, input "
+                f"{r['input_hw'][1]}x{r['input_hw'][0]}; median torch {lat['torch']['p50']:.0f} ms, "
+                f"onnxruntime {lat['onnxruntime']['p50']:.0f} ms (torch/ort {r['torch_over_onnxruntime']:.2f})")
+        if "int8_bytes" in r:
+            line += (f"; int8 {r['int8_bytes'] / 1e6:.1f} MB, {lat['onnxruntime_int8']['p50']:.0f} ms "
+                     f"(fp32/int8 {r['fp32_over_int8']:.2f})")
+        if "ap_change_int8_minus_fp32" in r:
+            line += f"; AP change int8-fp32 {r['ap_change_int8_minus_fp32']}"
+        print(line)
+    if args.json:
+        common.write_json(Path(args.json), {"machine": common.machine_record(args.threads), "results": results})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

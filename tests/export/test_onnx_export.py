@@ -1,0 +1,153 @@
+"""export.onnx_export and `stereo-rcnn export --check`: one opset-18 graph, the contract's inputs,
+outputs and metadata, identical detections to PyTorch (trained tiny model, several image sizes,
+no detection), runnable in an install without torch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export.onnx_export import read_metadata
+from export.parity import check_parity, default_check_pairs, network_inputs
+from geometry.detections import OUTPUT_NAMES
+from model.config import config_from_dict
+from model.data.synth import SynthSettings, render_frame
+from model.predict import load_checkpoint
+
+INT64_OUTPUTS = {"labels", "keypoint_corner"}
+TRAILING = {"boxes_left": [4], "boxes_right": [4], "dimensions": [3], "boundary_u": [2]}
+
+
+def test_cli_export_with_check_succeeds(exported) -> None:
+    assert exported["rc"] == 0
+    check = exported["record"]["check"]
+    assert check["ok"]
+    assert len({(p["height"], p["width"]) for p in check["pairs"]}) >= 2
+    # the trained model finds objects on the synthetic pairs, and one case has none on either side
+    assert any(p["num_torch"] > 0 for p in check["pairs"])
+    assert any(p["num_torch"] == 0 and p["num_onnx"] == 0 for p in check["pairs"])
+
+
+def test_graph_interface(exported) -> None:
+    proto = onnx.load(str(exported["fp32"]))
+    onnx.checker.check_model(proto)
+    assert [o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")] == [18]
+    assert {n.domain for n in proto.graph.node} <= {"", "ai.onnx"}
+    ops = {n.op_type for n in proto.graph.node}
+    assert {"RoiAlign", "NonMaxSuppression", "TopK"} <= ops
+    inputs = {v.name: v.type.tensor_type for v in proto.graph.input}
+    assert list(inputs) == ["left", "right"]
+    for t in inputs.values():
+        assert t.elem_type == onnx.TensorProto.FLOAT
+        dims = [d.dim_value or d.dim_param for d in t.shape.dim]
+        assert dims == [1, 3, "height", "width"]
+    outputs = [(v.name, v.type.tensor_type) for v in proto.graph.output]
+    assert [name for name, _ in outputs] == list(OUTPUT_NAMES)
+    for name, t in outputs:
+        want = onnx.TensorProto.INT64 if name in INT64_OUTPUTS else onnx.TensorProto.FLOAT
+        assert t.elem_type == want, name
+        dims = [d.dim_value or d.dim_param for d in t.shape.dim]
+        assert dims == ["num_detections", *TRAILING.get(name, [])], name
+
+
+def test_metadata(exported) -> None:
+    meta = read_metadata(exported["fp32"])
+    _, cfg, ckpt = load_checkpoint(exported["checkpoint"])
+    assert config_from_dict(json.loads(meta["stereo_rcnn.config"])) == cfg
+    assert json.loads(meta["stereo_rcnn.config"])["preset"] == "tiny"
+    assert json.loads(meta["stereo_rcnn.classes"]) == ["Car"]
+    policy = json.loads(meta["stereo_rcnn.input_policy"])
+    assert policy == {"scale": 0.5, "short_side": None, "max_side": None, "pad_multiple": 32,
+                      "color": "RGB", "range": [0, 255]}
+    assert json.loads(meta["stereo_rcnn.dimension_priors"]) == {"Car": list(cfg.dimension_priors[0])}
+    training = json.loads(meta["stereo_rcnn.training"])
+    assert training["step"] == ckpt["step"] > 0 and training["epoch"] == ckpt["epoch"]
+    assert training["metrics"] == ckpt["metrics"]
+    assert "exporter" in meta["stereo_rcnn.exporter_version"] and "opset 18" in meta["stereo_rcnn.exporter_version"]
+    assert meta["stereo_rcnn.name"] == "stereo-rcnn-tiny"
+    assert meta["stereo_rcnn.version"]
+
+
+def test_parity_on_more_sizes_including_tiny_images(exported) -> None:
+    """Sizes the check does not use, down to one where the coarse levels hold fewer anchors than
+    the pre-NMS top-k (TopK must clamp k to the anchors there)."""
+    model, cfg, _ = load_checkpoint(exported["checkpoint"])
+    frame = render_frame(np.random.default_rng(3), SynthSettings(image_scale=0.5))
+    pairs = []
+    for width, height in ((1242, 375), (400, 240), (200, 150)):
+        import cv2
+
+        left = cv2.resize(frame.left, (width, height), interpolation=cv2.INTER_AREA)
+        right = cv2.resize(frame.right, (width, height), interpolation=cv2.INTER_AREA)
+        pairs.append((f"{width}x{height}", *network_inputs(left, right, cfg)))
+    assert pairs[-1][1].shape[2:] == (96, 128)
+    report = check_parity(model, str(exported["fp32"]), pairs, forced_empty=False)
+    assert report.ok, report.summary()
+
+
+def test_check_catches_a_different_graph(exported) -> None:
+    """The check can fail: the graph of one model against a perturbed copy of that model."""
+    model, cfg, _ = load_checkpoint(exported["checkpoint"])
+    with torch.no_grad():
+        model.roi_heads.box_head.bbox_pred.bias.add_(0.05)  # shifts every decoded box a little
+    report = check_parity(model, str(exported["fp32"]), default_check_pairs(cfg)[:1], forced_empty=False)
+    assert report.pairs[0].num_torch > 0
+    assert not report.ok
+
+
+def test_runs_in_an_install_without_torch(exported, tmp_path) -> None:
+    _, cfg, _ = load_checkpoint(exported["checkpoint"])
+    left, right = default_check_pairs(cfg)[0][1:]
+    np.savez(tmp_path / "pair.npz", left=left, right=right)
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["torch"] = None  # any import of torch now fails
+        import numpy as np, onnxruntime as ort
+        pair = np.load({str(tmp_path / "pair.npz")!r})
+        for path in ({str(exported["fp32"])!r}, {str(exported["int8"])!r}):
+            sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+            out = sess.run(None, {{"left": pair["left"], "right": pair["right"]}})
+            print(len(out), out[0].shape[0])
+        assert sys.modules["torch"] is None  # nothing replaced the block
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.split()
+    assert lines[0] == "9" and lines[2] == "9"
+
+
+def test_cli_bad_input(tmp_path, capsys, exported) -> None:
+    from stereo_rcnn.cli import main
+
+    missing = tmp_path / "none.pt"
+    assert main(["export", "--checkpoint", str(missing), "--out", str(tmp_path / "m.onnx")]) == 2
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    assert main(["export", "--checkpoint", str(junk), "--out", str(tmp_path / "m.onnx")]) == 2
+    ckpt = str(exported["checkpoint"])
+    assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "m.onnx"), "--quantize", "int8"]) == 2
+    assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "m.txt")]) == 2
+    assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "m.onnx"),
+                 "--calibration-data", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("stereo-rcnn export: error:") == 5
+    assert not (tmp_path / "m.onnx").exists()
+
+
+@pytest.mark.parametrize("bad", ["missing", "empty"])
+def test_calibration_data_errors(bad, tmp_path, exported) -> None:
+    from export.quantize import CalibrationError, calibration_pairs
+
+    _, cfg, _ = load_checkpoint(exported["checkpoint"])
+    folder = tmp_path / "data"
+    if bad == "empty":
+        (folder / "training" / "image_2").mkdir(parents=True)
+    with pytest.raises(CalibrationError):
+        calibration_pairs(folder, cfg, 4)
