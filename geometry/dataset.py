@@ -36,11 +36,11 @@ class KittiFolder:
         ``None``/``"all"`` for every frame in image_2."""
         if split is None or split == "all":
             return sorted(p.stem for p in (self.dir / "image_2").glob("*.png"))
-        path = Path(split)
+        # a name under ImageSets wins over a same-named file in the working directory
+        named = self.root / "ImageSets" / f"{split}.txt"
+        path = named if isinstance(split, str) and named.is_file() else Path(split)
         if not path.is_file():
-            path = self.root / "ImageSets" / f"{split}.txt"
-        if not path.is_file():
-            raise DatasetError(f"split {split!r}: neither a file nor {path}")
+            raise DatasetError(f"split {split!r}: neither a file nor {named}")
         return [line.strip() for line in path.read_text().splitlines() if line.strip()]
 
     def left_path(self, frame_id: str) -> Path:

@@ -49,6 +49,14 @@ def test_reads_frames_splits_and_labels(tmp_path: Path) -> None:
     assert kf.has_labels() and kf.labels("000007")[0].type == "Car"
 
 
+def test_imagesets_name_wins_over_a_file_in_the_working_directory(tmp_path: Path, monkeypatch) -> None:
+    _make(tmp_path / "d", ["000000", "000001"])
+    monkeypatch.chdir(tmp_path)
+    Path("val").write_text("999999\n")
+    assert KittiFolder(tmp_path / "d").split_ids("val") == ["000001"]
+    assert KittiFolder(tmp_path / "d").split_ids(Path("val")) == ["999999"]
+
+
 def test_missing_parts_raise_dataset_errors(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="not a KITTI-layout folder"):
         KittiFolder(tmp_path)
