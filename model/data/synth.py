@@ -643,7 +643,8 @@ def _face_light(scene: Scene) -> np.ndarray:
     normals_obj = np.zeros((6, 3))
     normals_obj[np.arange(6), np.arange(6) // 2] = np.where(np.arange(6) % 2 == 1, 1.0, -1.0)
     c, s = np.cos(scene.rotation_y)[:, None], np.sin(scene.rotation_y)[:, None]
-    n_rect = np.stack([c * normals_obj[:, 0] + s * normals_obj[:, 2], np.broadcast_to(normals_obj[:, 1], (c.shape[0], 6)),
+    n_y = np.broadcast_to(normals_obj[:, 1], (c.shape[0], 6))
+    n_rect = np.stack([c * normals_obj[:, 0] + s * normals_obj[:, 2], n_y,
                        -s * normals_obj[:, 0] + c * normals_obj[:, 2]], -1)  # (N, 6, 3)
     return (_AMBIENT + (1.0 - _AMBIENT) * np.clip(n_rect @ _LIGHT_DIR, 0.0, None)).astype(np.float32)
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
-from geometry.calib import KITTI_P2, KITTI_P3, read_calib
+from geometry.calib import KITTI_P2, KITTI_P3
 from geometry.dataset import KittiFolder
 from geometry.kitti_labels import read_labels
 from model.data.synth import (GROUND_ID, WALL_ID, Scene, SynthError, SynthSettings, backproject,
