@@ -86,7 +86,7 @@ class EstimatorOptions:
     tie_px: float = 1.5
     alpha_weight: float = 0.05
     max_iterations: int = 30
-    correspondence_passes: int = 2
+    correspondence_passes: int = 1
     step_tolerance: float = 1e-7
     cost_rtol: float = 1e-9
     use_right_box: bool = True
@@ -473,17 +473,18 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     tie = _near_ties(state, local, left, right, opt.tie_px / left.fx)
     retry = np.flatnonzero(valid & ~has_kp & tie & (state_init is None))
     if retry.size:
-        sub = _take_args(args, retry)
-        for dtheta in (0.15, -0.15):
-            start = state0[retry].copy()
-            start[:, 3] = wrap_angle(start[:, 3] + dtheta)
-            st_r, conv_r, it_r, cost_r, idx_r = _solve(start, np.ones(retry.size, bool), has_kp[retry],
-                                                      k[retry], free, sub, opt)
-            total_iters[retry] += it_r
-            better = cost_r < cost[retry] * (1 - 1e-9)
-            rows = retry[better]
-            state[rows], converged[rows], cost[rows], corner_idx[rows] = (
-                st_r[better], conv_r[better], cost_r[better], idx_r[better])
+        # both retry yaws in one batch: rows [0, r) start at +0.15 rad, rows [r, 2r) at -0.15 rad
+        both = np.concatenate([retry, retry])
+        start = state0[both].copy()
+        start[:, 3] = wrap_angle(start[:, 3] + np.repeat([0.15, -0.15], retry.size))
+        st_r, conv_r, it_r, cost_r, idx_r = _solve(start, np.ones(both.size, bool), has_kp[both], k[both], free,
+                                                  _take_args(args, both), opt)
+        r = retry.size
+        pick = np.where(cost_r[r:] < cost_r[:r], np.arange(r, 2 * r), np.arange(r))
+        total_iters[retry] += it_r[:r] + it_r[r:]
+        better = cost_r[pick] < cost[retry] * (1 - 1e-9)
+        rows, pick = retry[better], pick[better]
+        state[rows], converged[rows], cost[rows], corner_idx[rows] = st_r[pick], conv_r[pick], cost_r[pick], idx_r[pick]
 
     res, _ = _residuals_and_jacobian(state, local, corner_idx, True, *args[1:])
     geo = np.concatenate([used, np.zeros((n, 1), bool)], axis=1)
