@@ -63,8 +63,9 @@ class Objects3D:
 
     @property
     def valid(self) -> np.ndarray:
-        """(N,) bool: rows with a finite box."""
-        return self.status != STATUS_INVALID
+        """(N,) bool: rows with a finite box (not ``invalid_input``, finite location and yaw)."""
+        finite = np.all(np.isfinite(self.location), axis=1) & np.isfinite(self.rotation_y)
+        return (self.status != STATUS_INVALID) & finite
 
 
 def scale_along_ray(location: np.ndarray, z_new: np.ndarray, stereo: RectifiedStereo) -> np.ndarray:

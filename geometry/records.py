@@ -1,7 +1,8 @@
 """Per-object output records: DESIGN.md section 5 dicts and KITTI result lines (16 fields).
 
 Both take the detections and the :class:`geometry.pipeline.Objects3D` of one image, row for row,
-and leave out the objects whose box could not be estimated (``status == "invalid_input"``).
+and leave out the objects whose box could not be estimated (``Objects3D.valid``: not
+``invalid_input`` and a finite pose). Non-finite keypoint values become ``null`` in the dicts.
 Pixel fields are those of the detections (the submitted images' pixels after ``rescaled``).
 """
 
@@ -28,8 +29,14 @@ def _check_rows(dets: Detections, objs: Objects3D) -> None:
         raise ShapeError(f"{len(dets)} detections but {len(objs)} 3D objects")
 
 
-def _floats(values: np.ndarray, digits: int) -> list[float]:
-    return [round(float(v), digits) for v in np.asarray(values).ravel()]
+def _floats(values: np.ndarray, digits: int) -> list[float | None]:
+    return [_num(v, digits) for v in np.asarray(values).ravel()]
+
+
+def _num(value: float, digits: int) -> float | None:
+    """A JSON-safe rounded number; None for NaN/inf (e.g. a keypoint the network did not give)."""
+    value = float(value)
+    return round(value, digits) if np.isfinite(value) else None
 
 
 def object_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[dict]:
@@ -46,7 +53,7 @@ def object_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]
             "score": round(float(dets.scores[i]), 4),
             "box_left": _floats(dets.boxes_left[i], 2),
             "box_right": _floats(dets.boxes_right[i], 2),
-            "keypoints": {"perspective_u": round(float(dets.keypoint_u[i]), 2),
+            "keypoints": {"perspective_u": _num(dets.keypoint_u[i], 2),
                           "perspective_corner": int(dets.keypoint_corner[i]),
                           "boundary_u": _floats(dets.boundary_u[i], 2)},
             "dimensions": {"height": round(float(h), 3), "width": round(float(w), 3), "length": round(float(l), 3)},

@@ -99,7 +99,8 @@ def test_without_alignment_no_images_needed(frame) -> None:
 def test_records_follow_section5_and_kitti_lines(frame) -> None:
     dets, truth = detections_of(frame)
     bad = Detections(**{**{k: getattr(dets, k) for k in dets.__dataclass_fields__},
-                        "boxes_left": np.concatenate([dets.boxes_left[:2], [[np.nan, 0, 10, 10]]])})
+                        "boxes_left": np.concatenate([dets.boxes_left[:2], [[np.nan, 0, 10, 10]]]),
+                        "keypoint_u": np.array([np.nan, *dets.keypoint_u[1:]])})
     objs = estimate_objects(bad, frame.stereo, frame.left, frame.right)
     recs = object_records(bad, objs, ["Car"])
     assert len(recs) == 2  # the object with a NaN box is left out
@@ -110,6 +111,7 @@ def test_records_follow_section5_and_kitti_lines(frame) -> None:
         assert len(rec["corners"]) == 8 and all(len(c) == 3 for c in rec["corners"])
         assert rec["class"] == "Car" and isinstance(rec["aligned"], bool)
     json.dumps(recs, allow_nan=False)
+    assert recs[0]["keypoints"]["perspective_u"] is None  # no keypoint: null, not NaN
     lines = kitti_lines(bad, objs, ["Car"])
     assert len(lines) == 2
     for line, i in zip(lines, range(2)):
