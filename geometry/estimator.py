@@ -2,7 +2,7 @@
 
 State per object: ``(x, y, z, theta)``: the KITTI bottom centre in ``rect`` (metres) and the yaw
 ``rotation_y`` (radians). Seven measurements per object, in normalised image coordinates
-(``(u - cx) / fx``, ``(v - cy) / fy``):
+(``(u - cx) / fx``, ``(v - cy) / fy``, each camera with its own ``cx``), plus the viewpoint:
 
 ====  =====================  ===============================================
 slot  measurement            model
@@ -13,10 +13,14 @@ slot  measurement            model
 3     ``v_b``  left box y2    v of the bottom corner that is lowest in the left image
 4     ``u'_l`` right box x1   as slot 0, in the right image
 5     ``u'_r`` right box x2   as slot 2, in the right image
-6     ``u_p``  keypoint u     u of the keypoint's bottom corner, left image; **or**, when the
-                              object has no keypoint, the angle-wrapped viewpoint residual
-                              ``wrap(theta - arctan2(x, z) - alpha)`` times ``alpha_weight``
+6     ``u_p``  keypoint u     u of the keypoint's bottom corner, left image
+7     viewpoint ``alpha``     ``alpha_weight * wrap(theta - arctan2(x, z) - alpha)``, used where the
+                              geometry leaves theta unobservable (no keypoint, or no more
+                              measurements than unknowns)
 ====  =====================  ===============================================
+
+Residuals are (N, 8), the analytic Jacobian (N, 8, 4), one batched solve per LM iteration; a
+mask switches off dropped slots.
 
 Both cameras are modelled with their full projection matrices: P2 = K [I | t2] is not a pure
 intrinsic matrix in KITTI, so the normalised projection of a point X is
@@ -99,8 +103,9 @@ class BoxEstimate:
     location: (N, 3) bottom centre in ``rect``, metres. rotation_y, alpha: (N,) radians (alpha is
     recomputed from the solved pose). corners: (N, 8, 3) in ``rect``, boxes3d order.
     status: (N,) str, ``"ok"``, ``"not_converged"`` or ``"invalid_input"``; reason: (N,) str, why
-    (empty when ok). used: (N, 7) bool, the measurement slots that took part (slot 6 holds the
-    viewpoint residual where has_keypoint is False). has_keypoint: (N,) bool after the "none" rule.
+    (empty when ok). used: (N, 7) bool, the measurement slots 0-6 that took part.
+    use_alpha: (N,) bool, whether the viewpoint residual (slot 7) took part.
+    has_keypoint: (N,) bool after the "none" rule.
     rms_px: (N,) root-mean-square residual of the active box/keypoint slots, in pixels.
     iterations: (N,) int, LM iterations spent (all passes).
     Rows with status ``invalid_input`` hold NaN poses.
@@ -113,6 +118,7 @@ class BoxEstimate:
     status: np.ndarray
     reason: np.ndarray
     used: np.ndarray
+    use_alpha: np.ndarray
     has_keypoint: np.ndarray
     rms_px: np.ndarray
     iterations: np.ndarray
@@ -404,7 +410,11 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
         z_fixed = _as_float(z_fixed, (n,), "z_fixed")
         flag(~(z_fixed > 0), "non-positive fixed depth")
     valid = reason == ""
-    safe = lambda arr, fill: np.where(valid.reshape(-1, *([1] * (arr.ndim - 1))), arr, fill)  # noqa: E731
+
+    def safe(arr: np.ndarray, fill) -> np.ndarray:
+        """Harmless finite values in invalid rows, so that the batch can run on all rows."""
+        return np.where(valid.reshape(-1, *([1] * (arr.ndim - 1))), arr, fill)
+
     bl = safe(bl, np.array([0.0, 0.0, 10.0, 10.0]))
     br = safe(br, np.array([0.0, 0.0, 9.0, 10.0]))
     hwl = safe(hwl, 1.0)
@@ -499,4 +509,5 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     corners = np.where(valid[:, None, None], corners, np.nan)
     return BoxEstimate(location=location, rotation_y=ry, alpha=alpha_from_ry(ry, location[:, 0], location[:, 2]),
                        corners=corners, status=status.astype(str), reason=reason.astype(str), used=used,
+                       use_alpha=use_alpha,
                        has_keypoint=has_kp, rms_px=np.where(valid, rms_px, np.nan), iterations=total_iters)

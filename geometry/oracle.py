@@ -99,7 +99,8 @@ def boundary_keypoints(boxes_left: np.ndarray, range_m: np.ndarray, occluder_box
         mid = 0.5 * (boxes_left[:, 1] + boxes_left[:, 3])
         nearer = occluder_range_m[None, :] < range_m[:, None] - 1e-6
         v_overlap = (occluder_boxes[None, :, 1] < boxes_left[:, None, 3]) & (occluder_boxes[None, :, 3] > mid[:, None])
-        covers = (us[:, :, None] >= occluder_boxes[None, None, :, 0]) & (us[:, :, None] <= occluder_boxes[None, None, :, 2])
+        covers = ((us[:, :, None] >= occluder_boxes[None, None, :, 0])
+                  & (us[:, :, None] <= occluder_boxes[None, None, :, 2]))  # (N, S, M)
         hidden = np.any(covers & (nearer & v_overlap)[:, None, :], axis=2)
     else:
         hidden = np.zeros_like(us, dtype=bool)

@@ -125,7 +125,7 @@ def test_keypoint_at_the_box_edge_counts_as_none() -> None:
     edge = bl[:, 0] + 1.0  # 1 px from the left edge: within the default 2 px margin
     est = solve(bl, br, edge, kc, hwl, alpha)
     assert not est.has_keypoint.any()
-    assert not est.used[:, 6].any()
+    assert not est.used[:, 6].any() and est.use_alpha.all()
 
 
 def test_truncated_edges_are_dropped() -> None:

@@ -121,7 +121,8 @@ def test_records_follow_section5_and_kitti_lines(frame) -> None:
         assert obj.score == pytest.approx(float(bad.scores[i]))
         assert obj.rotation_y == pytest.approx(objs.rotation_y[i])
     empty = estimate_objects(Detections.empty(), frame.stereo, frame.left, frame.right)
-    assert object_records(Detections.empty(), empty, ["Car"]) == [] and kitti_lines(Detections.empty(), empty, ["Car"]) == []
+    assert object_records(Detections.empty(), empty, ["Car"]) == []
+    assert kitti_lines(Detections.empty(), empty, ["Car"]) == []
     with pytest.raises(ShapeError):
         object_records(dets[:1], objs, ["Car"])
 
