@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
-common.pin_threads(common.threads_from_argv())
+if __name__ == "__main__":  # imported (run_all, tests): the importer pins
+    common.pin_threads(common.threads_from_argv())
 
 import argparse  # noqa: E402
 import threading  # noqa: E402

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
-common.pin_threads(common.threads_from_argv())
+if __name__ == "__main__":  # imported (run_all, tests): the importer pins
+    common.pin_threads(common.threads_from_argv())
 
 import argparse  # noqa: E402
 import time  # noqa: E402
@@ -38,8 +39,21 @@ def _inputs(cfg, pairs: list[common.Pair]) -> list[tuple[str, np.ndarray, np.nda
     return out
 
 
+def torch_profile(model, left: np.ndarray, right: np.ndarray, top: int = 10) -> list[dict]:
+    """Self CPU time per aten op of one eager run (torch.profiler): where PyTorch's time goes."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.no_grad(), profile(activities=[ProfilerActivity.CPU]) as prof:
+        model(torch.from_numpy(left), torch.from_numpy(right))
+    rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in rows) or 1.0
+    return [{"op": e.key, "self_ms": e.self_cpu_time_total / 1e3, "share": e.self_cpu_time_total / total,
+             "calls": int(e.count)} for e in rows[:top]]
+
+
 def compare_preset(checkpoint: Path, onnx_path: Path, pairs: list[common.Pair], *, repeats: int, threads: int,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, profile: bool = False) -> dict:
     """Time torch eager and onnxruntime on the same weights and inputs (see module docstring)."""
     import onnxruntime as ort
     import torch
@@ -71,7 +85,8 @@ def compare_preset(checkpoint: Path, onnx_path: Path, pairs: list[common.Pair], 
             n[which] = len(dets)
         counts.append((n["torch"], n["ort"]))
     t, o = common.percentiles(torch_ms), common.percentiles(ort_ms)
-    return {"preset": cfg.name, "checkpoint": str(checkpoint), "onnx": str(onnx_path), "threads": threads,
+    prof = torch_profile(model, *inputs[0][1:]) if profile else None
+    return {"torch_profile": prof, "preset": cfg.name, "checkpoint": str(checkpoint), "onnx": str(onnx_path), "threads": threads,
             "input_sizes": sorted({f"{x[1].shape[3]}x{x[1].shape[2]}" for x in inputs}),
             "pairs": len(inputs), "repeats": repeats, "torch_ms": t, "onnxruntime_ms": o,
             "ratio_torch_over_ort": t["p50"] / o["p50"],
@@ -91,7 +106,8 @@ def _kv(items: list[str] | None) -> dict[str, Path]:
 
 def run(presets: list[str], pairs: list[common.Pair], *, repeats: int, threads: int,
         checkpoints: dict[str, Path] | None = None, onnx: dict[str, Path] | None = None,
-        repeats_per_preset: dict[str, int] | None = None, pairs_per_preset: dict[str, int] | None = None) -> dict:
+        repeats_per_preset: dict[str, int] | None = None, pairs_per_preset: dict[str, int] | None = None,
+        profile: tuple[str, ...] = ()) -> dict:
     results = {}
     for preset in presets:
         ckpt = (checkpoints or {}).get(preset) or common.random_checkpoint(preset)
@@ -102,7 +118,8 @@ def run(presets: list[str], pairs: list[common.Pair], *, repeats: int, threads: 
             model = common.random_onnx(preset)
         n = (pairs_per_preset or {}).get(preset, len(pairs))
         results[preset] = compare_preset(ckpt, model, pairs[:n], threads=threads,
-                                         repeats=(repeats_per_preset or {}).get(preset, repeats))
+                                         repeats=(repeats_per_preset or {}).get(preset, repeats),
+                                         profile=preset in profile)
     return results
 
 
@@ -114,11 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--checkpoint", action="append", help="PRESET=CKPT (default: random weights, cached)")
     p.add_argument("--onnx", action="append", help="PRESET=MODEL.onnx, the export of that checkpoint")
+    p.add_argument("--profile", nargs="*", default=[], help="presets to profile once with torch.profiler")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     pairs = [common.demo_pair()] + (common.synthetic_pairs(args.pairs - 1) if args.pairs > 1 else [])
     res = run(args.presets, pairs, repeats=args.repeats, threads=args.threads,
-              checkpoints=_kv(args.checkpoint), onnx=_kv(args.onnx))
+              checkpoints=_kv(args.checkpoint), onnx=_kv(args.onnx), profile=tuple(args.profile))
     for preset, r in res.items():
         print(f"{preset}: torch p50 {r['torch_ms']['p50']:.1f} ms, onnxruntime p50 {r['onnxruntime_ms']['p50']:.1f} ms,"
               f" ratio {r['ratio_torch_over_ort']:.2f}x ({r['threads']} threads, inputs {r['input_sizes']})")

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
-common.pin_threads(common.threads_from_argv())
+if __name__ == "__main__":  # imported (run_all, tests): the importer pins
+    common.pin_threads(common.threads_from_argv())
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -513,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         return bench_ort_vs_torch.run(
             presets, ort_pairs, repeats=size["ort_repeats"], threads=threads, checkpoints=ckpts, onnx=onnx,
             repeats_per_preset={"paper": size["paper_ort_repeats"]},
-            pairs_per_preset={"paper": size["paper_ort_pairs"]})
+            pairs_per_preset={"paper": size["paper_ort_pairs"]}, profile=("tiny", "lite"))
 
     section("ort_vs_torch", ort_vs_torch)
 
