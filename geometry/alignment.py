@@ -115,6 +115,13 @@ def bilinear_sample(image: RowImage, u_px: np.ndarray, v_px: np.ndarray) -> tupl
     v_local = np.asarray(v_px) - image.row0
     inside = (u_px >= 0) & (u_px <= w - 1) & (v_local >= 0) & (v_local <= h - 1)
     m = int(np.prod(shape))
+    if len(shape) >= 2 and 0 < shape[-1] < 32767 and m // shape[-1] < 32767:
+        # the sample array itself is the 2D map (no copy when it is already float32)
+        map_u = np.asarray(u_px, dtype=np.float32).reshape(-1, shape[-1])
+        map_v = np.asarray(v_local, dtype=np.float32).reshape(-1, shape[-1])
+        out = cv2.remap(image.pixels, map_u, map_v, interpolation=cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(*shape, 3), inside
     rows = max(-(-m // _MAP_COLS), 1)
     if rows >= 32767:
         raise ShapeError(f"bilinear_sample: {m} samples exceed one remap call")
@@ -266,7 +273,9 @@ def photometric_cost(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray,
     valid = inside & mask[:, None, :]
     count = valid.sum(axis=-1)
     cost = np.einsum("nkp,nkp->nk", ssd, valid.astype(f32), dtype=np.float64) / np.maximum(count, 1)
-    too_near = np.any((z_pix < min_depth_m) & mask[:, None, :], axis=-1)
+    # the nearest pixel of a candidate is its depth plus the smallest offset of the object
+    min_dz = np.min(np.where(mask, dz_m, np.inf), axis=1, initial=np.inf)
+    too_near = z_candidates_m + np.where(np.isfinite(min_dz), min_dz, 0.0)[:, None] < min_depth_m
     return np.where((count >= max(min_pixels, 1)) & ~too_near, cost, np.inf), count
 
 

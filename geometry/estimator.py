@@ -480,8 +480,12 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     # Without a keypoint the viewpoint alone picks the corners, and near an edge-on face (two
     # corners within ``tie_px`` of the same edge) a small yaw error picks the wrong one: those
     # objects are solved again from yaws +-0.15 rad and the lowest cost is kept.
-    tie = _near_ties(state, local, left, right, opt.tie_px / left.fx)
-    retry = np.flatnonzero(valid & ~has_kp & tie & (state_init is None))
+    candidates = valid & ~has_kp
+    if state_init is None and candidates.any():
+        tie = _near_ties(state, local, left, right, opt.tie_px / left.fx)
+        retry = np.flatnonzero(candidates & tie)
+    else:
+        retry = np.zeros(0, dtype=np.int64)
     if retry.size:
         # both retry yaws in one batch: rows [0, r) start at +0.15 rad, rows [r, 2r) at -0.15 rad
         both = np.concatenate([retry, retry])
