@@ -138,3 +138,34 @@ def test_full_calib_translation_changes_locations() -> None:
     a = estimate_objects(dets, kitti, None, None, align=False, image_size=(1242, 375))
     b = estimate_objects(dets, plain, None, None, align=False, image_size=(1242, 375))
     assert 0.03 < np.linalg.norm(a.location - b.location) < 0.2
+
+
+def test_garbage_detections_never_raise_or_warn() -> None:
+    """Random boxes, keypoints, dimensions and viewpoints (many impossible): every row gets a
+    status, ok rows are finite, records are JSON-safe, and numpy emits no warning."""
+    import warnings
+
+    rng = np.random.default_rng(0)
+    n = 300
+    x1, y1 = rng.uniform(-50, 1300, n), rng.uniform(-20, 380, n)
+    w, h = rng.uniform(-5, 400, n), rng.uniform(-5, 200, n)
+    bl = np.c_[x1, y1, x1 + w, y1 + h]
+    shift = rng.uniform(-10, 150, n)
+    br = bl - np.c_[shift, np.zeros(n), shift, np.zeros(n)]
+    dets = Detections(scores=np.ones(n), labels=np.ones(n, dtype=np.int64), boxes_left=bl, boxes_right=br,
+                      dimensions=rng.uniform(-0.5, 5, (n, 3)), alpha=rng.uniform(-7, 7, n),
+                      keypoint_u=rng.uniform(-50, 1300, n), keypoint_corner=rng.integers(-1, 5, n),
+                      boundary_u=np.c_[x1 + rng.uniform(-20, 50, n), x1 + w + rng.uniform(-50, 20, n)])
+    left = rng.integers(0, 256, (375, 1242, 3), dtype=np.uint8)
+    right = rng.integers(0, 256, (375, 1242, 3), dtype=np.uint8)
+    stereo = RectifiedStereo(KITTI_P2, KITTI_P3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        objs = estimate_objects(dets, stereo, left, right)
+        recs = object_records(dets, objs, ["Car"])
+    assert set(np.unique(objs.status)) <= {"ok", "not_converged", "invalid_input"}
+    assert {"ok", "invalid_input"} <= set(np.unique(objs.status))
+    ok = objs.status == "ok"
+    assert np.all(np.isfinite(objs.location[ok])) and np.all(np.isfinite(objs.corners[ok]))
+    assert len(recs) == int(objs.valid.sum())
+    json.dumps(recs, allow_nan=False)
