@@ -55,7 +55,7 @@ from geometry.calib import RectifiedStereo
 from geometry.shapes import check_shape
 
 NUM_MEASUREMENTS = 7
-SLOT_NAMES = ("u_l", "v_t", "u_r", "v_b", "u_l_right", "u_r_right", "u_p_or_alpha")
+SLOT_NAMES = ("u_l", "v_t", "u_r", "v_b", "u_l_right", "u_r_right", "u_p", "alpha")  # residual slots
 
 STATUS_OK = "ok"
 STATUS_NOT_CONVERGED = "not_converged"
