@@ -86,7 +86,7 @@ def bench_preset(preset: str, checkpoint: Path, args, work: Path) -> dict:
               "input_hw": [int(left.shape[2]), int(left.shape[3])], "pair": pair.name,
               "detections": {"torch": len(run_torch(model, left, right)),
                              "onnxruntime": len(run_onnx(session, left, right))}}
-    if args.int8:
+    if args.int8 and preset in args.int8_presets:
         from export.quantize import calibration_pairs, quantize_int8
 
         calib_data = common.synthetic_dataset(8, seed=1)
@@ -119,6 +119,9 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--int8", action="store_true", help="also quantise and time the int8 graph")
+    # paper's calibration keeps every Conv activation of every calibration pair in memory
+    # (tens of GB at 2016x608): off unless asked for
+    p.add_argument("--int8-presets", nargs="+", default=["tiny", "lite"], help="presets to quantise (default tiny lite)")
     p.add_argument("--calibration-count", type=int, default=8)
     p.add_argument("--ap-data", default=None, help="KITTI-layout folder with labels: AP fp32 vs int8 (trained only)")
     p.add_argument("--json", default=None)
@@ -132,20 +135,25 @@ def main() -> int:
             work = Path(tmp) / preset
             work.mkdir()
             results.append(bench_preset(preset, ckpt, args, work))
-    for r in results:
-        lat = r["latency_ms"]
-        line = (f"{r['preset']:>5}: export {r['export_s']:.1f} s, {r['fp32_bytes'] / 1e6:.1f} MB fp32, input "
-                f"{r['input_hw'][1]}x{r['input_hw'][0]}; median torch {lat['torch']['p50']:.0f} ms, "
-                f"onnxruntime {lat['onnxruntime']['p50']:.0f} ms (torch/ort {r['torch_over_onnxruntime']:.2f})")
-        if "int8_bytes" in r:
-            line += (f"; int8 {r['int8_bytes'] / 1e6:.1f} MB, {lat['onnxruntime_int8']['p50']:.0f} ms "
-                     f"(fp32/int8 {r['fp32_over_int8']:.2f})")
-        if "ap_change_int8_minus_fp32" in r:
-            line += f"; AP change int8-fp32 {r['ap_change_int8_minus_fp32']}"
-        print(line)
-    if args.json:
-        common.write_json(Path(args.json), {"machine": common.machine_record(args.threads), "results": results})
+            _print(results[-1])
+            if args.json:  # after each preset, so a late failure keeps the earlier numbers
+                common.write_json(Path(args.json), {"machine": common.machine_record(args.threads),
+                                                    "results": results})
     return 0
+
+
+def _print(r: dict) -> None:
+    """One summary line per preset."""
+    lat = r["latency_ms"]
+    line = (f"{r['preset']:>5}: export {r['export_s']:.1f} s, {r['fp32_bytes'] / 1e6:.1f} MB fp32, input "
+            f"{r['input_hw'][1]}x{r['input_hw'][0]}; median torch {lat['torch']['p50']:.0f} ms, "
+            f"onnxruntime {lat['onnxruntime']['p50']:.0f} ms (torch/ort {r['torch_over_onnxruntime']:.2f})")
+    if "int8_bytes" in r:
+        line += (f"; int8 {r['int8_bytes'] / 1e6:.1f} MB, {lat['onnxruntime_int8']['p50']:.0f} ms "
+                 f"(fp32/int8 {r['fp32_over_int8']:.2f})")
+    if "ap_change_int8_minus_fp32" in r:
+        line += f"; AP change int8-fp32 {r['ap_change_int8_minus_fp32']}"
+    print(line, flush=True)
 
 
 if __name__ == "__main__":
