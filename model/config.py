@@ -130,12 +130,12 @@ PAPER = StereoRCNNConfig(name="paper")
 
 LITE = StereoRCNNConfig(
     name="lite", input_scale=0.6, short_side=None, max_side=None,
-    backbone_depth=18, width_multiplier=0.5, norm="gn", fpn_channels=96,
-    anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=96,
+    backbone_depth=18, width_multiplier=0.5, norm="gn", fpn_channels=64,
+    anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=64,
     rpn_pre_nms_top_n_train=600, rpn_pre_nms_top_n_test=400,
     rpn_post_nms_top_n_train=512, rpn_post_nms_top_n_test=100,
     rpn_batch_per_image=256, roi_canonical_size=134.4,
-    fc_dim=512, box_bg_iou_lo=0.0, box_batch_per_image=128, detections_per_image=50,
+    fc_dim=256, box_bg_iou_lo=0.0, box_batch_per_image=128, detections_per_image=50,
     keypoint_channels=64, keypoint_num_convs=4,
     optimizer="adamw", lr=1e-3, weight_decay=1e-4, epochs=20, warmup_iters=100, min_box_height_px=10.0)
 

@@ -163,10 +163,11 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
           val_limit: int | None = None, val_align: bool = False, lr: float | None = None,
           batch_size: int | None = None, optimizer: str | None = None, flip: bool = True,
           num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200, log_every: int = 10,
-          progress: bool = True) -> dict:
+          progress: bool = True, cache_images: bool = False) -> dict:
     """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
     "it_per_s"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
-    ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint."""
+    ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint.
+    ``cache_images`` keeps the decoded training images in memory (small datasets only)."""
     rank, world, local_rank = _distributed()
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -197,7 +198,7 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
         raise TrainError("batch size, --iters and --epochs must be positive")
 
     torch.manual_seed(seed + rank)
-    dataset = StereoKittiDataset(data, train_split, cfg, train=True, seed=seed)
+    dataset = StereoKittiDataset(data, train_split, cfg, train=True, seed=seed, cache=cache_images)
     sampler = None
     if world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank, shuffle=True, seed=seed)

@@ -73,11 +73,13 @@ class StereoKittiDataset(torch.utils.data.Dataset):
         train: compute targets, drop frames without a usable object, flip when ``cfg.flip``.
         seed: flips are drawn from ``np.random.default_rng([seed, epoch, index])`` (see
             :meth:`set_epoch`): reproducible and independent of worker processes.
+        cache: keep decoded images in memory (small datasets: PNG decoding is then paid once).
     """
 
     def __init__(self, root: str | Path, split: str | Path | None, cfg: StereoRCNNConfig, *, train: bool = True,
-                 seed: int = 0, limit: int | None = None) -> None:
+                 seed: int = 0, limit: int | None = None, cache: bool = False) -> None:
         self.folder = KittiFolder(root)
+        self._cache: dict[str, tuple[np.ndarray, np.ndarray]] | None = {} if cache else None
         self.cfg = cfg
         self.train = train
         self.seed = seed
@@ -108,8 +110,13 @@ class StereoKittiDataset(torch.utils.data.Dataset):
         """The sample at original resolution with numpy images and targets (no flip, no resize)."""
         fid = self.frame_ids[index]
         calib = self.folder.calib(fid)
-        sample = {"frame_id": fid, "left": self.folder.read_left(fid), "right": self.folder.read_right(fid),
-                  "P2": calib.P2, "P3": calib.P3, "flipped": False}
+        if self._cache is not None and fid in self._cache:
+            left, right = self._cache[fid]
+        else:
+            left, right = self.folder.read_left(fid), self.folder.read_right(fid)
+            if self._cache is not None:
+                self._cache[fid] = (left, right)
+        sample = {"frame_id": fid, "left": left, "right": right, "P2": calib.P2, "P3": calib.P3, "flipped": False}
         if self.train:
             h, w = sample["left"].shape[:2]
             sample["targets"] = frame_targets(self.folder.labels(fid), calib, (w, h), classes=self.cfg.classes,
