@@ -260,6 +260,16 @@ def efficiency(model_path: Path, threads: int, repeats: int, peak: dict, profile
             "profile": prof}
 
 
+def rescale(result: dict, peak_gflops: float) -> dict:
+    """Re-express an :func:`efficiency` result against another peak (e.g. the best of two GEMM runs)."""
+    result["peak_gflops"] = peak_gflops
+    result["efficiency"] = result["achieved_gflops"] / peak_gflops
+    result["efficiency_best"] = result["achieved_gflops_best"] / peak_gflops
+    if result.get("conv_kernels_gflops"):
+        result["conv_kernels_efficiency"] = result["conv_kernels_gflops"] / peak_gflops
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", action="append", required=True, help="ONNX model (repeat for several)")

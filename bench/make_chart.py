@@ -58,6 +58,7 @@ def _ort(ax, ovt: dict | None) -> None:
         ax.text(x, max(t[x], o[x]) * 1.15, f"{ovt[p]['ratio_torch_over_ort']:.2f}x", ha="center", fontsize=8)
     ax.set_xticks(list(xs), presets)
     ax.set_yscale("log")
+    ax.set_ylim(top=max(t + o) * 3)
     ax.set_ylabel("network ms, p50 (log)")
     ax.legend(fontsize=7)
 
@@ -72,10 +73,11 @@ def _eff(ax, eff: dict | None) -> None:
     whole = [100 * eff["models"][m]["efficiency"] for m in labels]
     conv = [100 * (eff["models"][m].get("conv_kernels_efficiency") or 0) for m in labels]
     ax.bar([x - 0.2 for x in xs], whole, 0.4, label="whole network", color="#1f77b4")
-    ax.bar([x + 0.2 for x in xs], conv, 0.4, label="inside conv/GEMM kernels", color="#9edae5")
+    ax.bar([x + 0.2 for x in xs], conv, 0.4, label="inside conv/GEMM kernels (int8 ones exceed the fp32 peak)",
+           color="#9edae5")
     ax.axhline(60, color="k", ls="--", lw=1, label="target 60 %")
     ax.set_xticks(list(xs), labels)
-    ax.set_ylabel(f"% of {eff['gemm_peak']['peak_gflops']:.0f} GFLOP/s")
+    ax.set_ylabel(f"% of {eff.get('peak_used_gflops', eff['gemm_peak']['peak_gflops']):.0f} GFLOP/s")
     ax.legend(fontsize=7)
 
 
@@ -96,6 +98,8 @@ def _load(ax, ld: dict | None) -> None:
             if r["rejected_503"]:
                 ax.annotate(f"{r['rejected_503']}x503", (r["clients"], r["throughput_rps"]), fontsize=7,
                             textcoords="offset points", xytext=(3, 5 + 8 * i))
+    ax.set_ylim(bottom=0)
+    ax2.set_ylim(bottom=0)
     ax.set_xlabel("concurrent clients")
     ax.set_ylabel("throughput (200s per s)")
     ax2.set_ylabel("p95 latency of 200s, ms")

@@ -56,8 +56,8 @@ def sizes(quick: bool) -> dict:
                 "paper_ort_pairs": 1, "paper_ort_repeats": 1, "eff_repeats": 2, "paper_eff_repeats": 1,
                 "load_clients": [1, 6], "load_duration_s": 4.0, "geometry_frames": 3, "eval_frames": 300,
                 "synth_frames": 2, "gemm_size": 1024}
-    return {"synthetic": 20, "demo_repeats": 10, "paper_synthetic": 4, "ort_pairs": 4, "ort_repeats": 3,
-            "paper_ort_pairs": 2, "paper_ort_repeats": 1, "eff_repeats": 10, "paper_eff_repeats": 2,
+    return {"synthetic": 20, "demo_repeats": 10, "paper_synthetic": 2, "ort_pairs": 4, "ort_repeats": 3,
+            "paper_ort_pairs": 1, "paper_ort_repeats": 2, "eff_repeats": 10, "paper_eff_repeats": 1,
             "load_clients": [1, 4, 12], "load_duration_s": 15.0, "geometry_frames": 20, "eval_frames": 3769,
             "synth_frames": 5, "gemm_size": 2048}
 
@@ -244,6 +244,11 @@ def render_report(results: dict) -> str:
               "model was not in the tree when this ran). Its timings are valid for the architecture, but an "
               "untrained network keeps its full proposal budget and emits many low-quality objects, so the "
               "geometry stages work on more objects than a trained model would, and AP figures mean nothing."]
+    mp = results.get("merged_paper")
+    if mp:
+        L += ["", f"> **paper rows from an earlier run.** The paper preset's rows ({', '.join(mp['items'])}) were "
+              f"measured by an earlier `run_all.py` on this machine at {mp['time_utc']} UTC (load average "
+              f"{mp['load_average']}), not in this run; every other figure is from this run."]
     if results.get("errors"):
         L += ["", "**Sections that failed in this run:**", ""]
         L += [f"- `{k}`: {v}" for k, v in results["errors"].items()]
@@ -293,7 +298,8 @@ def render_report(results: dict) -> str:
         L += [f"GEMM {pk['size']}x{pk['size']}, {pk['threads']} threads: numpy {pk['numpy_gflops']:.1f} GFLOP/s, "
               f"onnxruntime {pk['onnxruntime_gflops']:.1f} GFLOP/s (best of 5; medians {pk['numpy_gflops_median']:.1f} / "
               f"{pk['onnxruntime_gflops_median']:.1f}); again at the end: numpy {_f(pk2.get('numpy_gflops'))}, "
-              f"onnxruntime {_f(pk2.get('onnxruntime_gflops'))} GFLOP/s. Peak used: **{pk['peak_gflops']:.1f} GFLOP/s**.", "",
+              f"onnxruntime {_f(pk2.get('onnxruntime_gflops'))} GFLOP/s. Peak used (the higher of the two): "
+              f"**{eff.get('peak_used_gflops', pk['peak_gflops']):.1f} GFLOP/s**.", "",
               "| model | input | GFLOP/pair (Conv / ConvT / Gemm / MatMul) | network p50 ms (best) | GFLOP/s | % of peak (best) | "
               "conv+GEMM kernels: % of node time, GFLOP/s inside them, % of peak |",
               "|---|---|---|---|---|---|---|"]
@@ -306,6 +312,12 @@ def render_report(results: dict) -> str:
                      f"{100 * r['efficiency']:.1f} % ({100 * r['efficiency_best']:.1f} %) | "
                      f"{100 * (r['conv_kernels_time_share'] or 0):.0f} %, {_f(r['conv_kernels_gflops'])}, "
                      f"{100 * (r['conv_kernels_efficiency'] or 0):.0f} % |")
+        peak_used = eff.get("peak_used_gflops", pk["peak_gflops"])
+        budget = (TARGETS["e2e_p50_ms"] / 1e3) * (1 - TARGETS["overhead_share"]) * TARGETS["efficiency"] * peak_used
+        lite_g = _get(eff, "models", "lite_fp32", "flops", "gflops")
+        L += ["", f"FLOP budget implied by the targets on this machine: 250 ms x (1 - 15 % overhead) x 60 % of "
+              f"{peak_used:.0f} GFLOP/s = **{budget:.1f} GFLOP per pair**"
+              + (f"; lite as measured needs {lite_g:.1f} GFLOP ({lite_g / budget:.2f}x the budget)." if lite_g else ".")]
         for label, r in eff["models"].items():
             L += ["", f"Profile of `{label}` (onnxruntime profiler, served session options, {r['profile']['runs']} runs, "
                   f"node time {r['profile']['node_ms_per_run']:.0f} ms per run):", ""]
@@ -415,6 +427,30 @@ def write_report(results: dict, out: Path) -> None:
     out.write_text(render_report(results) + "\n" + HAND_WRITTEN_MARK + "\n\n" + notes)
 
 
+def merge_paper(results: dict, earlier: dict, source: Path) -> None:
+    """Copy the paper rows of an earlier run into ``results`` (the slow preset need not be re-measured
+    when only the lite model changed); the report names the run they come from."""
+    items = []
+    if _get(earlier, "e2e", "paper_fp32") and results.get("e2e") is not None:
+        results["e2e"]["paper_fp32"] = earlier["e2e"]["paper_fp32"]
+        items.append("e2e")
+    if _get(earlier, "ort_vs_torch", "paper") and results.get("ort_vs_torch") is not None:
+        results["ort_vs_torch"]["paper"] = earlier["ort_vs_torch"]["paper"]
+        items.append("ort_vs_torch")
+    if _get(earlier, "efficiency", "models", "paper_fp32") and results.get("efficiency") is not None:
+        results["efficiency"]["models"]["paper_fp32"] = earlier["efficiency"]["models"]["paper_fp32"]
+        items.append("efficiency")
+    ms = _get(earlier, "model_stats", "result")
+    if ms and _get(results, "model_stats", "result") is not None:
+        have = {r["preset"] for r in results["model_stats"]["result"]}
+        results["model_stats"]["result"] += [r for r in ms if r["preset"] not in have]
+        items.append("model_stats")
+    if _get(earlier, "models", "paper_fp32"):
+        results["models"]["paper_fp32"] = earlier["models"]["paper_fp32"]
+    results["merged_paper"] = {"source": str(source), "time_utc": _get(earlier, "machine_start", "time_utc"),
+                               "load_average": _get(earlier, "machine_start", "load_average"), "items": items}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes: a few minutes, for development")
@@ -429,6 +465,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chart", type=Path, default=common.REPO / "docs" / "benchmarks.png")
     p.add_argument("--json", type=Path, default=common.CACHE / "results.json")
     p.add_argument("--from-json", type=Path, help="only re-render the report from an earlier results.json")
+    p.add_argument("--merge-paper", type=Path,
+                   help="with --skip paper: take the paper rows from this earlier results.json (labelled as such)")
     args = p.parse_args(argv)
 
     import make_chart
@@ -529,8 +567,13 @@ def main(argv: list[str] | None = None) -> int:
         if paper:
             out["models"]["paper_fp32"] = bench_efficiency.efficiency(paper, threads, size["paper_eff_repeats"], peak,
                                                                       profile_runs=1)
-        # the peak once more at the end: the machine is shared, the spread says how much that matters
+        # the peak once more at the end: the machine is shared, the spread says how much that matters;
+        # the higher of the two is the machine's limit (the conservative choice for the efficiency)
         out["gemm_peak_after"] = bench_efficiency.gemm_peak(threads, size["gemm_size"])
+        best = max(peak["peak_gflops"], out["gemm_peak_after"]["peak_gflops"])
+        for r in out["models"].values():
+            bench_efficiency.rescale(r, best)
+        out["peak_used_gflops"] = best
         return out
 
     section("efficiency", efficiency)
@@ -557,6 +600,8 @@ def main(argv: list[str] | None = None) -> int:
 
     results["machine_end"] = common.machine_record(threads)
     results["total_seconds"] = time.perf_counter() - t_start
+    if args.merge_paper and not with_paper:
+        merge_paper(results, common.read_json(args.merge_paper), args.merge_paper)
     common.write_json(args.json, results)
     write_report(results, args.out)
     make_chart.chart(results, args.chart)
