@@ -24,6 +24,13 @@ def _e2e(ax, e2e: dict | None) -> None:
         ax.text(0.5, 0.5, "not run", ha="center", transform=ax.transAxes)
         return
     labels = list(e2e)
+    # a model more than 10x slower than the fastest (paper) would flatten the others: named in the title
+    fastest = min(e2e[label]["all"]["client_ms"]["p50"] or float("inf") for label in labels)
+    slow = [label for label in labels if (e2e[label]["all"]["client_ms"]["p50"] or 0) > 10 * fastest]
+    if slow:
+        labels = [label for label in labels if label not in slow]
+        ax.set_title("1. /detect end to end, p50 per stage ("
+                     + ", ".join(f"{s}: {e2e[s]['all']['client_ms']['p50'] / 1e3:.1f} s" for s in slow) + ")")
     bottoms = [0.0] * len(labels)
     for stage in STAGES + ("other",):
         vals = []
@@ -38,8 +45,6 @@ def _e2e(ax, e2e: dict | None) -> None:
         bottoms = [b + v for b, v in zip(bottoms, vals)]
     ax.axhline(250, color="k", ls="--", lw=1, label="target 250 ms (lite fp32)")
     ax.set_ylabel("ms (client p50 = bar height)")
-    if max(bottoms) > 2000:
-        ax.set_yscale("log")
     ax.legend(fontsize=7)
 
 
