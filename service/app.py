@@ -20,7 +20,7 @@ from fastapi import FastAPI
 from service.detector import Detector
 from service.errors import install_error_handlers
 from service.limits import InferenceLimiter
-from service.middleware import BodyLimitMiddleware, CatchAllMiddleware, MetricsMiddleware
+from service.middleware import AdmissionMiddleware, BodyLimitMiddleware, CatchAllMiddleware, MetricsMiddleware
 from service.routers import detect, health, metrics
 from service.settings import ServiceSettings, get_settings
 from service.telemetry import ServiceMetrics
@@ -82,6 +82,7 @@ def create_app(settings: ServiceSettings | None = None, *,
     # added last = outermost: metrics also see the 413s that the body limit sends itself and the
     # 500s of the catch-all
     app.add_middleware(CatchAllMiddleware)
+    app.add_middleware(AdmissionMiddleware, get_limiter=lambda: app.state.limiter)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(MetricsMiddleware, metrics=service_metrics)
     return app

@@ -45,20 +45,27 @@ class InferenceLimiter:
             self.metrics.inferences_running.set(self._running)
             self.metrics.inferences_queued.set(self._admitted - self._running)
 
-    @asynccontextmanager
-    async def admit(self) -> AsyncIterator[None]:
-        """Reserve a place (running or queued) or raise the 503 :class:`ServiceError`."""
+    def try_admit(self) -> None:
+        """Take a place (running or queued) or raise the 503 :class:`ServiceError`; pair with :meth:`release`."""
         if self._admitted >= self.max_concurrent + self.max_queue:
             if self.metrics is not None:
                 self.metrics.rejected.inc()
             raise saturated(self.retry_after_s)
         self._admitted += 1
         self._publish()
+
+    def release(self) -> None:
+        self._admitted -= 1
+        self._publish()
+
+    @asynccontextmanager
+    async def admit(self) -> AsyncIterator[None]:
+        """:meth:`try_admit` ... :meth:`release` around a block."""
+        self.try_admit()
         try:
             yield
         finally:
-            self._admitted -= 1
-            self._publish()
+            self.release()
 
     async def run(self, fn: Callable[..., T], *args) -> T:
         """Run ``fn(*args)`` in a worker thread once a slot is free (call inside :meth:`admit`)."""

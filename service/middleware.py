@@ -11,6 +11,7 @@ import logging
 import time
 from typing import Any, Awaitable, Callable
 
+from service.errors import ServiceError
 from service.telemetry import ServiceMetrics
 
 Scope = dict[str, Any]
@@ -99,6 +100,44 @@ class BodyLimitMiddleware:
             await self._send_413(send)
 
 
+ROUTE_HINT_KEY = "stereo_rcnn.route"
+
+
+class AdmissionMiddleware:
+    """Admit a POST to an inference route into the bounded queue *before* its body is read.
+
+    A request the queue has no place for gets its 503 (``Retry-After``) at once: its multipart body
+    is never parsed or spooled, which keeps the CPU for the admitted requests under overload. An
+    admitted request keeps its place until its response is sent; the handler then waits for one
+    of the ``max_concurrent`` slots (``InferenceLimiter.run``).
+    """
+
+    def __init__(self, app: ASGIApp, get_limiter: Callable[[], Any], paths: tuple[str, ...] = ("/detect",)) -> None:
+        self.app = app
+        self.get_limiter = get_limiter
+        self.paths = frozenset(paths)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") != "POST" or scope.get("path") not in self.paths:
+            await self.app(scope, receive, send)
+            return
+        scope[ROUTE_HINT_KEY] = scope["path"]
+        limiter = self.get_limiter()
+        try:
+            limiter.try_admit()
+        except ServiceError as exc:
+            body = json.dumps({"error": {"code": exc.code, "message": exc.message, "field": exc.field}}).encode()
+            headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+            headers += [(k.lower().encode(), v.encode()) for k, v in exc.headers.items()]
+            await send({"type": "http.response.start", "status": exc.status, "headers": headers})
+            await send({"type": "http.response.body", "body": body})
+            return
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            limiter.release()
+
+
 class MetricsMiddleware:
     """Count requests by (method, route template, status), time them, track requests in flight."""
 
@@ -126,7 +165,7 @@ class MetricsMiddleware:
             self.metrics.in_flight.dec()
             route = scope.get("route")
             # the route template, not the raw path: unknown paths must not create new series
-            route_label = getattr(route, "path", None) or "unmatched"
+            route_label = getattr(route, "path", None) or scope.get(ROUTE_HINT_KEY) or "unmatched"
             self.metrics.requests.labels(method=scope.get("method", ""), route=route_label,
                                          status=str(status)).inc()
             self.metrics.request_seconds.labels(route=route_label).observe(time.perf_counter() - t0)

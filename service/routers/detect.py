@@ -4,8 +4,9 @@ Checks run cheapest first, and all of them before any pixel is decoded: content 
 body limit (413, in :class:`service.middleware.BodyLimitMiddleware`), missing or mistyped fields
 (422), the parts' content types (415), the calibration (422), empty or non-image uploads (400),
 sizes from the PNG/JPEG headers against the limits (413), left/right size mismatch and a size too
-small for the network (422). Then a place in the bounded inference queue (503 when full), and
-decode + network + geometry in a worker thread.
+small for the network (422). The place in the bounded inference queue (503 when full) is taken
+before all of that, before the body is even read (:class:`service.middleware.AdmissionMiddleware`);
+here the request waits for a slot, then decode + network + geometry run in a worker thread.
 """
 
 from __future__ import annotations
@@ -134,9 +135,9 @@ async def detect(
         raise ServiceError(422, "image_too_small", f"left: {exc}", "left") from None
     do_align = settings.align if align is None else align
     threshold = settings.score_threshold if score_threshold is None else score_threshold
-    async with limiter.admit():
-        result, timing = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
-                                           do_align, threshold)
+    # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
+    result, timing = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
+                                       do_align, threshold)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))

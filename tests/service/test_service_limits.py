@@ -196,3 +196,31 @@ def test_body_limit_over_a_real_socket(contract_model, scene) -> None:
             resp = c.post("/detect", files=detect_files(big, big, scene["calib"]))
             assert resp.status_code == 413 and resp.json()["error"]["code"] == "payload_too_large"
         assert c.get("/healthz").status_code == 200
+
+
+def test_saturated_request_is_refused_before_its_body_is_read(contract_model, scene) -> None:
+    """With the queue full, a /detect gets 503 without one byte of its body read or parsed."""
+    app = create_app(ServiceSettings(model=contract_model, max_concurrent=1, max_queue=0, retry_after_s=2))
+    body, content_type = _multipart(scene)
+    consumed = []
+
+    async def stream():
+        for i in range(0, len(body), 1000):
+            consumed.append(i)
+            yield body[i:i + 1000]
+
+    async def go():
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as client:
+                app.state.limiter.try_admit()  # the one place is taken
+                busy = await client.post("/detect", content=stream(), headers={"content-type": content_type})
+                app.state.limiter.release()
+                metrics = (await client.get("/metrics")).text
+                return busy, metrics
+
+    busy, metrics = asyncio.run(go())
+    assert busy.status_code == 503 and busy.headers["retry-after"] == "2"
+    assert busy.json()["error"]["code"] == "saturated"
+    assert consumed == []
+    assert 'stereo_rcnn_requests_total{method="POST",route="/detect",status="503"} 1.0' in metrics
