@@ -155,10 +155,14 @@ def test_e2e_and_load_against_a_real_serve_process_which_is_stopped(contract_onn
         return real_enter(self)
 
     monkeypatch.setattr(common.Server, "__enter__", spy)
-    res = bench_e2e.run({"contract": contract_onnx}, [], common.demo_pair(), demo_repeats=2, threads=1, progress=False)
+    import cv2
+
+    demo = common.demo_pair()
+    height, width = cv2.imread(str(demo.left_path)).shape[:2]
+    res = bench_e2e.run({"contract": contract_onnx}, [], demo, demo_repeats=2, threads=1, progress=False)
     r = res["contract"]
     assert r["demo"]["requests"] == 2 and r["demo"]["errors"] == 0
-    assert r["all"]["stages_ms"]["network"]["p50"] > 0 and r["image"] == {"width": 1242, "height": 375}
+    assert r["all"]["stages_ms"]["network"]["p50"] > 0 and r["image"] == {"width": width, "height": height}
     load = bench_load.run(contract_onnx, clients=[3], duration_s=1.5, max_queue=0, configs=((1, 1),))
     row = load["results"][0]
     assert row["ok"] > 0 and row["other_errors"] == 0
