@@ -12,7 +12,8 @@ same way. With ``--ap-data DIR`` and a trained checkpoint, ``stereo-rcnn predict
 AP difference is reported.
 
     python bench/bench_export.py [--presets tiny lite paper] [--repeats 5] [--threads 2] [--int8]
-        [--checkpoint lite=CKPT] [--ap-data DIR] [--json OUT]
+        [--checkpoint lite=CKPT] [--ap-data DIR [--ap-split val] [--ap-frames N]]
+        [--calibration-data DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -52,13 +53,28 @@ def _alternate(fns: dict, repeats: int) -> dict[str, list[float]]:
     return times
 
 
-def _ap(model: Path, data: Path, work: Path, threads: int) -> dict:
-    """Car R40 AP (moderate) of one graph through the user-facing predict + evaluate commands."""
+def _ap_split(data: Path, split: str, frames: int | None, work: Path) -> Path:
+    """A list file of the evaluated frames: the split's ids (or every labelled frame), the first N."""
+    from geometry.dataset import KittiFolder
+
+    folder = KittiFolder(data)
+    try:
+        ids = folder.split_ids(split)
+    except ValueError:  # no ImageSets yet: every frame of the folder
+        ids = folder.split_ids(None)
+    ids = ids[:frames] if frames else ids
+    path = work / "ap_split.txt"
+    path.write_text("".join(f"{i}\n" for i in ids))
+    return path
+
+
+def _ap(model: Path, data: Path, split_file: Path, work: Path) -> dict:
+    """Car R40 AP of one graph through the user-facing predict + evaluate commands."""
     pred, metrics = work / f"pred_{model.stem}", work / f"metrics_{model.stem}.json"
     env_cmd = [sys.executable, "-m", "stereo_rcnn"]
-    subprocess.run(env_cmd + ["predict", "--model", str(model), "--data", str(data), "--split", "val",
+    subprocess.run(env_cmd + ["predict", "--model", str(model), "--data", str(data), "--split", str(split_file),
                               "--out", str(pred)], check=True, cwd=common.REPO)
-    subprocess.run(env_cmd + ["evaluate", "--gt", str(data), "--split", "val", "--pred", str(pred),
+    subprocess.run(env_cmd + ["evaluate", "--gt", str(data), "--split", str(split_file), "--pred", str(pred),
                               "--json", str(metrics)], check=True, cwd=common.REPO)
     r40 = json.loads(metrics.read_text())["Car"]["R40"]
     return {k: r40[k] for k in ("2d@0.7", "bev@0.5", "3d@0.5", "3d@0.7") if k in r40}
@@ -89,7 +105,7 @@ def bench_preset(preset: str, checkpoint: Path, args, work: Path) -> dict:
     if args.int8 and preset in args.int8_presets:
         from export.quantize import calibration_pairs, quantize_int8
 
-        calib_data = common.synthetic_dataset(8, seed=1)
+        calib_data = Path(args.calibration_data) if args.calibration_data else common.synthetic_dataset(8, seed=1)
         t0 = time.perf_counter()
         q = quantize_int8(out, work / f"{preset}.int8.onnx", calibration_pairs(calib_data, cfg, args.calibration_count))
         result["int8_quantize_s"] = time.perf_counter() - t0
@@ -100,7 +116,11 @@ def bench_preset(preset: str, checkpoint: Path, args, work: Path) -> dict:
         if args.ap_data and preset in args.trained:
             ap_work = work / "ap"
             ap_work.mkdir(exist_ok=True)
-            ap32, ap8 = _ap(out, Path(args.ap_data), ap_work, args.threads), _ap(Path(q["path"]), Path(args.ap_data), ap_work, args.threads)
+            data = Path(args.ap_data)
+            split_file = _ap_split(data, args.ap_split, args.ap_frames, ap_work)
+            ap32 = _ap(out, data, split_file, ap_work)
+            ap8 = _ap(Path(q["path"]), data, split_file, ap_work)
+            result["ap_frames"] = len(split_file.read_text().split())
             result["ap_fp32"], result["ap_int8"] = ap32, ap8
             result["ap_change_int8_minus_fp32"] = {k: [float(b - a) for a, b in zip(ap32[k], ap8[k])] for k in ap32}
     times = _alternate(fns, args.repeats)
@@ -124,6 +144,10 @@ def main() -> int:
     p.add_argument("--int8-presets", nargs="+", default=["tiny", "lite"], help="presets to quantise (default tiny lite)")
     p.add_argument("--calibration-count", type=int, default=8)
     p.add_argument("--ap-data", default=None, help="KITTI-layout folder with labels: AP fp32 vs int8 (trained only)")
+    p.add_argument("--ap-split", default="val", help="split of --ap-data to evaluate (default val)")
+    p.add_argument("--ap-frames", type=int, default=None, help="evaluate the first N frames of the split only")
+    p.add_argument("--calibration-data", default=None,
+                   help="KITTI-layout folder to calibrate int8 on (default: synthetic frames)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     given = dict(item.split("=", 1) for item in args.checkpoint)
