@@ -1,8 +1,8 @@
 """`stereo-rcnn export` per preset: export time, file size, onnxruntime against PyTorch latency on
 the same pair, and the int8 graph's size, latency and (with a trained model) AP change.
 
-For each preset: a checkpoint (``--checkpoint PRESET=CKPT``; default the cached random-weight one
-of bench/common.py, fine for timing) is exported afresh with :func:`export.onnx_export.export_checkpoint`
+For each preset: a checkpoint (``--checkpoint PRESET=CKPT``; default random weights of the preset
+as the code defines it now, fine for timing) is exported afresh with :func:`export.onnx_export.export_checkpoint`
 (timed: torch.export + ONNX conversion + metadata), then PyTorch (eval, no_grad) and onnxruntime
 (``intra_op_num_threads=T``) run the same network input (the demo pair resized and padded per the
 preset) alternately, ``--repeats`` times each after one warm-up. With ``--int8`` the graph is also
@@ -80,6 +80,22 @@ def _ap(model: Path, data: Path, split_file: Path, work: Path) -> dict:
     return {k: r40[k] for k in ("2d@0.7", "bev@0.5", "3d@0.5", "3d@0.7") if k in r40}
 
 
+def _random_checkpoint(preset: str, work: Path) -> Path:
+    """A checkpoint of the preset as the code defines it now (seed 0 weights). Not the cached one
+    of bench/common.py: that keeps the config it was made with, and presets change."""
+    import torch
+
+    from model.config import config_to_dict, get_preset
+    from model.stereo_rcnn import build_model
+
+    torch.manual_seed(0)
+    cfg = get_preset(preset)
+    path = work / f"{preset}_random.pt"
+    torch.save({"model": build_model(cfg).state_dict(), "config": config_to_dict(cfg), "optimizer": None,
+                "epoch": 0, "step": 0, "uncertainty": {}, "metrics": {}}, path)
+    return path
+
+
 def bench_preset(preset: str, checkpoint: Path, args, work: Path) -> dict:
     import numpy as np
     import torch
@@ -155,9 +171,9 @@ def main() -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="bench_export_") as tmp:
         for preset in tqdm(args.presets, desc="bench export", unit="preset"):
-            ckpt = Path(given[preset]) if preset in given else common.random_checkpoint(preset)
             work = Path(tmp) / preset
             work.mkdir()
+            ckpt = Path(given[preset]) if preset in given else _random_checkpoint(preset, work)
             results.append(bench_preset(preset, ckpt, args, work))
             _print(results[-1])
             if args.json:  # after each preset, so a late failure keeps the earlier numbers
