@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from export.onnx_export import ExportError, read_metadata, set_metadata
 from geometry.dataset import KittiFolder
-from model.config import StereoRCNNConfig, config_from_dict
+from model.config import StereoRCNNConfig
 
 
 class CalibrationError(ExportError):
@@ -104,12 +104,4 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list
             "num_quantized_conv": num_q}
 
 
-def config_of(model_path: str | Path) -> StereoRCNNConfig:
-    """The preset stored in an exported graph's metadata."""
-    meta = read_metadata(model_path)
-    if "stereo_rcnn.config" not in meta:
-        raise ExportError(f"{model_path}: no stereo_rcnn.config metadata (not exported by stereo-rcnn)")
-    return config_from_dict(json.loads(meta["stereo_rcnn.config"]))
-
-
-__all__ = ["CalibrationError", "calibration_pairs", "quantize_int8", "config_of"]
+__all__ = ["CalibrationError", "calibration_pairs", "quantize_int8"]

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 
+import cv2
 import numpy as np
 import onnx
 import pytest
@@ -82,8 +83,6 @@ def test_parity_on_more_sizes_including_tiny_images(exported) -> None:
     frame = render_frame(np.random.default_rng(3), SynthSettings(image_scale=0.5))
     pairs = []
     for width, height in ((1242, 375), (400, 240), (200, 150)):
-        import cv2
-
         left = cv2.resize(frame.left, (width, height), interpolation=cv2.INTER_AREA)
         right = cv2.resize(frame.right, (width, height), interpolation=cv2.INTER_AREA)
         pairs.append((f"{width}x{height}", *network_inputs(left, right, cfg)))
