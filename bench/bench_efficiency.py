@@ -260,6 +260,37 @@ def efficiency(model_path: Path, threads: int, repeats: int, peak: dict, profile
             "profile": prof}
 
 
+def pair_feeds(model_path: Path, pairs: list[common.Pair]) -> list[dict[str, np.ndarray]]:
+    """Network inputs of ``pairs`` per the model's input policy (the service's preprocessing)."""
+    from geometry.dataset import read_rgb
+    from service.detector import Detector
+
+    policy = Detector(model_path, intra_op_threads=1).info.input_policy
+    return [{"left": policy.to_tensor(read_rgb(p.left_path)), "right": policy.to_tensor(read_rgb(p.right_path))}
+            for p in pairs]
+
+
+def compare_networks(baseline: Path, other: Path, feeds: list[dict[str, np.ndarray]], threads: int,
+                     repeats: int) -> dict:
+    """Two graphs (e.g. fp32 and int8) on the same inputs, alternating run by run so that machine
+    load hits both alike; ``speedup`` = baseline p50 / other p50."""
+    sessions = {"baseline": _session(baseline, threads), "other": _session(other, threads)}
+    for sess in sessions.values():
+        sess.run(None, feeds[0])
+    times: dict[str, list[float]] = {"baseline": [], "other": []}
+    for rep in range(repeats):
+        for i, feed in enumerate(feeds):
+            order = ("baseline", "other") if (rep + i) % 2 == 0 else ("other", "baseline")
+            for name in order:
+                t0 = time.perf_counter()
+                sessions[name].run(None, feed)
+                times[name].append((time.perf_counter() - t0) * 1e3)
+    b, o = common.percentiles(times["baseline"]), common.percentiles(times["other"])
+    return {"baseline": str(baseline), "other": str(other), "threads": threads, "pairs": len(feeds),
+            "repeats": repeats, "baseline_ms": b, "other_ms": o, "speedup": b["p50"] / o["p50"],
+            "load_average_after": common.load_average()}
+
+
 def rescale(result: dict, peak_gflops: float) -> dict:
     """Re-express an :func:`efficiency` result against another peak (e.g. the best of two GEMM runs)."""
     result["peak_gflops"] = peak_gflops

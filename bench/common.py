@@ -172,23 +172,37 @@ def default_int8_onnx() -> Path | None:
 
 
 def random_checkpoint(preset: str, seed: int = 0) -> Path:
-    """A random-init checkpoint of a preset (cached): the same weights for torch and onnxruntime."""
+    """A random-init checkpoint of a preset (cached): the same weights for torch and onnxruntime.
+
+    The cache is checked against the preset as it is now (a sidecar ``.config.json``): when the model
+    owner changes a preset, the checkpoint and everything exported from it are rebuilt."""
+    from model.config import config_to_dict, get_preset
+
+    cfg = get_preset(preset)
+    wanted = json.dumps(config_to_dict(cfg), sort_keys=True)
     path = CACHE / "models" / f"{preset}_random_s{seed}.pt"
-    if path.is_file():
+    sidecar = path.with_suffix(".config.json")
+    if path.is_file() and sidecar.is_file() and sidecar.read_text() == wanted:
         return path
     import torch
 
-    from model.config import config_to_dict, get_preset
     from model.stereo_rcnn import build_model
 
+    if path.is_file() and not sidecar.is_file():
+        # made before the sidecar existed: compare the stored config once
+        stored = torch.load(path, map_location="cpu", weights_only=False).get("config", {})
+        if json.dumps(stored, sort_keys=True) == wanted:
+            sidecar.write_text(wanted)
+            return path
+    print(f"building random-weight {preset} checkpoint {path} (preset changed or not cached)", file=sys.stderr)
     torch.manual_seed(seed)
-    cfg = get_preset(preset)
     model = build_model(cfg).eval()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": None, "epoch": 0,
                 "step": 0, "uncertainty": {}, "metrics": {}}, tmp)
     tmp.replace(path)
+    sidecar.write_text(wanted)
     return path
 
 

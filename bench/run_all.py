@@ -171,11 +171,15 @@ def evaluate_targets(results: dict) -> list[dict]:
     i8 = e2e.get("lite_int8") or {}
     n_fp, n_i8 = _get(lite, "all", "stages_ms", "network", "p50"), _get(i8, "all", "stages_ms", "network", "p50")
     c_fp, c_i8 = _get(lite, "all", "client_ms", "p50"), _get(i8, "all", "client_ms", "p50")
-    speed = (n_fp / n_i8) if n_fp and n_i8 else None
-    row("int8 vs fp32 speed-up, lite (network stage p50)", ">= 1.5x", _f(speed, "{:.2f}x", None) if speed else None,
+    alt = _get(results, "efficiency", "int8_vs_fp32")
+    speed = alt["speedup"] if alt else ((n_fp / n_i8) if n_fp and n_i8 else None)
+    how = (f"network alone, fp32 and int8 alternating on {alt['pairs']} pairs x {alt['repeats']}: "
+           f"{alt['baseline_ms']['p50']:.0f} vs {alt['other_ms']['p50']:.0f} ms; " if alt else "network stage of section 1; ")
+    row("int8 vs fp32 speed-up, lite (network p50)", ">= 1.5x", _f(speed, "{:.2f}x", None) if speed else None,
         speed is not None and speed >= TARGETS["int8_speedup"],
-        "python bench/bench_e2e.py --model LITE.onnx --model LITE.int8.onnx",
-        f"end-to-end p50 ratio {_f(c_fp / c_i8 if c_fp and c_i8 else None, '{:.2f}')}x")
+        "python bench/run_all.py (efficiency: int8_vs_fp32)",
+        how + f"section 1 (one server after the other): network {_f(n_fp / n_i8 if n_fp and n_i8 else None, '{:.2f}')}x, "
+        f"end to end {_f(c_fp / c_i8 if c_fp and c_i8 else None, '{:.2f}')}x")
     acc = results.get("int8_accuracy")
     random_weights = _get(results, "models", "lite_fp32", "random_weights") or _get(results, "models", "lite_int8",
                                                                                      "random_weights")
@@ -564,6 +568,11 @@ def main(argv: list[str] | None = None) -> int:
         out = {"gemm_peak": peak, "models": {}}
         out["models"]["lite_fp32"] = bench_efficiency.efficiency(lite, threads, size["eff_repeats"], peak)
         out["models"]["lite_int8"] = bench_efficiency.efficiency(int8, threads, size["eff_repeats"], peak)
+        # int8 against fp32 alternating run by run on the same inputs: the speed-up target's figure
+        # (section 1 measures the two servers one after the other, at whatever load each met)
+        feeds = bench_efficiency.pair_feeds(lite, [demo] + pairs[:3])
+        out["int8_vs_fp32"] = bench_efficiency.compare_networks(lite, int8, feeds, threads,
+                                                                max(1, size["eff_repeats"] // 2))
         if paper:
             out["models"]["paper_fp32"] = bench_efficiency.efficiency(paper, threads, size["paper_eff_repeats"], peak,
                                                                       profile_runs=1)

@@ -172,3 +172,11 @@ def test_e2e_and_load_against_a_real_serve_process_which_is_stopped(contract_onn
         assert server.proc.poll() is not None
         with pytest.raises(ProcessLookupError):  # no worker of its process group is left
             os.killpg(server.proc.pid, 0)
+
+
+def test_compare_networks_alternates_and_counts_every_run(tmp_path):
+    path = _flop_graph(tmp_path / "g.onnx")
+    feeds = [{"x": np.full((1, 3, 16, 16), v, np.float32)} for v in (0.0, 200.0)]
+    res = bench_efficiency.compare_networks(path, path, feeds, threads=1, repeats=3)
+    assert res["baseline_ms"]["n"] == res["other_ms"]["n"] == 6
+    assert res["speedup"] == pytest.approx(res["baseline_ms"]["p50"] / res["other_ms"]["p50"])
