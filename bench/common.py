@@ -210,7 +210,9 @@ def random_onnx(preset: str, seed: int = 0) -> Path:
     """The ONNX export of :func:`random_checkpoint` (cached)."""
     path = CACHE / "models" / f"{preset}_random_s{seed}.onnx"
     ckpt = random_checkpoint(preset, seed)
-    if path.is_file() and path.stat().st_mtime >= ckpt.stat().st_mtime:
+    # stale when the checkpoint or the code that builds / exports the graph is newer
+    sources = [ckpt, *(REPO / "model").glob("*.py"), *(REPO / "export").glob("*.py")]
+    if path.is_file() and path.stat().st_mtime >= max(p.stat().st_mtime for p in sources):
         return path
     from export.onnx_export import export_checkpoint
 
