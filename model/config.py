@@ -53,6 +53,9 @@ class StereoRCNNConfig:
     rpn_post_nms_top_n_train: int = 2000
     rpn_post_nms_top_n_test: int = 300
     rpn_min_size: float = 1.0
+    # proposals with an objectness probability <= this never enter NMS (0 = all; a small value
+    # makes the greedy NMS loop short once the RPN has learned what background looks like)
+    rpn_score_thresh: float = 0.0
     # a negative anchor (or background RoI) covered more than this by an ignored region
     # (DontCare, Van) is not used as a negative
     ignore_ioa: float = 0.5
@@ -132,7 +135,7 @@ LITE = StereoRCNNConfig(
     name="lite", input_scale=0.6, short_side=None, max_side=None,
     backbone_depth=18, width_multiplier=0.5, norm="gn", fpn_channels=64,
     anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=64,
-    rpn_pre_nms_top_n_train=600, rpn_pre_nms_top_n_test=400,
+    rpn_pre_nms_top_n_train=600, rpn_pre_nms_top_n_test=400, rpn_score_thresh=0.01,
     rpn_post_nms_top_n_train=512, rpn_post_nms_top_n_test=100,
     rpn_batch_per_image=256, roi_canonical_size=134.4,
     fc_dim=256, box_bg_iou_lo=0.0, box_batch_per_image=128, detections_per_image=50,
@@ -143,10 +146,11 @@ TINY = StereoRCNNConfig(
     name="tiny", input_scale=0.5, short_side=None, max_side=None,
     backbone_depth=18, width_multiplier=0.25, norm="gn", fpn_channels=32,
     anchor_sizes=(16, 32, 64, 128, 256), rpn_channels=32,
-    rpn_pre_nms_top_n_train=300, rpn_pre_nms_top_n_test=200,
+    rpn_pre_nms_top_n_train=150, rpn_pre_nms_top_n_test=200, rpn_score_thresh=0.01,
     rpn_post_nms_top_n_train=256, rpn_post_nms_top_n_test=100,
     rpn_batch_per_image=256, roi_canonical_size=112.0,
-    fc_dim=256, box_bg_iou_lo=0.0, box_batch_per_image=128, detections_per_image=50,
+    fc_dim=256, box_bg_iou_lo=0.0, box_batch_per_image=128, box_positive_fraction=0.5,
+    box_nms_iou=0.4, detections_per_image=50,
     keypoint_channels=32, keypoint_num_convs=2,
     optimizer="adamw", lr=2e-3, weight_decay=1e-4, epochs=20, warmup_iters=50, min_box_height_px=10.0)
 

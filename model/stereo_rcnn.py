@@ -64,7 +64,8 @@ def build_model(cfg: StereoRCNNConfig) -> StereoRCNN:
         positive_fraction=cfg.rpn_positive_fraction,
         pre_nms_top_n={"training": cfg.rpn_pre_nms_top_n_train, "testing": cfg.rpn_pre_nms_top_n_test},
         post_nms_top_n={"training": cfg.rpn_post_nms_top_n_train, "testing": cfg.rpn_post_nms_top_n_test},
-        nms_iou=cfg.rpn_nms_iou, min_size=cfg.rpn_min_size, ignore_ioa=cfg.ignore_ioa)
+        nms_iou=cfg.rpn_nms_iou, min_size=cfg.rpn_min_size, ignore_ioa=cfg.ignore_ioa,
+        score_thresh=cfg.rpn_score_thresh)
     heads = StereoRoIHeads(
         MultiScaleRoIAlign(cfg.box_roi_size, cfg.roi_sampling_ratio, cfg.roi_canonical_size),
         StereoBoxHead(cfg.fpn_channels, cfg.box_roi_size, cfg.fc_dim, cfg.num_classes),

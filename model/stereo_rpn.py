@@ -44,14 +44,17 @@ def _flatten(logits: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor]:
     return logits, deltas
 
 
-def kept_by_both_nms(boxes: StereoBoxes, scores: Tensor, iou_threshold: float, top_n: int) -> Tensor:
+def kept_by_both_nms(boxes: StereoBoxes, scores: Tensor, iou_threshold: float, top_n: int,
+                     score_threshold: float = 0.0) -> Tensor:
     """NMS on the left boxes and, separately, on the right boxes; a pair survives when both runs keep
-    it. Returns (M,) int64 indices by decreasing score, M <= top_n; scores <= 0 are dropped."""
+    it. Returns (M,) int64 indices by decreasing score, M <= top_n; scores <= score_threshold
+    (and at least <= 0) are dropped."""
     order = scores.argsort(descending=True)
     sorted_boxes, sorted_scores = boxes[order], scores[order]
     n = sorted_scores.shape[0]
-    keep_left = nms(sorted_boxes.left, sorted_scores, iou_threshold, 0.0, n)
-    keep_right = nms(sorted_boxes.right, sorted_scores, iou_threshold, 0.0, n)
+    thresh = max(0.0, float(score_threshold))
+    keep_left = nms(sorted_boxes.left, sorted_scores, iou_threshold, thresh, n)
+    keep_right = nms(sorted_boxes.right, sorted_scores, iou_threshold, thresh, n)
     kept = torch.zeros(n, dtype=torch.bool, device=scores.device)
     both = kept.index_fill(0, keep_left, True) & kept.index_fill(0, keep_right, True)
     # nonzero() lists positions in ascending order, i.e. by decreasing score
@@ -70,12 +73,13 @@ class StereoRPN(nn.Module):
         nms_iou: IoU threshold of the left and of the right NMS.
         min_size: proposals narrower/shorter than this (pixels) in either view are dropped.
         ignore_ioa: a negative anchor inside an ignored region by more than this is not sampled.
+        score_thresh: proposals with objectness probability <= this are dropped before NMS.
     """
 
     def __init__(self, anchor_generator: AnchorGenerator, head: StereoRPNHead, box_coder: StereoBoxCoder, *,
                  fg_iou: float, bg_iou: float, batch_size_per_image: int, positive_fraction: float,
                  pre_nms_top_n: dict[str, int], post_nms_top_n: dict[str, int], nms_iou: float,
-                 min_size: float, ignore_ioa: float) -> None:
+                 min_size: float, ignore_ioa: float, score_thresh: float = 0.0) -> None:
         super().__init__()
         self.anchor_generator = anchor_generator
         self.head = head
@@ -87,6 +91,7 @@ class StereoRPN(nn.Module):
         self.nms_iou = nms_iou
         self.min_size = min_size
         self.ignore_ioa = ignore_ioa
+        self.score_thresh = score_thresh
 
     def pre_nms_top_n(self) -> int:
         return self._pre_nms_top_n["training" if self.training else "testing"]
@@ -135,7 +140,7 @@ class StereoRPN(nn.Module):
             # degenerate boxes get score -1: below NMS's score threshold, so dropped without a
             # data-dependent filter
             scores = torch.where(boxes.nonempty(self.min_size), scores, torch.full_like(scores, -1.0))
-            out.append(boxes[kept_by_both_nms(boxes, scores, self.nms_iou, self.post_nms_top_n())])
+            out.append(boxes[kept_by_both_nms(boxes, scores, self.nms_iou, self.post_nms_top_n(), self.score_thresh)])
         return out
 
     # ------------------------------------------------------------------------------------------

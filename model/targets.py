@@ -8,8 +8,13 @@ Rules (documented choices):
   positives nor negatives); so do target-class objects that cannot be used: 2D box lower than
   ``min_height_px``, a corner of the 3D box within 0.1 m of a camera plane or behind it, or an
   empty right box. Other types (Pedestrian, Truck, ...) are plain background.
-- Left box: the label's 2D box. Right box: the 3D box's 8 corners projected with P3, u extent clipped
-  to the image; v taken from the left box (rectified images share rows; the head shares v/h).
+- Left box: the label's 2D box. Right box: the 3D box's 8 corners projected with P3 and clipped to
+  the image, where each u edge is the label's left edge moved by the disparity of the projected
+  box's same edge (``x_r = x_l + (u_P3 - u_P2)``, unclipped projections): for an unoccluded,
+  untruncated car (label box = projected box) that is exactly the P3 projection; for an occluded or
+  truncated one, whose label box covers only the visible part, the right box covers the same part
+  (a full projection would be wider than the left box and give a negative disparity). v is taken
+  from the left box (rectified images share rows; the head shares v/h).
 - Viewpoint per view: ``alpha = ry - arctan2(x_c, z_c)`` with ``(x_c, z_c)`` the location in that
   camera's own frame (its centre from P's last column), so that mirroring the pair maps the
   right view's alpha to ``pi - alpha`` of the new left view exactly.
@@ -123,9 +128,10 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
         views[name] = {"uv": uv, "depth_ok": depth_ok, "dist": np.linalg.norm(in_cam[:, :4], axis=2),
                        "loc_dist": np.linalg.norm(loc_cam, axis=1),
                        "alpha": wrap_angle(ry - np.arctan2(loc_cam[:, 0], loc_cam[:, 2]))}
-    uv_r = views["right"]["uv"]
-    right = np.stack([np.clip(uv_r[..., 0].min(1), 0, width - 1), bbox[:, 1],
-                      np.clip(uv_r[..., 0].max(1), 0, width - 1), bbox[:, 3]], axis=1)
+    ul, ur = views["left"]["uv"][..., 0], views["right"]["uv"][..., 0]
+    x1_r = bbox[:, 0] + (ur.min(1) - ul.min(1))
+    x2_r = bbox[:, 2] + (ur.max(1) - ul.max(1))
+    right = np.stack([np.clip(x1_r, 0, width - 1), bbox[:, 1], np.clip(x2_r, 0, width - 1), bbox[:, 3]], axis=1)
     boxes = {"left": bbox, "right": right}
     usable = (np.isin(types, classes) & views["left"]["depth_ok"] & views["right"]["depth_ok"]
               & (right[:, 2] - right[:, 0] > 1.0) & (bbox[:, 2] - bbox[:, 0] > 1.0)

@@ -74,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
                     log_every=args.log_every)
     if summary.get("rank", 0) == 0:
         print(f"train: {summary['step']} iterations, last loss {summary['loss']:.4f} -> {summary['checkpoint']}")
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
     return 0
 
 

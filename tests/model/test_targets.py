@@ -42,6 +42,21 @@ def test_right_box_is_the_p3_projection_with_left_rows():
     assert t["alpha_right"][0] == pytest.approx(0.3 - np.arctan2(2.0 - B, 20.0), abs=1e-6)
 
 
+def test_right_box_of_a_partly_visible_car_covers_the_same_part():
+    car = _car(2.0, 20.0, 0.3)
+    corners = corners_from_boxes(np.array([car.location]), np.array([car.dimensions]), np.array([car.rotation_y]))[0]
+    ul, ur = _uv(corners)[:, 0], _uv(corners, right=True)[:, 0]
+    # the annotator saw only the left 60 % (the rest hidden): the right box moves by each edge's disparity
+    x1, y1, x2, y2 = car.bbox
+    cut = KittiObject("Car", 0.0, 1, 0.0, (x1, y1, x1 + 0.6 * (x2 - x1), y2), car.dimensions, car.location,
+                      car.rotation_y)
+    t = frame_targets([cut], STEREO, (W, H))
+    np.testing.assert_allclose(t["boxes_right"][0], [x1 + ur.min() - ul.min(), y1,
+                                                     x1 + 0.6 * (x2 - x1) + ur.max() - ul.max(), y2], rtol=1e-5)
+    bl, br = t["boxes_left"][0], t["boxes_right"][0]
+    assert (bl[0] + bl[2]) / 2 > (br[0] + br[2]) / 2   # positive disparity
+
+
 def test_perspective_keypoint_is_the_nearest_corner_inside_the_box():
     car = _car(3.0, 15.0, np.pi / 4)
     t = frame_targets([car], STEREO, (W, H))

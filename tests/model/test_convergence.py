@@ -1,0 +1,60 @@
+"""An honest convergence test: the tiny preset overfits a handful of synthetic frames on the CPU, and
+predict -> geometry.kitti_eval on the same frames gives AP_2d@0.7 (moderate, R40) >= 90.
+
+The frames are rendered at half KITTI resolution with many near cars, so that the moderate
+difficulty holds >= 41 ground-truth cars (the devkit's threshold sampling needs that many for an
+AP of 90 to be reachable); tiny runs at its own input scale (0.5) on them, i.e. 320x96. One torch
+thread: under ``pytest -n 2`` (and on a shared machine) OpenMP threads would spin against each other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from geometry.dataset import KittiFolder
+from geometry.kitti_eval import evaluate_folders
+from model.config import get_preset, replace
+from model.data.synth import SynthSettings, generate_dataset
+from model.predict import load_checkpoint, predict_folder
+from model.train import train
+
+FRAMES = 12
+ITERS = 800
+
+
+def _moderate_cars(root) -> int:
+    folder = KittiFolder(root)
+    n = 0
+    for fid in folder.split_ids(None):
+        for o in folder.labels(fid):
+            n += int(o.type == "Car" and o.bbox[3] - o.bbox[1] >= 25 and o.occluded <= 1 and o.truncated <= 0.3)
+    return n
+
+
+@pytest.mark.slow
+def test_tiny_overfits_synthetic_frames(tmp_path):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _run(tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(tmp_path):
+    data = tmp_path / "synth"
+    generate_dataset(data, FRAMES, seed=7, val_fraction=0.0, progress=False,
+                     settings=SynthSettings(image_scale=0.5, max_objects=24, z_range_m=(5.0, 24.0),
+                                            x_limit_m=15.0, van_probability=0.0))
+    assert _moderate_cars(data) >= 41
+    cfg = replace(get_preset("tiny"), flip=False, warmup_iters=20)
+    summary = train(data, cfg, tmp_path / "run", iters=ITERS, train_split="train", val_split=None,
+                    checkpoint_every=10**9, progress=False, seed=0, cache_images=True)
+    assert summary["step"] == ITERS and np.isfinite(summary["loss"])
+    model, cfg_loaded, _ = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert cfg_loaded == cfg
+    predict_folder(model, cfg_loaded, data, tmp_path / "pred", split="train", align=False, progress=False)
+    ap = evaluate_folders(data, tmp_path / "pred", "train")["Car"]["R40"]["2d@0.7"]
+    assert ap[1] >= 90.0, f"AP_2d@0.7 easy/moderate/hard = {ap}"
