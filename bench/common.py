@@ -168,7 +168,8 @@ def default_int8_onnx() -> Path | None:
         path = REPO / "service" / "models" / name
         if path.is_file():
             return path
-    return None
+    others = sorted((REPO / "service" / "models").glob("*int8*.onnx"))
+    return others[0] if others else None
 
 
 def random_checkpoint(preset: str, seed: int = 0) -> Path:
