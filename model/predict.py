@@ -115,7 +115,7 @@ def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, o
 
 
 def run(args: argparse.Namespace) -> int:
-    device = "cuda" if torch.cuda.is_available() and os.environ.get("STEREO_RCNN_DEVICE", "") == "cuda" else "cpu"
+    device = "cuda" if torch.cuda.is_available() else "cpu"
     model, cfg, _ = load_checkpoint(args.checkpoint, device)
     summary = predict_folder(model, cfg, args.data, args.out, split=args.split, align=not args.no_align,
                              score_threshold=args.score_threshold, limit=args.limit, device=device)
