@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: cuda when available")
     p.add_argument("--backbone-weights", default=None,
                    help="ImageNet ResNet state_dict file (torchvision layout) to start the backbone from")
-    p.add_argument("--val-every", type=int, default=None, help="validate every N iterations (and at the end)")
+    p.add_argument("--val-every", type=int, default=None, help="validate every N iterations and at the end (default, or 0: never)")
     p.add_argument("--train-split", default="train", help="ImageSets name or list file (default train)")
     p.add_argument("--val-split", default="val", help="ImageSets name or list file (default val)")
     p.add_argument("--val-limit", type=int, default=None, help="validate on the first N frames only")
@@ -200,6 +200,16 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
             cfg = replace(cfg, **changes)
     if cfg.batch_size < 1 or (iters is not None and iters < 1) or (epochs is not None and epochs < 1):
         raise TrainError("batch size, --iters and --epochs must be positive")
+
+    if val_every is not None and val_every <= 0:
+        val_every = None
+    if val_every is not None and val_split is not None:
+        from geometry.dataset import KittiFolder
+
+        # fail before training, not after it: an empty validation split would only be found at the end
+        if not KittiFolder(data).split_ids(val_split):
+            raise TrainError(f"validation split {val_split!r} of {data} has no frames "
+                             "(pass another --val-split, or --val-every 0 to train without validation)")
 
     torch.manual_seed(seed + rank)
     dataset = StereoKittiDataset(data, train_split, cfg, train=True, seed=seed, cache=cache_images)

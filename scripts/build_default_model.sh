@@ -17,7 +17,7 @@ mkdir -p "$W/data" "$W/runs" "$W/eval"
 
 resume=(); [ -f "$W/runs/lite/last.pt" ] && resume=(--resume)
 $SR train --data "$W/data/train" --preset lite --out "$W/runs/lite" --iters "$ITERS" "${resume[@]}" \
-    --threads 2 --val-every 1000000 --checkpoint-every 100 --log-every 10
+    --threads 2 --val-every 0 --checkpoint-every 100 --log-every 10
 
 mkdir -p service/models
 $SR export --checkpoint "$W/runs/lite/last.pt" --out service/models/default.onnx --check \

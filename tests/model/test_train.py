@@ -96,3 +96,13 @@ def test_bad_input_exits_2(small_synth, tmp_path, capsys):
                  "--out", str(tmp_path / "p")]) == 2
     err = capsys.readouterr().err
     assert err.count("error:") == 5
+
+
+def test_empty_validation_split_fails_before_training(small_synth, tmp_path, capsys):
+    empty = tmp_path / "empty.txt"
+    empty.write_text("")
+    out = tmp_path / "r_empty"
+    assert main(["train", "--data", str(small_synth), "--preset", "tiny", "--out", str(out), "--iters", "1",
+                 "--train-split", "all", "--val-every", "1", "--val-split", str(empty)]) == 2
+    assert "has no frames" in capsys.readouterr().err
+    assert not (out / "last.pt").exists()  # nothing was trained
