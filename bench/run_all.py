@@ -184,11 +184,16 @@ def evaluate_targets(results: dict) -> list[dict]:
     random_weights = _get(results, "models", "lite_fp32", "random_weights") or _get(results, "models", "lite_int8",
                                                                                      "random_weights")
     drop = _get(acc, "ap3d_moderate_drop")
+    fp_ap = _get(acc, "lite_fp32", "3d@0.7")
+    weak = fp_ap is not None and fp_ap[1] is not None and fp_ap[1] < 5.0
+    na = ("random-weight model: AP is ~0 for both, the comparison says nothing" if random_weights else
+          (f"fp32 AP_3d@0.7 moderate is only {fp_ap[1]:.1f}: too low for a 1-point comparison; AP_3d@0.5 "
+           f"moderate drops {_get(acc, 'ap3d05_moderate_drop'):+.1f} points" if weak else None))
     row("int8 AP_3d@0.7 (Car, moderate, R40) within 1 point of fp32", "drop <= 1.0",
         _f(drop, "{:+.2f} points", None) if drop is not None else None,
         drop is not None and drop <= TARGETS["int8_ap_drop"], "python bench/run_all.py (int8 accuracy)",
-        f"on {_get(acc, 'lite_fp32', 'frames')} synthetic pairs",
-        na="random-weight model: AP is ~0 for both, the comparison says nothing" if random_weights else None)
+        f"on {_get(acc, 'lite_fp32', 'frames')} synthetic pairs; AP_3d@0.5 moderate drop "
+        f"{_f(_get(acc, 'ap3d05_moderate_drop'), '{:+.1f}')}", na=na)
     return rows
 
 
@@ -241,13 +246,14 @@ def render_report(results: dict) -> str:
         L.append(f"- Model `{label}`: `{Path(mm['path']).relative_to(common.REPO) if mm['path'].startswith(str(common.REPO)) else mm['path']}`"
                  f" ({mm['bytes'] / 1e6:.1f} MB){', **random weights** (timing only)' if mm['random_weights'] else ''}.")
     d = results.get("data", {})
-    L.append(f"- Pairs: the demo pair (`{d.get('demo_left')}`, 1242x375 KITTI) and {d.get('synthetic_pairs')} "
-             "synthetic 1242x375 pairs (`model.data.synth.generate_dataset`, seed 0).")
-    if any(mm.get("random_weights") for mm in models.values()):
-        L += ["", "> **Random weights.** At least one model above is a random-weight export (the trained default "
-              "model was not in the tree when this ran). Its timings are valid for the architecture, but an "
-              "untrained network keeps its full proposal budget and emits many low-quality objects, so the "
-              "geometry stages work on more objects than a trained model would, and AP figures mean nothing."]
+    img = _get(results, "e2e", "lite_fp32", "image") or {}
+    L.append(f"- Pairs: the demo pair (`{d.get('demo_left')}`, {img.get('width', '?')}x{img.get('height', '?')}) and "
+             f"{d.get('synthetic_pairs')} synthetic 1242x375 pairs (`model.data.synth.generate_dataset`, seed 0).")
+    randoms = [label for label, mm in models.items() if mm.get("random_weights")]
+    if randoms:
+        L += ["", f"> **Random weights: {', '.join(randoms)}.** Random-weight exports (no trained model of that "
+              "kind was given). Their timings are valid for the architecture, but an untrained network emits "
+              "arbitrary objects (many or none), so its geometry stages and AP figures mean nothing."]
     mp = results.get("merged_paper")
     if mp:
         L += ["", f"> **paper rows from an earlier run.** The paper preset's rows ({', '.join(mp['items'])}) were "

@@ -108,7 +108,7 @@ def _results(p50_ms: float, random_weights: bool) -> dict:
                                    "lite_int8": {"path": "/x/lite.int8.onnx", "bytes": 1,
                                                  "random_weights": random_weights}},
             "int8_accuracy": {"ap3d_moderate_drop": 0.5, "ap3d05_moderate_drop": 0.0,
-                              "lite_fp32": {"frames": 1, **{k: [1, 2, 3] for k in ("2d@0.7", "bev@0.7", "3d@0.7", "3d@0.5")}},
+                              "lite_fp32": {"frames": 1, **{k: [50, 40, 30] for k in ("2d@0.7", "bev@0.7", "3d@0.7", "3d@0.5")}},
                               "lite_int8": {"frames": 1, **{k: [1, 2, 3] for k in ("2d@0.7", "bev@0.7", "3d@0.7", "3d@0.5")}}},
             "machine_start": {"threads": 2}, "errors": {}}
 
@@ -122,6 +122,10 @@ def test_target_verdicts_pass_miss_and_not_meaningful():
     assert fast[overhead_key]["status"] == "MISS"  # 50 % > 15 %
     ap_key = next(k for k in fast if k.startswith("int8 AP_3d"))
     assert fast[ap_key]["status"] == "pass" and slow[ap_key]["status"] == "n/a"
+    # a trained model too weak for a 1-point comparison is not a pass either
+    weak = _results(200.0, random_weights=False)
+    weak["int8_accuracy"]["lite_fp32"]["3d@0.7"] = [1.0, 0.4, 0.3]
+    assert next(r for r in run_all.evaluate_targets(weak) if r["target"] == ap_key)["status"] == "n/a"
     speed_key = next(k for k in fast if k.startswith("int8 vs fp32"))
     assert fast[speed_key]["status"] == "MISS"  # the same network time: 1.0x
     # sections that did not run are reported as such, never as a pass
@@ -135,7 +139,7 @@ def test_report_keeps_the_hand_written_part(tmp_path):
     text = out.read_text()
     assert "old generated text" not in text
     assert "my notes: why int8 is slow" in text and text.count(run_all.HAND_WRITTEN_MARK) == 1
-    assert "| **pass** |" in text and "**Random weights.**" in text
+    assert "| **pass** |" in text and "**Random weights: lite_fp32, lite_int8.**" in text
 
 
 @pytest.fixture(scope="module")
