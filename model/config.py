@@ -14,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from geometry.input_policy import resize_factor
+
 
 @dataclass(frozen=True)
 class StereoRCNNConfig:
@@ -105,14 +107,8 @@ class StereoRCNNConfig:
 
     def resize_factor(self, width: int, height: int) -> float:
         """The factor by which a (width, height) image is resized before entering the network."""
-        if self.input_scale is not None:
-            return float(self.input_scale)
-        if self.short_side is None:
-            return 1.0
-        s = self.short_side / min(width, height)
-        if self.max_side is not None and s * max(width, height) > self.max_side:
-            s = self.max_side / max(width, height)
-        return float(s)
+        return resize_factor(width, height, scale=self.input_scale, short_side=self.short_side,
+                             max_side=self.max_side)
 
     def __post_init__(self) -> None:
         if self.backbone_depth not in (18, 34, 50, 101):

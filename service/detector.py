@@ -26,6 +26,7 @@ import onnxruntime as ort
 from geometry.calib import RectifiedStereo
 from geometry.detections import OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
+from geometry.input_policy import resize_factor
 from geometry.pipeline import Objects3D, estimate_objects
 
 INPUT_NAMES = ("left", "right")
@@ -79,14 +80,7 @@ class InputPolicy:
 
     def resize_factor(self, width: int, height: int) -> float:
         """The factor applied to a (width, height) image (same rule as ``model.config``)."""
-        if self.scale is not None:
-            return float(self.scale)
-        if self.short_side is None:
-            return 1.0
-        s = self.short_side / min(width, height)
-        if self.max_side is not None and s * max(width, height) > self.max_side:
-            s = self.max_side / max(width, height)
-        return float(s)
+        return resize_factor(width, height, scale=self.scale, short_side=self.short_side, max_side=self.max_side)
 
     def resized_size(self, width: int, height: int) -> tuple[int, int]:
         """(width, height) of the resized image before padding."""
