@@ -31,8 +31,9 @@ DetectorFactory = Callable[[ServiceSettings], Detector]
 
 
 def load_detector(settings: ServiceSettings) -> Detector:
-    """The default factory: one session on ``settings.model`` with the configured thread pools."""
-    return Detector(settings.model, intra_op_threads=settings.threads, inter_op_threads=settings.inter_op_threads)
+    """The default factory: ``settings.model`` on ``settings.backend`` with the configured thread pools."""
+    return Detector(settings.model, intra_op_threads=settings.threads, inter_op_threads=settings.inter_op_threads,
+                    backend=settings.backend, max_concurrent=settings.max_concurrent)
 
 
 def create_app(settings: ServiceSettings | None = None, *,

@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from geometry.calib import read_calib
+from service.backends import BACKENDS, DEFAULT_BACKEND
 from service.imageio import decode_pair, decode_rgb8, read_header
-from service.settings import default_model_path
+from service.settings import default_model_path, get_settings
 
 _FORMATS = ("json", "kitti")
 
@@ -32,7 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--visualize", metavar="OUT.png", help="draw the 3D boxes and a bird's-eye view")
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
     p.add_argument("--score-threshold", type=float, default=None, help="drop objects below this score")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (local mode)")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help=f"inference backend in local mode (default: $STEREO_RCNN_BACKEND or {DEFAULT_BACKEND})")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (local mode)")
     p.add_argument("--timeout", type=float, default=60.0, help="HTTP timeout in seconds (--url)")
     p.add_argument("--output", "-o", help="write the result here instead of stdout")
 
@@ -49,7 +52,8 @@ def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes
     from service.detector import Detector
     from service.results import result_document, result_kitti_text
 
-    detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads)
+    detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads,
+                        backend=args.backend or get_settings().backend)
     t0 = time.perf_counter()
     left, right = decode_pair(left_bytes, read_header(left_bytes, "left"), right_bytes,
                               read_header(right_bytes, "right"))

@@ -15,15 +15,18 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from service.backends import BACKENDS, DEFAULT_BACKEND
 from service.settings import ServiceSettings, get_settings
 
 # CLI option dest -> settings field (None values are left to the environment / defaults)
-_OPTIONS = ("model", "host", "port", "workers", "threads", "inter_op_threads", "max_concurrent", "max_queue",
+_OPTIONS = ("model", "backend", "host", "port", "workers", "threads", "inter_op_threads", "max_concurrent", "max_queue",
             "max_upload_bytes", "max_pixels", "max_side", "score_threshold", "log_level")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="ONNX model (default: $STEREO_RCNN_MODEL or the packaged lite model)")
+    p.add_argument("--backend", choices=BACKENDS,
+                   help=f"inference backend (default: $STEREO_RCNN_BACKEND or {DEFAULT_BACKEND}; docs/SERVICE.md)")
     p.add_argument("--host", help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="TCP port (default 8000; 0 picks a free one)")
     p.add_argument("--workers", type=int, help="uvicorn worker processes (default 1)")

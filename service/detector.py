@@ -1,7 +1,9 @@
-"""The onnxruntime detector: preprocess per the model's input policy, run, 3D boxes from geometry/.
+"""The detector: preprocess per the model's input policy, run, 3D boxes from geometry/.
 
-One :class:`Detector` wraps one ``onnxruntime.InferenceSession`` (thread-safe ``run``; the service
-bounds concurrency outside). :meth:`Detector.detect` is the whole /detect pipeline after decoding:
+One :class:`Detector` wraps one inference backend (:mod:`service.backends`: onnxruntime fp32 by
+default, its int8 graph, or OpenVINO; thread-safe ``run``; the service bounds concurrency
+outside). Everything but the network is common to all backends. :meth:`Detector.detect` is the
+whole /detect pipeline after decoding:
 
 1. resize both images by the factor of the model's ``stereo_rcnn.input_policy`` and pad bottom/right
    with zeros to ``pad_multiple`` (:class:`InputPolicy`);
@@ -21,23 +23,23 @@ from typing import Any
 
 import cv2
 import numpy as np
-import onnxruntime as ort
 
+from service.backends import DEFAULT_BACKEND, BackendInfo, BackendOptions, ModelError, load_backend
+from service.backends.onnxruntime import onnx_metadata, session_options
 from geometry.calib import RectifiedStereo
 from geometry.detections import OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
 from geometry.input_policy import resize_factor
 from geometry.pipeline import Objects3D, estimate_objects
 
+__all__ = ["Detector", "DetectResult", "InputPolicy", "InputSizeError", "ModelError", "ModelInfo",
+           "session_options"]
+
 INPUT_NAMES = ("left", "right")
 META_PREFIX = "stereo_rcnn."
 # Smallest network-input side (after resize and padding) an exported graph accepts: below it the
 # coarsest FPN level (stride 64) is empty (export.onnx_export.MIN_SIDE; not imported: no torch here).
 MIN_INPUT_SIDE = 65
-
-
-class ModelError(GeometryError):
-    """The ONNX file is missing, unreadable or does not follow the contract of docs/CONTRACTS.md."""
 
 
 class InputSizeError(GeometryError):
@@ -129,11 +131,13 @@ class ModelInfo:
     sha256: str
     size_bytes: int
     metadata: dict[str, str] = field(repr=False)
+    backend: BackendInfo | None = None
 
     def public(self) -> dict[str, Any]:
         """The /v1/model document."""
         pol = self.input_policy
-        return {"name": self.name, "version": self.version, "preset": self.preset, "classes": self.classes,
+        backend = self.backend.public() if self.backend is not None else None
+        return {"backend": backend, "precision": backend["precision"] if backend else None, "name": self.name, "version": self.version, "preset": self.preset, "classes": self.classes,
                 "input_policy": {"scale": pol.scale, "short_side": pol.short_side, "max_side": pol.max_side,
                                  "pad_multiple": pol.pad_multiple, "color": pol.color,
                                  "range": list(pol.value_range)},
@@ -152,7 +156,8 @@ def _json_meta(meta: dict[str, str], key: str, default: Any) -> Any:
         raise ModelError(f"metadata {META_PREFIX + key} is not JSON: {exc}") from None
 
 
-def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes) -> ModelInfo:
+def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes,
+                             backend: BackendInfo | None = None) -> ModelInfo:
     config = _json_meta(meta, "config", {})
     classes = _json_meta(meta, "classes", None)
     policy = _json_meta(meta, "input_policy", None)
@@ -168,21 +173,7 @@ def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes) -> M
         dimension_priors=_json_meta(meta, "dimension_priors", {}),
         config=config if isinstance(config, dict) else {}, training=_json_meta(meta, "training", {}),
         exporter_version=meta.get(META_PREFIX + "exporter_version", "unknown"),
-        sha256=hashlib.sha256(data).hexdigest(), size_bytes=len(data), metadata=dict(meta))
-
-
-def session_options(intra_op_threads: int, inter_op_threads: int) -> ort.SessionOptions:
-    """CPU session options: fixed thread pools that sleep instead of spinning when idle."""
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = intra_op_threads
-    so.inter_op_num_threads = inter_op_threads
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # Spinning threads burn the cores that the decode, the geometry and other requests need.
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    so.log_severity_level = 3
-    return so
+        sha256=hashlib.sha256(data).hexdigest(), size_bytes=len(data), metadata=dict(meta), backend=backend)
 
 
 @dataclass
@@ -196,27 +187,24 @@ class DetectResult:
 
 
 class Detector:
-    """One ONNX session and its metadata. ``detect`` may be called from several threads."""
+    """One model on one backend, and its metadata. ``detect`` may be called from several threads."""
 
-    def __init__(self, model_path: str | Path, *, intra_op_threads: int = 2, inter_op_threads: int = 1) -> None:
+    def __init__(self, model_path: str | Path, *, intra_op_threads: int = 2, inter_op_threads: int = 1,
+                 backend: str = DEFAULT_BACKEND, max_concurrent: int = 1) -> None:
         path = Path(model_path)
         if not path.is_file():
             raise ModelError(f"model file not found: {path}")
         data = path.read_bytes()
-        try:
-            self.session = ort.InferenceSession(data, session_options(intra_op_threads, inter_op_threads),
-                                                providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types on malformed files
-            raise ModelError(f"{path}: onnxruntime cannot load it: {str(exc).splitlines()[0]}") from None
-        inputs = [i.name for i in self.session.get_inputs()]
-        outputs = [o.name for o in self.session.get_outputs()]
+        meta = onnx_metadata(data, path)
+        options = BackendOptions(intra_op_threads, inter_op_threads, max_concurrent)
+        self.backend = load_backend(backend, path, data, meta, options)
+        inputs, outputs = self.backend.input_names, self.backend.output_names
         if sorted(inputs) != sorted(INPUT_NAMES):
             raise ModelError(f"{path}: inputs must be {list(INPUT_NAMES)}, got {inputs}")
         missing = [n for n in OUTPUT_NAMES if n not in outputs]
         if missing:
             raise ModelError(f"{path}: outputs lack {missing}")
-        meta = dict(self.session.get_modelmeta().custom_metadata_map)
-        self.info = model_info_from_metadata(path, meta, data)
+        self.info = model_info_from_metadata(path, meta, data, self.backend.info)
 
     @property
     def class_names(self) -> list[str]:
@@ -233,7 +221,7 @@ class Detector:
 
     def run_network(self, left_in: np.ndarray, right_in: np.ndarray) -> Detections:
         """Network inputs (1, 3, Hp, Wp) float32 -> Detections in network-input pixels."""
-        values = self.session.run(list(OUTPUT_NAMES), {"left": left_in, "right": right_in})
+        values = self.backend.run({"left": left_in, "right": right_in}, list(OUTPUT_NAMES))
         return Detections.from_outputs(dict(zip(OUTPUT_NAMES, values)))
 
     def detect(self, left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedStereo, *,

@@ -16,6 +16,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from geometry.dataset import KittiFolder
+from service.backends import DEFAULT_BACKEND
 from service.detector import Detector
 from service.results import result_document, result_kitti_text
 
@@ -29,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
         frame_ids = frame_ids[: args.limit]
     if not frame_ids:
         raise ValueError(f"split {args.split!r} of {args.data} has no frames")
-    detector = Detector(args.model, intra_op_threads=getattr(args, "threads", None) or 2)
+    detector = Detector(args.model, intra_op_threads=getattr(args, "threads", None) or 2,
+                        backend=getattr(args, "backend", None) or DEFAULT_BACKEND)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_objects = 0

@@ -99,6 +99,8 @@ class ModelDocument(BaseModel):
     name: str
     version: str
     preset: str
+    backend: dict | None = None
+    precision: str | None = None
     classes: list[str]
     input_policy: dict
     dimension_priors: dict

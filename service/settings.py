@@ -11,8 +11,10 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from service.backends import BACKENDS, DEFAULT_BACKEND
 
 ENV_PREFIX = "STEREO_RCNN_"
 
@@ -37,7 +39,8 @@ class ServiceSettings(BaseSettings):
     host: str = Field("127.0.0.1", description="bind address of `serve`")
     port: int = Field(8000, ge=0, le=65535, description="TCP port of `serve`")
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
-    threads: int = Field(2, ge=1, le=256, description="onnxruntime intra-op threads per session")
+    backend: str = Field(DEFAULT_BACKEND, description=f"inference backend: {', '.join(BACKENDS)}")
+    threads: int = Field(2, ge=1, le=256, description="inference threads per session (intra-op)")
     inter_op_threads: int = Field(1, ge=1, le=256, description="onnxruntime inter-op threads")
     max_concurrent: int = Field(1, ge=1, le=256, description="inferences running at once per process")
     max_queue: int = Field(8, ge=0, le=10_000,
@@ -50,6 +53,13 @@ class ServiceSettings(BaseSettings):
                                           description="default minimum score (the query overrides it)")
     align: bool = Field(True, description="default of the align query parameter")
     log_level: str = Field("info", description="uvicorn log level")
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, value: str) -> str:
+        if value not in BACKENDS:
+            raise ValueError(f"unknown backend {value!r}; choose one of {', '.join(BACKENDS)}")
+        return value
 
     def to_env(self) -> dict[str, str]:
         """The settings as ``STEREO_RCNN_*`` variables that rebuild an equal object."""

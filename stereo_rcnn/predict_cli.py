@@ -19,9 +19,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder for NNNNNN.txt and NNNNNN.json")
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
+    p.add_argument("--backend", default=None,
+                   help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-fp32; "
+                        "default onnxruntime)")
     p.add_argument("--limit", type=int, default=None, help="only the first N frames of the split")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.checkpoint and args.backend:
+        raise ValueError("--backend applies to --model (an ONNX graph), not to --checkpoint")
     module = "model.predict" if args.checkpoint else "service.predict"
     return int(importlib.import_module(module).run(args) or 0)

@@ -1,0 +1,46 @@
+"""Inference backends behind one interface (:class:`service.backends.base.Backend`).
+
+=================== ===================================================================
+``onnxruntime``      the float32 graph on onnxruntime's CPU provider: the reference, default
+``onnxruntime-int8`` the model's int8 graph (``<stem>.int8.onnx``) on the same provider
+``openvino``         the same ONNX file on OpenVINO (optional extra): bf16 where the CPU
+                     supports it, fp32 elsewhere
+``openvino-fp32``    OpenVINO forced to fp32
+=================== ===================================================================
+
+:func:`load_backend` picks the class by name; the runtimes are imported only when their backend
+is chosen, so an install without openvino serves the onnxruntime backends unchanged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from service.backends.base import Backend, BackendInfo, BackendOptions, BackendUnavailable, ModelError
+
+DEFAULT_BACKEND = "onnxruntime"
+BACKENDS = ("onnxruntime", "onnxruntime-int8", "openvino", "openvino-fp32")
+
+
+def load_backend(name: str, path: Path, data: bytes, metadata: dict[str, str],
+                 options: BackendOptions) -> Backend:
+    """Load ``path`` (its bytes ``data`` and metadata already read) on backend ``name``."""
+    if name == "onnxruntime":
+        from service.backends.onnxruntime import OnnxRuntimeBackend
+
+        return OnnxRuntimeBackend(path, data, options)
+    if name == "onnxruntime-int8":
+        from service.backends.onnxruntime import OnnxRuntimeInt8Backend
+
+        int8_path, int8_data = OnnxRuntimeInt8Backend.resolve(path, data, metadata)
+        return OnnxRuntimeInt8Backend(int8_path, int8_data, options)
+    if name in ("openvino", "openvino-fp32"):
+        from service.backends.openvino import OpenVinoBackend, OpenVinoFp32Backend
+
+        cls = OpenVinoBackend if name == "openvino" else OpenVinoFp32Backend
+        return cls(path, data, options, metadata)
+    raise ModelError(f"unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")
+
+
+__all__ = ["BACKENDS", "DEFAULT_BACKEND", "Backend", "BackendInfo", "BackendOptions", "BackendUnavailable",
+           "ModelError", "load_backend"]

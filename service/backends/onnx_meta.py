@@ -1,0 +1,64 @@
+"""The ``metadata_props`` of an ONNX file without the onnx package or a session.
+
+An ONNX file is a protobuf ``ModelProto``; ``metadata_props`` is its field 14, repeated
+``StringStringEntryProto {key = 1, value = 2}``. Only the top-level fields are walked and the
+(large) graph field is skipped by its length, so this takes microseconds on any model: the service
+reads the metadata before it picks the file a backend loads.
+"""
+
+from __future__ import annotations
+
+from geometry.errors import GeometryError
+
+_METADATA_PROPS = 14
+
+
+class OnnxFormatError(GeometryError):
+    """Bytes that are not a protobuf message."""
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= len(buf) or shift > 63:
+            raise OnnxFormatError("truncated or malformed protobuf varint")
+        byte = buf[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return result, pos
+        shift += 7
+
+
+def _fields(buf: bytes):
+    """(field number, wire type, value) of one message level; value is bytes for wire type 2."""
+    pos, end = 0, len(buf)
+    while pos < end:
+        tag, pos = _varint(buf, pos)
+        number, wire = tag >> 3, tag & 7
+        if wire == 0:
+            value, pos = _varint(buf, pos)
+        elif wire == 1:
+            value, pos = buf[pos:pos + 8], pos + 8
+        elif wire == 2:
+            length, pos = _varint(buf, pos)
+            if pos + length > end:
+                raise OnnxFormatError("truncated protobuf field")
+            value, pos = buf[pos:pos + length], pos + length
+        elif wire == 5:
+            value, pos = buf[pos:pos + 4], pos + 4
+        else:
+            raise OnnxFormatError(f"unsupported protobuf wire type {wire}")
+        yield number, wire, value
+
+
+def read_metadata(data: bytes) -> dict[str, str]:
+    """``metadata_props`` of the ONNX ``ModelProto`` in ``data`` as a dict (later keys win)."""
+    out: dict[str, str] = {}
+    view = memoryview(data)
+    for number, wire, value in _fields(view):
+        if number != _METADATA_PROPS or wire != 2:
+            continue
+        entry = {n: bytes(v).decode("utf-8", "replace") for n, w, v in _fields(value) if w == 2}
+        out[entry.get(1, "")] = entry.get(2, "")
+    return out
