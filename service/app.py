@@ -21,7 +21,7 @@ from service.detector import Detector
 from service.errors import install_error_handlers
 from service.limits import InferenceLimiter
 from service.middleware import AdmissionMiddleware, BodyLimitMiddleware, CatchAllMiddleware, MetricsMiddleware
-from service.routers import detect, health, metrics
+from service.routers import detect, docs, health, metrics, ui
 from service.settings import ServiceSettings, get_settings
 from service.telemetry import ServiceMetrics
 
@@ -69,7 +69,7 @@ def create_app(settings: ServiceSettings | None = None, *,
         title="stereo-rcnn", version=_version(),
         description="3D car detection from a rectified stereo pair (Stereo R-CNN, onnxruntime on CPU). "
                     "Errors are {\"error\": {\"code\", \"message\", \"field\"}}.",
-        lifespan=lifespan)
+        lifespan=lifespan, docs_url=None, redoc_url=None)  # offline pages instead: service/routers/docs.py
     app.state.settings = settings
     app.state.metrics = service_metrics
     app.state.detector = None
@@ -80,6 +80,8 @@ def create_app(settings: ServiceSettings | None = None, *,
     app.include_router(health.router)
     app.include_router(metrics.router)
     app.include_router(detect.router)
+    app.include_router(docs.router)
+    app.include_router(ui.router)
     # added last = outermost: metrics also see the 413s that the body limit sends itself and the
     # 500s of the catch-all
     app.add_middleware(CatchAllMiddleware)

@@ -2,7 +2,8 @@
 
 Local mode loads the model (``--model``, default the packaged one) and runs the same code path as
 POST /detect: header check, OpenCV decode, :class:`service.detector.Detector`, the same result
-document. ``--url`` posts the files to a server with httpx instead. Both print the same objects.
+document. ``--url`` posts the files to a server with :class:`service.client.DetectClient` instead
+(retries on 503, the API's error as a one-line message). Both print the same objects.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def _read(path: str) -> bytes:
 def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes, stereo) -> tuple[dict, str]:
     """(JSON document, KITTI text) from running the model in this process."""
     from service.detector import Detector
+    from service.projection import add_image_corners
     from service.results import result_document, result_kitti_text
 
     detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads,
@@ -62,34 +64,19 @@ def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes
         raise ValueError(f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
     result = detector.detect(left, right, stereo, align=not args.no_align, score_threshold=args.score_threshold)
     timing = {"decode": decode_ms, **result.timing_ms, "total": (time.perf_counter() - t0) * 1e3}
-    return result_document(result, detector.info, timing), result_kitti_text(result, detector.info)
+    document = add_image_corners(result_document(result, detector.info, timing), stereo)
+    return document, result_kitti_text(result, detector.info)
 
 
 def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
-    """POST the files to ``--url``/detect; the parsed JSON document, or the KITTI text."""
-    import httpx
+    """POST the files to ``--url`` with :class:`service.client.DetectClient`: the JSON document, or the KITTI text."""
+    from service.client import DetectClient
 
-    params: dict[str, Any] = {"format": fmt, "align": "false" if args.no_align else "true"}
-    if args.score_threshold is not None:
-        params["score_threshold"] = args.score_threshold
-    files = {
-        "left": (Path(args.left).name, _read(args.left), "application/octet-stream"),
-        "right": (Path(args.right).name, _read(args.right), "application/octet-stream"),
-        "calib": (Path(args.calib).name, _read(args.calib), "text/plain"),
-    }
-    url = args.url.rstrip("/") + "/detect"
-    try:
-        resp = httpx.post(url, params=params, files=files, timeout=args.timeout)
-    except httpx.HTTPError as exc:
-        raise ValueError(f"cannot reach {url}: {exc}") from None
-    if resp.status_code != 200:
-        try:
-            err = resp.json()["error"]
-            detail = f"{err['code']}: {err['message']}"
-        except (ValueError, KeyError, TypeError):
-            detail = resp.text[:200]
-        raise ValueError(f"{url} answered {resp.status_code} ({detail})")
-    return resp.json() if fmt == "json" else resp.text
+    options = {"calib": args.calib, "align": not args.no_align, "score_threshold": args.score_threshold}
+    with DetectClient(args.url, timeout=args.timeout) as client:
+        if fmt == "json":
+            return client.detect_document(args.left, args.right, **options)
+        return client.detect_kitti(args.left, args.right, **options)
 
 
 def run(args: argparse.Namespace) -> int:

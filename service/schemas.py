@@ -39,6 +39,10 @@ class DetectedObject(BaseModel):
     aligned: bool = Field(description="whether dense alignment refined the depth")
     corners: list[list[float]] = Field(min_length=8, max_length=8,
                                        description="8 corners in rect, metres (0-3 bottom, 4-7 top)")
+    corners_left: Optional[list[list[float]]] = Field(
+        None, min_length=8, max_length=8,
+        description="the 8 corners projected into the left image, [u, v] pixels, same order as corners; "
+                    "null when a corner is closer than 0.1 m to the camera plane")
 
 
 class ImageSize(BaseModel):

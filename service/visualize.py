@@ -87,6 +87,14 @@ def render(left_rgb: np.ndarray, document: dict[str, Any], stereo: RectifiedSter
     return np.hstack([boxes, bev])
 
 
+def render_png(left_rgb: np.ndarray, document: dict[str, Any], stereo: RectifiedStereo) -> bytes:
+    """:func:`render` encoded as PNG bytes (``POST /detect?format=png``)."""
+    ok, buf = cv2.imencode(".png", render(left_rgb, document, stereo))
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 BGR image
+        raise ValueError("cannot encode the picture as PNG")
+    return buf.tobytes()
+
+
 def write_visualization(path: str, left_rgb: np.ndarray, document: dict[str, Any], stereo: RectifiedStereo) -> None:
     image = render(left_rgb, document, stereo)
     if not cv2.imwrite(str(path), image):

@@ -14,9 +14,10 @@ from __future__ import annotations
 import time
 from typing import Literal
 
+import anyio.to_thread
 import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Query, UploadFile
-from fastapi.responses import PlainTextResponse
+from fastapi.responses import PlainTextResponse, Response
 
 from geometry.calib import RectifiedStereo, parse_calib
 from geometry.errors import CalibrationError, KittiFormatError
@@ -25,10 +26,12 @@ from service.detector import Detector, InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.imageio import ImageHeader, check_limits, decode_pair, read_header
 from service.limits import InferenceLimiter
+from service.projection import add_image_corners
 from service.results import result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
 from service.telemetry import ServiceMetrics
+from service.visualize import render_png
 
 router = APIRouter(tags=["detect"])
 
@@ -83,18 +86,20 @@ async def _read_calib(calib: UploadFile | str | None) -> str | None:
 
 def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
               right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None):
-    """Decode and detect (runs in a worker thread). Returns (DetectResult, stage times in ms)."""
+    """Decode and detect (runs in a worker thread). Returns (DetectResult, stage times in ms, left RGB)."""
     t0 = time.perf_counter()
     left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
     decode_ms = (time.perf_counter() - t0) * 1e3
     result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
-    return result, {"decode": decode_ms, **result.timing_ms}
+    return result, {"decode": decode_ms, **result.timing_ms}, left
 
 
 @router.post(
     "/detect", response_model=DetectResponse, responses={**ERROR_RESPONSES, 200: {
-        "content": {"text/plain": {"example": "Car -1 -1 -1.57 478 180 555 252 1.5 1.6 3.9 -2 1.65 15 -1.7 0.8"}},
-        "description": "the objects (format=json) or KITTI result lines (format=kitti)"}},
+        "content": {"text/plain": {"example": "Car -1 -1 -1.57 478 180 555 252 1.5 1.6 3.9 -2 1.65 15 -1.7 0.8"},
+                    "image/png": {}},
+        "description": "the objects (format=json), KITTI result lines (format=kitti) or the left image "
+                       "with the 3D boxes and a bird's-eye view (format=png)"}},
     summary="3D objects in a rectified stereo pair",
     dependencies=[Depends(require_multipart)])
 async def detect(
@@ -108,7 +113,8 @@ async def detect(
     baseline: float | None = Form(None, description="stereo baseline, metres"),
     score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="drop objects below this score"),
     align: bool | None = Query(None, description="dense alignment (default true)"),
-    format: Literal["json", "kitti"] = Query("json", description="json document or KITTI result lines"),
+    format: Literal["json", "kitti", "png"] = Query("json", description="json document, KITTI result lines or "
+                                                                       "the rendered picture"),
     detector: Detector = Depends(get_detector),
     settings: ServiceSettings = Depends(get_app_settings),
     limiter: InferenceLimiter = Depends(get_limiter),
@@ -136,12 +142,22 @@ async def detect(
     do_align = settings.align if align is None else align
     threshold = settings.score_threshold if score_threshold is None else score_threshold
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
-    result, timing = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
+    result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
                                        do_align, threshold)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))
     if format == "kitti":
-        server_timing = ", ".join(f"{k};dur={v:.1f}" for k, v in timing.items())
-        return PlainTextResponse(result_kitti_text(result, detector.info), headers={"Server-Timing": server_timing})
-    return result_document(result, detector.info, timing)
+        return PlainTextResponse(result_kitti_text(result, detector.info), headers=_server_timing(timing))
+    document = add_image_corners(result_document(result, detector.info, timing), stereo)
+    if format == "png":
+        t_render = time.perf_counter()
+        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, stereo)
+        timing["render"] = (time.perf_counter() - t_render) * 1e3
+        return Response(png, media_type="image/png", headers=_server_timing(timing))
+    return document
+
+
+def _server_timing(timing: dict[str, float]) -> dict[str, str]:
+    """The stage times as a ``Server-Timing`` header, for the answers that have no JSON body."""
+    return {"Server-Timing": ", ".join(f"{k};dur={v:.1f}" for k, v in timing.items())}
