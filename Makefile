@@ -8,7 +8,7 @@ PORT   ?= 8000
 # pytest-xdist workers; CI machines have 2 cores.
 JOBS   ?= 2
 
-.PHONY: serve test test-docker bench clean install-serve install-dev
+.PHONY: serve test test-docker test-browser bench clean install-serve install-dev
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,10 @@ test: $(VENV)/.dev-installed
 # The Docker test builds a base image with debootstrap and the serving image (needs root).
 test-docker: $(VENV)/.dev-installed
 	$(PY) -m pytest -q -m docker -p no:xdist --durations=10 tests/docker
+
+# The web page in Debian's chromium (apt packages chromium and chromium-driver; .ci/run installs them).
+test-browser: $(VENV)/.dev-installed
+	$(PY) -m pytest -q -m browser -p no:xdist --durations=10 tests/service/test_service_browser.py
 
 bench: $(VENV)/.dev-installed
 	$(PY) bench/run_all.py

@@ -51,7 +51,6 @@ def _read(path: str) -> bytes:
 def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes, stereo) -> tuple[dict, str]:
     """(JSON document, KITTI text) from running the model in this process."""
     from service.detector import Detector
-    from service.projection import add_image_corners
     from service.results import result_document, result_kitti_text
 
     detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads,
@@ -64,8 +63,7 @@ def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes
         raise ValueError(f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
     result = detector.detect(left, right, stereo, align=not args.no_align, score_threshold=args.score_threshold)
     timing = {"decode": decode_ms, **result.timing_ms, "total": (time.perf_counter() - t0) * 1e3}
-    document = add_image_corners(result_document(result, detector.info, timing), stereo)
-    return document, result_kitti_text(result, detector.info)
+    return result_document(result, detector.info, timing, stereo), result_kitti_text(result, detector.info)
 
 
 def detect_remote(args: argparse.Namespace, fmt: str) -> Any:

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
                                  score_threshold=args.score_threshold)
         n_objects += len(result.detections)
         (out / f"{frame_id}.txt").write_text(result_kitti_text(result, detector.info))
-        doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms)}
+        doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms, stereo)}
         (out / f"{frame_id}.json").write_text(json.dumps(doc, indent=1))
     print(f"predict: {len(frame_ids)} frames, {n_objects} objects -> {out}")
     return 0

@@ -8,8 +8,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from geometry.calib import RectifiedStereo
 from geometry.records import kitti_lines, object_records
 from service.detector import DetectResult, ModelInfo
+from service.projection import add_image_corners
 
 
 def _finite(value: Any) -> Any:
@@ -23,9 +25,11 @@ def _finite(value: Any) -> Any:
     return value
 
 
-def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, float] | None = None
-                    ) -> dict[str, Any]:
-    """The DESIGN.md section 5 JSON document of one pair (``timing_ms`` omitted when None)."""
+def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, float] | None = None,
+                    stereo: RectifiedStereo | None = None) -> dict[str, Any]:
+    """The DESIGN.md section 5 JSON document of one pair (``timing_ms`` omitted when None).
+
+    With the pair's ``stereo``, each object also gets ``corners_left`` (:mod:`service.projection`)."""
     records = object_records(result.detections, result.objects, info.classes)
     doc: dict[str, Any] = {
         "objects": _finite(records),
@@ -34,6 +38,8 @@ def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, 
     }
     if timing_ms is not None:
         doc["timing_ms"] = {k: round(float(v), 3) for k, v in timing_ms.items()}
+    if stereo is not None:
+        add_image_corners(doc, stereo)
     return doc
 
 

@@ -26,7 +26,6 @@ from service.detector import Detector, InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.imageio import ImageHeader, check_limits, decode_pair, read_header
 from service.limits import InferenceLimiter
-from service.projection import add_image_corners
 from service.results import result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
@@ -149,7 +148,7 @@ async def detect(
     metrics.objects.inc(int(result.objects.valid.sum()))
     if format == "kitti":
         return PlainTextResponse(result_kitti_text(result, detector.info), headers=_server_timing(timing))
-    document = add_image_corners(result_document(result, detector.info, timing), stereo)
+    document = result_document(result, detector.info, timing, stereo)
     if format == "png":
         t_render = time.perf_counter()
         png = await anyio.to_thread.run_sync(render_png, left_rgb, document, stereo)
