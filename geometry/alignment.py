@@ -1,4 +1,4 @@
-"""Dense 3D box alignment (paper section 5, DESIGN.md 1.6), batched as (N, K, P) arrays.
+"""Dense 3D box alignment (paper section 5; docs/GEOMETRY.md section 2), batched as (N, K, P) arrays.
 
 Only the box's depth ``z`` is searched. For the pixels of the valid region (between the boundary
 keypoints, in the bottom half of the coarse 3D box) the depth of each pixel relative to the box

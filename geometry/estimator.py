@@ -1,4 +1,4 @@
-"""The 3D box estimator (paper section 4, DESIGN.md 1.5), batched over objects.
+"""The 3D box estimator (paper section 4; docs/GEOMETRY.md section 1), batched over objects.
 
 State per object: ``(x, y, z, theta)``: the KITTI bottom centre in ``rect`` (metres) and the yaw
 ``rotation_y`` (radians). Seven measurements per object, in normalised image coordinates

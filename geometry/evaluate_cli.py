@@ -1,4 +1,4 @@
-"""``stereo-rcnn evaluate``: KITTI metrics of a ``predict`` output folder (DESIGN.md section 6).
+"""``stereo-rcnn evaluate``: KITTI metrics of a ``predict`` output folder (docs/EVALUATION.md).
 
     stereo-rcnn evaluate --gt DATA [--split val|FILE] --pred PRED [--json OUT] [--classes Car ...]
 

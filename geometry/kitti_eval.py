@@ -92,7 +92,7 @@ def _fmt_thr(value: float) -> str:
 
 
 def metric_keys(spec: ClassSpec) -> list[str]:
-    """The keys of one class's ``R40``/``R11`` dicts, in DESIGN.md section 6 order."""
+    """The keys of one class's ``R40``/``R11`` dicts, in the order of docs/EVALUATION.md."""
     o2, hi, lo = map(_fmt_thr, (spec.overlap_2d, spec.overlap_3d_strict, spec.overlap_3d_loose))
     return [f"2d@{o2}", "aos", f"bev@{hi}", f"bev@{lo}", f"3d@{hi}", f"3d@{lo}", f"stereo2d@{o2}"]
 
@@ -432,8 +432,8 @@ def evaluate(gt_frames: Sequence[Sequence[KittiObject]], pred_frames: Sequence[S
     gt_right_boxes[f]: (len(gt_frames[f]), 4) right boxes of the labels; if not given they are
     projected from ``calibs[f]`` (a KittiCalib, a RectifiedStereo or P3 as a (3, 4) array) and
     clipped to ``image_sizes[f]`` = (W, H) (None: not clipped).
-    Returns ``{class: {"R40": {key: [easy, moderate, hard]}, "R11": {...}}}`` (DESIGN.md section
-    6, percent). ``aos`` is None when a detection has alpha = -10 (the devkit then skips AOS),
+    Returns ``{class: {"R40": {key: [easy, moderate, hard]}, "R11": {...}}}`` (the layout of
+    docs/EVALUATION.md, percent). ``aos`` is None when a detection has alpha = -10 (the devkit then skips AOS),
     ``stereo2d@...`` None when there are no right boxes.
     """
     classes = list(classes)

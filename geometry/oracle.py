@@ -1,4 +1,4 @@
-"""``stereo-rcnn oracle``: the geometry alone, on measurements derived from ground truth (DESIGN.md 7).
+"""``stereo-rcnn oracle``: the geometry alone, on measurements derived from ground truth (docs/GEOMETRY.md section 3).
 
 For each Car of the labels (truncation <= 0.3, occlusion <= 1, label box >= 25 px high) the
 measurements a perfect network would give are derived from the 3D label:
@@ -166,7 +166,7 @@ def _mean(values: np.ndarray) -> float | None:
 
 
 def summarise(rows: dict[str, np.ndarray]) -> dict:
-    """Bucketed statistics (section 7 keys) of the per-object arrays in ``rows``."""
+    """Bucketed statistics (the ``--json`` keys of docs/GEOMETRY.md section 3) of the per-object arrays in ``rows``."""
     def stats(mask: np.ndarray) -> dict:
         return {"n": int(mask.sum()),
                 "coarse_abs_dz_median": _median(np.abs(rows["z_coarse"] - rows["z_true"])[mask]),

@@ -1,4 +1,4 @@
-"""Per-object output records: DESIGN.md section 5 dicts and KITTI result lines (16 fields).
+"""Per-object output records: the /detect object dicts (docs/SERVICE.md) and KITTI result lines (16 fields).
 
 Both take the detections and the :class:`geometry.pipeline.Objects3D` of one image, row for row,
 and leave out the objects whose box could not be estimated (``Objects3D.valid``: not
@@ -40,7 +40,7 @@ def _num(value: float, digits: int) -> float | None:
 
 
 def object_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[dict]:
-    """The ``objects`` list of the /detect response (DESIGN.md section 5), JSON-ready.
+    """The ``objects`` list of the /detect response (docs/SERVICE.md, "The result document"), JSON-ready.
 
     Pixels are rounded to 0.01 px, metres to 1 mm, angles to 1e-4 rad, scores to 1e-4.
     """

@@ -3,7 +3,7 @@
 Network (``model.stereo_rcnn``) -> ``Detections`` in the submitted images' pixels ->
 ``geometry.pipeline.estimate_objects`` (estimator, dense alignment, rectify) -> per frame a KITTI
 result file ``NNNNNN.txt`` (16 fields; an empty file when nothing is found) and ``NNNNNN.json``
-``{"frame_id", "image": {"width", "height"}, "objects": [DESIGN.md section 5 records]}``.
+``{"frame_id", "image": {"width", "height"}, "objects": [/detect object records, docs/SERVICE.md]}``.
 Arguments are defined in ``stereo_rcnn.predict_cli``.
 """
 

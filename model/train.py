@@ -5,7 +5,7 @@ Python API: :func:`train` (the CLI is a thin wrapper). Output folder ``RUN``:
 - ``last.pt`` (written atomically every ``checkpoint_every`` iterations and at the end) and
   ``step_NNNNNNN.pt`` at each validation and at the end: ``torch.save`` dicts with ``model``,
   ``config`` (asdict + ``preset``), ``optimizer``, ``epoch``, ``step``, ``uncertainty``
-  (``{loss name: log-variance}``), ``metrics`` (the last validation result), as in DESIGN.md 3;
+  (``{loss name: log-variance}``), ``metrics`` (the last validation result), as in docs/CONTRACTS.md ("Checkpoint");
 - ``log.jsonl``: ``{"type": "train", "step", "epoch", "lr", "loss", <each loss>, "it_per_s"}``
   lines and ``{"type": "val", "step", "epoch", "metrics": <geometry.kitti_eval JSON>}`` lines.
 
@@ -122,7 +122,7 @@ def lr_at(cfg: StereoRCNNConfig, step: int, total_steps: int, iters_per_epoch: i
 
 def save_checkpoint(path: Path, model: StereoRCNN, cfg: StereoRCNNConfig, optimizer: torch.optim.Optimizer,
                     uncertainty: UncertaintyWeighting, epoch: int, step: int, metrics: dict) -> None:
-    """Write the DESIGN.md section 3 dict atomically (a temporary file, then ``os.replace``)."""
+    """Write the checkpoint dict (docs/CONTRACTS.md) atomically (a temporary file, then ``os.replace``)."""
     ckpt = {"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": optimizer.state_dict(),
             "epoch": int(epoch), "step": int(step), "uncertainty": uncertainty.as_dict(), "metrics": metrics}
     tmp = path.with_name(path.name + ".tmp")

@@ -1,4 +1,4 @@
-"""The service's error type and the handlers that turn every failure into the JSON of DESIGN.md 5.
+"""The service's error type and the handlers that turn every failure into the error JSON of docs/SERVICE.md.
 
 Body: ``{"error": {"code": "...", "message": "...", "field": "..." | null}}``. Bad input gives
 400 (undecodable image), 413 (body, byte or pixel limits), 415 (content type), 422 (validation,
@@ -76,7 +76,7 @@ def _field_of(loc: tuple | list) -> str | None:
 
 
 def install_error_handlers(app: FastAPI) -> None:
-    """Register the handlers that give every error the section-5 JSON body."""
+    """Register the handlers that give every error the error JSON body of docs/SERVICE.md."""
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:

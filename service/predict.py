@@ -1,7 +1,7 @@
 """``stereo-rcnn predict --model MODEL.onnx``: the /detect pipeline over a KITTI-layout folder.
 
 For each frame of the split: ``OUT/NNNNNN.txt`` (KITTI result lines, 16 fields; an empty file when
-nothing is found, so evaluators count the frame) and ``OUT/NNNNNN.json`` (the section-5 document
+nothing is found, so evaluators count the frame) and ``OUT/NNNNNN.json`` (the /detect result document of docs/SERVICE.md
 of /detect, plus ``frame_id``). Images are read with the same OpenCV flags and converted by the
 same :func:`geometry.dataset.to_rgb8` as uploads, and the same :class:`service.detector.Detector`
 runs them, so ``stereo-rcnn evaluate`` scores an exported model exactly as it is served.

@@ -27,7 +27,7 @@ def _finite(value: Any) -> Any:
 
 def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, float] | None = None,
                     stereo: RectifiedStereo | None = None) -> dict[str, Any]:
-    """The DESIGN.md section 5 JSON document of one pair (``timing_ms`` omitted when None).
+    """The JSON result document (docs/SERVICE.md) of one pair (``timing_ms`` omitted when None).
 
     With the pair's ``stereo``, each object also gets ``corners_left`` (:mod:`service.projection`)."""
     records = object_records(result.detections, result.objects, info.classes)

@@ -1,4 +1,4 @@
-"""Pydantic models of the HTTP JSON contract (DESIGN.md section 5); they also feed the OpenAPI page."""
+"""Pydantic models of the HTTP JSON contract (docs/SERVICE.md); they also feed the OpenAPI page."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The dependency direction of the project (DEVELOPERS.md):
+"""The dependency direction of the project (docs/CONTRACTS.md, "Dependency direction"):
 
     geometry <- service          (numpy/OpenCV only; service adds onnxruntime + FastAPI, never torch)
     geometry <- model <- export  (torch lives only in model/ and export/)

@@ -1,4 +1,4 @@
-"""POST /detect: a stereo pair and its calibration in, 3D objects out (DESIGN.md section 5).
+"""POST /detect: a stereo pair and its calibration in, 3D objects out (docs/SERVICE.md).
 
 Checks run cheapest first, and all of them before any pixel is decoded: content type (415), the
 body limit (413, in :class:`service.middleware.BodyLimitMiddleware`), missing or mistyped fields

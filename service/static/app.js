@@ -41,7 +41,8 @@
     if (ready) {
       try {
         const m = await (await fetch("/v1/model")).json();
-        els.badge.textContent = `${m.name} ${m.version} · ${m.preset}`;
+        const backend = m.backend && m.backend.name ? ` · ${m.backend.name}` : "";
+        els.badge.textContent = `${m.name} ${m.version} · ${m.preset}${backend}`;
         els.badge.title = `model file sha256 ${String(m.sha256).slice(0, 12)}…, classes ${m.classes.join(", ")}`;
       } catch (e) { /* the badge is a nicety; the pill already says ready */ }
     } else {

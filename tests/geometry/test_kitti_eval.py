@@ -77,7 +77,7 @@ def test_perfect_predictions_give_100_everywhere():
 
 
 def test_twenty_objects_cannot_reach_100():
-    # DESIGN.md section 6: 20 objects give 20 thresholds (slots 0..19): R40 = 19/40, R11 = 5/11.
+    # docs/EVALUATION.md, pass 1: 20 objects give 20 thresholds (slots 0..19): R40 = 19/40, R11 = 5/11.
     res = evaluate(scene(20), detect(scene(20)))
     assert r40(res, "2d@0.7") == pytest.approx([100 * 19 / 40] * 3)
     assert r11(res, "2d@0.7") == pytest.approx([100 * 5 / 11] * 3)

@@ -1,4 +1,4 @@
-"""``stereo-rcnn oracle``: measurements from ground truth, the CLI and its --json layout (DESIGN.md 7)."""
+"""``stereo-rcnn oracle``: measurements from ground truth, the CLI and its --json layout (docs/GEOMETRY.md section 3)."""
 
 from __future__ import annotations
 

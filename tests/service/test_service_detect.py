@@ -26,7 +26,7 @@ def test_detect_json_contract(client, scene) -> None:
     resp = _post(client, scene)
     assert resp.status_code == 200, resp.text
     body = resp.json()
-    DetectResponse.model_validate(body)  # every field of DESIGN.md section 5, with its type
+    DetectResponse.model_validate(body)  # every field of the result document (docs/SERVICE.md), with its type
     assert set(body) == {"objects", "image", "model", "timing_ms"}
     assert body["image"] == {"width": scene["left"].shape[1], "height": scene["left"].shape[0]}
     assert body["model"] == {"name": "contract", "version": "0.0.1", "preset": "contract"}

@@ -43,7 +43,7 @@ def demo_files() -> dict[str, bytes]:
 def test_packaged_artifacts_exist() -> None:
     model = default_model_path()
     assert model.is_file(), f"{model} missing"
-    assert model.stat().st_size <= 25 * 1024 * 1024  # DESIGN.md section 3
+    assert model.stat().st_size <= 25 * 1024 * 1024  # docs/CONTRACTS.md, "Artifacts"
     assert (model.parent / "MODEL_CARD.md").is_file()
     for name in ("left.png", "right.png", "calib.txt"):
         assert (demo_dir() / name).is_file()
