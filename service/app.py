@@ -12,15 +12,20 @@ from __future__ import annotations
 import importlib.metadata
 import logging
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import AsyncIterator, Callable
 
 import anyio.to_thread
+import cv2
 from fastapi import FastAPI
 
+from service import decoder_env
 from service.detector import Detector
 from service.errors import install_error_handlers
 from service.limits import InferenceLimiter
-from service.middleware import AdmissionMiddleware, BodyLimitMiddleware, CatchAllMiddleware, MetricsMiddleware
+from service.logconfig import configure_logging
+from service.middleware import (AdmissionMiddleware, BodyLimitMiddleware, CatchAllMiddleware, MetricsMiddleware,
+                                RequestIdMiddleware)
 from service.routers import detect, docs, health, metrics, ui
 from service.settings import ServiceSettings, get_settings
 from service.telemetry import ServiceMetrics
@@ -33,7 +38,7 @@ DetectorFactory = Callable[[ServiceSettings], Detector]
 def load_detector(settings: ServiceSettings) -> Detector:
     """The default factory: ``settings.model`` on ``settings.backend`` with the configured thread pools."""
     return Detector(settings.model, intra_op_threads=settings.threads, inter_op_threads=settings.inter_op_threads,
-                    backend=settings.backend, max_concurrent=settings.max_concurrent)
+                    backend=settings.backend, max_concurrent=settings.max_concurrent, arena=settings.ort_arena)
 
 
 def create_app(settings: ServiceSettings | None = None, *,
@@ -42,6 +47,11 @@ def create_app(settings: ServiceSettings | None = None, *,
     settings = settings if settings is not None else get_settings()
     factory = detector_factory or load_detector
     service_metrics = ServiceMetrics()
+    configure_logging(settings.log_level, settings.log_format)
+    cv2.setNumThreads(settings.opencv_threads)
+    if decoder_env.applied_limits() is None:
+        log.warning("cv2 was imported before the service package: the decoders' own size limits "
+                    "(OPENCV_IO_MAX_IMAGE_*) are OpenCV's defaults; set them in the environment")
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -55,13 +65,14 @@ def create_app(settings: ServiceSettings | None = None, *,
         try:
             detector = await anyio.to_thread.run_sync(factory, settings)
         except Exception as exc:  # keep serving /healthz and report the failure on /readyz
-            app.state.load_error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            log.error("model load failed: %s", app.state.load_error)
+            # the details (paths, library messages) go to the log only, not to /readyz
+            app.state.load_error = "the model could not be loaded; see the server log"
+            log.error("model load failed: %s", str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
             return
         app.state.detector = detector
         info = detector.info
         service_metrics.model_info.info({"name": info.name, "version": info.version, "preset": info.preset,
-                                         "sha256": info.sha256, "file": str(info.path)})
+                                         "sha256": info.sha256, "file": Path(info.path).name})
         service_metrics.model_loaded.set(1)
         log.info("model %s %s (%s) loaded from %s", info.name, info.version, info.preset, info.path)
 
@@ -75,7 +86,7 @@ def create_app(settings: ServiceSettings | None = None, *,
     app.state.detector = None
     app.state.load_error = None
     app.state.limiter = InferenceLimiter(settings.max_concurrent, settings.max_queue, settings.retry_after_s,
-                                         service_metrics)
+                                         service_metrics, stall_s=settings.stall_s)
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(metrics.router)
@@ -86,8 +97,10 @@ def create_app(settings: ServiceSettings | None = None, *,
     # 500s of the catch-all
     app.add_middleware(CatchAllMiddleware)
     app.add_middleware(AdmissionMiddleware, get_limiter=lambda: app.state.limiter)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes,
+                       min_rate=settings.min_upload_rate, grace_s=settings.upload_grace_s)
     app.add_middleware(MetricsMiddleware, metrics=service_metrics)
+    app.add_middleware(RequestIdMiddleware)
     return app
 
 

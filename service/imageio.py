@@ -1,13 +1,21 @@
-"""Uploaded images: size from the PNG/JPEG header first (no decompression bomb), then OpenCV decode.
+"""Uploaded images: a structural check of the PNG/JPEG stream first, then OpenCV decode.
 
-:func:`read_header` reads width, height, bit depth and channels from a PNG ``IHDR`` chunk or a
-JPEG ``SOF`` segment without decompressing anything, so that :func:`check_limits` can refuse an
-oversized image before its pixels are allocated. :func:`decode_rgb8` then decodes with OpenCV
-(8 or 16 bit; gray, RGB or RGBA) and converts with :func:`geometry.dataset.to_rgb8`.
+:func:`read_header` walks the file's structure without decompressing anything: the PNG chunks up to
+the image data (``IHDR`` first, no animation ``acTL``), or every JPEG marker segment to the
+end-of-image marker, the entropy-coded data of each scan included (exactly one frame header, at most
+``max_scans`` scans, no hierarchical ``DHP``/``EXP``, no second image after ``EOI`` as in MPO files).
+The header's width, height, bit depth and channels let :func:`check_limits` refuse an oversized image
+before its pixels are allocated and let :func:`decode_bytes` size the request's memory.
+
+The walk is not the only guard: the decoders themselves refuse images over the pixel and side limits
+from their own headers (``OPENCV_IO_MAX_IMAGE_*``, see :mod:`service.decoder_env`), and the decoded
+size must equal the walk's. :func:`decode_rgb8` decodes with OpenCV (8 or 16 bit; gray, RGB or RGBA)
+and converts with :func:`geometry.dataset.to_rgb8`.
 """
 
 from __future__ import annotations
 
+import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -21,29 +29,44 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SOI = b"\xff\xd8"
 # Start-of-frame markers carrying the frame size (all SOFn except DHT C4, JPG C8 and DAC CC).
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-_JPEG_NO_LENGTH = {0x01, *range(0xD0, 0xD9)}  # TEM, RST0-7, SOI: markers without a length field
+_JPEG_NO_LENGTH = {0x01, *range(0xD0, 0xD8)}  # TEM, RST0-7: markers without a length field
+_JPEG_SOS, _JPEG_EOI, _JPEG_SOI_MARKER = 0xDA, 0xD9, 0xD8
+_JPEG_HIERARCHICAL = {0xDE, 0xDF}  # DHP, EXP: several frames make one image
+# A marker: 0xFF (plus fill bytes) and a code; inside a scan 0xFF00 is a stuffed byte and RSTn
+# belong to the scan, so the scan ends at the first other marker (libjpeg reads it the same way).
+_MARKER_AT = re.compile(rb"\xff+(.)", re.DOTALL)
+_SCAN_END = re.compile(rb"\xff+[^\x00\xd0-\xd7\xff]")
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels after palette expansion
+DEFAULT_MAX_SCANS = 64
+# Segments (JPEG) or chunks (PNG) walked before giving up: real files have tens; millions of tiny
+# ones would make the walk itself the slow part.
+MAX_SEGMENTS = 4096
 
 
 @dataclass(frozen=True)
 class ImageHeader:
-    """What the file header says: ``format`` "png" | "jpeg", pixels, bit depth, channels."""
+    """What the file says: ``format`` "png" | "jpeg", pixels, bit depth, channels, JPEG scans."""
 
     format: str
     width: int
     height: int
     bit_depth: int
     channels: int
+    scans: int = 1
+
+    @property
+    def pixels(self) -> int:
+        return self.width * self.height
 
 
-def read_header(data: bytes, field: str) -> ImageHeader:
-    """Parse the header of PNG or JPEG bytes. Raises a 400 :class:`ServiceError` on anything else."""
+def read_header(data: bytes, field: str, *, max_scans: int = DEFAULT_MAX_SCANS) -> ImageHeader:
+    """Check the structure of PNG or JPEG bytes and return their header; 400 (413 for too many scans)."""
     if not data:
         raise ServiceError(400, "empty_file", f"{field}: the uploaded file is empty", field)
     if data.startswith(PNG_SIGNATURE):
         return _png_header(data, field)
     if data.startswith(JPEG_SOI):
-        return _jpeg_header(data, field)
+        return _jpeg_header(data, field, max_scans)
     raise invalid_image(field, "not a PNG or JPEG image")
 
 
@@ -56,58 +79,120 @@ def _png_header(data: bytes, field: str) -> ImageHeader:
     bit_depth, colour_type = ihdr[16], ihdr[17]
     if width == 0 or height == 0 or colour_type not in _PNG_CHANNELS or bit_depth not in (1, 2, 4, 8, 16):
         raise invalid_image(field, "PNG with an invalid IHDR chunk")
-    return ImageHeader("png", width, height, bit_depth, _PNG_CHANNELS[colour_type])
+    pos, n = 33, len(data)
+    for _ in range(MAX_SEGMENTS):
+        if pos + 8 > n:
+            raise invalid_image(field, "truncated PNG (no image data)")
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        if kind == b"IDAT":
+            return ImageHeader("png", width, height, bit_depth, _PNG_CHANNELS[colour_type])
+        if kind == b"acTL":
+            raise invalid_image(field, "animated PNG (several frames); send one frame")
+        if kind in (b"IHDR", b"IEND"):
+            raise invalid_image(field, f"PNG with {kind.decode()} before the image data")
+        pos += 12 + length
+    raise invalid_image(field, f"PNG with more than {MAX_SEGMENTS} chunks before the image data")
 
 
-def _jpeg_header(data: bytes, field: str) -> ImageHeader:
-    pos, n = 2, len(data)
-    while pos + 4 <= n:
-        if data[pos] != 0xFF:
+def _jpeg_header(data: bytes, field: str, max_scans: int) -> ImageHeader:
+    n = len(data)
+    pos = 2
+    frame: tuple[int, int, int, int] | None = None
+    scans = 0
+    for _ in range(MAX_SEGMENTS):
+        m = _MARKER_AT.match(data, pos)
+        if m is None:
+            if pos >= n - 1:
+                raise invalid_image(field, "truncated JPEG (no end-of-image marker)")
             raise invalid_image(field, "corrupt JPEG marker stream")
-        while pos < n and data[pos] == 0xFF:  # fill bytes
-            pos += 1
-        if pos >= n:
+        marker, pos = m.group(1)[0], m.end()
+        if marker == _JPEG_EOI:
             break
-        marker = data[pos]
-        pos += 1
+        if marker == _JPEG_SOI_MARKER:
+            raise invalid_image(field, "JPEG with a second start-of-image marker")
         if marker in _JPEG_NO_LENGTH:
             continue
-        if marker in (0xD9, 0xDA):  # end of image or start of scan before any frame header
-            break
+        if marker in _JPEG_HIERARCHICAL:
+            raise invalid_image(field, "hierarchical JPEG (several frames) is not supported")
         if pos + 2 > n:
-            break
+            raise invalid_image(field, "truncated JPEG (no end-of-image marker)")
         length = int.from_bytes(data[pos:pos + 2], "big")
-        if length < 2:
-            raise invalid_image(field, "corrupt JPEG segment length")
+        if length < 2 or pos + length > n:
+            raise invalid_image(field, "corrupt or truncated JPEG segment")
         if marker in _JPEG_SOF:
-            seg = data[pos + 2:pos + 8]
+            if frame is not None:
+                raise invalid_image(field, "JPEG with more than one frame header (SOF)")
+            seg = data[pos + 2:pos + length]
             if len(seg) < 6:
-                break
-            precision = seg[0]
-            height = int.from_bytes(seg[1:3], "big")
-            width = int.from_bytes(seg[3:5], "big")
-            channels = seg[5]
-            if width == 0 or height == 0 or channels == 0:
+                raise invalid_image(field, "JPEG with a short frame header")
+            frame = (int.from_bytes(seg[3:5], "big"), int.from_bytes(seg[1:3], "big"), seg[0], seg[5])
+            if frame[0] == 0 or frame[1] == 0 or frame[3] == 0:
                 raise invalid_image(field, "JPEG with an invalid frame header")
-            return ImageHeader("jpeg", width, height, precision, channels)
+        elif marker == _JPEG_SOS:
+            if frame is None:
+                raise invalid_image(field, "JPEG scan before the frame header")
+            scans += 1
+            if scans > max_scans:
+                raise too_large(field, f"{field}: JPEG with more than {max_scans} scans (decode work is bounded)")
+            end = _SCAN_END.search(data, pos + length)
+            if end is None:
+                raise invalid_image(field, "truncated JPEG (no end-of-image marker)")
+            pos = end.start()
+            continue
         pos += length
-    raise invalid_image(field, "JPEG without a frame header (truncated or corrupt)")
+    else:
+        raise invalid_image(field, f"JPEG with more than {MAX_SEGMENTS} marker segments")
+    if frame is None:
+        raise invalid_image(field, "JPEG without a frame header")
+    if scans == 0:
+        raise invalid_image(field, "JPEG without image data (no scan)")
+    if data.find(b"\xff\xd8\xff", pos) >= 0:
+        raise invalid_image(field, "JPEG with a second image after its end (multi-picture files are not supported)")
+    width, height, precision, channels = frame
+    return ImageHeader("jpeg", width, height, precision, channels, scans)
 
 
-def check_limits(header: ImageHeader, field: str, *, max_pixels: int, max_side: int) -> None:
-    """413 unless ``width * height <= max_pixels`` and both sides ``<= max_side``."""
+def check_limits(header: ImageHeader, field: str, *, max_pixels: int, max_side: int,
+                 max_scan_pixels: int | None = None) -> None:
+    """413 unless ``width * height <= max_pixels``, both sides ``<= max_side`` and (JPEG)
+    ``scans * width * height <= max_scan_pixels``: each progressive scan walks every block of the
+    frame, so the decode time grows with scans times pixels, not with the file's size."""
     if header.width > max_side or header.height > max_side:
         raise too_large(field, f"{field}: {header.width}x{header.height} exceeds the side limit "
                                f"of {max_side} px")
-    if header.width * header.height > max_pixels:
+    if header.pixels > max_pixels:
         raise too_large(field, f"{field}: {header.width}x{header.height} = "
-                               f"{header.width * header.height} pixels exceeds the limit of {max_pixels}")
+                               f"{header.pixels} pixels exceeds the limit of {max_pixels}")
+    if max_scan_pixels is not None and header.scans * header.pixels > max_scan_pixels:
+        raise too_large(field, f"{field}: {header.scans} JPEG scans of {header.pixels} pixels exceed the "
+                               f"decode work limit of {max_scan_pixels} scan-pixels")
+
+
+def decode_bytes(header: ImageHeader) -> int:
+    """Upper bound of the bytes that decoding one image to RGB8 holds at once.
+
+    OpenCV's ``IMREAD_UNCHANGED`` result (2 bytes a sample above 8 bit; gray+alpha comes out as
+    BGRA, CMYK JPEG as BGR), the 16-to-8-bit temporary of ``to_rgb8``, and the RGB8 copy."""
+    sample = 2 if header.bit_depth > 8 else 1
+    if header.format == "jpeg":
+        channels = 1 if header.channels == 1 else 3
+    else:
+        channels = {1: 1, 2: 4, 3: 3, 4: 4}[header.channels]
+    decoded = header.pixels * channels * sample
+    return decoded * (2 if sample == 2 else 1) + header.pixels * 3
 
 
 def decode_rgb8(data: bytes, header: ImageHeader, field: str) -> np.ndarray:
     """Decode to (H, W, 3) uint8 RGB (16 bit scaled, gray replicated, alpha dropped)."""
     buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        if "CV_IO_MAX_IMAGE" in str(exc):  # the decoder's own header is over the process limits
+            raise too_large(field, f"{field}: the decoder refused the image's size (over the pixel or "
+                                   "side limit)") from None
+        raise invalid_image(field, f"cannot decode the {header.format.upper()} data") from None
     if img is None:
         raise invalid_image(field, f"cannot decode the {header.format.upper()} data (truncated or corrupt)")
     if img.shape[:2] != (header.height, header.width):

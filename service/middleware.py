@@ -1,4 +1,5 @@
-"""Pure ASGI middleware: the request body limit (413) and per-request metrics.
+"""Pure ASGI middleware: request ids and access log, the body limit (413) and read deadline (408),
+admission, per-request metrics and the catch-all 500.
 
 Pure ASGI (not ``BaseHTTPMiddleware``) so that the body is counted while it streams in, before
 Starlette's multipart parser spools it, and so that nothing buffers a whole request.
@@ -8,10 +9,15 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
+import uuid
 from typing import Any, Awaitable, Callable
 
+import anyio
+
 from service.errors import ServiceError
+from service.logconfig import request_id_var
 from service.telemetry import ServiceMetrics
 
 Scope = dict[str, Any]
@@ -24,35 +30,45 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 log = logging.getLogger("service")
 
 
-class _BodyTooLarge(Exception):
-    pass
+class _BodyRefused(Exception):
+    """Raised from ``receive`` to stop the inner app; the middleware then sends ``status``."""
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        super().__init__(message)
+        self.status, self.code, self.message = status, code, message
 
 
-def _json_413(limit: int) -> tuple[bytes, list[tuple[bytes, bytes]]]:
-    body = json.dumps({"error": {"code": "payload_too_large",
-                                 "message": f"request body exceeds the limit of {limit} bytes",
-                                 "field": None}}).encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-               (b"connection", b"close")]
-    return body, headers
+async def _send_json_error(send: Send, status: int, code: str, message: str, *, close: bool) -> None:
+    body = json.dumps({"error": {"code": code, "message": message, "field": None}}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if close:  # the rest of the body is never read: the connection cannot carry another request
+        headers.append((b"connection", b"close"))
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
 
 
 class BodyLimitMiddleware:
-    """Refuse request bodies over ``max_bytes`` with a JSON 413.
+    """Refuse request bodies over ``max_bytes`` (413) and uploads slower than ``min_rate`` (408).
 
     A ``Content-Length`` over the limit is refused before reading anything. Otherwise (chunked
     uploads, or a client that lies) the received bytes are counted; past the limit the inner app's
     reads fail, whatever it was about to answer is discarded, and the 413 is sent instead.
+
+    Read deadline: after ``grace_s`` seconds the body must have come in at ``min_rate`` bytes/s on
+    average (``received >= min_rate * (elapsed - grace_s)``), else the pending read is cancelled and
+    the client gets 408. A stalled upload thus frees its admission place instead of holding it
+    forever. ``min_rate = 0`` turns the deadline off. Reads after the body ended (disconnect
+    polling) are not timed.
     """
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, min_rate: float = 0.0, grace_s: float = 10.0) -> None:
         self.app = app
         self.max_bytes = int(max_bytes)
+        self.min_rate = float(min_rate)
+        self.grace_s = float(grace_s)
 
-    async def _send_413(self, send: Send) -> None:
-        body, headers = _json_413(self.max_bytes)
-        await send({"type": "http.response.start", "status": 413, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
+    def _too_large(self) -> _BodyRefused:
+        return _BodyRefused(413, "payload_too_large", f"request body exceeds the limit of {self.max_bytes} bytes")
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -65,28 +81,44 @@ class BodyLimitMiddleware:
                 except ValueError:
                     declared = -1
                 if declared < 0 or declared > self.max_bytes:
-                    await self._send_413(send)
+                    refused = self._too_large()
+                    await _send_json_error(send, refused.status, refused.code, refused.message, close=True)
                     return
         received = 0
-        exceeded = False
+        body_done = False
+        refused: _BodyRefused | None = None
         response_started = False
+        t0 = time.monotonic()
 
         async def limited_receive() -> Message:
-            nonlocal received, exceeded
-            if exceeded:
-                raise _BodyTooLarge()
-            message = await receive()
+            nonlocal received, refused, body_done
+            if refused is not None:
+                raise refused
+            if body_done or self.min_rate <= 0:
+                message = await receive()
+            else:
+                # the read must end by the time the rate rule says the next byte is due
+                due = t0 + self.grace_s + received / self.min_rate
+                with anyio.move_on_after(max(due - time.monotonic(), 0.0)) as timer:
+                    message = await receive()
+                if timer.cancelled_caught:
+                    refused = _BodyRefused(408, "request_timeout",
+                                           f"upload slower than {int(self.min_rate)} bytes/s after "
+                                           f"{self.grace_s:g} s ({received} bytes received)")
+                    log.warning("408: %s", refused.message)
+                    raise refused
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
+                body_done = not message.get("more_body", False)
                 if received > self.max_bytes:
-                    exceeded = True
-                    raise _BodyTooLarge()
+                    refused = self._too_large()
+                    raise refused
             return message
 
         async def guarded_send(message: Message) -> None:
             nonlocal response_started
-            if exceeded and not response_started:
-                return  # the inner app's reaction to the failed read; the 413 replaces it
+            if refused is not None and not response_started:
+                return  # the inner app's reaction to the failed read; the 413/408 replaces it
             if message["type"] == "http.response.start":
                 response_started = True
             await send(message)
@@ -94,10 +126,10 @@ class BodyLimitMiddleware:
         try:
             await self.app(scope, limited_receive, guarded_send)
         except Exception:
-            if not exceeded or response_started:
+            if refused is None or response_started:
                 raise
-        if exceeded and not response_started:
-            await self._send_413(send)
+        if refused is not None and not response_started:
+            await _send_json_error(send, refused.status, refused.code, refused.message, close=True)
 
 
 ROUTE_HINT_KEY = "stereo_rcnn.route"
@@ -138,6 +170,15 @@ class AdmissionMiddleware:
             limiter.release()
 
 
+# Method labels outside this set become "other": any token is a valid HTTP method, and each new
+# label value would be a new Prometheus series.
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT"})
+
+
+def method_label(method: str) -> str:
+    return method if method in KNOWN_METHODS else "other"
+
+
 class MetricsMiddleware:
     """Count requests by (method, route template, status), time them, track requests in flight."""
 
@@ -166,7 +207,7 @@ class MetricsMiddleware:
             route = scope.get("route")
             # the route template, not the raw path: unknown paths must not create new series
             route_label = getattr(route, "path", None) or scope.get(ROUTE_HINT_KEY) or "unmatched"
-            self.metrics.requests.labels(method=scope.get("method", ""), route=route_label,
+            self.metrics.requests.labels(method=method_label(scope.get("method", "")), route=route_label,
                                          status=str(status)).inc()
             self.metrics.request_seconds.labels(route=route_label).observe(time.perf_counter() - t0)
 
@@ -206,3 +247,52 @@ class CatchAllMiddleware:
                         "headers": [(b"content-type", b"application/json"),
                                     (b"content-length", str(len(body)).encode())]})
             await send({"type": "http.response.body", "body": body})
+
+
+REQUEST_ID_HEADER = b"x-request-id"
+_REQUEST_ID_OK = re.compile(r"[A-Za-z0-9._:@/+=-]{1,128}")
+
+
+class RequestIdMiddleware:
+    """``X-Request-ID``: taken from the request when it is a sane token (1-128 of ``A-Za-z0-9._:@/+=-``),
+    else a new uuid4 hex; echoed on the response, bound to the log records of the request
+    (:data:`service.logconfig.request_id_var`), and written in one access line per request."""
+
+    def __init__(self, app: ASGIApp, access_log: bool = True) -> None:
+        self.app = app
+        self.access_log = access_log
+        self.log = logging.getLogger("service.access")
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        rid = None
+        for name, value in scope.get("headers", ()):
+            if name == REQUEST_ID_HEADER:
+                text = value.decode("latin-1")
+                rid = text if _REQUEST_ID_OK.fullmatch(text) else None
+                break
+        rid = rid or uuid.uuid4().hex
+        token = request_id_var.set(rid)
+        status = 500
+        t0 = time.perf_counter()
+
+        async def tagged_send(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+                message = {**message, "headers": [*message.get("headers", ()), (REQUEST_ID_HEADER, rid.encode())]}
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tagged_send)
+        finally:
+            if self.access_log:
+                client = (scope.get("client") or ("-", 0))[0]
+                method, path = scope.get("method", "-")[:16], scope.get("path", "-")[:200]
+                ms = round((time.perf_counter() - t0) * 1e3, 1)
+                self.log.info("%s %s %s %d %.1fms", client, method, path, status, ms,
+                              extra={"http": {"client": client, "method": method, "path": path,
+                                              "status": status, "ms": ms}})
+            request_id_var.reset(token)

@@ -8,8 +8,10 @@ them in :func:`service.app.create_app_from_env`.
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -52,7 +54,28 @@ class ServiceSettings(BaseSettings):
     score_threshold: float | None = Field(None, ge=0.0, le=1.0,
                                           description="default minimum score (the query overrides it)")
     align: bool = Field(True, description="default of the align query parameter")
-    log_level: str = Field("info", description="uvicorn log level")
+    max_jpeg_scans: int = Field(64, ge=1, description="scans per JPEG (progressive decode work; 413)")
+    max_scan_pixels: int = Field(400_000_000, ge=1,
+                                 description="JPEG scans x pixels per image: the decode work bound (413)")
+    max_request_bytes: int = Field(1 << 30, ge=1,
+                                   description="memory budget of one /detect: decoded images at their bit "
+                                               "depth, network inputs and activations (413)")
+    network_bytes_per_pixel: int = Field(512, ge=0,
+                                         description="activation bytes per network-input pixel counted in "
+                                                     "max_request_bytes (measured for the lite model)")
+    ort_arena: bool = Field(False, description="onnxruntime CPU memory arena (keeps its peak for the process)")
+    max_calib_bytes: int = Field(16 * 1024, ge=1, description="calibration text limit (413)")
+    max_calib_lines: int = Field(64, ge=1, description="non-blank lines of a calibration text (422)")
+    min_upload_rate: int = Field(65_536, ge=0,
+                                 description="bytes/s an upload must average after upload_grace_s, else 408")
+    upload_grace_s: float = Field(10.0, gt=0, description="seconds before min_upload_rate applies")
+    stall_s: float = Field(30.0, gt=0, description="/readyz turns 503 when the queue is full and no "
+                                                   "request finished for this long")
+    opencv_threads: int = Field(1, ge=1, le=256, description="OpenCV worker threads (cv2.setNumThreads)")
+    strict_threads: bool = Field(False, description="refuse to start when workers x threads x concurrency "
+                                                    "exceeds the cores (else a warning)")
+    log_level: str = Field("info", description="log level of uvicorn and the service")
+    log_format: Literal["text", "json"] = Field("text", description="service log lines: text or JSON")
 
     @field_validator("backend")
     @classmethod
@@ -69,6 +92,28 @@ class ServiceSettings(BaseSettings):
                 continue
             out[ENV_PREFIX + name.upper()] = str(value).lower() if isinstance(value, bool) else str(value)
         return out
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def oversubscription(settings: ServiceSettings, cores: int | None = None) -> str | None:
+    """Why the thread settings oversubscribe the cores, or None.
+
+    Each worker process runs up to ``max_concurrent`` pipelines at once, each using ``threads``
+    onnxruntime threads (the decode and OpenCV threads run between network calls, not beside them)."""
+    cores = usable_cores() if cores is None else cores
+    busy = settings.workers * settings.max_concurrent * max(settings.threads, settings.opencv_threads)
+    if busy <= cores:
+        return None
+    return (f"workers x max_concurrent x threads = {settings.workers} x {settings.max_concurrent} x "
+            f"{max(settings.threads, settings.opencv_threads)} = {busy} threads on {cores} cores: they "
+            "will contend (lower --threads, --max-concurrent or --workers)")
 
 
 @lru_cache(maxsize=1)

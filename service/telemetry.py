@@ -37,6 +37,8 @@ class ServiceMetrics:
                                        "/detect requests admitted and waiting for a slot", registry=r)
         self.rejected = Counter("stereo_rcnn_saturated_rejections",
                                 "/detect requests refused with 503 because the queue was full", registry=r)
+        self.abandoned = Counter("stereo_rcnn_abandoned_requests",
+                                 "/detect requests skipped because the client left while queued", registry=r)
         self.objects = Counter("stereo_rcnn_objects_detected", "objects returned by /detect", registry=r)
         self.model_loaded = Gauge("stereo_rcnn_model_loaded", "1 once the model session is ready",
                                   registry=r)

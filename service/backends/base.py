@@ -32,6 +32,8 @@ class BackendOptions:
     intra_op_threads: int = 2
     inter_op_threads: int = 1
     max_concurrent: int = 1
+    # onnxruntime's CPU memory arena keeps the largest request's peak for the life of the process
+    arena: bool = False
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,12 @@ from service.backends.onnx_meta import OnnxFormatError, read_metadata
 QUANT_KEY = "stereo_rcnn.quantization"
 
 
-def session_options(intra_op_threads: int, inter_op_threads: int) -> ort.SessionOptions:
-    """CPU session options: fixed thread pools that sleep instead of spinning when idle."""
+def session_options(intra_op_threads: int, inter_op_threads: int, arena: bool = False) -> ort.SessionOptions:
+    """CPU session options: fixed thread pools that sleep instead of spinning when idle, and by
+    default no CPU memory arena (an arena keeps the largest request's peak for the process's life;
+    without it resident memory returns near its baseline after a large pair, at no measured speed cost)."""
     so = ort.SessionOptions()
+    so.enable_cpu_mem_arena = arena
     so.intra_op_num_threads = intra_op_threads
     so.inter_op_num_threads = inter_op_threads
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -49,7 +52,7 @@ class OnnxRuntimeBackend:
     def __init__(self, path: Path, data: bytes, options: BackendOptions) -> None:
         try:
             self.session = ort.InferenceSession(
-                data, session_options(options.intra_op_threads, options.inter_op_threads),
+                data, session_options(options.intra_op_threads, options.inter_op_threads, options.arena),
                 providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types on malformed files
             raise ModelError(f"{path}: onnxruntime cannot load it: {str(exc).splitlines()[0]}") from None

@@ -16,16 +16,18 @@ from typing import Literal
 
 import anyio.to_thread
 import numpy as np
-from fastapi import APIRouter, Depends, File, Form, Query, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import PlainTextResponse, Response
 
-from geometry.calib import RectifiedStereo, parse_calib
-from geometry.errors import CalibrationError, KittiFormatError
+from geometry.calib import RectifiedStereo
+from geometry.errors import CalibrationError
+from service.calibcheck import check_camera, read_calib_bytes, stereo_from_text
 from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
 from service.detector import Detector, InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.imageio import ImageHeader, check_limits, decode_pair, read_header
 from service.limits import InferenceLimiter
+from service.memory import check_budget, release_memory, request_bytes
 from service.results import result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
@@ -52,10 +54,7 @@ def stereo_from_form(calib_text: str | None, intrinsics: dict[str, float | None]
         if given:
             raise ServiceError(422, "invalid_field",
                                f"give either calib or {', '.join(_INTRINSICS)}, not both", given[0])
-        try:
-            return parse_calib(calib_text, "calib").stereo
-        except (CalibrationError, KittiFormatError) as exc:
-            raise calibration_error(exc, "calib") from None
+        return stereo_from_text(calib_text, "calib")
     if not given:
         raise ServiceError(422, "missing_field",
                            f"calib (a KITTI calib file with P2 and P3) or {', '.join(_INTRINSICS)} is required",
@@ -73,24 +72,39 @@ def stereo_from_form(calib_text: str | None, intrinsics: dict[str, float | None]
         raise calibration_error(exc, bad) from None
 
 
-async def _read_calib(calib: UploadFile | str | None) -> str | None:
+async def _read_calib(calib: UploadFile | str | None, settings: ServiceSettings) -> str | None:
     if calib is None:
         return None
-    raw = calib.encode() if isinstance(calib, str) else await calib.read()
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ServiceError(422, "invalid_calibration", "calib: not a UTF-8 text file", "calib") from None
+    # a file part is read only up to one byte past the cap, whatever was uploaded
+    raw = calib.encode() if isinstance(calib, str) else await calib.read(settings.max_calib_bytes + 1)
+    return await anyio.to_thread.run_sync(lambda: read_calib_bytes(
+        raw, max_bytes=settings.max_calib_bytes, max_lines=settings.max_calib_lines))
+
+
+def _image_headers(left_bytes: bytes, right_bytes: bytes, settings: ServiceSettings
+                   ) -> tuple[ImageHeader, ImageHeader]:
+    """The structure walks and limits of both images (a worker thread: they touch every byte)."""
+    headers = []
+    for field, data in (("left", left_bytes), ("right", right_bytes)):
+        header = read_header(data, field, max_scans=settings.max_jpeg_scans)
+        check_limits(header, field, max_pixels=settings.max_pixels, max_side=settings.max_side,
+                     max_scan_pixels=settings.max_scan_pixels)
+        headers.append(header)
+    return headers[0], headers[1]
 
 
 def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
               right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None):
     """Decode and detect (runs in a worker thread). Returns (DetectResult, stage times in ms, left RGB)."""
-    t0 = time.perf_counter()
-    left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
-    decode_ms = (time.perf_counter() - t0) * 1e3
-    result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
-    return result, {"decode": decode_ms, **result.timing_ms}, left
+    try:
+        t0 = time.perf_counter()
+        left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
+        decode_ms = (time.perf_counter() - t0) * 1e3
+        result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
+        del right
+        return result, {"decode": decode_ms, **result.timing_ms}, left
+    finally:
+        release_memory()
 
 
 @router.post(
@@ -100,8 +114,9 @@ def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, r
         "description": "the objects (format=json), KITTI result lines (format=kitti) or the left image "
                        "with the 3D boxes and a bird's-eye view (format=png)"}},
     summary="3D objects in a rectified stereo pair",
-    dependencies=[Depends(require_multipart)])
+    dependencies=[Depends(require_multipart)], form_limits={"max_fields": 16, "max_files": 8})
 async def detect(
+    request: Request,
     left: UploadFile = File(..., description="left image, PNG or JPEG (8/16 bit, gray/RGB/RGBA)"),
     right: UploadFile = File(..., description="right image, same size as left"),
     calib: UploadFile | str | None = File(None, description="KITTI calib file with P2 and P3"),
@@ -122,15 +137,12 @@ async def detect(
     t_start = time.perf_counter()
     _check_part_type(left, "left")
     _check_part_type(right, "right")
-    calib_text = await _read_calib(calib)
-    stereo = stereo_from_form(calib_text, {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline})
+    calib_text = await _read_calib(calib, settings)
+    intrinsics = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
+    stereo = await anyio.to_thread.run_sync(stereo_from_form, calib_text, intrinsics)
     left_bytes = await left.read()
     right_bytes = await right.read()
-    headers = {}
-    for field, data in (("left", left_bytes), ("right", right_bytes)):
-        headers[field] = read_header(data, field)
-        check_limits(headers[field], field, max_pixels=settings.max_pixels, max_side=settings.max_side)
-    lh, rh = headers["left"], headers["right"]
+    lh, rh = await anyio.to_thread.run_sync(_image_headers, left_bytes, right_bytes, settings)
     if (lh.width, lh.height) != (rh.width, rh.height):
         raise ServiceError(422, "size_mismatch", f"left is {lh.width}x{lh.height} but right is "
                                                  f"{rh.width}x{rh.height}; they must be the same size", "right")
@@ -138,11 +150,18 @@ async def detect(
         detector.check_input_size(lh.width, lh.height)
     except InputSizeError as exc:
         raise ServiceError(422, "image_too_small", f"left: {exc}", "left") from None
+    # one rule set for calib files and intrinsics fields, now that the image size is known
+    check_camera(stereo, lh.width, lh.height, from_form=calib_text is None)
+    policy = detector.info.input_policy
+    resized = policy.resized_size(lh.width, lh.height)
+    padded = policy.padded_size(*resized)
+    check_budget(request_bytes(lh, rh, resized, padded, settings.network_bytes_per_pixel),
+                 settings.max_request_bytes, padded)
     do_align = settings.align if align is None else align
     threshold = settings.score_threshold if score_threshold is None else score_threshold
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
     result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
-                                       do_align, threshold)
+                                                 do_align, threshold, client_gone=request.is_disconnected)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))

@@ -24,6 +24,10 @@ async def readyz(request: Request) -> Ready | JSONResponse:
     state = request.app.state
     detector = getattr(state, "detector", None)
     if detector is not None:
+        if state.limiter.stalled():
+            return error_response(503, "stalled", f"the queue is full and no request finished for "
+                                                  f"{state.limiter.stall_s:g} s", headers={
+                                      "Retry-After": str(state.settings.retry_after_s)})
         return Ready(status="ready", model=detector.info.name)
     load_error = getattr(state, "load_error", None)
     if load_error is not None:

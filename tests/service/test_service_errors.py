@@ -231,7 +231,8 @@ def test_image_too_small_for_the_network(client, scene) -> None:
     err = _assert_error(_post(client, scene, left=tiny, right=tiny), 422, "image_too_small", "left")
     assert "65" in err["message"]
     ok = encode_png(scene["left"][:130, :130])  # 65 px after the resize: accepted
-    assert _post(client, scene, left=ok, right=ok).status_code == 200
+    crop_camera = {"fx": "721.5", "fy": "721.5", "cx": "65", "cy": "65", "baseline": "0.54"}  # cx, cy inside
+    assert _post(client, scene, left=ok, right=ok, calib=None, data=crop_camera).status_code == 200
     _still_healthy(client, scene)
 
 

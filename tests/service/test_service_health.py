@@ -51,7 +51,9 @@ def test_a_failed_load_is_reported_and_the_process_keeps_answering(tmp_path) -> 
             if resp.json()["error"]["code"] == "model_load_failed":
                 break
         assert resp.status_code == 503 and resp.json()["error"]["code"] == "model_load_failed"
-        assert "bad.onnx" in resp.json()["error"]["message"]
+        message = resp.json()["error"]["message"]
+        # no server path or library message on an unauthenticated endpoint (they go to the log)
+        assert "bad.onnx" not in message and str(tmp_path) not in message and "ONNXRuntime" not in message
         assert c.get("/healthz").status_code == 200
 
 
