@@ -11,16 +11,19 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from typing import Any
 
 from pydantic import ValidationError
 
 from service.backends import BACKENDS, DEFAULT_BACKEND
-from service.settings import ServiceSettings, get_settings
+from service.decoder_env import set_decoder_limits
+from service.settings import ServiceSettings, get_settings, oversubscription
 
 # CLI option dest -> settings field (None values are left to the environment / defaults)
 _OPTIONS = ("model", "backend", "host", "port", "workers", "threads", "inter_op_threads", "max_concurrent", "max_queue",
-            "max_upload_bytes", "max_pixels", "max_side", "score_threshold", "log_level")
+            "max_upload_bytes", "max_pixels", "max_side", "score_threshold", "log_level", "log_format",
+            "opencv_threads", "strict_threads", "min_upload_rate")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,7 +41,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-pixels", type=int, help="pixel limit per image (default 16e6)")
     p.add_argument("--max-side", type=int, help="side limit per image in pixels (default 8192)")
     p.add_argument("--score-threshold", type=float, help="default minimum score")
-    p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"), help="uvicorn log level")
+    p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"),
+                   help="log level of uvicorn and the service")
+    p.add_argument("--log-format", choices=("text", "json"), help="service log lines (default text)")
+    p.add_argument("--opencv-threads", type=int, help="OpenCV threads per worker (default 1)")
+    p.add_argument("--strict-threads", action="store_const", const=True,
+                   help="refuse to start when workers x max-concurrent x threads exceed the cores")
+    p.add_argument("--min-upload-rate", type=int,
+                   help="bytes/s an upload must average after 10 s, else 408 (default 65536; 0: off)")
 
 
 def settings_from_args(args: argparse.Namespace) -> ServiceSettings:
@@ -56,7 +66,9 @@ def settings_from_args(args: argparse.Namespace) -> ServiceSettings:
 
 def uvicorn_kwargs(settings: ServiceSettings) -> tuple[Any, dict[str, Any]]:
     """(app or import string, keyword arguments) for ``uvicorn.run``; exports the env for workers > 1."""
-    common = {"host": settings.host, "port": settings.port, "log_level": settings.log_level}
+    # the service writes its own access line, with the request id (service.middleware)
+    common = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
+              "access_log": False}
     if settings.workers == 1:
         from service.app import create_app
 
@@ -71,6 +83,13 @@ def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     if not settings.model.is_file():
         raise FileNotFoundError(f"model file not found: {settings.model} (use --model or STEREO_RCNN_MODEL)")
+    problem = oversubscription(settings)
+    if problem and settings.strict_threads:
+        raise ValueError(f"--strict-threads: {problem}")
+    if problem:  # once here, not in each worker process
+        print(f"stereo-rcnn serve: warning: {problem}", file=sys.stderr)
+    # before the app (and cv2) is imported: OpenCV reads its decoders' limits once, at import
+    set_decoder_limits(settings.max_pixels, settings.max_side)
     import uvicorn
 
     app, kwargs = uvicorn_kwargs(settings)

@@ -6,18 +6,22 @@ from typing import Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
+# A result value that is not a finite number (a failed estimate) is written as null
+# (service.results): every float of an object is nullable in the schema too.
+NFloat = Optional[float]
+
 
 class Keypoints(BaseModel):
-    perspective_u: float = Field(description="u of the perspective keypoint, left-image pixels")
+    perspective_u: NFloat = Field(description="u of the perspective keypoint, left-image pixels")
     perspective_corner: int = Field(ge=0, le=3, description="bottom corner index (geometry.boxes3d order)")
-    boundary_u: list[float] = Field(min_length=2, max_length=2,
-                                    description="u of the left and right boundary keypoints, left-image pixels")
+    boundary_u: list[NFloat] = Field(min_length=2, max_length=2,
+                                     description="u of the left and right boundary keypoints, left-image pixels")
 
 
 class Dimensions(BaseModel):
-    height: float = Field(description="metres")
-    width: float = Field(description="metres")
-    length: float = Field(description="metres")
+    height: NFloat = Field(description="metres")
+    width: NFloat = Field(description="metres")
+    length: NFloat = Field(description="metres")
 
 
 class DetectedObject(BaseModel):
@@ -26,20 +30,20 @@ class DetectedObject(BaseModel):
     model_config = ConfigDict(populate_by_name=True, extra="allow")
 
     class_: str = Field(alias="class", description="class name from the model's metadata")
-    score: float
-    box_left: list[float] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, left-image pixels")
-    box_right: list[float] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, right-image pixels")
+    score: NFloat
+    box_left: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, left-image pixels")
+    box_right: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, right-image pixels")
     keypoints: Keypoints
     dimensions: Dimensions
-    location: list[float] = Field(min_length=3, max_length=3,
-                                  description="bottom centre x y z (m) in rect (KITTI label convention)")
-    rotation_y: float = Field(description="yaw about the rect y axis, radians")
-    alpha: float = Field(description="observation angle, radians")
-    depth_coarse: float = Field(description="z of the estimator before dense alignment, metres")
+    location: list[NFloat] = Field(min_length=3, max_length=3,
+                                   description="bottom centre x y z (m) in rect (KITTI label convention)")
+    rotation_y: NFloat = Field(description="yaw about the rect y axis, radians")
+    alpha: NFloat = Field(description="observation angle, radians")
+    depth_coarse: NFloat = Field(description="z of the estimator before dense alignment, metres")
     aligned: bool = Field(description="whether dense alignment refined the depth")
-    corners: list[list[float]] = Field(min_length=8, max_length=8,
-                                       description="8 corners in rect, metres (0-3 bottom, 4-7 top)")
-    corners_left: Optional[list[list[float]]] = Field(
+    corners: list[list[NFloat]] = Field(min_length=8, max_length=8,
+                                        description="8 corners in rect, metres (0-3 bottom, 4-7 top)")
+    corners_left: Optional[list[list[NFloat]]] = Field(
         None, min_length=8, max_length=8,
         description="the 8 corners projected into the left image, [u, v] pixels, same order as corners; "
                     "null when a corner is closer than 0.1 m to the camera plane")
