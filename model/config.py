@@ -1,7 +1,9 @@
 """Presets: one frozen dataclass describes a whole Stereo R-CNN (network, targets, training defaults).
 
 ``get_preset(name)`` returns ``tiny`` (tests; trains in minutes on a CPU), ``lite`` (the CPU
-serving default) or ``paper`` (ResNet-101, 600 px short side, as published).
+serving default), ``paper`` (ResNet-101, 600 px short side, as published), ``official`` (the
+network of the authors' released KITTI weights, inference only: model/official/) or
+``official-tiny`` (the same structure at a reduced width, for tests).
 ``dataclasses.asdict(cfg)`` is what checkpoints and ONNX metadata store; ``config_from_dict``
 rebuilds the frozen dataclass from it (JSON lists become tuples again, unknown keys are errors).
 
@@ -26,6 +28,10 @@ class StereoRCNNConfig:
     # log(d / prior).
     dimension_priors: tuple[tuple[float, float, float], ...] = ((1.5, 1.6, 3.9),)
 
+    # "stereo-rcnn" (this project's network, model/stereo_rcnn.py) or "official" (the released
+    # network, model/official/; inference only)
+    architecture: str = "stereo-rcnn"
+
     # --- input policy (docs/CONTRACTS.md): resize by ``input_scale`` or to ``short_side``
     # (capped by ``max_side``), then pad bottom/right to ``pad_multiple``. RGB 0-255 enters the
     # network; BGR mean subtraction happens inside it.
@@ -34,6 +40,12 @@ class StereoRCNNConfig:
     max_side: int | None = 2000
     pad_multiple: int = 32
     pixel_mean_bgr: tuple[float, float, float] = (102.9801, 115.9465, 122.7717)
+    # how the graph normalises its RGB 0-255 input: "caffe_bgr" (BGR minus ``pixel_mean_bgr``, no
+    # std: the original's Caffe ResNet) or "imagenet_rgb" (RGB / 255, minus ``pixel_mean_rgb``,
+    # divided by ``pixel_std_rgb``: what torchvision's ImageNet weights expect)
+    normalization: str = "caffe_bgr"
+    pixel_mean_rgb: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    pixel_std_rgb: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
     # --- backbone + FPN -------------------------------------------------------------------------
     backbone_depth: int = 101          # 18, 34, 50 or 101
@@ -119,13 +131,32 @@ class StereoRCNNConfig:
             raise ValueError("anchor_sizes needs one size per FPN level P2..P6 (5)")
         if len(self.dimension_priors) != len(self.classes):
             raise ValueError("dimension_priors needs one (h, w, l) per class")
+        if self.architecture not in ("stereo-rcnn", "official"):
+            raise ValueError(f"architecture must be stereo-rcnn or official, got {self.architecture!r}")
+        if self.normalization not in ("caffe_bgr", "imagenet_rgb"):
+            raise ValueError(f"normalization must be caffe_bgr or imagenet_rgb, got {self.normalization!r}")
         if self.optimizer not in ("sgd", "adamw"):
             raise ValueError(f"optimizer must be sgd or adamw, got {self.optimizer!r}")
         if (self.input_scale is None) == (self.short_side is None):
             raise ValueError("set exactly one of input_scale and short_side")
 
 
-PAPER = StereoRCNNConfig(name="paper")
+# torchvision's ImageNet ResNet-101 initialises the backbone (model.backbone.load_backbone_weights)
+PAPER = StereoRCNNConfig(name="paper", normalization="imagenet_rgb")
+
+# The released network (HKUST-Aerial-Robotics/Stereo-RCNN, stereo_rcnn_*_6477.pth): test-time
+# settings of its lib/model/utils/config.py and test_net.py. Ratios are h / w here; the release's
+# [0.5, 1, 2] are w / h, so the same anchors in the same order are (2, 1, 0.5). Its dimension mean
+# (w, h, l) = (1.6, 1.5, 4.0) is (h, w, l) = (1.5, 1.6, 4.0). No padding: the release feeds the
+# resized image as is, and its RoI scales depend on the exact feature map sizes.
+OFFICIAL = StereoRCNNConfig(
+    name="official", architecture="official", short_side=600, max_side=None, pad_multiple=1,
+    dimension_priors=((1.5, 1.6, 4.0),), anchor_ratios=(2.0, 1.0, 0.5),
+    rpn_pre_nms_top_n_test=6000, rpn_post_nms_top_n_test=300, rpn_nms_iou=0.7, rpn_min_size=0.0,
+    box_score_thresh=0.05, box_nms_iou=0.3, detections_per_image=300,
+    box_roi_size=7, keypoint_roi_size=14, keypoint_bins=28, fc_dim=2048, keypoint_channels=256,
+    keypoint_num_convs=6, box_coder_weights=(10.0, 10.0, 5.0, 5.0), flip=False)
+
 
 LITE = StereoRCNNConfig(
     name="lite", input_scale=0.6, short_side=None, max_side=None,
@@ -150,7 +181,14 @@ TINY = StereoRCNNConfig(
     keypoint_channels=32, keypoint_num_convs=2,
     optimizer="adamw", lr=2e-3, weight_decay=1e-4, epochs=20, warmup_iters=50, min_box_height_px=10.0)
 
-PRESETS: dict[str, StereoRCNNConfig] = {"tiny": TINY, "lite": LITE, "paper": PAPER}
+# The same structure (ResNet-101 blocks, every layer of the release) at 1/8 of the width: the
+# parity tests run it on a CPU in seconds.
+OFFICIAL_TINY = dataclasses.replace(
+    OFFICIAL, name="official-tiny", width_multiplier=0.125, fpn_channels=32, rpn_channels=32, fc_dim=64,
+    keypoint_channels=16)
+
+PRESETS: dict[str, StereoRCNNConfig] = {"tiny": TINY, "lite": LITE, "paper": PAPER, "official": OFFICIAL,
+                                        "official-tiny": OFFICIAL_TINY}
 
 
 def get_preset(name: str) -> StereoRCNNConfig:

@@ -20,13 +20,25 @@ from model.stereo_rpn import StereoRPN, StereoRPNHead
 
 
 class StereoTransform(nn.Module):
-    """RGB 0-255 -> BGR minus the original's pixel means (no std division), inside the graph."""
+    """RGB 0-255 -> the network's input normalisation, inside the graph: ``caffe_bgr`` (BGR minus
+    the original's pixel means, no std division) or ``imagenet_rgb`` (RGB / 255, minus the
+    ImageNet mean, divided by its std: torchvision's pretrained weights expect it)."""
 
-    def __init__(self, pixel_mean_bgr: tuple[float, float, float]) -> None:
+    def __init__(self, pixel_mean_bgr: tuple[float, float, float], normalization: str = "caffe_bgr",
+                 mean_rgb: tuple[float, float, float] = (0.485, 0.456, 0.406),
+                 std_rgb: tuple[float, float, float] = (0.229, 0.224, 0.225)) -> None:
         super().__init__()
+        self.normalization = normalization
         self.register_buffer("pixel_mean_bgr", torch.tensor(pixel_mean_bgr, dtype=torch.float32).reshape(1, 3, 1, 1))
+        # not persistent: checkpoints written before these existed load unchanged
+        self.register_buffer("mean_rgb", torch.tensor(mean_rgb, dtype=torch.float32).reshape(1, 3, 1, 1) * 255.0,
+                             persistent=False)
+        self.register_buffer("std_rgb", torch.tensor(std_rgb, dtype=torch.float32).reshape(1, 3, 1, 1) * 255.0,
+                             persistent=False)
 
     def forward(self, images_rgb: Tensor) -> Tensor:
+        if self.normalization == "imagenet_rgb":
+            return (images_rgb - self.mean_rgb) / self.std_rgb
         return images_rgb.flip(1) - self.pixel_mean_bgr
 
 
@@ -53,8 +65,13 @@ class StereoRCNN(nn.Module):
         return detections, {**rpn_losses, **head_losses}
 
 
-def build_model(cfg: StereoRCNNConfig) -> StereoRCNN:
-    """The network of a preset (random init; see ``model.backbone.load_backbone_weights``)."""
+def build_model(cfg: StereoRCNNConfig) -> nn.Module:
+    """The network of a preset (random init; see ``model.backbone.load_backbone_weights``); the
+    ``official`` architecture is model/official/ (inference only)."""
+    if cfg.architecture == "official":
+        from model.official.network import OfficialStereoRCNN
+
+        return OfficialStereoRCNN(cfg)
     backbone = ResNetFPN(cfg.backbone_depth, cfg.width_multiplier, cfg.norm, cfg.fpn_channels)
     anchors = AnchorGenerator(cfg.anchor_sizes, cfg.anchor_ratios, ResNetFPN.strides)
     rpn = StereoRPN(
@@ -77,4 +94,5 @@ def build_model(cfg: StereoRCNNConfig) -> StereoRCNN:
         positive_fraction=cfg.box_positive_fraction, score_thresh=cfg.box_score_thresh,
         nms_iou=cfg.box_nms_iou, detections_per_image=cfg.detections_per_image, ignore_ioa=cfg.ignore_ioa,
         keypoint_bins=2 * cfg.keypoint_roi_size)
-    return StereoRCNN(StereoTransform(cfg.pixel_mean_bgr), backbone, rpn, heads)
+    transform = StereoTransform(cfg.pixel_mean_bgr, cfg.normalization, cfg.pixel_mean_rgb, cfg.pixel_std_rgb)
+    return StereoRCNN(transform, backbone, rpn, heads)

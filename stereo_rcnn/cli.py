@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("geometry.evaluate_cli", "KITTI metrics (AP 2D/AOS/BEV/3D, R11 and R40)"),
     "oracle": ("geometry.oracle", "geometry alone on measurements derived from ground truth"),
     "export": ("export.cli", "checkpoint to one ONNX graph (optionally int8)"),
+    "import-official": ("model.official.import_cli", "the authors' released KITTI weights -> a checkpoint"),
     "serve": ("service.cli_serve", "serve the REST API"),
     "detect": ("service.cli_detect", "detect 3D boxes in one stereo pair (local or via --url)"),
 }
