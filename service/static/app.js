@@ -1,6 +1,7 @@
 // stereo-rcnn web page: posts the form to /detect and draws the JSON answer (no framework, no build step).
 // The boxes come from each object's `corners_left` (the 8 corners projected by the server), so the page
-// needs no camera model; the bird's-eye view uses `corners` (rect frame, metres).
+// needs no camera model; the bird's-eye view uses `corners` (rect frame, metres). URLs are relative, so the
+// page also works behind a reverse proxy that serves the app under a path prefix.
 "use strict";
 
 (function () {
@@ -30,7 +31,7 @@
   async function refreshStatus() {
     let ready = false;
     try {
-      const r = await fetch("/readyz", {cache: "no-store"});
+      const r = await fetch("readyz", {cache: "no-store"});
       const body = await r.json();
       ready = r.ok;
       setPill(ready ? "ok" : (body.error && body.error.code === "model_load_failed" ? "bad" : "wait"),
@@ -40,7 +41,7 @@
     }
     if (ready) {
       try {
-        const m = await (await fetch("/v1/model")).json();
+        const m = await (await fetch("v1/model")).json();
         const backend = m.backend && m.backend.name ? ` · ${m.backend.name}` : "";
         els.badge.textContent = `${m.name} ${m.version} · ${m.preset}${backend}`;
         els.badge.title = `model file sha256 ${String(m.sha256).slice(0, 12)}…, classes ${m.classes.join(", ")}`;
@@ -85,7 +86,7 @@
     const leftFile = $("left").files[0];
     let response, body;
     try {
-      response = await fetch(`/detect?${queryString()}`, {method: "POST", body: new FormData(form)});
+      response = await fetch(`detect?${queryString()}`, {method: "POST", body: new FormData(form)});
       body = await response.json().catch(() => null);
     } catch (e) {
       setBusy(false, "");
@@ -127,8 +128,8 @@
     try {
       for (const [field, name, type] of [["left", "left.png", "image/png"], ["right", "right.png", "image/png"],
                                          ["calib", "calib.txt", "text/plain"]]) {
-        const r = await fetch(`/demo/${name}`);
-        if (!r.ok) throw new Error(`/demo/${name} answered ${r.status}`);
+        const r = await fetch(`demo/${name}`);
+        if (!r.ok) throw new Error(`demo/${name} answered ${r.status}`);
         const transfer = new DataTransfer();
         transfer.items.add(new File([await r.blob()], name, {type}));
         $(field).files = transfer.files;

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 from html.parser import HTMLParser
+from urllib.parse import urljoin
 from pathlib import Path
 
 import cv2
@@ -47,12 +48,13 @@ def _parse(html: str) -> _Page:
     return page
 
 
-def _assert_local_and_served(client, page: _Page, html: str) -> None:
+def _assert_local_and_served(client, page: _Page, html: str, base: str) -> None:
     assert not _EXTERNAL.search(html), _EXTERNAL.search(html).group(0)
-    for url in page.urls():
-        if url.startswith("#"):
+    for link in page.urls():
+        if link.startswith("#"):
             continue
-        assert url.startswith("/") and not url.startswith("//"), url
+        url = urljoin(base, link)
+        assert url.startswith("/") and not url.startswith("//"), link
         r = client.get(url)
         assert r.status_code == 200, (url, r.status_code)
         if url.startswith("/static/"):  # the page's own files; the docs bundles hold URLs they never fetch
@@ -72,7 +74,7 @@ def test_index_has_the_form_and_loads_only_local_files(client) -> None:
     assert page.find("input", name="align", type="checkbox")
     assert page.find("input", name="score_threshold")
     assert page.find("link", rel="icon")
-    _assert_local_and_served(client, page, r.text)
+    _assert_local_and_served(client, page, r.text, "/")
 
 
 def test_favicon_static_and_demo_files(client) -> None:
@@ -94,9 +96,9 @@ def test_docs_pages_work_offline(client, path, script) -> None:
     r = client.get(path)
     assert r.status_code == 200
     page = _parse(r.text)
-    assert script in page.urls()
+    assert script in page.urls()  # FastAPI's pages name their assets from the root (or root_path)
     assert "cdn." not in r.text and "fonts.googleapis" not in r.text
-    _assert_local_and_served(client, page, r.text)
+    _assert_local_and_served(client, page, r.text, path)
     bundle = client.get(script).text
     assert len(bundle) > 100_000  # the real bundle, not a placeholder
     assert "cdn.redoc.ly" not in bundle
