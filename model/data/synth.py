@@ -1,12 +1,20 @@
 """Synthetic stereo scenes in KITTI layout, rendered by vectorised ray casting (numpy only, no torch).
 
 A scene is a textured ground plane at the camera height, a textured far wall, and 0 to
-``max_objects`` car-like objects (a body box with a narrower, shorter cabin on top; a few larger
-``Van`` objects as distractors). Each camera casts one ray per pixel centre from its true centre
-``C = -M^-1 p4`` (``P = [M | p4]``), so the left and right images are exactly the projections of
-one 3D scene through KITTI's full P2 and P3 (P2's small translation included). Textures are
-functions of the 3D surface point, never of the pixel, so both views see the same texture at the
-same surface point.
+``max_objects`` cars (a few larger ``Van`` objects as distractors). A body (``synth_shapes``) is
+a rounded hull with sloped, recessed front and rear and a ground clearance (the road is seen under
+the car), a cabin with sloped windshield and rear window, four wheels in cut-out wheel arches; its
+union is exactly the label's box. Paint is smooth (weak texture) and specular: a reflection of the
+surroundings (Fresnel-weighted) and the sun's highlight, which depend on the camera, so the two
+views of a car differ as real ones do; glass, tyres, trim and the arches are dark.
+``SynthSettings(body="box")`` renders the previous world instead (each object two matte, strongly
+textured boxes): the exact model of the dense alignment, for tests of that geometry.
+
+Each camera casts one ray per pixel centre from its true centre ``C = -M^-1 p4``
+(``P = [M | p4]``), so the left and right images are exactly the projections of one 3D scene
+through KITTI's full P2 and P3 (P2's small translation included). Textures are functions of the
+3D surface point, never of the pixel, so both views see the same texture at the same surface
+point (the specular part is the only view-dependent term).
 
 API (used by other packages' tests to make small datasets)::
 
@@ -36,9 +44,10 @@ on ``count``, and the same seed gives identical bytes.
 Labelling rules (documented choices):
 
 - ``bbox``: tight box of the object's visible pixel centres in the left image (x1 y1 x2 y2).
-- ``truncated``: fraction of the object's own silhouette (body and cabin, rendered alone and
-  sampled on a 48x48 grid over its projected 3D box) that falls outside the image, rounded up to
-  0.01 steps: an object whose silhouette crosses the border has truncated >= 0.01, one inside 0.
+- ``truncated``: fraction of the object's own silhouette (its body rendered alone and sampled on
+  a 48x48 grid over its projected 3D box) that falls outside the image, rounded up to 0.01 steps:
+  an object whose own silhouette reaches the border while its 3D box crosses it has truncated
+  >= 0.01, one whose box projects inside the image 0.
 - ``occluded``: from the visible fraction of the object's own in-image pixels (rendered with and
   without the other objects): >= 0.95 -> 0, >= 0.5 -> 1, else 2.
 - ``DontCare``: objects whose visible bbox is less than ``dontcare_min_height_px`` (25 px at
@@ -63,8 +72,10 @@ from geometry.calib import KITTI_P2, KITTI_P3, KittiCalib, RectifiedStereo
 from geometry.errors import GeometryError
 from geometry.kitti_labels import KittiObject, write_labels
 from geometry.shapes import check_shape
+from model.data.synth_shapes import (CABIN_ROOF, PART_ARCH, PART_CABIN, PART_HULL, PART_WHEEL, TRIM_FACETS, BodyShapes,
+                                     body_shapes, intersect_body)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: car-shaped, specular bodies (1: two matte boxes per object)
 BASE_WIDTH, BASE_HEIGHT = 1242, 375
 
 # Object ids in the per-pixel buffers for what is not an object.
@@ -126,8 +137,14 @@ class SynthSettings:
     occlusion_visible_thresholds: tuple[float, float] = (0.95, 0.5)
     truncation_grid: int = 48
     png_compression: int = 1
+    body: str = "car"
 
     def __post_init__(self) -> None:
+        if self.body not in ("car", "box"):
+            raise SynthError(f"body must be 'car' or 'box', got {self.body!r}")
+        self._check_ranges()
+
+    def _check_ranges(self) -> None:
         if not (0.05 <= self.image_scale <= 4.0):
             raise SynthError(f"image_scale must be in [0.05, 4], got {self.image_scale}")
         if not (0 <= self.max_objects <= 50):
@@ -212,47 +229,6 @@ class Scene:
                    texture_key=rng.integers(1, 2**40, n), ground_key=int(rng.integers(1, 2**40)),
                    wall_key=int(rng.integers(1, 2**40)), right_gain=right_gain,
                    noise_seed=int(rng.integers(0, 2**31)))
-
-
-@dataclass(frozen=True)
-class _Boxes:
-    """The part boxes of the objects (2 per object): B = 2N boxes."""
-
-    centre: np.ndarray    # (B, 3) geometric centre in rect
-    half: np.ndarray      # (B, 3) half extents along the object's x (length), y, z (width)
-    cos: np.ndarray       # (B,) cos(ry) of the owning object
-    sin: np.ndarray       # (B,)
-    offset: np.ndarray    # (B, 3) box centre in the object frame (origin at the bottom centre)
-    obj: np.ndarray       # (B,) owning object index
-    part: np.ndarray      # (B,) 0 body / lower part, 1 cabin / hood
-
-
-def _part_boxes(scene: Scene) -> _Boxes:
-    n = scene.num_objects
-    h, w, l = (scene.dimensions[:, k] for k in range(3))
-    is_van = scene.types == "Van"
-    zeros = np.zeros(n)
-    # Car: body (lower 55 %, full size) + cabin (upper 45 %, 50 % long, 86 % wide, set back).
-    # Van: box (full height, rear 78 %) + hood (lower 50 %, front 22 %). Both unions are exactly h w l.
-    body_len = np.where(is_van, 0.78 * l, l)
-    body_h = np.where(is_van, h, 0.55 * h)
-    body_x = np.where(is_van, -0.11 * l, zeros)
-    top_len = np.where(is_van, 0.22 * l, 0.5 * l)
-    top_h = np.where(is_van, 0.5 * h, 0.45 * h)
-    top_w = np.where(is_van, w, 0.86 * w)
-    top_x = np.where(is_van, 0.39 * l, -0.06 * l)
-    top_y = np.where(is_van, -0.25 * h, -(0.55 * h + 0.45 * h / 2))
-    half = np.stack([np.stack([body_len / 2, body_h / 2, w / 2], -1),
-                     np.stack([top_len / 2, top_h / 2, top_w / 2], -1)], 1).reshape(2 * n, 3)
-    offset = np.stack([np.stack([body_x, -body_h / 2, zeros], -1),
-                       np.stack([top_x, top_y, zeros], -1)], 1).reshape(2 * n, 3)
-    obj = np.repeat(np.arange(n), 2)
-    c, s = np.cos(scene.rotation_y)[obj], np.sin(scene.rotation_y)[obj]
-    # object frame -> rect: x' = c x + s z, z' = -s x + c z (geometry.boxes3d.matrix_from_ry)
-    centre = scene.location[obj] + np.stack([c * offset[:, 0] + s * offset[:, 2], offset[:, 1],
-                                             -s * offset[:, 0] + c * offset[:, 2]], -1)
-    return _Boxes(centre=centre, half=half, cos=c, sin=s, offset=offset, obj=obj,
-                  part=np.tile([0, 1], n))
 
 
 def _bev_overlaps(xz: np.ndarray, half_lw: np.ndarray, ry: np.ndarray) -> np.ndarray:
@@ -426,10 +402,11 @@ class RayHits:
     """What each of M rays hits first (float64).
 
     depth_m: (M,) distance along the camera's optical axis; object_id: (M,) int64, object index,
-    ``GROUND_ID`` or ``WALL_ID``; face: (M,) int64, ``2 * axis + (normal > 0)`` in the object frame
-    (axis 0 length, 1 height, 2 width), -1 for ground and wall; xyz_in_rect: (M, 3);
-    surface_xyz: (M, 3) hit point in the object frame (origin at the bottom centre, x heading,
-    y down) for objects, in rect for ground and wall; part: (M,) 0 body, 1 cabin/hood, -1 none.
+    ``GROUND_ID`` or ``WALL_ID``; part: (M,) the body part hit (``synth_shapes.PART_*``: 0 hull,
+    1 cabin, 2 wheel, 3 wheel arch), -1 for ground and wall; face: (M,) the facet of that part
+    (``synth_shapes``), -1 for ground and wall; xyz_in_rect: (M, 3); surface_xyz: (M, 3) hit point in
+    the object frame (origin at the bottom centre, x heading, y down) for objects, in rect for ground
+    and wall; normal: (M, 3) unit surface normal in rect, facing the ray's side.
     """
 
     depth_m: np.ndarray
@@ -438,13 +415,14 @@ class RayHits:
     xyz_in_rect: np.ndarray
     surface_xyz: np.ndarray
     part: np.ndarray
+    normal: np.ndarray
     pair_ray: np.ndarray = field(repr=False)     # (K,) rays of all (ray, object) hits, any depth
     pair_object: np.ndarray = field(repr=False)  # (K,)
 
 
 def _cast(origin: np.ndarray, dirs: tuple[np.ndarray, np.ndarray, np.ndarray], pair_ray: np.ndarray,
-          pair_box: np.ndarray, boxes: _Boxes, settings: SynthSettings) -> RayHits:
-    """Cast M rays ``origin + t (dx, dy, dz)`` against ground, wall and the (ray, box) candidate pairs.
+          pair_obj: np.ndarray, shapes: BodyShapes, settings: SynthSettings) -> RayHits:
+    """Cast M rays ``origin + t (dx, dy, dz)`` against ground, wall and the (ray, object) candidate pairs.
 
     ``dirs``: three (M,) float64 arrays, the direction components in rect (per component rather than
     (M, 3), which keeps every step a flat vector operation).
@@ -460,58 +438,63 @@ def _cast(origin: np.ndarray, dirs: tuple[np.ndarray, np.ndarray, np.ndarray], p
     object_id = np.where(is_ground, GROUND_ID, WALL_ID).astype(np.int64)
     face = np.full(m, -1, dtype=np.int64)
     part = np.full(m, -1, dtype=np.int64)
+    normal = np.zeros((m, 3))
+    normal[:, 1] = np.where(is_ground, -1.0, 0.0)
+    normal[:, 2] = np.where(is_ground, 0.0, -1.0)
 
-    # slab test in each box's frame; rotation about y only: local = R^T p
-    rel = origin[None, :] - boxes.centre  # (B, 3), per box, then gathered per pair
-    ox_b = boxes.cos * rel[:, 0] - boxes.sin * rel[:, 2]
-    oz_b = boxes.sin * rel[:, 0] + boxes.cos * rel[:, 2]
-    c, s = boxes.cos[pair_box], boxes.sin[pair_box]
-    rdx, rdy, rdz = dx[pair_ray], dy[pair_ray], dz[pair_ray]
-    local_dirs = (c * rdx - s * rdz, rdy, s * rdx + c * rdz)
-    local_origin = (ox_b[pair_box], rel[pair_box, 1], oz_b[pair_box])
-    near, far = [], []
-    for axis in range(3):  # three slabs
-        d_ax = local_dirs[axis]
-        inv = 1.0 / np.where(np.abs(d_ax) < 1e-12, 1e-12, d_ax)
-        half = boxes.half[pair_box, axis]
-        t1 = (-half - local_origin[axis]) * inv
-        t2 = (half - local_origin[axis]) * inv
-        near.append(np.minimum(t1, t2))
-        far.append(np.maximum(t1, t2))
-    t_near = np.maximum(np.maximum(near[0], near[1]), near[2])
-    t_far = np.minimum(np.minimum(far[0], far[1]), far[2])
-    hit_idx = np.flatnonzero((t_far >= t_near) & (t_near > 1e-6))
+    # each object's body in its own frame (rotation about y only: local = R^T (p - location)); the
+    # pairs are grouped by object so that each group is one batch against one plane set
+    order = np.argsort(pair_obj, kind="stable")
+    pair_ray, pair_obj = pair_ray[order], pair_obj[order]
+    k = pair_ray.size
+    pair_t = np.full(k, np.inf)
+    pair_part = np.full(k, -1, dtype=np.int64)
+    pair_facet = np.zeros(k, dtype=np.int64)
+    pair_local = np.zeros((k, 3))
+    pair_normal = np.zeros((k, 3))
+    bounds = np.searchsorted(pair_obj, np.arange(shapes.cos.size + 1))
+    for j in np.flatnonzero(np.diff(bounds)):  # one batch per object: its own plane set
+        sl = slice(bounds[j], bounds[j + 1])
+        r = pair_ray[sl]
+        c, s = shapes.cos[j], shapes.sin[j]
+        rel = origin - shapes.location[j]
+        o_loc = np.array([c * rel[0] - s * rel[2], rel[1], s * rel[0] + c * rel[2]])
+        d_loc = np.stack([c * dx[r] - s * dz[r], dy[r], s * dx[r] + c * dz[r]], -1)
+        hits = intersect_body(shapes, int(j), o_loc, d_loc)
+        pair_t[sl] = hits.t
+        pair_part[sl] = hits.part
+        pair_facet[sl] = hits.facet
+        pair_normal[sl] = hits.normal
+        with np.errstate(invalid="ignore"):
+            pair_local[sl] = o_loc + np.where(np.isfinite(hits.t), hits.t, 0.0)[:, None] * d_loc
+    hit_idx = np.flatnonzero(np.isfinite(pair_t))
     hr = pair_ray[hit_idx]
-    pair_object = boxes.obj[pair_box[hit_idx]]
+    pair_object = pair_obj[hit_idx]
+    surface_local = np.zeros((m, 3))
     if hit_idx.size:
-        order = np.lexsort((t_near[hit_idx], hr))
+        order = np.lexsort((pair_t[hit_idx], hr))
         sorted_ray = hr[order]
         first = np.ones(order.size, dtype=bool)
         first[1:] = sorted_ray[1:] != sorted_ray[:-1]
         win = hit_idx[order[first]]          # nearest pair per ray
         win_ray = pair_ray[win]
-        closer = t_near[win] < depth[win_ray]
+        closer = pair_t[win] < depth[win_ray]
         win, win_ray = win[closer], win_ray[closer]
-        depth[win_ray] = t_near[win]
-        b = pair_box[win]
-        object_id[win_ray] = boxes.obj[b]
-        part[win_ray] = boxes.part[b]
-        nx, ny, nz = near[0][win], near[1][win], near[2][win]
-        axis = np.where((nx >= ny) & (nx >= nz), 0, np.where(ny >= nz, 1, 2))
-        d_axis = np.choose(axis, [local_dirs[0][win], local_dirs[1][win], local_dirs[2][win]])
-        face[win_ray] = 2 * axis + (d_axis < 0)  # the face entered looks back along the ray
+        depth[win_ray] = pair_t[win]
+        oid = pair_obj[win]
+        object_id[win_ray] = oid
+        part[win_ray] = pair_part[win]
+        face[win_ray] = pair_facet[win]
+        surface_local[win_ray] = pair_local[win]
+        normal[win_ray] = _rotate(pair_normal[win], shapes.cos[oid], shapes.sin[oid])
     xyz = np.stack([origin[0] + depth * dx, origin[1] + depth * dy, origin[2] + depth * dz], -1)
-    surface = xyz.copy()
-    obj_rays = np.flatnonzero(object_id >= 0)
-    if obj_rays.size:
-        # object frame of the winning object: R^T (xyz - location)
-        oid = object_id[obj_rays]
-        co, so = boxes.cos[2 * oid], boxes.sin[2 * oid]
-        rel = xyz[obj_rays] - (boxes.centre[2 * oid] - _rotate(boxes.offset[2 * oid], co, so))
-        surface[obj_rays] = np.stack([co * rel[:, 0] - so * rel[:, 2], rel[:, 1],
-                                      so * rel[:, 0] + co * rel[:, 2]], -1)
+    surface = np.where((object_id >= 0)[:, None], surface_local, xyz)
     return RayHits(depth_m=depth, object_id=object_id, face=face, xyz_in_rect=xyz, surface_xyz=surface,
-                   part=part, pair_ray=hr, pair_object=pair_object)
+                   part=part, normal=normal, pair_ray=hr, pair_object=pair_object)
+
+
+def _shapes(scene: Scene, body: str = "car") -> BodyShapes:
+    return body_shapes(scene.types, scene.dimensions, scene.location, scene.rotation_y, body)
 
 
 def _components(dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -534,25 +517,21 @@ def _rotate(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
 def trace_rays(scene: Scene, settings: SynthSettings, P: np.ndarray, uv: np.ndarray) -> RayHits:
     """Cast rays of camera ``P`` ((3, 4), e.g. ``settings.P3``) through (M, 2) sub-pixel points.
 
-    Tests every ray against every box (fine for a few thousand rays); the renderer itself only tests
-    the pixels inside each box's projected rectangle.
+    Tests every ray against every object (fine for a few thousand rays); the renderer itself only
+    tests the pixels inside each object's projected 3D box.
     """
     uv = np.asarray(uv, dtype=np.float64)
     check_shape(uv, ("M", 2), "uv")
-    boxes = _part_boxes(scene)
-    nb = boxes.obj.size
-    pair_ray = np.repeat(np.arange(uv.shape[0]), nb)
-    pair_box = np.tile(np.arange(nb), uv.shape[0])
-    return _cast(camera_centre(P), _components(ray_directions(P, uv)), pair_ray, pair_box, boxes, settings)
+    n = scene.num_objects
+    pair_ray = np.repeat(np.arange(uv.shape[0]), n)
+    pair_obj = np.tile(np.arange(n), uv.shape[0])
+    return _cast(camera_centre(P), _components(ray_directions(P, uv)), pair_ray, pair_obj,
+                 _shapes(scene, settings.body), settings)
 
 
-def _box_corners(boxes: _Boxes) -> np.ndarray:
-    """(B, 8, 3) corners of the part boxes in rect."""
-    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))  # (8, 3)
-    local = boxes.half[:, None, :] * signs[None]
-    c, s = boxes.cos[:, None], boxes.sin[:, None]
-    return boxes.centre[:, None, :] + np.stack([c * local[..., 0] + s * local[..., 2], local[..., 1],
-                                                -s * local[..., 0] + c * local[..., 2]], -1)
+def _object_corners(scene: Scene) -> np.ndarray:
+    """(N, 8, 3) corners of the objects' 3D boxes (every body lies inside its box)."""
+    return corners_from_boxes(scene.location, scene.dimensions, scene.rotation_y)
 
 
 def _project_rects(P: np.ndarray, corners: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -571,7 +550,7 @@ def _project_rects(P: np.ndarray, corners: np.ndarray, width: int, height: int) 
 
 
 def _rect_pairs(rects: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """(B, 4) inclusive pixel rectangles -> (K,) flat pixel index and (K,) box index of every pixel in each."""
+    """(N, 4) inclusive pixel rectangles -> (K,) flat pixel index and (K,) object index of every pixel in each."""
     w = np.maximum(rects[:, 2] - rects[:, 0] + 1, 0)
     h = np.maximum(rects[:, 3] - rects[:, 1] + 1, 0)
     n = w * h
@@ -638,17 +617,6 @@ class Frame:
         return self.right_buffers.depth_m
 
 
-def _face_light(scene: Scene) -> np.ndarray:
-    """(N, 6) float32 Lambert shading of each object face ``2 * axis + (normal > 0)``."""
-    normals_obj = np.zeros((6, 3))
-    normals_obj[np.arange(6), np.arange(6) // 2] = np.where(np.arange(6) % 2 == 1, 1.0, -1.0)
-    c, s = np.cos(scene.rotation_y)[:, None], np.sin(scene.rotation_y)[:, None]
-    n_y = np.broadcast_to(normals_obj[:, 1], (c.shape[0], 6))
-    n_rect = np.stack([c * normals_obj[:, 0] + s * normals_obj[:, 2], n_y,
-                       -s * normals_obj[:, 0] + c * normals_obj[:, 2]], -1)  # (N, 6, 3)
-    return (_AMBIENT + (1.0 - _AMBIENT) * np.clip(n_rect @ _LIGHT_DIR, 0.0, None)).astype(np.float32)
-
-
 def _ground_shadow(scene: Scene, xz: np.ndarray, reach_m: float = 2.0) -> np.ndarray:
     """(G, 2) ground points (x, z) -> (G,) float32 darkening in (0, 1] under and around the objects.
 
@@ -676,8 +644,69 @@ def _ground_shadow(scene: Scene, xz: np.ndarray, reach_m: float = 2.0) -> np.nda
     return np.exp(np.bincount(gi, weights=log_factor, minlength=xz.shape[0])).astype(np.float32)
 
 
-def _shade(scene: Scene, hits: RayHits, table: np.ndarray) -> np.ndarray:
-    """(M, 3) float32 linear RGB in [0, 1] of the hit points (``table``: :func:`lattice_table`)."""
+def _environment(table: np.ndarray, r: np.ndarray, key: int) -> np.ndarray:
+    """(M, 3) unit reflected directions (rect, y down) -> (M,) float32 radiance of the surroundings
+    at infinity: bright sky above, a band of buildings at the horizon, dark road below."""
+    up = -r[:, 1]
+    azimuth = np.arctan2(r[:, 0], r[:, 2])
+    blocks = _value_noise(table, np.stack([azimuth * 9.0, np.clip(up, -1, 1) * 14.0], -1), key + 29)
+    skyline = 0.18 + 0.55 * blocks
+    sky = 0.65 + 0.3 * np.clip(up, 0.0, 1.0)
+    ground = 0.10 + 0.05 * blocks
+    s_up = np.clip((up + 0.02) / 0.12, 0.0, 1.0)
+    s_sky = np.clip((up - 0.12) / 0.2, 0.0, 1.0)
+    return (ground + s_up * (skyline + s_sky * (sky - skyline) - ground)).astype(np.float32)
+
+
+def _object_albedo(scene: Scene, hits: RayHits, om: np.ndarray, table: np.ndarray, shapes: BodyShapes
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) object rays -> (K, 3) float32 albedo and (K,) float32 reflectivity at normal incidence."""
+    oid = hits.object_id[om]
+    part = hits.part[om]
+    facet = hits.face[om]
+    p = hits.surface_xyz[om]
+    c, s = np.cos(scene.rotation_y[oid]), np.sin(scene.rotation_y[oid])
+    n_rect = hits.normal[om]
+    n_obj = np.stack([c * n_rect[:, 0] - s * n_rect[:, 2], n_rect[:, 1], s * n_rect[:, 0] + c * n_rect[:, 2]], -1)
+    axis = np.abs(n_obj).argmax(axis=1)
+    # texture on the two object-frame coordinates across the surface's dominant normal
+    uv_face = np.stack([np.where(axis == 0, p[:, 1], p[:, 0]), np.where(axis == 2, p[:, 1], p[:, 2])], -1)
+    key = scene.texture_key[oid] * 13 + 64 * part + facet
+    tex = _fbm(table, uv_face, key, (0.04, 0.12, 0.5))[:, None]
+    paint = scene.colour_rgb[oid].astype(np.float32)
+    if shapes.style == "box":
+        # the box world: matte, strongly textured faces (the dense alignment's exact model)
+        return np.clip(paint * (0.5 + tex) + 0.25 * (tex - 0.5), 0, 1), np.zeros(om.size, dtype=np.float32)
+    # paint is smooth: a faint texture (dirt, panel lines) rather than a pattern
+    albedo = np.clip(paint * (0.8 + 0.4 * tex) + 0.10 * (tex - 0.5), 0, 1)
+    reflect = np.full(om.size, 0.07, dtype=np.float32)
+    trim = (part == PART_HULL) & np.isin(facet, TRIM_FACETS)
+    albedo = np.where(trim[:, None], 0.07 + 0.10 * tex, albedo)
+    reflect[trim] = 0.03
+    glass = (part == PART_CABIN) & (facet != CABIN_ROOF)
+    albedo = np.where(glass[:, None], 0.05 + 0.08 * tex + 0.05 * paint, albedo)
+    reflect[glass] = 0.16
+    r = shapes.wheel_r[oid]
+    axle_x = np.where(p[:, 0] > 0, shapes.wheel_x[oid, 0], shapes.wheel_x[oid, 2])
+    rim = (part == PART_WHEEL) & (facet == 1) & (np.hypot(p[:, 0] - axle_x, p[:, 1] + r) < 0.62 * r)
+    tyre = (part == PART_WHEEL) & ~rim
+    albedo = np.where(tyre[:, None], 0.05 + 0.07 * tex, albedo)
+    albedo = np.where(rim[:, None], 0.45 + 0.3 * tex, albedo)
+    reflect[tyre] = 0.02
+    reflect[rim] = 0.10
+    arch = part == PART_ARCH
+    albedo = np.where(arch[:, None], 0.03 + 0.05 * tex, albedo)
+    reflect[arch] = 0.0
+    return albedo.astype(np.float32), reflect
+
+
+def _shade(scene: Scene, hits: RayHits, table: np.ndarray, camera: np.ndarray, shapes: BodyShapes) -> np.ndarray:
+    """(M, 3) float32 linear RGB in [0, 1] of the hit points (``table``: :func:`lattice_table`).
+
+    Objects get Lambert shading from their per-pixel normal plus a specular part that depends on the
+    camera (``camera``: its centre in rect): a reflection of the surroundings weighted by Schlick's
+    Fresnel term, and the sun's highlight. The two views therefore differ on cars, as real ones do.
+    """
     m = hits.depth_m.size
     rgb = np.zeros((m, 3), dtype=np.float32)
     xyz = hits.xyz_in_rect
@@ -688,20 +717,17 @@ def _shade(scene: Scene, hits: RayHits, table: np.ndarray) -> np.ndarray:
     rgb[wl] = _wall_albedo(table, np.stack([xyz[wl, 0], xyz[wl, 1]], -1), scene.wall_key) * 0.85
     om = np.flatnonzero(hits.object_id >= 0)
     if om.size:
-        oid = hits.object_id[om]
-        face = hits.face[om]
-        axis = face // 2
-        p = hits.surface_xyz[om]
-        # texture on the face's own two coordinates, a different pattern per face
-        uv_face = np.stack([np.where(axis == 0, p[:, 1], p[:, 0]), np.where(axis == 2, p[:, 1], p[:, 2])], -1)
-        key = scene.texture_key[oid] * 13 + face
-        tex = _fbm(table, uv_face, key, (0.04, 0.12, 0.5))[:, None]
-        # multiplicative (paint) and additive (dirt) texture: dark paints need signal too
-        albedo = np.clip(scene.colour_rgb[oid].astype(np.float32) * (0.5 + tex) + 0.25 * (tex - 0.5), 0, 1)
-        # cabin windows (side faces of a car's cabin): dark glass, still textured
-        glass = (scene.types == "Car")[oid] & (hits.part[om] == 1) & (axis != 1)
-        albedo = np.where(glass[:, None], 0.10 + 0.25 * tex + 0.15 * albedo, albedo)
-        rgb[om] = albedo * _face_light(scene)[oid, face][:, None]
+        albedo, f0 = _object_albedo(scene, hits, om, table, shapes)
+        n = hits.normal[om]
+        diffuse = _AMBIENT + (1.0 - _AMBIENT) * np.clip(n @ _LIGHT_DIR, 0.0, None)
+        view = camera[None, :] - xyz[om]
+        view /= np.linalg.norm(view, axis=1, keepdims=True)
+        cos_v = np.clip(np.einsum("ij,ij->i", n, view), 0.0, 1.0)
+        refl = 2.0 * cos_v[:, None] * n - view
+        fresnel = f0 + (1.0 - f0) * (1.0 - cos_v) ** 5 * (f0 > 0)
+        sun = np.clip(refl @ _LIGHT_DIR, 0.0, None) ** 48
+        spec = fresnel * (_environment(table, refl, scene.wall_key) + 2.0 * sun)
+        rgb[om] = np.clip(albedo * diffuse[:, None].astype(np.float32) + spec[:, None].astype(np.float32), 0, 1)
     return rgb
 
 
@@ -712,11 +738,11 @@ def _to_uint8(rgb: np.ndarray, gain: float, sigma: float, rng: np.random.Generat
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def _render_view(scene: Scene, boxes: _Boxes, settings: SynthSettings, P: np.ndarray) -> RayHits:
+def _render_view(scene: Scene, shapes: BodyShapes, settings: SynthSettings, P: np.ndarray) -> RayHits:
     w, h = settings.width, settings.height
-    rects = _project_rects(P, _box_corners(boxes), w, h)
-    pair_ray, pair_box = _rect_pairs(rects, w)
-    return _cast(camera_centre(P), _grid_directions(P, w, h), pair_ray, pair_box, boxes, settings)
+    rects = _project_rects(P, _object_corners(scene), w, h)
+    pair_ray, pair_obj = _rect_pairs(rects, w)
+    return _cast(camera_centre(P), _grid_directions(P, w, h), pair_ray, pair_obj, shapes, settings)
 
 
 def _buffers(hits: RayHits, w: int, h: int) -> ViewBuffers:
@@ -727,9 +753,9 @@ def _buffers(hits: RayHits, w: int, h: int) -> ViewBuffers:
                        xyz_in_rect=hits.xyz_in_rect.reshape(h, w, 3).astype(np.float32))
 
 
-def _truncation(scene: Scene, boxes: _Boxes, settings: SynthSettings) -> np.ndarray:
+def _truncation(scene: Scene, shapes: BodyShapes, settings: SynthSettings, own_border: np.ndarray) -> np.ndarray:
     """(N,) fraction of each object's own silhouette outside the left image (1 if wholly outside),
-    rounded up to 0.01 steps."""
+    rounded up to 0.01 steps. ``own_border``: (N,) bool, the object's own pixels touch the border."""
     n = scene.num_objects
     if n == 0:
         return np.zeros(0)
@@ -744,9 +770,8 @@ def _truncation(scene: Scene, boxes: _Boxes, settings: SynthSettings) -> np.ndar
     samples = lo[:, None, :] + (hi - lo)[:, None, :] * np.stack([gu.ravel(), gv.ravel()], -1)[None]
     samples = samples.reshape(-1, 2)  # (N*g*g, 2)
     ray_obj = np.repeat(np.arange(n), g * g)
-    pair_ray = np.repeat(np.arange(samples.shape[0]), 2)
-    pair_box = 2 * ray_obj[pair_ray] + np.tile([0, 1], samples.shape[0])
-    hits = _cast(camera_centre(P), _components(ray_directions(P, samples)), pair_ray, pair_box, boxes, settings)
+    hits = _cast(camera_centre(P), _components(ray_directions(P, samples)), np.arange(samples.shape[0]), ray_obj,
+                 shapes, settings)
     on_object = np.zeros(samples.shape[0], dtype=bool)
     on_object[hits.pair_ray] = True
     inside = ((samples[:, 0] >= -0.5) & (samples[:, 0] <= w - 0.5)
@@ -754,20 +779,26 @@ def _truncation(scene: Scene, boxes: _Boxes, settings: SynthSettings) -> np.ndar
     total = np.bincount(ray_obj[on_object], minlength=n)
     kept = np.bincount(ray_obj[on_object & inside], minlength=n)
     frac_out = np.where(total > 0, 1.0 - kept / np.maximum(total, 1), 1.0)
-    # the silhouette's extremes are part-box corners: any corner outside means the object is cut,
+    # a silhouette that reaches the border row or column and whose 3D box crosses the border is cut,
     # however thin the sliver the sampling grid saw (then at least 0.01, as written with 2 decimals)
-    part_uvw = _box_corners(boxes) @ P[:, :3].T + P[:, 3]
-    part_uv = (part_uvw[..., :2] / part_uvw[..., 2:3]).reshape(n, -1, 2)
-    cut = ((part_uv[..., 0] < -0.5) | (part_uv[..., 0] > w - 0.5)
-           | (part_uv[..., 1] < -0.5) | (part_uv[..., 1] > h - 0.5)).any(axis=1)
+    box_out = ((uv[..., 0] < -0.5) | (uv[..., 0] > w - 0.5) | (uv[..., 1] < -0.5) | (uv[..., 1] > h - 0.5)).any(axis=1)
+    cut = (frac_out > 0) | (own_border & box_out)
     return np.where(cut, np.maximum(np.ceil(frac_out * 100.0 - 1e-9) / 100.0, 0.01), 0.0)
+
+
+def _own_touches_border(scene: Scene, hits: RayHits, settings: SynthSettings) -> np.ndarray:
+    """(N,) bool: some pixel of the object's own silhouette (whatever is in front) is on the border."""
+    w, h = settings.width, settings.height
+    u, v = hits.pair_ray % w, hits.pair_ray // w
+    edge = (u == 0) | (u == w - 1) | (v == 0) | (v == h - 1)
+    return np.bincount(hits.pair_object[edge], minlength=scene.num_objects) > 0
 
 
 def _labels(scene: Scene, hits: RayHits, truncation: np.ndarray, settings: SynthSettings
             ) -> tuple[list[KittiObject], np.ndarray, np.ndarray]:
     n = scene.num_objects
     w = settings.width
-    # own pixels: every (pixel, object) the object's boxes cover, whatever is in front
+    # own pixels: every (pixel, object) the object's body covers, whatever is in front
     own_mask = np.zeros((n, hits.depth_m.size), dtype=bool)
     own_mask[hits.pair_object, hits.pair_ray] = True
     own = own_mask.sum(axis=1)
@@ -825,16 +856,16 @@ def render_scene(scene: Scene, settings: SynthSettings) -> Frame:
     """Render both views of ``scene``, its labels and its per-pixel buffers."""
     w, h = settings.width, settings.height
     _check_scene(scene, settings)
-    boxes = _part_boxes(scene)
-    left_hits = _render_view(scene, boxes, settings, settings.P2)
-    right_hits = _render_view(scene, boxes, settings, settings.P3)
+    shapes = _shapes(scene, settings.body)
+    left_hits = _render_view(scene, shapes, settings, settings.P2)
+    right_hits = _render_view(scene, shapes, settings, settings.P3)
     noise_rng = np.random.default_rng(scene.noise_seed)
     table = lattice_table()
-    left = _to_uint8(_shade(scene, left_hits, table), scene.exposure, settings.noise_sigma,
+    left = _to_uint8(_shade(scene, left_hits, table, camera_centre(settings.P2), shapes), scene.exposure, settings.noise_sigma,
                      noise_rng).reshape(h, w, 3)
-    right = _to_uint8(_shade(scene, right_hits, table), scene.exposure * scene.right_gain, settings.noise_sigma,
+    right = _to_uint8(_shade(scene, right_hits, table, camera_centre(settings.P3), shapes), scene.exposure * scene.right_gain, settings.noise_sigma,
                       noise_rng).reshape(h, w, 3)
-    truncation = _truncation(scene, boxes, settings)
+    truncation = _truncation(scene, shapes, settings, _own_touches_border(scene, left_hits, settings))
     labels, label_object, vis_frac = _labels(scene, left_hits, truncation, settings)
     return Frame(left=left, right=right, labels=labels, label_object=label_object, calib=settings.calib(),
                  scene=scene, left_buffers=_buffers(left_hits, w, h), right_buffers=_buffers(right_hits, w, h),

@@ -18,7 +18,7 @@ RY = np.array([0.4, -1.2, 2.5, 0.9])
 
 @pytest.fixture(scope="module")
 def scene_frame():
-    settings = synth.SynthSettings()
+    settings = synth.SynthSettings(body="box")  # box bodies: the exact model of the alignment
     frame = synth.render_scene(synth.Scene.from_boxes(LOC, HWL, RY, seed=3), settings)
     return frame, settings
 

@@ -27,7 +27,7 @@ def frame():
     loc = np.array([[-4.0, 1.65, 9.0], [3.5, 1.7, 16.0], [-3.0, 1.6, 27.0]])
     hwl = np.array([[1.5, 1.7, 4.2], [1.45, 1.6, 3.9], [1.55, 1.75, 4.4]])
     ry = np.array([0.4, -1.2, 2.5])
-    settings = synth.SynthSettings()
+    settings = synth.SynthSettings(body="box")  # box bodies: the exact model of the alignment
     return synth.render_scene(synth.Scene.from_boxes(loc, hwl, ry, seed=5), settings)
 
 

@@ -78,10 +78,38 @@ def test_projected_3d_box_contains_label_bbox(frames) -> None:
             assert lo[1] - 1e-6 <= y1 <= y2 <= hi[1] + 1e-6, (lab, lo, hi)
             checked += 1
             if lab.occluded == 0 and lab.truncated == 0 and lo[0] > 0 and hi[0] < w - 1 and hi[1] < h - 1:
-                # the body spans the whole footprint: left, right and bottom edges are the box's
-                assert abs(x1 - lo[0]) <= 1.0 and abs(x2 - hi[0]) <= 1.0 and abs(y2 - hi[1]) <= 1.0, lab
+                # the rounded body fills most of its box's projection (its corners are cut off, so
+                # the silhouette is narrower than the projected box, never wider)
+                fill_u, fill_v = (x2 - x1) / (hi[0] - lo[0]), (y2 - y1) / (hi[1] - lo[1])
+                assert fill_u > 0.75 and fill_v > 0.8, (lab, fill_u, fill_v)
                 tight += 1
     assert checked >= 10 and tight >= 3
+
+
+def test_bodies_reach_every_face_of_their_label_box() -> None:
+    """The label is the tight 3D box of the body: the surface points seen from around the car span it."""
+    s = HALF
+    ext_lo, ext_hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for ry in np.linspace(-np.pi, np.pi, 8, endpoint=False):
+        scene = Scene.from_boxes([[0.0, 1.65, 9.0], [0.0, 1.65, 9.0]], [[1.5, 1.6, 3.9], [2.2, 1.9, 5.1]],
+                                 [ry, ry], types=["Car", "Van"])
+        for i, kind in enumerate(("Car", "Van")):
+            one = Scene(**{**scene.__dict__, **{k: getattr(scene, k)[i:i + 1] for k in
+                                                ("types", "location", "dimensions", "rotation_y", "colour_rgb",
+                                                 "texture_key")}})
+            frame = render_scene(one, s)
+            pts = frame.left_buffers.surface_xyz[frame.left_buffers.object_id == 0].astype(np.float64)
+            lo, hi = pts.min(0), pts.max(0)
+            if kind == "Car":
+                ext_lo, ext_hi = np.minimum(ext_lo, lo), np.maximum(ext_hi, hi)
+            # object frame: x length, y down from the bottom, z width; never outside the box
+            hwl = one.dimensions[0]
+            half = np.array([hwl[2] / 2, 0.0, hwl[1] / 2])
+            assert np.all(lo >= [-half[0] - 1e-6, -hwl[0] - 1e-6, -half[2] - 1e-6])
+            assert np.all(hi <= [half[0] + 1e-6, 1e-6, half[2] + 1e-6])
+    # seen from 8 sides, the car's surface reaches every face of the box to a few centimetres
+    np.testing.assert_allclose(ext_lo, [-1.95, -1.5, -0.8], atol=0.05)
+    np.testing.assert_allclose(ext_hi, [1.95, 0.0, 0.8], atol=0.05)
 
 
 def test_label_bbox_is_tight_box_of_visible_pixels(frames) -> None:
@@ -162,12 +190,20 @@ def test_textures_follow_the_surface_so_both_views_match() -> None:
     assert matched < 4.0 and shuffled > 5 * matched
 
 
-def test_matching_has_texture_everywhere() -> None:
+def test_matching_has_texture_everywhere_but_on_dark_car_parts() -> None:
     frame = render_frame(np.random.default_rng(5), SynthSettings(noise_sigma=0.0))
     gray = cv2.cvtColor(frame.left, cv2.COLOR_RGB2GRAY).astype(float)
     h, w = gray.shape
-    tiles = gray[: h // 15 * 15, : w // 18 * 18].reshape(h // 15, 15, w // 18, 18).std(axis=(1, 3))
-    assert tiles.min() > 1.5, tiles.min()
+
+    def tiles(a):
+        return a[: h // 15 * 15, : w // 18 * 18].reshape(h // 15, 15, w // 18, 18)
+
+    std = tiles(gray).std(axis=(1, 3))
+    car = tiles((frame.left_buffers.object_id >= 0).astype(float)).mean(axis=(1, 3))
+    # the background is textured everywhere; car tiles mostly, but tyres, glass, trim and the dark
+    # inside of the wheel arches are weakly textured on purpose (as on real cars)
+    assert std[car == 0].min() > 1.5, std[car == 0].min()
+    assert (car > 0).sum() > 20 and (std[car > 0] > 1.5).mean() > 0.8
 
 
 def test_ground_at_camera_height_and_wall_far(frames) -> None:
