@@ -129,7 +129,7 @@ def test_upload_through_the_form(server, browser, shots) -> None:
     assert _foreign_resources(browser, server) == []
 
 
-def test_demo_button_and_error_message(server, browser) -> None:
+def test_demo_button_and_error_message(server, browser, tmp_path) -> None:
     from selenium.webdriver.common.by import By
 
     expected = _expected_count(server)
@@ -141,16 +141,23 @@ def test_demo_button_and_error_message(server, browser) -> None:
     assert browser.find_element(By.ID, "left").get_attribute("value").endswith("left.png")
     assert _errors(browser) == []
 
-    # an error of the API is shown with its message, not a stack
+    # an error of the API is shown with its code and message, not a stack
+    bad_calib = tmp_path / "calib.txt"
+    bad_calib.write_text("P2: 1 2 3\n")
+    files = {"left": (DEMO / "left.png").read_bytes(), "right": (DEMO / "right.png").read_bytes(),
+             "calib": bad_calib.read_bytes()}
+    api = httpx.post(f"{server}/detect", files=files, timeout=60)
+    assert api.status_code == 422
+    error = api.json()["error"]
     browser.get(f"{server}/")
     browser.find_element(By.ID, "left").send_keys(str(DEMO / "left.png"))
-    browser.find_element(By.ID, "right").send_keys(str(DEMO / "left.png"))
-    browser.find_element(By.ID, "calib").send_keys(str(DEMO / "right.png"))  # not a text file
+    browser.find_element(By.ID, "right").send_keys(str(DEMO / "right.png"))
+    browser.find_element(By.ID, "calib").send_keys(str(bad_calib))
     browser.find_element(By.ID, "submit").click()
     alert = _wait(browser, lambda d: d.find_element(By.ID, "error") if d.find_element(By.ID, "error").is_displayed()
                   else None)
     text = alert.text
-    assert "422" in text and "invalid_calibration" in text and "calib: not a UTF-8 text file" in text
+    assert "422" in text and error["code"] in text and error["message"] in text
     assert "Traceback" not in text and not browser.find_elements(By.CSS_SELECTOR, ROWS)
 
 
