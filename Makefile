@@ -8,7 +8,7 @@ PORT   ?= 8000
 # pytest-xdist workers; CI machines have 2 cores.
 JOBS   ?= 2
 
-.PHONY: serve test test-docker test-browser bench clean install-serve install-dev
+.PHONY: serve test test-docker test-browser test-ray test-k8s bench clean install-serve install-dev install-ray
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,13 @@ $(VENV)/.dev-installed: pyproject.toml | $(VENV)/bin/python
 	$(PIP) install -e ".[dev]"
 	touch $@ $(VENV)/.serve-installed
 
+$(VENV)/.ray-installed: pyproject.toml $(VENV)/.dev-installed
+	$(PIP) install -e ".[dev,ray]"
+	touch $@
+
 install-serve: $(VENV)/.serve-installed
 install-dev: $(VENV)/.dev-installed
+install-ray: $(VENV)/.ray-installed
 
 serve: $(VENV)/.serve-installed
 	$(VENV)/bin/stereo-rcnn serve --host $(HOST) --port $(PORT)
@@ -37,6 +42,14 @@ test-docker: $(VENV)/.dev-installed
 # The web page in Debian's chromium (apt packages chromium and chromium-driver; .ci/run installs them).
 test-browser: $(VENV)/.dev-installed
 	$(PY) -m pytest -q -m browser -p no:xdist --durations=10 tests/service/test_service_browser.py
+
+# Ray Serve and predict --ray on a real local Ray cluster (the `ray` extra; about 2 minutes).
+test-ray: $(VENV)/.ray-installed
+	$(PY) -m pytest -q -m ray -p no:xdist --durations=10 tests/ray
+
+# docker/k8s rendered with `kubectl kustomize` (needs kubectl on PATH; no cluster).
+test-k8s: $(VENV)/.dev-installed
+	$(PY) -m pytest -q -m k8s -p no:xdist tests/k8s
 
 bench: $(VENV)/.dev-installed
 	$(PY) bench/run_all.py

@@ -21,7 +21,8 @@ from service.detector import Detector
 from service.results import result_document, result_kitti_text
 
 
-def run(args: argparse.Namespace) -> int:
+def select_frames(args: argparse.Namespace) -> tuple[KittiFolder, list[str]]:
+    """The folder and the frame ids of ``--split`` (the first ``--limit`` of them)."""
     folder = KittiFolder(args.data)
     frame_ids = folder.split_ids(args.split)
     if getattr(args, "limit", None) is not None:
@@ -30,20 +31,34 @@ def run(args: argparse.Namespace) -> int:
         frame_ids = frame_ids[: args.limit]
     if not frame_ids:
         raise ValueError(f"split {args.split!r} of {args.data} has no frames")
+    return folder, frame_ids
+
+
+def frame_outputs(detector: Detector, frame_id: str, left, right, stereo, *, align: bool,
+                  score_threshold: float | None) -> tuple[str, str, int]:
+    """(KITTI text, JSON text, number of objects) of one frame: what ``OUT/NNNNNN.{txt,json}`` hold."""
+    result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
+    doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms, stereo)}
+    return result_kitti_text(result, detector.info), json.dumps(doc, indent=1), len(result.detections)
+
+
+def write_frame(out: Path, frame_id: str, kitti_text: str, json_text: str) -> None:
+    (out / f"{frame_id}.txt").write_text(kitti_text)
+    (out / f"{frame_id}.json").write_text(json_text)
+
+
+def run(args: argparse.Namespace) -> int:
+    folder, frame_ids = select_frames(args)
     detector = Detector(args.model, intra_op_threads=getattr(args, "threads", None) or 2,
                         backend=getattr(args, "backend", None) or DEFAULT_BACKEND)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_objects = 0
     for frame_id in tqdm(frame_ids, desc="predict", unit="frame"):
-        left = folder.read_left(frame_id)
-        right = folder.read_right(frame_id)
-        stereo = folder.calib(frame_id).stereo
-        result = detector.detect(left, right, stereo, align=not args.no_align,
-                                 score_threshold=args.score_threshold)
-        n_objects += len(result.detections)
-        (out / f"{frame_id}.txt").write_text(result_kitti_text(result, detector.info))
-        doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms, stereo)}
-        (out / f"{frame_id}.json").write_text(json.dumps(doc, indent=1))
+        kitti_text, json_text, n = frame_outputs(
+            detector, frame_id, folder.read_left(frame_id), folder.read_right(frame_id),
+            folder.calib(frame_id).stereo, align=not args.no_align, score_threshold=args.score_threshold)
+        write_frame(out, frame_id, kitti_text, json_text)
+        n_objects += n
     print(f"predict: {len(frame_ids)} frames, {n_objects} objects -> {out}")
     return 0

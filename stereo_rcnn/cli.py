@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export.cli", "checkpoint to one ONNX graph (optionally int8)"),
     "import-official": ("model.official.import_cli", "the authors' released KITTI weights -> a checkpoint"),
     "serve": ("service.cli_serve", "serve the REST API"),
+    "ray-serve": ("service.ray_serve_cli", "serve the REST API with N replicas on a Ray cluster (extra: ray)"),
     "detect": ("service.cli_detect", "detect 3D boxes in one stereo pair (local or via --url)"),
 }
 
@@ -59,7 +60,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
                 mod = importlib.import_module(module)
             except ImportError as exc:
                 parser.exit(2, f"stereo-rcnn {name}: unavailable in this install ({exc}); "
-                               f"install the extra it needs, e.g. pip install 'stereo-rcnn[train]'\n")
+                               f"install the extra it needs, e.g. pip install 'stereo-rcnn[train]' or 'stereo-rcnn[ray]'\n")
             mod.add_arguments(p)
             p.set_defaults(_module=mod)
     return parser

@@ -2,6 +2,8 @@
 
 ``--checkpoint`` runs the network in torch (``model.predict``); ``--model`` runs it in
 onnxruntime exactly as the service does (``service.predict``). Both write the same files.
+``--model ... --ray`` spreads the frames over a Ray cluster (``service.ray_predict``, extra ``ray``),
+again with the same files.
 """
 
 from __future__ import annotations
@@ -23,10 +25,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-fp32; "
                         "default onnxruntime)")
     p.add_argument("--limit", type=int, default=None, help="only the first N frames of the split")
+    p.add_argument("--threads", type=int, default=None,
+                   help="onnxruntime intra-op threads of a --model session (default 2; with --ray 1 per actor)")
+    p.add_argument("--ray", action="store_true", help="with --model: spread the frames over a Ray cluster")
+    p.add_argument("--address", help="with --ray: join this Ray cluster instead of starting a local one")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.checkpoint and args.backend:
         raise ValueError("--backend applies to --model (an ONNX graph), not to --checkpoint")
-    module = "model.predict" if args.checkpoint else "service.predict"
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    if args.ray and not args.model:
+        raise ValueError("--ray runs an exported model: use --model MODEL.onnx (stereo-rcnn export)")
+    if args.address and not args.ray:
+        raise ValueError("--address needs --ray")
+    module = "service.ray_predict" if args.ray else "model.predict" if args.checkpoint else "service.predict"
     return int(importlib.import_module(module).run(args) or 0)
