@@ -4,8 +4,8 @@ A pool of Ray actors, each with its own onnxruntime session (``--threads`` intra
 Ray CPU per thread, as many actors as the cluster's CPUs allow), runs the very code of the local
 run (:func:`service.predict.frame_outputs`), so the files are the same. Only the driver touches
 the file system: it reads each frame, ships the decoded images through Ray's object store, and writes
-what comes back; the model travels as bytes. Worker nodes therefore need the package, not the data
-or the model. At most two frames per actor are in flight, so memory stays bounded on big splits.
+what comes back; the model travels as bytes (for the default backend; other backends open the same
+path on every node). Worker nodes therefore need the package, not the data or the model. At most two frames per actor are in flight, so memory stays bounded on big splits.
 
 Without ``--address`` a local cluster is started and stopped again; with it the run joins that
 cluster and leaves it running.
@@ -27,16 +27,19 @@ LOCAL_OBJECT_STORE_BYTES = 512 * 1024 * 1024
 
 
 class FrameWorker:
-    """One actor: a session on the shipped model bytes; ``run`` is :func:`frame_outputs`."""
+    """One actor: a session on the shipped model bytes (or on ``model_path``); ``run`` is :func:`frame_outputs`."""
 
-    def __init__(self, model_bytes: bytes, threads: int, align: bool, score_threshold: float | None) -> None:
+    def __init__(self, model_path: str, model_bytes: bytes | None, backend: str, threads: int, align: bool,
+                 score_threshold: float | None) -> None:
         from service.detector import Detector
 
-        # onnxruntime reads the model from a path (Detector also hashes it): a private temporary copy
-        self._dir = tempfile.TemporaryDirectory(prefix="stereo-rcnn-model-")
-        path = Path(self._dir.name) / "model.onnx"
-        path.write_bytes(model_bytes)
-        self._detector = Detector(path, intra_op_threads=threads)
+        path = Path(model_path)
+        if model_bytes is not None:
+            # the Detector reads the model from a path (and hashes it): a private temporary copy
+            self._dir = tempfile.TemporaryDirectory(prefix="stereo-rcnn-model-")
+            path = Path(self._dir.name) / "model.onnx"
+            path.write_bytes(model_bytes)
+        self._detector = Detector(path, intra_op_threads=threads, backend=backend)
         self._align = align
         self._score_threshold = score_threshold
 
@@ -60,9 +63,11 @@ def run(args: argparse.Namespace) -> int:
     if not model.is_file():
         raise FileNotFoundError(f"model file not found: {model}")
     threads = getattr(args, "threads", None) or 1
+    from service.backends import DEFAULT_BACKEND
     from service.detector import Detector
 
-    Detector(model, intra_op_threads=1)  # a file onnxruntime cannot load fails here, as one line
+    backend = getattr(args, "backend", None) or DEFAULT_BACKEND
+    Detector(model, intra_op_threads=1, backend=backend)  # a model that cannot load fails here, as one line
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     import ray
@@ -74,9 +79,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         n_actors = actor_count(ray.cluster_resources().get("CPU", 0.0), threads, len(frame_ids))
         worker_cls = ray.remote(num_cpus=threads)(FrameWorker)
-        model_ref = ray.put(model.read_bytes())
-        actors = [worker_cls.remote(model_ref, threads, not args.no_align, args.score_threshold)
-                  for _ in range(n_actors)]
+        # the default backend needs the .onnx file alone: it travels; other backends read files beside
+        # it (an int8 sibling, a compiled cache), so their actors open the same path on their node
+        model_ref = ray.put(model.read_bytes()) if backend == DEFAULT_BACKEND else None
+        actors = [worker_cls.remote(str(model.resolve()), model_ref, backend, threads, not args.no_align,
+                                    args.score_threshold) for _ in range(n_actors)]
         n_objects = _drive(folder, frame_ids, actors, out)
     finally:
         ray.shutdown()  # a local cluster stops with it; a joined one is only disconnected from
