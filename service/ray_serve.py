@@ -60,11 +60,20 @@ class RayServeOptions:
         return self.min_replicas is not None
 
 
+def decoder_env_vars(settings: ServiceSettings) -> dict[str, str]:
+    """OpenCV's decoder limits (:mod:`service.decoder_env`) for the replica processes, which may run
+    on other nodes: OpenCV reads them from the environment once, at import."""
+    side = str(settings.max_side)
+    return {"OPENCV_IO_MAX_IMAGE_PIXELS": str(settings.max_pixels), "OPENCV_IO_MAX_IMAGE_WIDTH": side,
+            "OPENCV_IO_MAX_IMAGE_HEIGHT": side}
+
+
 def deployment_options(settings: ServiceSettings, options: RayServeOptions) -> dict[str, Any]:
     """Keyword arguments of ``serve.deployment``: one CPU per onnxruntime intra-op thread per replica."""
     kwargs: dict[str, Any] = {
         "name": DEPLOYMENT_NAME,
-        "ray_actor_options": {"num_cpus": settings.threads},
+        "ray_actor_options": {"num_cpus": settings.threads,
+                              "runtime_env": {"env_vars": decoder_env_vars(settings)}},
         "max_ongoing_requests": settings.max_concurrent + settings.max_queue + PROBE_HEADROOM,
         "max_queued_requests": options.max_queued_requests,
         "backpressure_config": {"status_code": 503, "retry_after_s": settings.retry_after_s},

@@ -21,7 +21,10 @@ def test_each_replica_reserves_its_threads_and_the_app_sheds_load_first() -> Non
     settings = ServiceSettings(threads=3, max_concurrent=2, max_queue=5, retry_after_s=4)
     opts = deployment_options(settings, RayServeOptions(replicas=3, max_queued_requests=7))
     assert opts["num_replicas"] == 3 and "autoscaling_config" not in opts
-    assert opts["ray_actor_options"] == {"num_cpus": 3}
+    assert opts["ray_actor_options"]["num_cpus"] == 3
+    env = opts["ray_actor_options"]["runtime_env"]["env_vars"]  # OpenCV's decoder limits, on every node
+    assert env["OPENCV_IO_MAX_IMAGE_PIXELS"] == str(settings.max_pixels)
+    assert env["OPENCV_IO_MAX_IMAGE_WIDTH"] == env["OPENCV_IO_MAX_IMAGE_HEIGHT"] == str(settings.max_side)
     # Ray lets the app's full capacity (and probes) in, so the app's JSON 503 answers first
     assert opts["max_ongoing_requests"] == 2 + 5 + PROBE_HEADROOM
     assert opts["max_queued_requests"] == 7

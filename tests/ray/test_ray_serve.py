@@ -24,7 +24,7 @@ pytestmark = pytest.mark.ray
 
 REPLICA = "ray::ServeReplica:stereo-rcnn:"
 # per replica: 1 inference running + 1 waiting, then the app's own 503 (as the single-process server)
-SETTINGS = ["--threads", "1", "--max-concurrent", "1", "--max-queue", "1"]
+SETTINGS = ["--threads", "1", "--max-concurrent", "1", "--max-queue", "1", "--max-pixels", "9000000"]
 
 
 def _free_port() -> int:
@@ -81,6 +81,10 @@ def _post(url: str, demo: dict) -> httpx.Response:
 
 
 def test_routes_and_errors_are_the_apps(cluster) -> None:
+    # OpenCV's decoder limits reach the replica processes (they read them at import)
+    for pid in _replicas(cluster["proc"]):
+        environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        assert b"OPENCV_IO_MAX_IMAGE_PIXELS=9000000" in environ
     url = cluster["url"]
     assert httpx.get(url + "/healthz", timeout=30).status_code == 200
     ready = httpx.get(url + "/readyz", timeout=30)
