@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,9 +13,9 @@ import pytest
 from geometry.calib import KITTI_P3
 from geometry.errors import GeometryError
 from geometry.iou3d import bev_from_box3d, bev_iou_matrix, iou2d_matrix, iou3d_matrix
-from geometry.kitti_eval import (average_precision, evaluate, format_table, interpolate_precision,
+from geometry.kitti_eval import (average_precision, evaluate, format_table, interpolate_precision, load_predictions,
                                  metric_keys, right_boxes_from_labels, sample_thresholds, CLASS_SPECS)
-from geometry.kitti_labels import KittiObject
+from geometry.kitti_labels import KittiObject, read_labels
 
 CAR_KEYS = metric_keys(CLASS_SPECS["Car"])
 LOOSE_AND_STRICT = ("2d@0.7", "bev@0.7", "bev@0.5", "3d@0.7", "3d@0.5")
@@ -524,3 +525,67 @@ def test_no_frames_and_no_detections():
     gts = scene(45)
     res = evaluate(gts, [[] for _ in gts])
     assert all(res["Car"]["R11"][k] == [0.0, 0.0, 0.0] for k in LOOSE_AND_STRICT)
+
+
+# --- the C++ devkit on a committed fixture (tests/geometry/data/kitti_devkit/README.md) ---------------
+DEVKIT = Path(__file__).parent / "data" / "kitti_devkit"
+# devkit output file (build, class, metric) -> our key; iou_0.7 is the devkit as released, iou_0.5 the
+# build with the loose thresholds (only its BEV and 3D files)
+DEVKIT_FILES = {
+    ("iou_0.7", "Car"): {"detection": "2d@0.7", "orientation": "aos", "detection_ground": "bev@0.7",
+                         "detection_3d": "3d@0.7"},
+    ("iou_0.7", "Pedestrian"): {"detection": "2d@0.5", "orientation": "aos", "detection_ground": "bev@0.5",
+                                "detection_3d": "3d@0.5"},
+    ("iou_0.5", "Car"): {"detection_ground": "bev@0.5", "detection_3d": "3d@0.5"},
+    ("iou_0.5", "Pedestrian"): {"detection_ground": "bev@0.25", "detection_3d": "3d@0.25"},
+}
+
+
+def _devkit_reference() -> dict:
+    ref: dict = {}
+    for (build, cls), files in DEVKIT_FILES.items():
+        for stem, key in files.items():
+            text = (DEVKIT / "output" / build / f"stats_{cls.lower()}_{stem}.txt").read_text()
+            rows = np.array([[float(v) for v in line.split()] for line in text.splitlines()])
+            assert rows.shape == (3, 41), (build, cls, stem)
+            ref.setdefault(cls, {}).setdefault("R40", {})[key] = 100.0 * rows[:, 1:].mean(axis=1)
+            ref[cls].setdefault("R11", {})[key] = 100.0 * rows[:, 0::4].mean(axis=1)
+    return ref
+
+
+def _fixture_frames():
+    ids = sorted(p.stem for p in (DEVKIT / "label_2").glob("*.txt"))
+    assert len(ids) == 20
+    gt = [read_labels(DEVKIT / "label_2" / f"{i}.txt") for i in ids]
+    preds, _ = load_predictions(DEVKIT / "results", ids)
+    return gt, preds
+
+
+def _worst_difference(ours: dict, ref: dict) -> tuple[float, str]:
+    worst, where = 0.0, ""
+    for cls, by_sampling in ref.items():
+        for sampling, by_key in by_sampling.items():
+            for key, expected in by_key.items():
+                diff = float(np.max(np.abs(np.asarray(ours[cls][sampling][key]) - expected)))
+                if diff > worst:
+                    worst, where = diff, f"{cls} {sampling} {key}: {ours[cls][sampling][key]} vs {expected}"
+    return worst, where
+
+
+def test_matches_the_cpp_devkit_on_the_fixture():
+    gt, preds = _fixture_frames()
+    kinds = {o.type for frame in gt for o in frame}
+    assert {"Car", "Van", "Pedestrian", "Person_sitting", "DontCare"} <= kinds
+    assert {o.occluded for frame in gt for o in frame} >= {0, 1, 2, 3}
+    ref = _devkit_reference()
+    # not a degenerate fixture: every metric has a non-zero AP in some difficulty
+    assert all(v.max() > 1.0 for c in ref.values() for s in c.values() for v in s.values())
+    ours = evaluate(gt, preds, classes=("Car", "Pedestrian"))
+    worst, where = _worst_difference(ours, ref)
+    assert worst < 1e-4, where
+    # and the comparison can fail: without the best-scoring Car detection the figures move by far more
+    _, frame, index = max((d.score, f, i) for f, dets in enumerate(preds) for i, d in enumerate(dets)
+                          if d.type == "Car")
+    changed = [list(d) for d in preds]
+    del changed[frame][index]
+    assert _worst_difference(evaluate(gt, changed, classes=("Car", "Pedestrian")), ref)[0] > 1e-2

@@ -69,7 +69,7 @@ def test_kept_by_both_rule():
     assert keep.tolist() == [3]
 
 
-def test_head_shapes_and_losses_are_finite():
+def test_head_shapes():
     head = StereoRPNHead(16, 8, 3)
     fl = [torch.randn(2, 16, 12, 20), torch.randn(2, 16, 6, 10)]
     fr = [torch.randn(2, 16, 12, 20), torch.randn(2, 16, 6, 10)]
@@ -77,3 +77,31 @@ def test_head_shapes_and_losses_are_finite():
     assert [tuple(x.shape) for x in logits] == [(2, 3, 12, 20), (2, 3, 6, 10)]
     assert [tuple(x.shape) for x in deltas] == [(2, 18, 12, 20), (2, 18, 6, 10)]
     assert all(x.dtype == torch.float32 for x in logits + deltas)
+
+
+def test_losses_are_finite_positive_and_reach_the_head():
+    """The RPN in training mode on random features of a 2-image batch (one image without objects):
+    both losses finite and positive, the box loss from positives only, gradients in every head layer."""
+    torch.manual_seed(0)
+    rpn = _rpn().train()
+    size = (128, 256)  # (H, W) of the padded batch
+    channels = rpn.head.conv.in_channels
+    feats_l = [torch.randn(2, channels, size[0] // s, size[1] // s) for s in rpn.anchor_generator.strides]
+    feats_r = [torch.randn(2, channels, size[0] // s, size[1] // s) for s in rpn.anchor_generator.strides]
+    empty = {"boxes_left": torch.zeros((0, 4)), "boxes_right": torch.zeros((0, 4)),
+             "labels": torch.zeros((0,), dtype=torch.int64), "ignore_left": torch.zeros((0, 4))}
+    proposals, losses = rpn(feats_l, feats_r, size, targets=[_target(), empty],
+                            generator=torch.Generator().manual_seed(0))
+    assert set(losses) == {"rpn_cls", "rpn_box"}
+    assert all(torch.isfinite(v) and v > 0 for v in losses.values()), losses
+    assert len(proposals) == 2
+    sum(losses.values()).backward()
+    for name, p in rpn.head.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
+    # an image without objects has no positives: no box loss, a classification loss all the same
+    _, only_empty = rpn([f[1:] for f in feats_l], [f[1:] for f in feats_r], size,
+                        targets=[empty], generator=torch.Generator().manual_seed(0))
+    assert float(only_empty["rpn_box"]) == 0.0 and float(only_empty["rpn_cls"]) > 0
+    rpn.eval()
+    _, eval_losses = rpn(feats_l, feats_r, size)
+    assert eval_losses == {}
