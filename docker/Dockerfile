@@ -51,8 +51,16 @@ RUN mkdir /models \
         /models/default.onnx
 # Settings come from STEREO_RCNN_* variables (service/settings.py): STEREO_RCNN_MODEL (default: the
 # model inside the package), STEREO_RCNN_PORT, STEREO_RCNN_THREADS, STEREO_RCNN_WORKERS, ...
+# One thread per OpenMP/BLAS pool and OpenCV (STEREO_RCNN_OPENCV_THREADS): onnxruntime's own pool
+# (STEREO_RCNN_THREADS) is the one that should use the cores. Two glibc malloc arenas: freed
+# request memory goes back to the system instead of staying in one arena per thread.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
+    OMP_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1 \
+    MALLOC_ARENA_MAX=2 \
+    STEREO_RCNN_OPENCV_THREADS=1 \
     STEREO_RCNN_PORT=8000
 WORKDIR /opt/stereo-rcnn
 USER 10001:10001

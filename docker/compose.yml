@@ -3,6 +3,14 @@
 #   docker compose -f docker/compose.yml up -d --build      # replicas on 127.0.0.1:8001, :8002, :8003
 #   curl -s localhost:8001/readyz
 #
+# Exposure: with the host network each replica binds STEREO_RCNN_BIND, by default 127.0.0.1 (only
+# this host can reach it). Put the balancer on the same host, or say so: STEREO_RCNN_BIND=0.0.0.0.
+#
+# Limits (docs/DOCKER.md): no capabilities, no privilege gain, a read-only root, STEREO_RCNN_MEM_LIMIT
+# (default 2g) and 256 pids per replica; /tmp (where uploads over 1 MB are spooled) is a tmpfs of
+# STEREO_RCNN_TMPFS (default 320m >= (max_queue + max_concurrent) x 32 MiB uploads), counted in the
+# memory limit.
+#
 # Without a registry: docker/build_base.sh, then BASE_IMAGE=stereo-rcnn-base:local docker compose ... --build
 #
 # Model: by default each replica serves the model baked into the image (/models/default.onnx links
@@ -29,10 +37,17 @@ x-detector: &detector
     args:
       BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
   network_mode: host
+  command: ["stereo-rcnn", "serve", "--host", "${STEREO_RCNN_BIND:-127.0.0.1}"]
   restart: unless-stopped
   read_only: true
+  cap_drop: [ALL]
+  security_opt:
+    - no-new-privileges:true
+  mem_limit: ${STEREO_RCNN_MEM_LIMIT:-2g}
+  memswap_limit: ${STEREO_RCNN_MEM_LIMIT:-2g}
+  pids_limit: 256
   tmpfs:
-    - /tmp
+    - /tmp:size=${STEREO_RCNN_TMPFS:-320m},mode=1777,noexec,nosuid,nodev
   volumes:
     - ${STEREO_RCNN_MODEL_DIR:-models}:/models:ro
   stop_grace_period: 20s
@@ -43,6 +58,7 @@ x-settings: &settings
   STEREO_RCNN_MAX_CONCURRENT: ${STEREO_RCNN_MAX_CONCURRENT:-1}
   STEREO_RCNN_MAX_QUEUE: ${STEREO_RCNN_MAX_QUEUE:-8}
   STEREO_RCNN_LOG_LEVEL: ${STEREO_RCNN_LOG_LEVEL:-info}
+  STEREO_RCNN_LOG_FORMAT: ${STEREO_RCNN_LOG_FORMAT:-json}
 
 services:
   detector-1:
