@@ -173,10 +173,10 @@ def decode_bytes(header: ImageHeader) -> int:
     """Upper bound of the bytes that decoding one image to RGB8 holds at once.
 
     OpenCV's ``IMREAD_UNCHANGED`` result (2 bytes a sample above 8 bit; gray+alpha comes out as
-    BGRA, CMYK JPEG as BGR), the 16-to-8-bit temporary of ``to_rgb8``, and the RGB8 copy."""
+    BGRA), the 16-to-8-bit temporary of ``to_rgb8``, and the RGB8 copy."""
     sample = 2 if header.bit_depth > 8 else 1
-    if header.format == "jpeg":
-        channels = 1 if header.channels == 1 else 3
+    if header.format == "jpeg":  # CMYK/YCCK is decoded to 4 channels before the conversion to BGR
+        channels = 1 if header.channels == 1 else max(3, min(header.channels, 4))
     else:
         channels = {1: 1, 2: 4, 3: 3, 4: 4}[header.channels]
     decoded = header.pixels * channels * sample

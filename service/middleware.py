@@ -290,7 +290,9 @@ class RequestIdMiddleware:
         finally:
             if self.access_log:
                 client = (scope.get("client") or ("-", 0))[0]
-                method, path = scope.get("method", "-")[:16], scope.get("path", "-")[:200]
+                # the raw (still percent-encoded) target: a %0A in the URL cannot split the log line
+                raw = scope.get("raw_path") or scope.get("path", "-").encode("utf-8", "replace")
+                method, path = scope.get("method", "-")[:16], raw.decode("latin-1")[:200]
                 ms = round((time.perf_counter() - t0) * 1e3, 1)
                 self.log.info("%s %s %s %d %.1fms", client, method, path, status, ms,
                               extra={"http": {"client": client, "method": method, "path": path,

@@ -368,3 +368,19 @@ def test_oversubscription_is_reported() -> None:
     assert oversubscription(ok, cores=2) is None
     too_many = ServiceSettings(workers=2, threads=2, max_concurrent=2)
     assert "8 threads on 2 cores" in oversubscription(too_many, cores=2)
+
+
+def test_form_part_counts_are_capped(client, scene) -> None:
+    files = detect_files(scene["left_png"], scene["right_png"], scene["calib"])
+    extra = [(f"x{i}", (None, "1")) for i in range(40)]
+    resp = client.post("/detect", files=list(files.items()) + extra)
+    err = _error(resp, 400)
+    assert "fields" in err["message"].lower()
+
+
+def test_access_log_line_cannot_be_split_by_the_url(contract_model, capfd) -> None:
+    with app_client(contract_model) as c:
+        c.get("/nothing%0Ainjected")
+    err = capfd.readouterr().err
+    line = next(l for l in err.splitlines() if "service.access" in l and "nothing" in l)
+    assert "%0A" in line and not any(l.startswith("injected") for l in err.splitlines())
