@@ -32,6 +32,11 @@ _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0
 _JPEG_NO_LENGTH = {0x01, *range(0xD0, 0xD8)}  # TEM, RST0-7: markers without a length field
 _JPEG_SOS, _JPEG_EOI, _JPEG_SOI_MARKER = 0xDA, 0xD9, 0xD8
 _JPEG_HIERARCHICAL = {0xDE, 0xDF}  # DHP, EXP: several frames make one image
+# Segments with a length that a baseline/progressive/lossless decoder reads: DHT, DAC, DQT, DNL,
+# DRI, APPn, COM (plus SOFn and SOS above). Any other code is refused rather than skipped: libjpeg
+# would not skip it the same way (it reads FF00 as a stuffed byte and scans on for the next marker,
+# so a "segment" behind FF00 can hide a frame header from a walk that trusts its length).
+_JPEG_SEGMENTS = {0xC4, 0xCC, 0xDB, 0xDC, 0xDD, *range(0xE0, 0xF0), 0xFE}
 # A marker: 0xFF (plus fill bytes) and a code; inside a scan 0xFF00 is a stuffed byte and RSTn
 # belong to the scan, so the scan ends at the first other marker (libjpeg reads it the same way).
 _MARKER_AT = re.compile(rb"\xff+(.)", re.DOTALL)
@@ -115,6 +120,8 @@ def _jpeg_header(data: bytes, field: str, max_scans: int) -> ImageHeader:
             continue
         if marker in _JPEG_HIERARCHICAL:
             raise invalid_image(field, "hierarchical JPEG (several frames) is not supported")
+        if marker not in _JPEG_SEGMENTS and marker not in _JPEG_SOF and marker != _JPEG_SOS:
+            raise invalid_image(field, f"JPEG with an unexpected marker 0xFF{marker:02X}")
         if pos + 2 > n:
             raise invalid_image(field, "truncated JPEG (no end-of-image marker)")
         length = int.from_bytes(data[pos:pos + 2], "big")

@@ -1,6 +1,7 @@
 """Service settings: one pydantic-settings class read from ``STEREO_RCNN_*`` environment variables.
 
-Nothing else in ``service/`` reads ``os.environ``. ``stereo-rcnn serve`` builds a
+Nothing else in ``service/`` reads ``os.environ`` (except :mod:`service.decoder_env`, which exports
+OpenCV's decoder limits before ``cv2`` is imported). ``stereo-rcnn serve`` builds a
 :class:`ServiceSettings` from its command line; with ``--workers N`` it exports the same values as
 environment variables (:meth:`ServiceSettings.to_env`) so that each uvicorn worker process rebuilds
 them in :func:`service.app.create_app_from_env`.

@@ -1,12 +1,14 @@
 """POST /detect: a stereo pair and its calibration in, 3D objects out (docs/SERVICE.md).
 
 Checks run cheapest first, and all of them before any pixel is decoded: content type (415), the
-body limit (413, in :class:`service.middleware.BodyLimitMiddleware`), missing or mistyped fields
-(422), the parts' content types (415), the calibration (422), empty or non-image uploads (400),
-sizes from the PNG/JPEG headers against the limits (413), left/right size mismatch and a size too
-small for the network (422). The place in the bounded inference queue (503 when full) is taken
-before all of that, before the body is even read (:class:`service.middleware.AdmissionMiddleware`);
-here the request waits for a slot, then decode + network + geometry run in a worker thread.
+body limit and read deadline (413, 408, in :class:`service.middleware.BodyLimitMiddleware`), missing
+or mistyped fields (422), the parts' content types (415), the calibration's caps and format (413,
+422, parsed in a worker thread), the images' structure walk (400; scans 413), sizes against the
+limits (413), left/right size mismatch and a size too small for the network (422), the camera rules
+of :mod:`service.calibcheck` (422) and the memory budget of :mod:`service.memory` (413). The place
+in the bounded inference queue (503 when full) is taken before all of that, before the body is even
+read (:class:`service.middleware.AdmissionMiddleware`); here the request waits for a slot (and skips
+the work if its client left meanwhile), then decode + network + geometry run in a worker thread.
 """
 
 from __future__ import annotations

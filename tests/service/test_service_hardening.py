@@ -76,6 +76,16 @@ def test_a_second_frame_header_is_refused(client, scene) -> None:
     assert read_header(hidden, "left").width == scene["left"].shape[1]
 
 
+@pytest.mark.parametrize("code", [0x00, 0xC8, 0xF0, 0x02])
+def test_a_segment_the_decoder_would_not_skip_is_refused(client, scene, code) -> None:
+    """FF00 outside a scan is a stuffed byte to libjpeg, which scans on and would find a frame header
+    hidden in the "segment" a length-trusting walk skips; reserved codes are refused the same way."""
+    jpeg = encode_jpeg(scene["left"])
+    bad = jpeg[:2] + _segment(code, _sof(16000, 8000) + b"\x00" * 8) + jpeg[2:]
+    err = _error(_post(client, scene, left=bad, right=encode_jpeg(scene["right"])), 400, "left")
+    assert "unexpected marker" in err["message"]
+
+
 def test_multi_image_and_hierarchical_jpeg_and_animated_png_are_refused(client, scene) -> None:
     jpeg = encode_jpeg(scene["left"])
     right = encode_jpeg(scene["right"])
@@ -384,3 +394,10 @@ def test_access_log_line_cannot_be_split_by_the_url(contract_model, capfd) -> No
     err = capfd.readouterr().err
     line = next(l for l in err.splitlines() if "service.access" in l and "nothing" in l)
     assert "%0A" in line and not any(l.startswith("injected") for l in err.splitlines())
+
+
+def test_strict_threads_refuses_to_start(capsys) -> None:
+    from stereo_rcnn.cli import main
+
+    rc = main(["serve", "--workers", "64", "--threads", "8", "--max-concurrent", "4", "--strict-threads"])
+    assert rc == 2 and "cores" in capsys.readouterr().err
