@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +122,27 @@ def boundary_keypoints(boxes_left: np.ndarray, range_m: np.ndarray, occluder_box
     return np.where(best_len[:, None] > 0, np.stack([lo, hi], axis=1), boxes_left[:, [0, 2]])
 
 
+def truth_measurements(arr: dict[str, np.ndarray], sel: np.ndarray, stereo: RectifiedStereo,
+                       image_size: tuple[int, int]) -> Detections:
+    """The measurements a perfect network would output for the label rows ``sel`` of one frame.
+
+    arr: ``labels_to_arrays`` of all the frame's labels (the others can occlude the selected ones);
+    sel: (N,) row indices. Scores are 1, labels 1, dimensions and alpha those of the labels.
+    """
+    occ = np.isin(arr["type"], OCCLUDER_TYPES)
+    corners_all = corners_from_boxes(arr["location"], arr["dimensions"], arr["rotation_y"])
+    bl_all, br_all = project_boxes(stereo, corners_all, image_size)
+    range_all = np.hypot(arr["location"][:, 0], arr["location"][:, 2])
+    bl, br = bl_all[sel], br_all[sel]
+    kp_u, kp_c = perspective_keypoints(stereo, corners_all[sel], bl)
+    occ_idx = np.flatnonzero(occ)
+    bnd = boundary_keypoints(bl, range_all[sel], bl_all[occ_idx], range_all[occ_idx])
+    n = sel.size
+    return Detections(scores=np.ones(n), labels=np.ones(n, dtype=np.int64), boxes_left=bl, boxes_right=br,
+                      dimensions=arr["dimensions"][sel], alpha=arr["alpha"][sel], keypoint_u=kp_u,
+                      keypoint_corner=kp_c, boundary_u=bnd)
+
+
 def oracle_measurements(labels: list[KittiObject], stereo: RectifiedStereo, image_size: tuple[int, int],
                         rng: np.random.Generator, noise_px: float) -> tuple[Detections, dict[str, np.ndarray]]:
     """The detections a perfect network would output for the evaluated Cars of one frame, and
@@ -131,27 +153,17 @@ def oracle_measurements(labels: list[KittiObject], stereo: RectifiedStereo, imag
     height = arr["bbox"][:, 3] - arr["bbox"][:, 1]
     keep = ((arr["type"] == "Car") & (arr["truncated"] <= MAX_TRUNCATION) & (arr["occluded"] <= MAX_OCCLUSION)
             & (height >= MIN_HEIGHT_PX))
-    occ = np.isin(arr["type"], OCCLUDER_TYPES)
-    corners_all = corners_from_boxes(arr["location"], arr["dimensions"], arr["rotation_y"])
-    bl_all, br_all = project_boxes(stereo, corners_all, image_size)
-    range_all = np.hypot(arr["location"][:, 0], arr["location"][:, 2])
     sel = np.flatnonzero(keep)
     truth = {k: v[sel] for k, v in arr.items()}
     if sel.size == 0:
         return Detections.empty(), truth
-    bl, br = bl_all[sel], br_all[sel]
-    kp_u, kp_c = perspective_keypoints(stereo, corners_all[sel], bl)
-    occ_idx = np.flatnonzero(occ)
-    bnd = boundary_keypoints(bl, range_all[sel], bl_all[occ_idx], range_all[occ_idx])
-    n = sel.size
+    dets = truth_measurements(arr, sel, stereo, image_size)
     if noise_px > 0:
-        bl = bl + rng.normal(0.0, noise_px, (n, 4))
-        br = br + rng.normal(0.0, noise_px, (n, 4))
-        kp_u = kp_u + rng.normal(0.0, noise_px, n)
-        bnd = bnd + rng.normal(0.0, noise_px, (n, 2))
-    dets = Detections(scores=np.ones(n), labels=np.ones(n, dtype=np.int64), boxes_left=bl, boxes_right=br,
-                      dimensions=truth["dimensions"], alpha=truth["alpha"], keypoint_u=kp_u,
-                      keypoint_corner=kp_c, boundary_u=bnd)
+        n = sel.size
+        dets = replace(dets, boxes_left=dets.boxes_left + rng.normal(0.0, noise_px, (n, 4)),
+                       boxes_right=dets.boxes_right + rng.normal(0.0, noise_px, (n, 4)),
+                       keypoint_u=dets.keypoint_u + rng.normal(0.0, noise_px, n),
+                       boundary_u=dets.boundary_u + rng.normal(0.0, noise_px, (n, 2)))
     return dets, truth
 
 

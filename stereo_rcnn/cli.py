@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "predict": ("stereo_rcnn.predict_cli", "run the whole pipeline over a KITTI-layout folder"),
     "evaluate": ("geometry.evaluate_cli", "KITTI metrics (AP 2D/AOS/BEV/3D, R11 and R40)"),
     "oracle": ("geometry.oracle", "geometry alone on measurements derived from ground truth"),
+    "diagnose": ("service.diagnose_cli", "AP with one group of network outputs replaced by ground truth"),
     "export": ("export.cli", "checkpoint to one ONNX graph (optionally int8)"),
     "import-official": ("model.official.import_cli", "the authors' released KITTI weights -> a checkpoint"),
     "serve": ("service.cli_serve", "serve the REST API"),

@@ -1,0 +1,160 @@
+"""Which network output limits the 3D boxes: ground-truth substitution, one output group at a time.
+
+For every frame, the network's detections are matched to the Car labels (greedy by score, left-box
+IoU >= ``MATCH_IOU``). For each *variant* the matched detections get one group of their outputs
+replaced by the value a perfect network would give (:func:`geometry.oracle.truth_measurements`),
+then the same geometry (estimator, dense alignment, rectify) runs and the frame's KITTI result
+objects are scored as usual. Unmatched detections (false positives) are kept unchanged in every
+variant, so the AP differences isolate what each group costs on the cars that were found.
+
+Variants (``VARIANTS``):
+
+- ``network``: the network alone (no substitution);
+- ``boxes``: left and right 2D boxes;
+- ``keypoints``: the perspective keypoint (u and corner) and the two boundary keypoints;
+- ``dimensions``: h w l;
+- ``viewpoint``: alpha;
+- ``all``: every group above (what the geometry does with perfect measurements).
+
+Per variant: AP_3d at IoU 0.7 and 0.5 (R40, easy/moderate/hard) and the mean 3D IoU of the matched
+detections with their labels (an object the geometry rejects counts as IoU 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from geometry.alignment import AlignmentOptions
+from geometry.calib import RectifiedStereo
+from geometry.detections import Detections
+from geometry.iou3d import iou2d_matrix, iou3d_pairs
+from geometry.kitti_eval import evaluate
+from geometry.kitti_labels import KittiObject, labels_to_arrays
+from geometry.oracle import truth_measurements
+from geometry.pipeline import estimate_objects
+from geometry.records import kitti_objects
+
+MATCH_IOU = 0.5
+# variant -> Detections fields taken from the ground truth
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "network": (),
+    "boxes": ("boxes_left", "boxes_right"),
+    "keypoints": ("keypoint_u", "keypoint_corner", "boundary_u"),
+    "dimensions": ("dimensions",),
+    "viewpoint": ("alpha",),
+}
+VARIANTS["all"] = tuple(f for fields in VARIANTS.values() for f in fields)
+
+
+def match_to_labels(boxes: np.ndarray, scores: np.ndarray, gt_boxes: np.ndarray,
+                    min_iou: float = MATCH_IOU) -> np.ndarray:
+    """(N,) index of the label each detection is matched to, -1 for none.
+
+    boxes: (N, 4) detections' left boxes; scores: (N,); gt_boxes: (M, 4). Greedy in descending
+    score: each detection takes the free label of highest IoU if that IoU >= ``min_iou``.
+    """
+    n = boxes.shape[0]
+    match = np.full(n, -1, dtype=np.int64)
+    if n == 0 or gt_boxes.shape[0] == 0:
+        return match
+    iou = iou2d_matrix(np.asarray(boxes, np.float64), np.asarray(gt_boxes, np.float64))
+    taken = np.zeros(gt_boxes.shape[0], dtype=bool)
+    for i in np.argsort(-scores, kind="stable"):  # greedy: each step depends on the previous ones
+        cand = np.where(taken, -1.0, iou[i])
+        j = int(np.argmax(cand))
+        if cand[j] >= min_iou:
+            match[i] = j
+            taken[j] = True
+    return match
+
+
+def substitute(dets: Detections, truth: Detections, match: np.ndarray, names: tuple[str, ...]) -> Detections:
+    """``dets`` with the fields ``names`` of each matched row (``match >= 0``) taken from ``truth``
+    (``truth`` row ``match[i]``)."""
+    if not names or not np.any(match >= 0):
+        return dets
+    rows = np.flatnonzero(match >= 0)
+    changes = {}
+    for name in names:
+        values = np.array(getattr(dets, name), copy=True)
+        values[rows] = getattr(truth, name)[match[rows]]
+        changes[name] = values
+    return replace(dets, **changes)
+
+
+@dataclass
+class DiagnoseAccumulator:
+    """Collects per-frame results of every variant; :meth:`summary` scores them."""
+
+    class_names: tuple[str, ...]
+    alignment_options: AlignmentOptions = AlignmentOptions()
+    align: bool = True
+    gt_frames: list[list[KittiObject]] = field(default_factory=list)
+    pred_frames: dict[str, list[list[KittiObject]]] = field(default_factory=lambda: {v: [] for v in VARIANTS})
+    iou3d: dict[str, list[np.ndarray]] = field(default_factory=lambda: {v: [] for v in VARIANTS})
+    detections: int = 0
+    matched: int = 0
+
+    def add_frame(self, dets: Detections, labels: list[KittiObject], stereo: RectifiedStereo,
+                  left_rgb: np.ndarray, right_rgb: np.ndarray) -> None:
+        """One frame: ``dets`` in the images' pixels, ``labels`` all its label objects."""
+        image_size = (int(left_rgb.shape[1]), int(left_rgb.shape[0]))
+        arr = labels_to_arrays(labels)
+        cars = np.flatnonzero(arr["type"] == "Car") if len(labels) else np.zeros(0, dtype=np.int64)
+        is_car = np.array([self.class_names[int(lab) - 1] == "Car" for lab in dets.labels], dtype=bool)
+        match = np.full(len(dets), -1, dtype=np.int64)
+        if cars.size and is_car.any():
+            sub = match_to_labels(dets.boxes_left[is_car], dets.scores[is_car], arr["bbox"][cars])
+            match[np.flatnonzero(is_car)] = sub
+        truth = truth_measurements(arr, cars, stereo, image_size) if cars.size else None
+        gt_box7 = (np.concatenate([arr["location"], arr["dimensions"], arr["rotation_y"][:, None]], axis=1)[cars]
+                   if cars.size else np.zeros((0, 7)))
+        self.gt_frames.append(list(labels))
+        self.detections += len(dets)
+        self.matched += int(np.sum(match >= 0))
+        for variant, names in VARIANTS.items():
+            d = substitute(dets, truth, match, names) if truth is not None else dets
+            objs = estimate_objects(d, stereo, left_rgb, right_rgb, align=self.align, image_size=image_size,
+                                    alignment_options=self.alignment_options)
+            self.pred_frames[variant].append(kitti_objects(d, objs, self.class_names))
+            rows = np.flatnonzero(match >= 0)
+            iou = np.zeros(rows.size)
+            if rows.size:
+                pred = np.concatenate([objs.location, objs.dimensions, objs.rotation_y[:, None]], axis=1)[rows]
+                ok = objs.valid[rows] & np.all(np.isfinite(pred), axis=1)
+                if ok.any():
+                    iou[ok] = iou3d_pairs(pred[ok], gt_box7[match[rows][ok]])
+            self.iou3d[variant].append(iou)
+
+    def summary(self) -> dict:
+        """``{"frames", "detections", "matched", "variants": {name: {"ap3d_0.7_r40": [e, m, h],
+        "ap3d_0.5_r40": [...], "ap_bev_0.5_r40": [...], "mean_iou3d_matched": x}}}``."""
+        out = {"frames": len(self.gt_frames), "detections": self.detections, "matched": self.matched,
+               "match_iou": MATCH_IOU, "align": self.align, "variants": {}}
+        for variant in VARIANTS:
+            res = evaluate(self.gt_frames, self.pred_frames[variant], classes=("Car",))["Car"]["R40"]
+            ious = np.concatenate(self.iou3d[variant]) if self.iou3d[variant] else np.zeros(0)
+            out["variants"][variant] = {
+                "ap3d_0.7_r40": res["3d@0.7"], "ap3d_0.5_r40": res["3d@0.5"], "ap_bev_0.5_r40": res["bev@0.5"],
+                "mean_iou3d_matched": float(ious.mean()) if ious.size else None}
+        return out
+
+
+def format_summary(summary: dict) -> str:
+    """A Markdown table: one row per variant (moderate AP values, mean IoU)."""
+    lines = [f"{summary['frames']} frames, {summary['detections']} detections, {summary['matched']} matched "
+             f"to a Car label (left-box IoU >= {summary['match_iou']}); R40, easy / moderate / hard",
+             "", "| ground truth for | AP_3d@0.7 | AP_3d@0.5 | AP_bev@0.5 | mean 3D IoU (matched) |",
+             "|---|---|---|---|---|"]
+
+    def trio(v):
+        return " / ".join("-" if x is None else f"{x:.1f}" for x in v)
+
+    for name, row in summary["variants"].items():
+        label = {"network": "nothing (network alone)", "all": "all groups"}.get(name, name)
+        iou = "-" if row["mean_iou3d_matched"] is None else f"{row['mean_iou3d_matched']:.3f}"
+        lines.append(f"| {label} | {trio(row['ap3d_0.7_r40'])} | {trio(row['ap3d_0.5_r40'])} | "
+                     f"{trio(row['ap_bev_0.5_r40'])} | {iou} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,106 @@
+"""geometry.diagnose: ground-truth substitution finds the output group that limits the 3D boxes."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from geometry.dataset import KittiFolder
+from geometry.detections import Detections
+from geometry.diagnose import VARIANTS, DiagnoseAccumulator, format_summary, match_to_labels, substitute
+from geometry.kitti_eval import evaluate
+from geometry.kitti_labels import labels_to_arrays
+from geometry.oracle import truth_measurements
+from model.data.synth import generate_dataset
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("diagnose_synth")
+    generate_dataset(out, 4, seed=21, val_fraction=1.0, progress=False)
+    return out
+
+
+def _frames(dataset):
+    folder = KittiFolder(dataset)
+    for fid in folder.split_ids("val"):
+        labels = folder.labels(fid)
+        left, right = folder.read_left(fid), folder.read_right(fid)
+        stereo = folder.calib(fid).stereo
+        arr = labels_to_arrays(labels)
+        cars = np.flatnonzero(arr["type"] == "Car")
+        truth = truth_measurements(arr, cars, stereo, (left.shape[1], left.shape[0]))
+        # distinct scores: AP needs a ranking (equal scores give a single recall threshold)
+        truth = replace(truth, scores=np.linspace(0.99, 0.6, len(truth)))
+        yield labels, stereo, left, right, truth
+
+
+def test_match_is_greedy_by_score_and_one_to_one():
+    gt = np.array([[0, 0, 10, 10], [100, 100, 120, 130]], float)
+    boxes = np.array([[0, 0, 10, 9], [0, 0, 10, 10], [101, 100, 120, 130], [300, 0, 310, 10]], float)
+    scores = np.array([0.5, 0.9, 0.8, 0.99])
+    np.testing.assert_array_equal(match_to_labels(boxes, scores, gt), [-1, 0, 1, -1])
+    assert match_to_labels(boxes[:0], scores[:0], gt).shape == (0,)
+    np.testing.assert_array_equal(match_to_labels(boxes, scores, gt[:0]), [-1, -1, -1, -1])
+
+
+def test_substitute_changes_only_the_named_fields_of_matched_rows():
+    n = 3
+    dets = Detections(scores=np.ones(n), labels=np.ones(n, dtype=np.int64), boxes_left=np.zeros((n, 4)),
+                      boxes_right=np.zeros((n, 4)), dimensions=np.zeros((n, 3)), alpha=np.zeros(n),
+                      keypoint_u=np.zeros(n), keypoint_corner=np.zeros(n, dtype=np.int64), boundary_u=np.zeros((n, 2)))
+    truth = replace(dets[:2], dimensions=np.array([[1.5, 1.6, 3.9], [1.4, 1.7, 4.2]]), alpha=np.array([1.0, 2.0]))
+    out = substitute(dets, truth, np.array([1, -1, 0]), ("dimensions",))
+    np.testing.assert_allclose(out.dimensions, [[1.4, 1.7, 4.2], [0, 0, 0], [1.5, 1.6, 3.9]], rtol=1e-6)
+    np.testing.assert_array_equal(out.alpha, dets.alpha)
+    assert substitute(dets, truth, np.full(3, -1), VARIANTS["all"]) is dets
+
+
+def test_perfect_detections_score_the_same_in_every_variant(dataset):
+    acc = DiagnoseAccumulator(("Car",))
+    for labels, stereo, left, right, truth in _frames(dataset):
+        acc.add_frame(truth, labels, stereo, left, right)
+    s = acc.summary()
+    # a heavily truncated car's projected box can miss its (visible-extent) label box
+    assert s["frames"] == 4 and s["detections"] > 5 and s["matched"] >= s["detections"] - 2
+    net, perfect = s["variants"]["network"], s["variants"]["all"]
+    assert net == perfect
+    assert net["mean_iou3d_matched"] > 0.7
+    # With ~10 moderate cars the devkit's R40 sampling caps AP near n_gt / 40 even for the labels
+    # themselves as detections: compare with that cap, not with 100.
+    cap = evaluate(acc.gt_frames, [[replace(o, score=1.0 - 0.01 * i) for i, o in enumerate(g) if o.type == "Car"]
+                                   for g in acc.gt_frames])["Car"]["R40"]["3d@0.5"][1]
+    assert cap > 10
+    assert net["ap3d_0.5_r40"][1] >= cap - 10
+
+
+def test_wrong_dimensions_are_blamed_on_the_dimension_head(dataset):
+    """Detections whose only error is their size: substituting dimensions restores the 3D boxes,
+    substituting another group does not."""
+    acc = DiagnoseAccumulator(("Car",))
+    for labels, stereo, left, right, truth in _frames(dataset):
+        acc.add_frame(replace(truth, dimensions=truth.dimensions * np.float32(1.35)), labels, stereo, left, right)
+    v = acc.summary()["variants"]
+    assert v["dimensions"]["mean_iou3d_matched"] > v["network"]["mean_iou3d_matched"] + 0.2
+    assert v["network"]["ap3d_0.5_r40"][1] < 1.0
+    assert v["dimensions"]["ap3d_0.5_r40"][1] > 10  # see the cap in the test above
+    for other in ("boxes", "keypoints", "viewpoint"):
+        assert v[other]["mean_iou3d_matched"] < v["dimensions"]["mean_iou3d_matched"] - 0.2
+    assert v["all"]["mean_iou3d_matched"] >= v["dimensions"]["mean_iou3d_matched"] - 0.02
+    table = format_summary(acc.summary())
+    assert table.count("\n| ") == 1 + len(VARIANTS)  # header + one row per variant
+
+
+def test_false_positives_stay_in_every_variant(dataset):
+    """An unmatched detection is not replaced by anything and still counts as a false positive."""
+    labels, stereo, left, right, truth = next(_frames(dataset))
+    fp = replace(truth[:1], boxes_left=np.array([[5, 5, 40, 40]], np.float32),
+                 boxes_right=np.array([[1, 5, 36, 40]], np.float32), scores=np.array([0.99], np.float32))
+    dets = Detections(**{k: np.concatenate([getattr(truth, k), getattr(fp, k)]) for k in truth.__dataclass_fields__})
+    acc = DiagnoseAccumulator(("Car",))
+    acc.add_frame(dets, labels, stereo, left, right)
+    for variant in VARIANTS:
+        boxes = [o.bbox for o in acc.pred_frames[variant][0]]
+        assert any(abs(b[0] - 5) < 1e-3 for b in boxes), variant
