@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["roi_align", "nms"]
+__all__ = ["roi_align", "nms", "nms_kept_by_both"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -178,7 +178,7 @@ def _roi_align_backward(ctx, grad_output):
     features, rois = ctx.saved_tensors
     grad = None
     if ctx.needs_input_grad[0]:
-        grad = _roi_align_backward_op(grad_output.contiguous(), features, rois, *ctx.params)
+        grad = _roi_align_backward_op(grad_output.to(features.dtype).contiguous(), features, rois, *ctx.params)
     return grad, None, None, None, None, None, None
 
 
@@ -196,7 +196,7 @@ def roi_align(features: Tensor, rois: Tensor, output_size: int | tuple[int, int]
     sampling_ratio: bilinear samples per bin along each axis (>= 1; the adaptive 0 is not supported
         because its sample count depends on each RoI's size).
     aligned: True = half-pixel coordinates (ONNX ``coordinate_transformation_mode="half_pixel"``).
-    Returns (K, C, oh, ow), features' dtype.
+    Returns (K, C, oh, ow), features' dtype (float32 for bfloat16/float16 features).
     """
     if isinstance(output_size, int):
         output_size = (output_size, output_size)
@@ -209,45 +209,120 @@ def roi_align(features: Tensor, rois: Tensor, output_size: int | tuple[int, int]
         raise ValueError(f"roi_align: sampling_ratio must be >= 1, got {sampling_ratio}")
     if output_h < 1 or output_w < 1:
         raise ValueError(f"roi_align: output_size must be positive, got {output_size}")
-    return _roi_align_op(features, rois.to(features.dtype), output_h, output_w,
-                         float(spatial_scale), int(sampling_ratio), bool(aligned))
+    if features.dtype in (torch.bfloat16, torch.float16):
+        # sample positions and bilinear weights in float32: bfloat16's 8-bit mantissa puts a
+        # sample at x = 150 feature pixels up to half a pixel off
+        features = features.float()
+    args = (features, rois.to(features.dtype), output_h, output_w, float(spatial_scale), int(sampling_ratio),
+            bool(aligned))
+    if torch.is_autocast_enabled(features.device.type):
+        # autocast would run grid_sample in float32 but leave the backward's gradient in bfloat16
+        with torch.autocast(device_type=features.device.type, enabled=False):
+            return _roi_align_op(*args)
+    return _roi_align_op(*args)
 
 
 # ----------------------------------------------------------------------------------------------
 # NMS
 # ----------------------------------------------------------------------------------------------
 
+def _candidates(scores: np.ndarray, score_threshold: float) -> np.ndarray:
+    """Indices of the boxes with score > threshold, by decreasing score, ties by lower index
+    (as onnxruntime's priority queue)."""
+    candidates = np.flatnonzero(scores > score_threshold)
+    return candidates[np.argsort(-scores[candidates], kind="stable")]
+
+
+class _GreedyNMS:
+    """Greedy NMS over boxes already in priority order, decided one block of boxes at a time.
+
+    Whether a box is kept depends only on the boxes before it, so a prefix of the order can be
+    decided without looking at the rest (a caller may stop early). Each block costs a handful of
+    numpy operations: the IoU of the block with the boxes kept so far (any one above the threshold
+    suppresses) and with itself, whose strictly upper triangle is resolved by the fixed-point
+    iteration ``keep_i = not pre_i and no kept j < i suppresses i``. Each iteration fixes at least
+    the next box of the block, and a fixed point solves that triangular system, whose solution is
+    unique: the greedy result. The IoU arithmetic is the float64 formula of the one-box-at-a-time
+    loop it replaces, element for element, so the result is the same to the last bit.
+    """
+
+    def __init__(self, boxes: np.ndarray, iou_threshold: float) -> None:
+        b = boxes.astype(np.float64)
+        # onnxruntime accepts either corner order; normalise to min/max corners
+        self.x1 = np.minimum(b[:, 0], b[:, 2]); self.x2 = np.maximum(b[:, 0], b[:, 2])
+        self.y1 = np.minimum(b[:, 1], b[:, 3]); self.y2 = np.maximum(b[:, 1], b[:, 3])
+        self.area = (self.x2 - self.x1) * (self.y2 - self.y1)
+        self.iou_threshold = iou_threshold
+        self.kept = np.zeros(0, dtype=np.int64)   # positions in the order, increasing
+
+    def _suppresses(self, rows: np.ndarray, cols: slice) -> np.ndarray:
+        """(len(rows), len(cols)) bool: IoU(box r, box c) > threshold."""
+        iw = np.minimum(self.x2[rows, None], self.x2[None, cols]) - np.maximum(self.x1[rows, None], self.x1[None, cols])
+        ih = np.minimum(self.y2[rows, None], self.y2[None, cols]) - np.maximum(self.y1[rows, None], self.y1[None, cols])
+        inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
+        area_r, area_c = self.area[rows, None], self.area[None, cols]
+        union = area_r + area_c - inter
+        ok = (inter > 0) & (area_r > 0) & (area_c > 0) & (union > 0)
+        iou = np.where(ok, inter / np.where(union > 0, union, 1.0), 0.0)
+        return iou > self.iou_threshold
+
+    def decide(self, start: int, stop: int) -> np.ndarray:
+        """Keep mask (stop - start,) of positions start..stop-1; blocks must come in order."""
+        cols = slice(start, stop)
+        pre = np.zeros(stop - start, dtype=bool)
+        if self.kept.size:
+            pre = self._suppresses(self.kept, cols).any(axis=0)
+        inner = np.triu(self._suppresses(np.arange(start, stop), cols), k=1)
+        keep = ~pre
+        while True:
+            new = ~pre & ~inner[keep].any(axis=0)
+            if np.array_equal(new, keep):
+                break
+            keep = new
+        self.kept = np.concatenate([self.kept, np.arange(start, stop)[keep]])
+        return keep
+
+
+_NMS_BLOCK = 256
+
+
 def _nms_numpy(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, score_threshold: float,
                max_output: int) -> np.ndarray:
     """Greedy NMS; boxes (N, 4) x1 y1 x2 y2, scores (N,). Returns kept indices (M,) int64."""
-    candidates = np.flatnonzero(scores > score_threshold)
-    # decreasing score, ties broken by the lower index (as onnxruntime's priority queue)
-    order = candidates[np.argsort(-scores[candidates], kind="stable")]
+    order = _candidates(scores, score_threshold)
     if order.size == 0 or max_output <= 0:
         return np.zeros(0, dtype=np.int64)
-    b = boxes[order].astype(np.float64)
-    # onnxruntime accepts either corner order; normalise to min/max corners
-    x1 = np.minimum(b[:, 0], b[:, 2]); x2 = np.maximum(b[:, 0], b[:, 2])
-    y1 = np.minimum(b[:, 1], b[:, 3]); y2 = np.maximum(b[:, 1], b[:, 3])
-    area = (x2 - x1) * (y2 - y1)
-    suppressed = np.zeros(order.size, dtype=bool)
-    keep = []
-    # the greedy order is inherently sequential; each kept box suppresses the rest vectorised
-    for i in range(order.size):
-        if suppressed[i]:
-            continue
-        keep.append(order[i])
-        if len(keep) >= max_output:
+    greedy = _GreedyNMS(boxes[order], iou_threshold)
+    for start in range(0, order.size, _NMS_BLOCK):
+        greedy.decide(start, min(order.size, start + _NMS_BLOCK))
+        if greedy.kept.size >= max_output:
             break
-        rest = slice(i + 1, None)
-        iw = np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest])
-        ih = np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest])
-        inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
-        union = area[i] + area[rest] - inter
-        ok = (inter > 0) & (area[i] > 0) & (area[rest] > 0) & (union > 0)
-        iou = np.where(ok, inter / np.where(union > 0, union, 1.0), 0.0)
-        suppressed[rest] |= iou > iou_threshold
-    return np.asarray(keep, dtype=np.int64)
+    return order[greedy.kept[:max_output]].astype(np.int64)
+
+
+def nms_kept_by_both(boxes_left: Tensor, boxes_right: Tensor, scores: Tensor, iou_threshold: float,
+                     score_threshold: float, max_output: int) -> Tensor:
+    """The first ``max_output`` boxes (by decreasing score) that both greedy NMS runs keep, the
+    one on ``boxes_left`` and the one on ``boxes_right`` (same scores): the same indices as
+    intersecting two full :func:`nms` results, but the two runs stop together as soon as enough
+    pairs survive. Eager only (not an op: the training path, never exported)."""
+    sc = scores.detach().cpu().float().numpy()
+    order = _candidates(sc, np.float32(score_threshold))
+    if order.size == 0 or max_output <= 0:
+        return torch.zeros(0, dtype=torch.int64, device=scores.device)
+    thr = np.float32(iou_threshold)
+    runs = [_GreedyNMS(b.detach().cpu().float().numpy()[order], thr) for b in (boxes_left, boxes_right)]
+    both: list[np.ndarray] = []
+    count = 0
+    for start in range(0, order.size, _NMS_BLOCK):
+        stop = min(order.size, start + _NMS_BLOCK)
+        keep = runs[0].decide(start, stop) & runs[1].decide(start, stop)
+        both.append(order[start:stop][keep])
+        count += int(keep.sum())
+        if count >= max_output:
+            break
+    kept = np.concatenate(both)[:max_output].astype(np.int64)
+    return torch.from_numpy(kept).to(scores.device)
 
 
 @torch.library.custom_op("stereo_rcnn::nms", mutates_args=())

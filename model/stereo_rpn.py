@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.box_coder import AnchorGenerator, BalancedPositiveNegativeSampler, Matcher, StereoBoxCoder
-from model.ops import nms
+from model.ops import nms, nms_kept_by_both
 from model.structures import StereoBoxes, box_ioa, box_iou, clip_boxes
 
 
@@ -45,14 +45,20 @@ def _flatten(logits: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def kept_by_both_nms(boxes: StereoBoxes, scores: Tensor, iou_threshold: float, top_n: int,
-                     score_threshold: float = 0.0) -> Tensor:
+                     score_threshold: float = 0.0, eager: bool = False) -> Tensor:
     """NMS on the left boxes and, separately, on the right boxes; a pair survives when both runs keep
     it. Returns (M,) int64 indices by decreasing score, M <= top_n; scores <= score_threshold
-    (and at least <= 0) are dropped."""
+    (and at least <= 0) are dropped.
+
+    ``eager`` (training): the same indices from :func:`model.ops.nms_kept_by_both`, which stops
+    both runs once ``top_n`` pairs survive; the default goes through the exportable ``nms`` op."""
+    thresh = max(0.0, float(score_threshold))
     order = scores.argsort(descending=True)
     sorted_boxes, sorted_scores = boxes[order], scores[order]
+    if eager:
+        return order[nms_kept_by_both(sorted_boxes.left, sorted_boxes.right, sorted_scores, iou_threshold,
+                                      thresh, top_n)]
     n = sorted_scores.shape[0]
-    thresh = max(0.0, float(score_threshold))
     keep_left = nms(sorted_boxes.left, sorted_scores, iou_threshold, thresh, n)
     keep_right = nms(sorted_boxes.right, sorted_scores, iou_threshold, thresh, n)
     kept = torch.zeros(n, dtype=torch.bool, device=scores.device)
@@ -107,7 +113,9 @@ class StereoRPN(nn.Module):
         (P, 4) left and right, sorted by objectness, and the losses (empty in eval)."""
         logits_per_level, deltas_per_level = self.head(feats_left, feats_right)
         shapes = [(int(f.shape[-2]), int(f.shape[-1])) for f in feats_left]
-        anchors_per_level = self.anchor_generator(shapes, feats_left[0].dtype, feats_left[0].device)
+        # anchors (and so the decoded proposals) at least float32, also under bf16 autocast
+        anchor_dtype = torch.promote_types(feats_left[0].dtype, torch.float32)
+        anchors_per_level = self.anchor_generator(shapes, anchor_dtype, feats_left[0].device)
         flat = [_flatten(lg, dl) for lg, dl in zip(logits_per_level, deltas_per_level)]
         proposals = self._proposals(flat, anchors_per_level, image_size)
         losses: dict[str, Tensor] = {}
@@ -140,7 +148,9 @@ class StereoRPN(nn.Module):
             # degenerate boxes get score -1: below NMS's score threshold, so dropped without a
             # data-dependent filter
             scores = torch.where(boxes.nonempty(self.min_size), scores, torch.full_like(scores, -1.0))
-            out.append(boxes[kept_by_both_nms(boxes, scores, self.nms_iou, self.post_nms_top_n(), self.score_thresh)])
+            keep = kept_by_both_nms(boxes, scores, self.nms_iou, self.post_nms_top_n(), self.score_thresh,
+                                    eager=self.training)
+            out.append(boxes[keep])
         return out
 
     # ------------------------------------------------------------------------------------------

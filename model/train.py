@@ -30,6 +30,7 @@ from model.backbone import load_backbone_weights
 from model.config import StereoRCNNConfig, config_from_dict, config_to_dict, get_preset, replace
 from model.data.kitti import Collate, StereoKittiDataset
 from model.losses import LOSS_NAMES, UncertaintyWeighting
+from model.precision import PRECISIONS, autocast, check_precision, fp32_head_outputs, fp32_losses
 from model.stereo_rcnn import StereoRCNN, build_model
 
 
@@ -59,6 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help="bf16: autocast forward with float32 master weights (default fp32)")
     p.add_argument("--checkpoint-every", type=int, default=200, help="write last.pt every N iterations")
     p.add_argument("--log-every", type=int, default=10, help="log.jsonl line every N iterations")
 
@@ -71,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                     train_split=args.train_split, val_split=args.val_split, val_limit=args.val_limit,
                     lr=args.lr, batch_size=args.batch_size, optimizer=args.optimizer, flip=not args.no_flip,
                     num_workers=args.workers, seed=args.seed, checkpoint_every=args.checkpoint_every,
-                    log_every=args.log_every)
+                    log_every=args.log_every, precision=args.precision)
     if summary.get("rank", 0) == 0:
         print(f"train: {summary['step']} iterations, last loss {summary['loss']:.4f} -> {summary['checkpoint']}")
     import torch.distributed as dist
@@ -108,7 +111,22 @@ def make_optimizer(cfg: StereoRCNNConfig, model: torch.nn.Module, uncertainty: U
     groups = _param_groups(model, uncertainty, cfg.weight_decay)
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(groups, lr=cfg.lr, momentum=cfg.momentum)
-    return torch.optim.AdamW(groups, lr=cfg.lr)
+    # the fused kernel updates all tensors in one pass (a per-tensor loop is ~5 % of a lite step)
+    return torch.optim.AdamW(groups, lr=cfg.lr, fused=True)
+
+
+def load_optimizer_state(opt: torch.optim.Optimizer, state: dict) -> None:
+    """``opt.load_state_dict(state)`` that keeps this optimizer's kernel choice (``fused``,
+    ``foreach``: a checkpoint's groups carry the writer's) and lays each state tensor out like its
+    parameter (a checkpoint written before ``channels_last`` holds NCHW moments)."""
+    kernel = [{k: g[k] for k in ("fused", "foreach") if k in g} for g in opt.param_groups]
+    opt.load_state_dict(state)
+    for group, flags in zip(opt.param_groups, kernel):
+        group.update(flags)
+        for p in group["params"]:
+            for key, value in opt.state.get(p, {}).items():
+                if torch.is_tensor(value) and value.shape == p.shape and value.stride() != p.stride():
+                    opt.state[p][key] = torch.empty_like(p, dtype=value.dtype).copy_(value)
 
 
 def lr_at(cfg: StereoRCNNConfig, step: int, total_steps: int, iters_per_epoch: int) -> float:
@@ -123,11 +141,33 @@ def lr_at(cfg: StereoRCNNConfig, step: int, total_steps: int, iters_per_epoch: i
 def save_checkpoint(path: Path, model: StereoRCNN, cfg: StereoRCNNConfig, optimizer: torch.optim.Optimizer,
                     uncertainty: UncertaintyWeighting, epoch: int, step: int, metrics: dict) -> None:
     """Write the checkpoint dict (docs/CONTRACTS.md) atomically (a temporary file, then ``os.replace``)."""
-    ckpt = {"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": optimizer.state_dict(),
+    # NCHW tensors, as a model built by build_model holds them (training runs channels_last)
+    state = {k: v.contiguous() for k, v in model.state_dict().items()}
+    ckpt = {"model": state, "config": config_to_dict(cfg), "optimizer": optimizer.state_dict(),
             "epoch": int(epoch), "step": int(step), "uncertainty": uncertainty.as_dict(), "metrics": metrics}
     tmp = path.with_name(path.name + ".tmp")
     torch.save(ckpt, tmp)
     os.replace(tmp, path)
+
+
+def train_step(net: torch.nn.Module, uncertainty: UncertaintyWeighting, opt: torch.optim.Optimizer,
+               left: torch.Tensor, right: torch.Tensor, targets: list[dict[str, torch.Tensor]],
+               generator: torch.Generator | None, *, precision: str = "fp32", grad_clip: float = 0.0,
+               clip_params=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One optimisation step; returns (total loss, losses), float32 whatever the precision.
+
+    Only the network's forward runs under autocast: the losses, their uncertainty weighting and
+    the backward's seed stay float32, and the optimizer updates float32 weights."""
+    with autocast(precision, left.device.type):
+        _, losses = net(left, right, targets, generator)
+    losses = fp32_losses(losses)
+    total, _weights = uncertainty(losses)
+    opt.zero_grad(set_to_none=True)
+    total.backward()
+    if grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(clip_params if clip_params is not None else net.parameters(), grad_clip)
+    opt.step()
+    return total, losses
 
 
 def validate(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, split: str | Path, out_dir: Path, *,
@@ -167,11 +207,13 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
           val_limit: int | None = None, val_align: bool = False, lr: float | None = None,
           batch_size: int | None = None, optimizer: str | None = None, flip: bool = True,
           num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200, log_every: int = 10,
-          progress: bool = True, cache_images: bool = False) -> dict:
+          progress: bool = True, cache_images: bool = False, precision: str = "fp32") -> dict:
     """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
     "it_per_s"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
     ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint.
-    ``cache_images`` keeps the decoded training images in memory (small datasets only)."""
+    ``cache_images`` keeps the decoded training images in memory (small datasets only).
+    ``precision``: ``fp32`` or ``bf16`` (see :mod:`model.precision`)."""
+    check_precision(precision)
     rank, world, local_rank = _distributed()
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -228,13 +270,17 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     if backbone_weights is not None and ckpt is None:
         load_backbone_weights(model.backbone, backbone_weights)
     uncertainty = UncertaintyWeighting(LOSS_NAMES)
-    model.to(dev).train()
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+    # NHWC: the layout oneDNN's convolutions work in (NCHW activations are reordered per call)
+    model.to(dev, memory_format=torch.channels_last).train()
     uncertainty.to(dev)
+    if precision != "fp32":
+        fp32_head_outputs(model)
     opt = make_optimizer(cfg, model, uncertainty)
     step, epoch, metrics = 0, 0, {}
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
+        load_optimizer_state(opt, ckpt["optimizer"])
         with torch.no_grad():
             for i, name in enumerate(uncertainty.names):
                 uncertainty.log_vars[i] = float(ckpt["uncertainty"].get(name, 0.0))
@@ -263,13 +309,9 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
                 for g in opt.param_groups:
                     g["lr"] = lr_at(cfg, step, total_steps, iters_per_epoch)
                 targets = [{k: v.to(dev) for k, v in t.items()} for t in targets]
-                _, losses = net(left.to(dev), right.to(dev), targets, sample_gen)
-                total, _weights = uncertainty(losses)
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
+                total, losses = train_step(net, uncertainty, opt, left.to(dev), right.to(dev), targets, sample_gen,
+                                           precision=precision, grad_clip=cfg.grad_clip,
+                                           clip_params=model.parameters())
                 step += 1
                 last_total = float(total.detach())
                 last_losses = {k: float(v.detach()) for k, v in losses.items()}

@@ -188,3 +188,57 @@ def test_nms_matches_bruteforce_on_random_boxes() -> None:
 def test_nms_opcheck() -> None:
     torch.library.opcheck(torch.ops.stereo_rcnn.nms.default, (BOXES, SCORES, 0.5, 0.1, 10))
     torch.library.opcheck(torch.ops.stereo_rcnn.nms.default, (torch.zeros(0, 4), torch.zeros(0), 0.5, 0.1, 10))
+
+
+def _greedy_one_by_one(boxes: np.ndarray, scores: np.ndarray, iou: float, score_thr: float) -> list[int]:
+    """The one-box-at-a-time greedy NMS in float64 (the op's definition), no blocks."""
+    order = [int(i) for i in np.argsort(-scores, kind="stable") if scores[i] > score_thr]
+    b = boxes.astype(np.float64)
+    x1, x2 = np.minimum(b[:, 0], b[:, 2]), np.maximum(b[:, 0], b[:, 2])
+    y1, y2 = np.minimum(b[:, 1], b[:, 3]), np.maximum(b[:, 1], b[:, 3])
+    area = (x2 - x1) * (y2 - y1)
+    kept: list[int] = []
+    for i in order:
+        ok = True
+        for j in kept:
+            iw = min(x2[i], x2[j]) - max(x1[i], x1[j])
+            ih = min(y2[i], y2[j]) - max(y1[i], y1[j])
+            inter = iw * ih if iw > 0 and ih > 0 else 0.0
+            union = area[i] + area[j] - inter
+            if inter > 0 and area[i] > 0 and area[j] > 0 and union > 0 and inter / union > iou:
+                ok = False
+                break
+        if ok:
+            kept.append(i)
+    return kept
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nms_is_exact_across_blocks_with_ties_and_duplicates(seed) -> None:
+    # 700 boxes: several 256-box blocks; a coarse grid makes exact duplicates, equal IoUs and
+    # equal scores, where a blocked or vectorised NMS would first disagree with the greedy one
+    rng = np.random.default_rng(seed)
+    xy = np.round(rng.uniform(0, 200, (700, 2)) / 4) * 4
+    wh = np.round(rng.uniform(4, 60, (700, 2)) / 4) * 4
+    boxes = np.concatenate([xy, xy + wh], axis=1).astype(np.float32)
+    boxes[::50, 2:] = boxes[::50, :2]                    # some zero-area boxes
+    scores = (np.round(rng.uniform(0, 1, 700) * 20) / 20).astype(np.float32)
+    for iou in (0.3, 0.7):
+        want = _greedy_one_by_one(boxes, scores, np.float32(iou), np.float32(0.1))
+        got = nms(torch.from_numpy(boxes), torch.from_numpy(scores), iou, 0.1, 10_000)
+        assert got.tolist() == want
+        assert nms(torch.from_numpy(boxes), torch.from_numpy(scores), iou, 0.1, 300).tolist() == want[:300]
+
+
+def test_roi_align_under_bf16_autocast_is_fp32_and_differentiable() -> None:
+    torch.manual_seed(0)
+    feats = torch.randn(1, 8, 40, 60, requires_grad=True)
+    rois = torch.tensor([[0.0, 10.0, 12.0, 90.0, 70.0], [0.0, 150.0, 40.0, 230.0, 150.0]])
+    want = roi_align(feats, rois, 7, 0.25, 2, True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = roi_align(feats.to(torch.bfloat16), rois, 7, 0.25, 2, True)  # bf16, as a conv's output
+    assert got.dtype == torch.float32
+    # only the features' bfloat16 rounding differs (sample positions are float32)
+    assert torch.allclose(got, want, atol=0.03, rtol=0.01)
+    (got * torch.randn_like(got)).sum().backward()
+    assert feats.grad is not None and feats.grad.dtype == torch.float32 and torch.isfinite(feats.grad).all()

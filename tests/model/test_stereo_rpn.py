@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from model.config import get_preset
@@ -105,3 +106,20 @@ def test_losses_are_finite_positive_and_reach_the_head():
     rpn.eval()
     _, eval_losses = rpn(feats_l, feats_r, size)
     assert eval_losses == {}
+
+
+def test_eager_kept_by_both_matches_the_op_path():
+    from model.ops import nms_kept_by_both
+
+    rng = np.random.default_rng(0)
+    for n, top_n in ((900, 200), (900, 5000), (300, 1), (0, 10)):
+        xy = np.round(rng.uniform(0, 300, (n, 2)) / 3) * 3
+        wh = rng.uniform(8, 80, (n, 2))
+        left = torch.from_numpy(np.concatenate([xy, xy + wh], 1)).float()
+        shift = torch.from_numpy(rng.uniform(0, 6, (n, 1))).float()
+        right = left - torch.cat([shift, torch.zeros_like(shift), shift, torch.zeros_like(shift)], 1)
+        scores = torch.from_numpy(np.round(rng.uniform(0, 1, n) * 50) / 50).float()
+        boxes = StereoBoxes(left, right)
+        want = kept_by_both_nms(boxes, scores, 0.7, top_n, 0.1)
+        assert torch.equal(kept_by_both_nms(boxes, scores, 0.7, top_n, 0.1, eager=True), want)
+        assert nms_kept_by_both(left, right, scores, 0.7, 0.1, 0).numel() == 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -106,3 +107,15 @@ def test_empty_validation_split_fails_before_training(small_synth, tmp_path, cap
                  "--train-split", "all", "--val-every", "1", "--val-split", str(empty)]) == 2
     assert "has no frames" in capsys.readouterr().err
     assert not (out / "last.pt").exists()  # nothing was trained
+
+
+def test_bf16_training_keeps_fp32_weights_and_finite_losses(small_synth, tmp_path):
+    run = tmp_path / "bf16"
+    rc = main(["train", "--data", str(small_synth), "--preset", "tiny", "--out", str(run), "--iters", "2",
+               "--log-every", "1", "--train-split", "all", "--device", "cpu", "--precision", "bf16"])
+    assert rc == 0
+    ckpt = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    assert set(ckpt) == CHECKPOINT_KEYS and ckpt["step"] == 2
+    assert all(v.dtype in (torch.float32, torch.int64) and v.is_contiguous() for v in ckpt["model"].values())
+    lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(x["loss"]) for x in lines if x["type"] == "train")
