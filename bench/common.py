@@ -275,7 +275,8 @@ class Server:
     """
 
     def __init__(self, model: Path, *, workers: int = 1, threads: int = 2, max_queue: int | None = None,
-                 max_concurrent: int | None = None, ready_timeout_s: float = 180.0) -> None:
+                 max_concurrent: int | None = None, ready_timeout_s: float = 180.0,
+                 backend: str | None = None) -> None:
         self.model = Path(model)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -286,6 +287,8 @@ class Server:
             self.args += ["--max-queue", str(max_queue)]
         if max_concurrent is not None:
             self.args += ["--max-concurrent", str(max_concurrent)]
+        if backend is not None:
+            self.args += ["--backend", backend]
         self.workers = workers
         self.ready_timeout_s = ready_timeout_s
         self.proc: subprocess.Popen | None = None

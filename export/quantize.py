@@ -6,12 +6,16 @@ per tensor, ranges calibrated by MinMax on real pairs); onnxruntime then runs th
 convolutions. Everything else (the FC heads, RoiAlign, NonMaxSuppression, box decoding) stays
 float32, so the post-processing is unchanged and the metadata is carried over.
 
-The calibration pairs come from a KITTI-layout folder (``training/image_2`` and ``image_3``),
-resized and padded by the model's own input policy, exactly as the graph sees them in service.
+The calibration pairs come from a KITTI-layout folder (``training/image_2`` and ``image_3``) or
+are rendered on the fly as synthetic scenes (:func:`synthetic_calibration_pairs`), resized and
+padded by the model's own input policy, exactly as the graph sees them in service. The int8 graph
+records the sha256 of the float32 file it was made from (``source_sha256``), which the service's
+``onnxruntime-int8`` backend checks before it serves a ``<stem>.int8.onnx`` beside a model.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import tempfile
@@ -56,6 +60,24 @@ def calibration_pairs(data: str | Path, cfg: StereoRCNNConfig, count: int, split
     return out
 
 
+def synthetic_calibration_pairs(cfg: StereoRCNNConfig, count: int, seed: int = 1000,
+                                progress: bool = False) -> list[dict[str, np.ndarray]]:
+    """``count`` synthetic KITTI-sized scenes (:mod:`model.data.synth`, frame i of ``seed``) as graph
+    inputs, like :func:`calibration_pairs`. The default seed is kept apart from the seeds the
+    project's validation sets use, so calibration never sees a frame it is then scored on."""
+    from export.parity import network_inputs
+    from model.data.synth import SynthSettings, render_frame
+
+    if count < 1:
+        raise CalibrationError(f"--calibration-count must be >= 1, got {count}")
+    out = []
+    for i in tqdm(range(count), desc="calibration frames", disable=not progress):
+        frame = render_frame(np.random.default_rng([seed, i]), SynthSettings())
+        left, right = network_inputs(frame.left, frame.right, cfg)
+        out.append({"left": left, "right": right})
+    return out
+
+
 class _ListReader:
     """onnxruntime's CalibrationDataReader protocol over a list of input dicts."""
 
@@ -70,9 +92,28 @@ class _ListReader:
         self._iter = iter(self._items)
 
 
-def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list[dict[str, np.ndarray]]) -> dict:
+def nodes_after(proto, op_type: str = "RoiAlign") -> list[str]:
+    """Names of the nodes downstream of any ``op_type`` node (the R-CNN and keypoint heads after the
+    RoI pooling), in graph order."""
+    consumers: dict[str, list] = {}
+    for node in proto.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    seen: set[str] = set()
+    stack = [out for n in proto.graph.node if n.op_type == op_type for out in n.output]
+    while stack:
+        for node in consumers.get(stack.pop(), ()):
+            if node.name not in seen:
+                seen.add(node.name)
+                stack.extend(node.output)
+    return [n.name for n in proto.graph.node if n.name in seen]
+
+
+def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list[dict[str, np.ndarray]],
+                  float_heads: bool = True) -> dict:
     """Quantise the Conv layers of ``fp32_path`` into ``out_path`` (QDQ, int8 weights per channel,
-    uint8 activations per tensor). Returns ``{"path", "bytes", "num_conv", "num_quantized_conv"}``."""
+    uint8 activations per tensor). With ``float_heads`` the convolutions after the RoI pooling
+    (the keypoint head) stay float32. Returns ``{"path", "bytes", "num_conv", "num_quantized_conv"}``."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
@@ -80,19 +121,21 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list
         raise CalibrationError("no calibration pairs")
     fp32_path, out_path = Path(fp32_path), Path(out_path)
     metadata = read_metadata(fp32_path)
+    excluded = nodes_after(onnx.load(str(fp32_path))) if float_heads else []
     with tempfile.TemporaryDirectory(prefix="stereo_rcnn_quant_") as tmp:
         tmp_out = Path(tmp) / "int8.onnx"
         # uint8 activations with int8 weights (U8S8) is the combination onnxruntime's x86 int8
         # convolution kernels are fastest at
         quantize_static(
             str(fp32_path), str(tmp_out), _ListReader(calibration), quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=["Conv"], per_channel=True, activation_type=QuantType.QUInt8,
+            op_types_to_quantize=["Conv"], nodes_to_exclude=excluded, per_channel=True, activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
         meta = dict(metadata)
         meta["stereo_rcnn.quantization"] = json.dumps(
             {"scheme": "static int8 QDQ", "op_types": ["Conv"], "per_channel": True,
              "activations": "uint8", "weights": "int8", "calibration_pairs": len(calibration),
-             "calibrate_method": "MinMax"})
+             "calibrate_method": "MinMax",
+             "float_heads": float_heads, "source_sha256": hashlib.sha256(fp32_path.read_bytes()).hexdigest(), "source_file": fp32_path.name})
         set_metadata(tmp_out, meta)
         proto = onnx.load(str(tmp_out))
         out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -104,4 +147,4 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list
             "num_quantized_conv": num_q}
 
 
-__all__ = ["CalibrationError", "calibration_pairs", "quantize_int8"]
+__all__ = ["CalibrationError", "calibration_pairs", "quantize_int8", "synthetic_calibration_pairs"]

@@ -213,9 +213,14 @@ def decode_rgb8(data: bytes, header: ImageHeader, field: str) -> np.ndarray:
 
 def decode_pair(left_data: bytes, left_header: ImageHeader, right_data: bytes, right_header: ImageHeader
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Decode left and right at once (OpenCV releases the GIL: the pair costs about one decode)."""
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode") as pool:
-        right_future = pool.submit(decode_rgb8, right_data, right_header, "right")
-        left = decode_rgb8(left_data, left_header, "left")
-        right = right_future.result()
-    return left, right
+    """Decode left and right at once (OpenCV releases the GIL: the pair costs about one decode).
+
+    The right image goes to one process-wide pool: a pool per request would start and join a
+    thread on every call."""
+    right_future = _DECODE_POOL.submit(decode_rgb8, right_data, right_header, "right")
+    left = decode_rgb8(left_data, left_header, "left")
+    return left, right_future.result()
+
+
+# Decodes of the right images of concurrent requests; more workers than cores buys nothing.
+_DECODE_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="decode")

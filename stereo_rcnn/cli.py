@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "diagnose": ("service.diagnose_cli", "AP with one group of network outputs replaced by ground truth"),
     "export": ("export.cli", "checkpoint to one ONNX graph (optionally int8)"),
     "import-official": ("model.official.import_cli", "the authors' released KITTI weights -> a checkpoint"),
+    "quantize": ("export.quantize_cli", "the int8 graph of an exported ONNX model (for --backend onnxruntime-int8)"),
     "serve": ("service.cli_serve", "serve the REST API"),
     "ray-serve": ("service.ray_serve_cli", "serve the REST API with N replicas on a Ray cluster (extra: ray)"),
     "detect": ("service.cli_detect", "detect 3D boxes in one stereo pair (local or via --url)"),

@@ -22,8 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
     p.add_argument("--backend", default=None,
-                   help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-fp32; "
-                        "default onnxruntime)")
+                   help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-mixed, "
+                        "openvino-fp32; default onnxruntime)")
     p.add_argument("--limit", type=int, default=None, help="only the first N frames of the split")
     p.add_argument("--threads", type=int, default=None,
                    help="onnxruntime intra-op threads of a --model session (default 2; with --ray 1 per actor)")

@@ -5,6 +5,7 @@
 ``onnxruntime-int8`` the model's int8 graph (``<stem>.int8.onnx``) on the same provider
 ``openvino``         the same ONNX file on OpenVINO (optional extra): bf16 where the CPU
                      supports it, fp32 elsewhere
+``openvino-mixed``   OpenVINO, bf16 up to the RoI pooling and fp32 heads (the graph split in two)
 ``openvino-fp32``    OpenVINO forced to fp32
 =================== ===================================================================
 
@@ -19,7 +20,7 @@ from pathlib import Path
 from service.backends.base import Backend, BackendInfo, BackendOptions, BackendUnavailable, ModelError
 
 DEFAULT_BACKEND = "onnxruntime"
-BACKENDS = ("onnxruntime", "onnxruntime-int8", "openvino", "openvino-fp32")
+BACKENDS = ("onnxruntime", "onnxruntime-int8", "openvino", "openvino-mixed", "openvino-fp32")
 
 
 def load_backend(name: str, path: Path, data: bytes, metadata: dict[str, str],
@@ -34,11 +35,11 @@ def load_backend(name: str, path: Path, data: bytes, metadata: dict[str, str],
 
         int8_path, int8_data = OnnxRuntimeInt8Backend.resolve(path, data, metadata)
         return OnnxRuntimeInt8Backend(int8_path, int8_data, options)
-    if name in ("openvino", "openvino-fp32"):
-        from service.backends.openvino import OpenVinoBackend, OpenVinoFp32Backend
+    if name.startswith("openvino"):
+        from service.backends.openvino import OPENVINO_BACKENDS
 
-        cls = OpenVinoBackend if name == "openvino" else OpenVinoFp32Backend
-        return cls(path, data, options, metadata)
+        if name in OPENVINO_BACKENDS:
+            return OPENVINO_BACKENDS[name](path, data, options, metadata)
     raise ModelError(f"unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")
 
 

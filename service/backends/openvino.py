@@ -5,11 +5,14 @@ step) and compiles it with ``INFERENCE_PRECISION_HINT`` bf16 when the CPU report
 optimisation capabilities (AVX-512 BF16 / AMX), f32 otherwise; ``openvino-fp32`` forces f32 (the
 same runtime at the reference precision, for comparisons).
 
-bf16 applies to the whole network: OpenVINO 2026.4's CPU plugin ignores the per-node
-``disable_fp16_compression`` runtime info under a bf16 hint (its runtime model still runs the
-marked RoIAlign and FullyConnected nodes in bf16, with bit-identical outputs), so the heads
-cannot be kept in fp32 inside one compiled model. Its accuracy is gated like any other precision
-(``bench/bench_backend_accuracy.py``, docs/BENCHMARKS.md).
+``openvino`` runs the whole network in bf16. ``openvino-mixed`` keeps the heads in fp32: the
+graph is split where the first RoI pooling's outputs are read (:func:`split_at_heads`), the body
+(backbone, FPN, RPN, RoI pooling) compiles in bf16 and the heads (box, dimension, orientation and
+keypoint heads, their decoding, the last NMS) in f32, and one inference runs both in turn.
+Splitting is the only way: OpenVINO 2026.4's CPU plugin ignores the per-node
+``disable_fp16_compression`` runtime info under a bf16 hint (its runtime model still ran the
+marked RoIAlign and FullyConnected nodes in bf16, with bit-identical outputs). The accuracy of
+each is gated like any other precision (``bench/bench_backend_accuracy.py``, docs/BENCHMARKS.md).
 
 An ``InferRequest`` serves one inference at a time, so the backend keeps a pool of them: a call
 takes an idle one or creates one, and gives it back afterwards (concurrent calls are safe).
@@ -32,6 +35,84 @@ def _import_openvino():
         raise BackendUnavailable("backend openvino needs the openvino package: "
                                  "pip install 'stereo-rcnn[openvino]'") from None
     return ov
+
+
+_FLOAT_TYPES = {"f32", "f16", "bf16"}
+
+
+def split_at_heads(model, start_types: tuple[str, ...] = ("ROIAlign",)):
+    """(body, heads, names of the heads' inputs) of an OpenVINO model, cut below ``start_types``.
+
+    The heads are every node downstream of a RoI pooling node (not the pooling itself), plus the
+    shape computations they read (integer subgraphs ending at ``ShapeOf``, which the heads
+    recompute so that their shapes stay as well known as in the whole graph; cutting them would
+    turn known sizes into unknown data). Every other edge into the heads becomes a parameter of
+    the heads model and a result of the body model, named ``<node>:<port>``.
+    """
+    ov = _import_openvino()
+    ops = model.get_ordered_ops()
+    heads: set[str] = set()
+    stack = [t.get_node() for op in ops if op.get_type_name() in start_types
+             for out in op.outputs() for t in out.get_target_inputs()]
+    while stack:
+        op = stack.pop()
+        if op.get_friendly_name() not in heads:
+            heads.add(op.get_friendly_name())
+            stack.extend(t.get_node() for out in op.outputs() for t in out.get_target_inputs())
+    memo: dict[str, bool] = {}
+
+    def shape_only(src) -> bool:  # an integer value computed from shapes and constants only
+        node = src.get_node()
+        key = node.get_friendly_name()
+        if key not in memo:
+            kind = node.get_type_name()
+            if kind in ("Constant", "Parameter", "ShapeOf"):
+                memo[key] = True
+            elif src.get_element_type().get_type_name() in _FLOAT_TYPES:
+                memo[key] = False
+            else:
+                memo[key] = all(shape_only(i.get_source_output()) for i in node.inputs())
+        return memo[key]
+
+    def absorb(src) -> None:
+        node = src.get_node()
+        if node.get_friendly_name() in heads or node.get_type_name() in ("Constant", "Parameter"):
+            return
+        heads.add(node.get_friendly_name())
+        if node.get_type_name() != "ShapeOf":
+            for i in node.inputs():
+                absorb(i.get_source_output())
+
+    for op in [op for op in ops if op.get_friendly_name() in heads]:
+        for inp in op.inputs():
+            src = inp.get_source_output()
+            if (src.get_node().get_friendly_name() not in heads
+                    and src.get_element_type().get_type_name() not in _FLOAT_TYPES and shape_only(src)):
+                absorb(src)
+    heads.update(r.get_friendly_name() for r in model.get_results())
+    params: dict[str, object] = {}
+    crossing, rewire = [], []
+    for op in ops:
+        if op.get_friendly_name() not in heads:
+            continue
+        for inp in op.inputs():
+            src = inp.get_source_output()
+            node = src.get_node()
+            if node.get_friendly_name() in heads or node.get_type_name() == "Constant":
+                continue
+            key = f"{node.get_friendly_name()}:{src.get_index()}"
+            if key not in params:
+                param = ov.opset13.parameter(src.get_partial_shape(), src.get_element_type(), name=key)
+                param.output(0).get_tensor().set_names({key})
+                params[key] = param
+                crossing.append(src)
+            rewire.append((inp, params[key]))
+    # the body's results hold the crossing outputs before the heads are rewired off them
+    body = ov.Model([ov.opset13.result(src) for src in crossing], model.get_parameters(), "body")
+    for inp, param in rewire:
+        inp.replace_source_output(param.output(0))
+    head = ov.Model(model.get_results(), list(params.values()), "heads")
+    return body, head, list(params)
 
 
 def _precision_label(hint) -> str:
@@ -63,17 +144,23 @@ class OpenVinoBackend:
                   "INFERENCE_NUM_THREADS": options.intra_op_threads,
                   "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY"}
         try:
-            self.compiled = core.compile_model(model, "CPU", config)
+            self._compile(core, model, config)
         except Exception as exc:
             raise ModelError(f"{path}: OpenVINO cannot compile it: {str(exc).splitlines()[0]}") from None
-        self.input_names = [i.get_any_name() for i in self.compiled.inputs]
         self.output_names = [o.get_any_name() for o in self.compiled.outputs]
         self.metadata = metadata
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
-        label = _precision_label(self.compiled.get_property("INFERENCE_PRECISION_HINT"))
+        label = self._precision(_precision_label(self.compiled.get_property("INFERENCE_PRECISION_HINT")))
         self.info = BackendInfo(self.name, label, f"openvino {ov.__version__.split('-')[0]}", str(path),
                                 {"device": "CPU", "threads": options.intra_op_threads,
                                  "cpu_capabilities": list(capabilities)})
+
+    def _compile(self, core, model, config: dict) -> None:
+        self.compiled = core.compile_model(model, "CPU", config)
+        self.input_names = [i.get_any_name() for i in self.compiled.inputs]
+
+    def _precision(self, label: str) -> str:
+        return label
 
     def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
         try:
@@ -89,8 +176,45 @@ class OpenVinoBackend:
             self._requests.put(request)
 
 
+class OpenVinoMixedBackend(OpenVinoBackend):
+    """bf16 up to the RoI pooling, fp32 heads: two compiled models run in turn (f32 everywhere
+    when the CPU has no bf16)."""
+
+    name = "openvino-mixed"
+
+    def _compile(self, core, model, config: dict) -> None:
+        if config["INFERENCE_PRECISION_HINT"] != "bf16":
+            super()._compile(core, model, config)
+            return
+        body, head, self._keys = split_at_heads(model)
+        self._body = core.compile_model(body, "CPU", config)
+        self.compiled = core.compile_model(head, "CPU", {**config, "INFERENCE_PRECISION_HINT": "f32"})
+        self._body_requests: queue.SimpleQueue = queue.SimpleQueue()
+        self.input_names = [i.get_any_name() for i in self._body.inputs]
+
+    def _precision(self, label: str) -> str:
+        return "bf16+fp32" if hasattr(self, "_body") else label
+
+    def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
+        if not hasattr(self, "_body"):
+            return super().run(feeds, outputs)
+        try:
+            request = self._body_requests.get_nowait()
+        except queue.Empty:
+            request = self._body.create_infer_request()
+        try:
+            result = request.infer(feeds)
+            mid = {key: result[port] for key, port in zip(self._keys, self._body.outputs)}
+            return super().run(mid, outputs)  # copies the outputs before the request is reused
+        finally:
+            self._body_requests.put(request)
+
+
 class OpenVinoFp32Backend(OpenVinoBackend):
     """OpenVINO forced to f32 (the reference precision on the same runtime)."""
 
     name = "openvino-fp32"
     force_fp32 = True
+
+
+OPENVINO_BACKENDS = {cls.name: cls for cls in (OpenVinoBackend, OpenVinoMixedBackend, OpenVinoFp32Backend)}

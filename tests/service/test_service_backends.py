@@ -95,6 +95,25 @@ def test_openvino_default_keeps_the_confident_objects(reference) -> None:
     assert np.median(overlap.max(axis=1)) >= 0.9
 
 
+def test_openvino_mixed_keeps_the_reference_boxes(reference) -> None:
+    """bf16 body, fp32 heads (the graph split at the RoI pooling): the confident objects come back
+    at IoU >= 0.9 with boxes within 1 px, where whole-network bf16 moves one by 6.6 px."""
+    import openvino as ov
+
+    inputs, ref = reference
+    det = Detector(default_model_path(), intra_op_threads=1, backend="openvino-mixed")
+    bf16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    assert det.info.backend.precision == ("bf16+fp32" if bf16 else "fp32")
+    out = det.run_network(*inputs)
+    keep = ref.scores >= 0.5
+    overlap = iou(ref.boxes_left[keep], out.boxes_left)
+    best = overlap.argmax(axis=1)
+    assert (overlap.max(axis=1) >= 0.9).all()
+    np.testing.assert_array_equal(out.labels[best], ref.labels[keep])
+    np.testing.assert_allclose(out.boxes_left[best], ref.boxes_left[keep], atol=1.0)
+    np.testing.assert_allclose(out.dimensions[best], ref.dimensions[keep], atol=0.05)
+
+
 def test_v1_model_reports_backend_and_precision() -> None:
     with app_client(default_model_path(), backend="openvino-fp32", threads=1) as c:
         doc = c.get("/v1/model").json()
@@ -113,7 +132,7 @@ def test_backend_setting_from_env_and_cli(monkeypatch) -> None:
         backend = "onnxruntime-int8"
 
     assert settings_from_args(Args()).backend == "onnxruntime-int8"
-    assert set(BACKENDS) == {"onnxruntime", "onnxruntime-int8", "openvino", "openvino-fp32"}
+    assert set(BACKENDS) == {"onnxruntime", "onnxruntime-int8", "openvino", "openvino-mixed", "openvino-fp32"}
 
 
 def test_unknown_backend_on_the_command_line_exits_2(capsys) -> None:
@@ -160,7 +179,7 @@ def test_openvino_missing_is_a_clear_error(monkeypatch, contract_model) -> None:
         load_backend("openvino", Path(contract_model), data, read_metadata(data), BackendOptions())
 
 
-@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino", "openvino-mixed"])
 def test_two_inferences_at_once_on_one_real_session(backend) -> None:
     """max_concurrent=2: two /detect requests run on one session at the same time and both get the
     result a lone request gets."""
