@@ -92,28 +92,9 @@ class _ListReader:
         self._iter = iter(self._items)
 
 
-def nodes_after(proto, op_type: str = "RoiAlign") -> list[str]:
-    """Names of the nodes downstream of any ``op_type`` node (the R-CNN and keypoint heads after the
-    RoI pooling), in graph order."""
-    consumers: dict[str, list] = {}
-    for node in proto.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    seen: set[str] = set()
-    stack = [out for n in proto.graph.node if n.op_type == op_type for out in n.output]
-    while stack:
-        for node in consumers.get(stack.pop(), ()):
-            if node.name not in seen:
-                seen.add(node.name)
-                stack.extend(node.output)
-    return [n.name for n in proto.graph.node if n.name in seen]
-
-
-def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list[dict[str, np.ndarray]],
-                  float_heads: bool = True) -> dict:
+def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list[dict[str, np.ndarray]]) -> dict:
     """Quantise the Conv layers of ``fp32_path`` into ``out_path`` (QDQ, int8 weights per channel,
-    uint8 activations per tensor). With ``float_heads`` the convolutions after the RoI pooling
-    (the keypoint head) stay float32. Returns ``{"path", "bytes", "num_conv", "num_quantized_conv"}``."""
+    uint8 activations per tensor). Returns ``{"path", "bytes", "num_conv", "num_quantized_conv"}``."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
@@ -121,21 +102,20 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list
         raise CalibrationError("no calibration pairs")
     fp32_path, out_path = Path(fp32_path), Path(out_path)
     metadata = read_metadata(fp32_path)
-    excluded = nodes_after(onnx.load(str(fp32_path))) if float_heads else []
     with tempfile.TemporaryDirectory(prefix="stereo_rcnn_quant_") as tmp:
         tmp_out = Path(tmp) / "int8.onnx"
         # uint8 activations with int8 weights (U8S8) is the combination onnxruntime's x86 int8
         # convolution kernels are fastest at
         quantize_static(
             str(fp32_path), str(tmp_out), _ListReader(calibration), quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=["Conv"], nodes_to_exclude=excluded, per_channel=True, activation_type=QuantType.QUInt8,
+            op_types_to_quantize=["Conv"], per_channel=True, activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
         meta = dict(metadata)
         meta["stereo_rcnn.quantization"] = json.dumps(
             {"scheme": "static int8 QDQ", "op_types": ["Conv"], "per_channel": True,
              "activations": "uint8", "weights": "int8", "calibration_pairs": len(calibration),
              "calibrate_method": "MinMax",
-             "float_heads": float_heads, "source_sha256": hashlib.sha256(fp32_path.read_bytes()).hexdigest(), "source_file": fp32_path.name})
+             "source_sha256": hashlib.sha256(fp32_path.read_bytes()).hexdigest(), "source_file": fp32_path.name})
         set_metadata(tmp_out, meta)
         proto = onnx.load(str(tmp_out))
         out_path.parent.mkdir(parents=True, exist_ok=True)

@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from conftest import app_client, detect_files
+from conftest import detect_files, wait_ready
+from fastapi.testclient import TestClient
 
-from service.app import load_detector
+from service.app import create_app, load_detector
 from service.backends import BACKENDS, BackendOptions, ModelError, load_backend
 from service.backends.onnx_meta import read_metadata
 from service.backends.onnxruntime import QUANT_KEY, int8_sibling
@@ -115,7 +116,9 @@ def test_openvino_mixed_keeps_the_reference_boxes(reference) -> None:
 
 
 def test_v1_model_reports_backend_and_precision() -> None:
-    with app_client(default_model_path(), backend="openvino-fp32", threads=1) as c:
+    with TestClient(create_app(ServiceSettings(model=default_model_path(), backend="openvino-fp32",
+                                               threads=1))) as c:
+        wait_ready(c, timeout_s=300)
         doc = c.get("/v1/model").json()
     assert doc["backend"]["name"] == "openvino-fp32" and doc["precision"] == "fp32"
     assert doc["backend"]["file"] == default_model_path().name
@@ -206,8 +209,10 @@ def test_two_inferences_at_once_on_one_real_session(backend) -> None:
         det.backend.run = counting_run
         return det
 
-    with app_client(default_model_path(), backend=backend, threads=1, max_concurrent=2,
-                    detector_factory=instrumented) as c:
+    app = create_app(ServiceSettings(model=default_model_path(), backend=backend, threads=1, max_concurrent=2),
+                     detector_factory=instrumented)
+    with TestClient(app) as c:
+        wait_ready(c, timeout_s=300)  # OpenVINO compiles for seconds, far longer on a loaded machine
         alone = c.post("/detect", files=files)
         assert alone.status_code == 200, alone.text
         barrier = threading.Barrier(2)
