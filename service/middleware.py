@@ -179,8 +179,22 @@ def method_label(method: str) -> str:
     return method if method in KNOWN_METHODS else "other"
 
 
+_access_log = logging.getLogger("service.access")
+
+
+def _access_line(scope: Scope, status: int, elapsed_s: float) -> None:
+    client = (scope.get("client") or ("-", 0))[0]
+    # the raw (still percent-encoded) target: a %0A in the URL cannot split the log line
+    raw = scope.get("raw_path") or scope.get("path", "-").encode("utf-8", "replace")
+    method, path = scope.get("method", "-")[:16], raw.decode("latin-1")[:200]
+    ms = round(elapsed_s * 1e3, 1)
+    _access_log.info("%s %s %s %d %.1fms", client, method, path, status, ms,
+                     extra={"http": {"client": client, "method": method, "path": path, "status": status, "ms": ms}})
+
+
 class MetricsMiddleware:
-    """Count requests by (method, route template, status), time them, track requests in flight."""
+    """Count requests by (method, route template, status), time them, track requests in flight, and
+    write the access line (with the request id of :class:`RequestIdMiddleware`, which runs outside)."""
 
     def __init__(self, app: ASGIApp, metrics: ServiceMetrics) -> None:
         self.app = app
@@ -207,9 +221,11 @@ class MetricsMiddleware:
             route = scope.get("route")
             # the route template, not the raw path: unknown paths must not create new series
             route_label = getattr(route, "path", None) or scope.get(ROUTE_HINT_KEY) or "unmatched"
+            elapsed = time.perf_counter() - t0
             self.metrics.requests.labels(method=method_label(scope.get("method", "")), route=route_label,
                                          status=str(status)).inc()
-            self.metrics.request_seconds.labels(route=route_label).observe(time.perf_counter() - t0)
+            self.metrics.request_seconds.labels(route=route_label).observe(elapsed)
+            _access_line(scope, status, elapsed)
 
 
 class CatchAllMiddleware:
@@ -255,13 +271,12 @@ _REQUEST_ID_OK = re.compile(r"[A-Za-z0-9._:@/+=-]{1,128}")
 
 class RequestIdMiddleware:
     """``X-Request-ID``: taken from the request when it is a sane token (1-128 of ``A-Za-z0-9._:@/+=-``),
-    else a new uuid4 hex; echoed on the response, bound to the log records of the request
-    (:data:`service.logconfig.request_id_var`), and written in one access line per request."""
+    else a new uuid4 hex; echoed on the response and bound to the log records of the request
+    (:data:`service.logconfig.request_id_var`, which the access line of :class:`MetricsMiddleware`
+    and every ``service`` log record carry)."""
 
-    def __init__(self, app: ASGIApp, access_log: bool = True) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
-        self.access_log = access_log
-        self.log = logging.getLogger("service.access")
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -274,27 +289,15 @@ class RequestIdMiddleware:
                 rid = text if _REQUEST_ID_OK.fullmatch(text) else None
                 break
         rid = rid or uuid.uuid4().hex
-        token = request_id_var.set(rid)
-        status = 500
-        t0 = time.perf_counter()
+        tag = (REQUEST_ID_HEADER, rid.encode())
 
         async def tagged_send(message: Message) -> None:
-            nonlocal status
             if message["type"] == "http.response.start":
-                status = int(message["status"])
-                message = {**message, "headers": [*message.get("headers", ()), (REQUEST_ID_HEADER, rid.encode())]}
+                message = {**message, "headers": [*message.get("headers", ()), tag]}
             await send(message)
 
+        token = request_id_var.set(rid)
         try:
             await self.app(scope, receive, tagged_send)
         finally:
-            if self.access_log:
-                client = (scope.get("client") or ("-", 0))[0]
-                # the raw (still percent-encoded) target: a %0A in the URL cannot split the log line
-                raw = scope.get("raw_path") or scope.get("path", "-").encode("utf-8", "replace")
-                method, path = scope.get("method", "-")[:16], raw.decode("latin-1")[:200]
-                ms = round((time.perf_counter() - t0) * 1e3, 1)
-                self.log.info("%s %s %s %d %.1fms", client, method, path, status, ms,
-                              extra={"http": {"client": client, "method": method, "path": path,
-                                              "status": status, "ms": ms}})
             request_id_var.reset(token)
