@@ -10,8 +10,9 @@ missing fields, a client that leaves before its answer, an upload that stalls af
 
 Reported: requests and status counts per kind, every 5xx (the target is none), p50/p99 latency of
 the valid 200s and of everything answered, RSS after the first request, after warm-up
-(``--warmup``, default 60 s), at the end and idle after the end, and the drift end - warm-up
-(target < 100 MB). The load is bounded: 4 clients, one server, loopback only.
+(``--warmup``, default 60 s, median of its last 20 s), at the end (median of the last 30 s, which a
+large pair in flight lifts), the floors of those windows, idle 5 s after the end, and the drifts
+end - warm-up and idle - warm-up (target < 100 MB). The series is in the JSON. The load is bounded: 4 clients, one server, loopback only.
 
     nice -n 10 python bench/soak.py [--duration 600] [--warmup 60] [--json build/bench/soak.json]
 """
@@ -267,7 +268,12 @@ def summarize(rows, rss, rss_first, rss_idle, warmup_s, duration_s, final_health
             "rss_mb": {"after_first_request": rss_first, "after_warmup": rss_warm, "end": rss_end,
                        "max": max(v for _, v in rss) if rss else None, "idle_after_end": rss_idle,
                        "drift_end_minus_warmup": rss_end - rss_warm,
-                       "idle_minus_first_request": (rss_idle - rss_first) if rss_idle and rss_first else None},
+                       "idle_minus_first_request": (rss_idle - rss_first) if rss_idle and rss_first else None,
+                       "idle_minus_warmup": (rss_idle - rss_warm) if rss_idle else None,
+                       # the lowest sample of a window: what stays when no large pair is in flight
+                       "floor_warmup": min(warm), "floor_last_60s": min(v for t, v in rss if t >= duration_s - 60)
+                       if any(t >= duration_s - 60 for t, _ in rss) else None},
+            "rss_series": [(round(t, 1), round(v, 1)) for t, v in rss],
             "readyz_at_end": final_health}
 
 
