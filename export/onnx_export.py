@@ -101,8 +101,10 @@ def set_metadata(model_path: str | Path, metadata: dict[str, str]) -> None:
 
 def _export_program(graph: DetectionGraph, example: tuple[Tensor, Tensor]) -> torch.export.ExportedProgram:
     # below 65 px the coarsest FPN level (stride 64) degenerates; the traced graph assumes more
-    height = torch.export.Dim("height", min=MIN_SIDE, max=4096)
-    width = torch.export.Dim("width", min=MIN_SIDE, max=8192)
+    # (a model may ask for more: the official architecture's RoIAlign needs P5 >= 2 pixels)
+    min_side = max(MIN_SIDE, int(getattr(graph.model, "export_min_side", MIN_SIDE)))
+    height = torch.export.Dim("height", min=min_side, max=4096)
+    width = torch.export.Dim("width", min=min_side, max=8192)
     dynamic = {"left": {2: height, 3: width}, "right": {2: height, 3: width}}
     errors = []
     # strict (dynamo) capture first: it copes with the int() of data-dependent sizes in the

@@ -90,10 +90,12 @@ def write_frame(out_dir: Path, frame_id: str, dets: Detections, stereo: Rectifie
 
 
 def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, out: str | Path, *,
-                   split: str | Path | None = "val", align: bool = True, score_threshold: float | None = None,
+                   split: str | Path | None = "val", subset: str = "training", align: bool = True,
+                   score_threshold: float | None = None,
                    limit: int | None = None, device: str | torch.device = "cpu", progress: bool = True) -> dict:
-    """Run the pipeline over a split of a KITTI-layout folder; returns ``{"frames", "objects"}``."""
-    folder = KittiFolder(data)
+    """Run the pipeline over a split of a KITTI-layout folder's ``subset`` (``training`` or
+    ``testing``); returns ``{"frames", "objects"}``."""
+    folder = KittiFolder(data, subset)
     ids = folder.split_ids(split)
     if limit is not None:
         ids = ids[: max(0, int(limit))]
@@ -117,7 +119,8 @@ def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, o
 def run(args: argparse.Namespace) -> int:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, cfg, _ = load_checkpoint(args.checkpoint, device)
-    summary = predict_folder(model, cfg, args.data, args.out, split=args.split, align=not args.no_align,
+    summary = predict_folder(model, cfg, args.data, args.out, split=args.split,
+                             subset=getattr(args, "subset", "training"), align=not args.no_align,
                              score_threshold=args.score_threshold, limit=args.limit, device=device)
     print(f"predict: {summary['frames']} frames, {summary['objects']} objects -> {args.out}")
     return 0

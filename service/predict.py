@@ -22,8 +22,8 @@ from service.results import result_document, result_kitti_text
 
 
 def select_frames(args: argparse.Namespace) -> tuple[KittiFolder, list[str]]:
-    """The folder and the frame ids of ``--split`` (the first ``--limit`` of them)."""
-    folder = KittiFolder(args.data)
+    """The ``--subset`` folder and the frame ids of ``--split`` (the first ``--limit`` of them)."""
+    folder = KittiFolder(args.data, getattr(args, "subset", "training"))
     frame_ids = folder.split_ids(args.split)
     if getattr(args, "limit", None) is not None:
         if args.limit < 1:

@@ -17,7 +17,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--checkpoint", help="a checkpoint written by `stereo-rcnn train` (needs torch)")
     src.add_argument("--model", help="an ONNX model written by `stereo-rcnn export`")
     p.add_argument("--data", required=True, help="KITTI-layout folder (training/image_2, image_3, calib)")
-    p.add_argument("--split", default="val", help="ImageSets name (val, train) or a path to a list file")
+    p.add_argument("--subset", choices=("training", "testing"), default="training",
+                   help="the folder under --data to read (testing: KITTI's benchmark images, no labels)")
+    p.add_argument("--split", default=None,
+                   help="ImageSets name (val, train), a path to a list file, or 'all' "
+                        "(default: val for --subset training, every frame for --subset testing)")
     p.add_argument("--out", required=True, help="output folder for NNNNNN.txt and NNNNNN.json")
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
@@ -40,5 +44,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--ray runs an exported model: use --model MODEL.onnx (stereo-rcnn export)")
     if args.address and not args.ray:
         raise ValueError("--address needs --ray")
+    if args.split is None:
+        args.split = "val" if args.subset == "training" else "all"
     module = "service.ray_predict" if args.ray else "model.predict" if args.checkpoint else "service.predict"
     return int(importlib.import_module(module).run(args) or 0)

@@ -74,6 +74,16 @@ class CaffeBottleneck(nn.Module):
         return F.relu(out + identity)
 
 
+class CeilMaxPool(nn.Module):
+    """``MaxPool2d(3, 2, padding=0, ceil_mode=True)`` as a -inf pad of one row and column at the
+    bottom/right and a floor-mode pool: the same output for every input size (each window still
+    starts inside the image), without ceil mode's size guard that breaks torch.export with
+    dynamic shapes."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.max_pool2d(F.pad(x, (0, 1, 0, 1), value=float("-inf")), 3, 2)
+
+
 def _layer(inplanes: int, planes: int, blocks: int, stride: int) -> nn.Sequential:
     downsample = nn.Sequential(nn.Conv2d(inplanes, planes * 4, 1, stride, bias=False), FrozenBatchNorm2d(planes * 4))
     layers = [CaffeBottleneck(inplanes, planes, stride, downsample)]
@@ -108,6 +118,10 @@ class OfficialStereoRCNN(nn.Module):
     """The released network; ``forward(left, right)`` as :class:`model.stereo_rcnn.StereoRCNN` in
     eval (one pair, RGB 0-255, (1, 3, H, W), not padded) -> ``([detections], {})``."""
 
+    # the smallest input side the exported graph accepts (the release's RoIAlign reads 2x2
+    # neighbourhoods on P5, stride 32); KITTI at 600 px is far above it
+    export_min_side = 128
+
     def __init__(self, cfg: StereoRCNNConfig) -> None:
         super().__init__()
         if cfg.backbone_depth != 101:
@@ -120,7 +134,7 @@ class OfficialStereoRCNN(nn.Module):
         self.register_buffer("pixel_mean_bgr", torch.tensor(cfg.pixel_mean_bgr, dtype=torch.float32)
                              .reshape(1, 3, 1, 1), persistent=False)
         self.RCNN_layer0 = nn.Sequential(nn.Conv2d(3, stem, 7, 2, 3, bias=False), FrozenBatchNorm2d(stem),
-                                         nn.ReLU(), nn.MaxPool2d(3, 2, 0, ceil_mode=True))
+                                         nn.ReLU(), CeilMaxPool())
         blocks = (3, 4, 23, 3)
         inplanes = stem
         for i, (p, n, s) in enumerate(zip(planes, blocks, (1, 2, 2, 2))):
