@@ -22,54 +22,23 @@ common.pin_threads(THREADS)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import math  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 DEMO = common.REPO / "tests" / "data" / "kitti_demo"
-OUTPUT_LAYERS = ("RCNN_rpn.RPN_cls_score", "RCNN_rpn.RPN_bbox_pred_left_right", "RCNN_cls_score",
-                 "RCNN_bbox_pred", "RCNN_dim_orien_pred", "kpts_class")
-
-
-def random_release_state(model, seed: int = 0) -> dict:
-    """Random weights of the release's layout with activations of order 1 (BatchNorm statistics
-    included; the output layers small, as the release initialises them)."""
-    import torch
-
-    from model.backbone import FrozenBatchNorm2d
-
-    g = torch.Generator().manual_seed(seed)
-    bn = {name for name, m in model.named_modules() if isinstance(m, FrozenBatchNorm2d)}
-    state = {}
-    for key, value in model.state_dict().items():
-        prefix, leaf = key.rsplit(".", 1)
-        if prefix in bn:
-            t = {"weight": lambda: torch.rand(value.shape, generator=g) * 0.5 + 0.25,
-                 "bias": lambda: torch.randn(value.shape, generator=g) * 0.05,
-                 "running_mean": lambda: torch.randn(value.shape, generator=g) * 0.1,
-                 "running_var": lambda: torch.rand(value.shape, generator=g) + 0.5}[leaf]()
-        elif value.dim() >= 2:
-            t = torch.randn(value.shape, generator=g) / math.sqrt(value.shape[1] * value[0, 0].numel())
-            if prefix in OUTPUT_LAYERS:
-                t = t * 0.1
-        else:
-            t = torch.randn(value.shape, generator=g) * 0.05
-        state[key] = t
-    return state
-
-
 def export_random(path: Path) -> tuple[dict, object, object]:
     import torch
 
     from export.onnx_export import export_model
     from model.config import get_preset
+    from model.official.importer import expected_shapes, random_release_state
     from model.official.network import OfficialStereoRCNN
 
     cfg = get_preset("official")
     model = OfficialStereoRCNN(cfg)
-    model.load_state_dict(random_release_state(model))
+    model.load_state_dict(random_release_state(expected_shapes(cfg)))
     torch.set_num_threads(THREADS)
     rec = export_model(model, cfg, path, name="stereo-rcnn-official-random", version="random-weights")
     return {"seconds": round(rec["seconds"], 1), "bytes": rec["bytes"]}, model, cfg
@@ -152,11 +121,12 @@ def main() -> int:
 
         if model is None:
             from model.config import get_preset
+            from model.official.importer import expected_shapes, random_release_state
             from model.official.network import OfficialStereoRCNN
 
             cfg = get_preset("official")
             model = OfficialStereoRCNN(cfg)
-            model.load_state_dict(random_release_state(model))
+            model.load_state_dict(random_release_state(expected_shapes(cfg)))
         torch.set_num_threads(THREADS)
         model.eval()
         runs = []

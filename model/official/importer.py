@@ -112,6 +112,39 @@ def map_state_dict(state: dict[str, torch.Tensor], cfg: StereoRCNNConfig) -> dic
     return out
 
 
+# the layers whose outputs are logits or deltas: small random weights, as the release initialises them
+_OUTPUT_LAYERS = ("RCNN_rpn.RPN_cls_score", "RCNN_rpn.RPN_bbox_pred_left_right", "RCNN_cls_score",
+                  "RCNN_bbox_pred", "RCNN_dim_orien_pred", "kpts_class")
+
+
+def random_release_state(shapes: dict[str, tuple[int, ...]], seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random weights for a release-layout key -> shape dict (tests and benchmarks: no copy of the
+    released file is at hand). BatchNorm statistics are random too; scales keep the activations
+    of the 33 residual blocks of order 1, and the output layers small so that scores do not
+    saturate (saturated, tied scores have no defined order)."""
+    g = torch.Generator().manual_seed(seed)
+    norms = {k[: -len(".running_mean")] for k in shapes if k.endswith(".running_mean")}
+    state = {}
+    for key, shape in shapes.items():
+        if key.endswith("num_batches_tracked"):
+            continue
+        prefix, leaf = key.rsplit(".", 1)
+        if prefix in norms:
+            t = {"weight": lambda: torch.rand(shape, generator=g) * 0.5 + 0.25,
+                 "bias": lambda: torch.randn(shape, generator=g) * 0.05,
+                 "running_mean": lambda: torch.randn(shape, generator=g) * 0.1,
+                 "running_var": lambda: torch.rand(shape, generator=g) + 0.5}[leaf]()
+        elif len(shape) >= 2:
+            fan_in = shape[1] * (int(torch.tensor(shape[2:]).prod()) if len(shape) > 2 else 1)
+            t = torch.randn(shape, generator=g) / fan_in ** 0.5
+            if prefix in _OUTPUT_LAYERS:
+                t = t * 0.1
+        else:
+            t = torch.randn(shape, generator=g) * 0.05
+        state[key] = t
+    return state
+
+
 def _first_line(text: str) -> str:
     lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
     return (lines[0] if lines else "unknown error")[:200]
@@ -157,5 +190,5 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-__all__ = ["OfficialImportError", "expected_shapes", "read_release_file", "release_state_dict", "map_state_dict",
+__all__ = ["OfficialImportError", "expected_shapes", "random_release_state", "read_release_file", "release_state_dict", "map_state_dict",
            "import_official"]

@@ -10,7 +10,6 @@ are parameters so that the tests can run a narrow network with the release's str
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import torch
@@ -349,34 +348,12 @@ def test_net_decode(o: dict, im_h: int, im_w: int, num: int) -> dict:
             "kpts_type": kpts_type[sel].long(), "border_u": torch.stack([left_u[sel], right_u[sel]], 1)}
 
 
-OUTPUT_LAYERS = {"RCNN_rpn.RPN_cls_score", "RCNN_rpn.RPN_bbox_pred_left_right", "RCNN_cls_score",
-                 "RCNN_bbox_pred", "RCNN_dim_orien_pred", "kpts_class"}
-
-
 def randomize(net: nn.Module, seed: int) -> dict:
-    """Load random weights in the release's layout into ``net`` and return them as a state_dict
-    (BatchNorm statistics too; no num_batches_tracked, as PyTorch 0.3 wrote). Scales keep the
-    activations of the 33 residual blocks of order 1."""
-    g = torch.Generator().manual_seed(seed)
-    bn = {name for name, m in net.named_modules() if isinstance(m, nn.BatchNorm2d)}
-    state = {}
-    for k, v in net.state_dict().items():
-        if k.endswith("num_batches_tracked"):
-            continue
-        prefix, leaf = k.rsplit(".", 1)
-        if prefix in bn:
-            t = {"weight": lambda: torch.rand(v.shape, generator=g) * 0.5 + 0.25,
-                 "bias": lambda: torch.randn(v.shape, generator=g) * 0.05,
-                 "running_mean": lambda: torch.randn(v.shape, generator=g) * 0.1,
-                 "running_var": lambda: torch.rand(v.shape, generator=g) + 0.5}[leaf]()
-        elif v.dim() >= 2:
-            fan_in = v.shape[1] * v[0, 0].numel()
-            t = torch.randn(v.shape, generator=g) / math.sqrt(fan_in)
-            if prefix in OUTPUT_LAYERS:
-                # moderate logits: saturated (tied) scores would make the sort order arbitrary
-                t = t * 0.1
-        else:
-            t = torch.randn(v.shape, generator=g) * 0.05
-        state[k] = t.to(v.dtype)
+    """Load random release-layout weights (model.official.importer.random_release_state: a weight
+    generator, not part of the network under test) into ``net``; returns them as a state_dict."""
+    from model.official.importer import random_release_state
+
+    shapes = {k: tuple(v.shape) for k, v in net.state_dict().items() if not k.endswith("num_batches_tracked")}
+    state = random_release_state(shapes, seed)
     net.load_state_dict(state, strict=False)
     return state
