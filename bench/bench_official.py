@@ -46,14 +46,17 @@ def export_random(path: Path) -> tuple[dict, object, object]:
 
 def roi_align_gap(seed: int = 0) -> dict:
     """The release's RoIAlign against ONNX RoiAlign (opset 16+ semantics, model.ops.roi_align) on
-    random P3-sized features and KITTI-sized boxes: mean and max |difference| / mean |value|."""
+    P3-sized features and KITTI-sized boxes: mean and max |difference| / mean |value|. The
+    features are smooth (random values on a 4x coarser grid, bilinearly upsampled), as feature
+    maps are; on white noise any sub-pixel shift would decorrelate the samples completely."""
     import torch
 
     from model.official.ops import release_roi_align
     from model.ops import roi_align
 
     g = torch.Generator().manual_seed(seed)
-    feat = torch.randn(1, 64, 75, 249, generator=g)
+    coarse = torch.randn(1, 64, 19, 63, generator=g)
+    feat = torch.nn.functional.interpolate(coarse, size=(75, 249), mode="bilinear", align_corners=False)
     xy = torch.rand(200, 2, generator=g) * torch.tensor([1800.0, 500.0])
     wh = torch.rand(200, 2, generator=g) * 250 + 20
     boxes = torch.cat([xy, xy + wh], 1)
