@@ -98,7 +98,8 @@ def create_app(settings: ServiceSettings | None = None, *,
     app.add_middleware(CatchAllMiddleware)
     app.add_middleware(AdmissionMiddleware, get_limiter=lambda: app.state.limiter)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes,
-                       min_rate=settings.min_upload_rate, grace_s=settings.upload_grace_s)
+                       min_rate=settings.min_upload_rate, grace_s=settings.upload_grace_s,
+                       max_upload_s=settings.max_upload_s)
     app.add_middleware(MetricsMiddleware, metrics=service_metrics)
     app.add_middleware(RequestIdMiddleware)
     return app

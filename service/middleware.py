@@ -57,15 +57,28 @@ class BodyLimitMiddleware:
     Read deadline: after ``grace_s`` seconds the body must have come in at ``min_rate`` bytes/s on
     average (``received >= min_rate * (elapsed - grace_s)``), else the pending read is cancelled and
     the client gets 408. A stalled upload thus frees its admission place instead of holding it
-    forever. ``min_rate = 0`` turns the deadline off. Reads after the body ended (disconnect
+    forever; whatever the rate, the whole body must be in within ``max_upload_s`` (a client sending
+    just above the rate cannot hold a place for minutes). ``min_rate = 0`` and ``max_upload_s = 0``
+    turn the deadlines off. Reads after the body ended (disconnect
     polling) are not timed.
     """
 
-    def __init__(self, app: ASGIApp, max_bytes: int, min_rate: float = 0.0, grace_s: float = 10.0) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, min_rate: float = 0.0, grace_s: float = 10.0,
+                 max_upload_s: float = 0.0) -> None:
         self.app = app
         self.max_bytes = int(max_bytes)
         self.min_rate = float(min_rate)
         self.grace_s = float(grace_s)
+        self.max_upload_s = float(max_upload_s)
+
+    def _due(self, t0: float, received: int) -> float | None:
+        """When the pending read must have ended (monotonic), or None without a deadline."""
+        dues = []
+        if self.min_rate > 0:
+            dues.append(t0 + self.grace_s + received / self.min_rate)
+        if self.max_upload_s > 0:
+            dues.append(t0 + self.max_upload_s)
+        return min(dues) if dues else None
 
     def _too_large(self) -> _BodyRefused:
         return _BodyRefused(413, "payload_too_large", f"request body exceeds the limit of {self.max_bytes} bytes")
@@ -94,17 +107,18 @@ class BodyLimitMiddleware:
             nonlocal received, refused, body_done
             if refused is not None:
                 raise refused
-            if body_done or self.min_rate <= 0:
+            due = None if body_done else self._due(t0, received)
+            if due is None:
                 message = await receive()
             else:
                 # the read must end by the time the rate rule says the next byte is due
-                due = t0 + self.grace_s + received / self.min_rate
                 with anyio.move_on_after(max(due - time.monotonic(), 0.0)) as timer:
                     message = await receive()
                 if timer.cancelled_caught:
                     refused = _BodyRefused(408, "request_timeout",
                                            f"upload slower than {int(self.min_rate)} bytes/s after "
-                                           f"{self.grace_s:g} s ({received} bytes received)")
+                                           f"{self.grace_s:g} s, or longer than {self.max_upload_s:g} s "
+                                           f"({received} bytes received)")
                     log.warning("408: %s", refused.message)
                     raise refused
             if message["type"] == "http.request":

@@ -70,6 +70,7 @@ class ServiceSettings(BaseSettings):
     min_upload_rate: int = Field(65_536, ge=0,
                                  description="bytes/s an upload must average after upload_grace_s, else 408")
     upload_grace_s: float = Field(10.0, gt=0, description="seconds before min_upload_rate applies")
+    max_upload_s: float = Field(120.0, ge=0, description="seconds a whole request body may take (408; 0: off)")
     stall_s: float = Field(30.0, gt=0, description="/readyz turns 503 when the queue is full and no "
                                                    "request finished for this long")
     opencv_threads: int = Field(1, ge=1, le=256, description="OpenCV worker threads (cv2.setNumThreads)")

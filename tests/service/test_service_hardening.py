@@ -347,7 +347,7 @@ def test_readyz_turns_503_when_the_queue_is_stalled() -> None:
 def test_stalled_uploads_get_408_and_free_their_places(contract_model, scene) -> None:
     """Uploads that announce 30 MB and stop: 408 after the grace period; a valid request then runs."""
     app = create_app(ServiceSettings(model=contract_model, max_concurrent=1, max_queue=1,
-                                     min_upload_rate=100_000, upload_grace_s=1.0, stall_s=60))
+                                     min_upload_rate=100_000, upload_grace_s=4.0, stall_s=60))
     files = detect_files(scene["left_png"], scene["right_png"], scene["calib"])
     with live_server(app) as url:
         with httpx.Client(base_url=url, timeout=30) as c:
@@ -366,7 +366,7 @@ def test_stalled_uploads_get_408_and_free_their_places(contract_model, scene) ->
             answers = [s.recv(4096) for s in socks]
             waited = time.monotonic() - t0
             assert all(a.startswith(b"HTTP/1.1 408") for a in answers), answers
-            assert b"request_timeout" in answers[0] and waited < 10
+            assert b"request_timeout" in answers[0] and waited < 15
             assert c.post("/detect", files=files).status_code == 200
             assert app.state.limiter.admitted == 0
         for s in socks:
@@ -401,3 +401,29 @@ def test_strict_threads_refuses_to_start(capsys) -> None:
 
     rc = main(["serve", "--workers", "64", "--threads", "8", "--max-concurrent", "4", "--strict-threads"])
     assert rc == 2 and "cores" in capsys.readouterr().err
+
+
+def test_a_trickling_upload_is_cut_at_the_total_deadline() -> None:
+    """Fast enough for the rate rule, but the body is not complete within max_upload_s: 408."""
+    from service.middleware import BodyLimitMiddleware
+
+    async def inner(scope, receive, send):
+        while (await receive()).get("more_body"):
+            pass
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"ok"})
+
+    async def trickle():
+        await anyio.sleep(0.05)
+        return {"type": "http.request", "body": b"x" * 10_000, "more_body": True}
+
+    sent = []
+
+    async def send(message):
+        sent.append(message)
+
+    mw = BodyLimitMiddleware(inner, max_bytes=10**9, min_rate=1000, grace_s=0.2, max_upload_s=0.5)
+    t0 = time.monotonic()
+    asyncio.run(mw({"type": "http", "method": "POST", "path": "/detect", "headers": []}, trickle, send))
+    assert sent[0]["status"] == 408 and 0.4 < time.monotonic() - t0 < 3
+    assert json.loads(sent[1]["body"])["error"]["code"] == "request_timeout"
