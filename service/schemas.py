@@ -122,7 +122,8 @@ class ModelDocument(BaseModel):
 
 ERROR_RESPONSES = {
     400: {"model": ErrorResponse, "description": "an upload is not a decodable PNG/JPEG or is empty"},
-    413: {"model": ErrorResponse, "description": "body, image byte or pixel limit exceeded"},
+    408: {"model": ErrorResponse, "description": "the upload was slower than the minimum rate or too long"},
+    413: {"model": ErrorResponse, "description": "body, image, scan, calibration or memory limit exceeded"},
     415: {"model": ErrorResponse, "description": "not multipart/form-data, or a part is not an image"},
     422: {"model": ErrorResponse, "description": "missing/invalid field or calibration, size mismatch"},
     503: {"model": ErrorResponse, "description": "model not loaded yet, or saturated (see Retry-After)"},
