@@ -26,6 +26,7 @@ from geometry.boxes3d import matrix_from_ry
 from geometry.estimator import camera_offsets
 from geometry.errors import ShapeError
 from geometry.shapes import check_shape
+from geometry.surface_alignment import FrontSurfaceOptions, front_surface_depth
 
 # Rows converted above and below the left pixels used: covers the right view's row offset.
 _ROW_MARGIN = 6
@@ -40,7 +41,9 @@ class AlignmentOptions:
     pixels per object (a regular grid with a per-object stride covers the whole valid region);
     min_pixels: fewer valid pixels than this and the object keeps its coarse depth;
     min_depth_m: candidates that would put any pixel nearer than this are skipped;
-    subpixel: "parabola" (refine between fine steps) or "none"."""
+    subpixel: "parabola" (refine between fine steps) or "none";
+    surface: "box" (the paper: the SSD depth, every pixel on the box) or "front" (then the
+    front-surface refinement of :mod:`geometry.surface_alignment`, with ``front``)."""
 
     coarse_count: int = 50
     coarse_step_m: float = 0.5
@@ -53,6 +56,8 @@ class AlignmentOptions:
     edge_margin_px: float = 1.5
     min_incidence_cos: float = 0.2
     coarse_pixel_stride: int = 3
+    surface: str = "front"
+    front: FrontSurfaceOptions = FrontSurfaceOptions()
 
 
 @dataclass(frozen=True)
@@ -365,6 +370,11 @@ def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedSt
     if enough.any():
         sel = np.flatnonzero(enough)
         d, c = search_depth(left_img, right_img, uv[sel], dz[sel], hit[sel], start[sel], stereo, options)
+        if options.surface == "front":
+            d = np.where(np.isfinite(c), front_surface_depth(left_rgb, right_rgb, uv[sel], dz[sel], hit[sel], d,
+                                                             stereo, options.front).depth_m, d)
+        elif options.surface != "box":
+            raise ValueError(f"unknown surface model {options.surface!r}")
         depth[sel] = d
         cost[sel] = c
     aligned = enough & np.isfinite(cost)

@@ -109,9 +109,11 @@ def test_subpixel_step_is_not_quantised(scene_frame) -> None:
     boxes = boxes_of(stereo, LOC, HWL, RY)
     start = LOC[:, 2] + 3.07
     kw = dict(z_start_m=start)
-    para = align_boxes(frame.left, frame.right, stereo, LOC, HWL, RY, boxes, boxes[:, [0, 2]], **kw)
+    # the SSD search alone (the front-surface step would move the result off the grid anyway)
+    para = align_boxes(frame.left, frame.right, stereo, LOC, HWL, RY, boxes, boxes[:, [0, 2]],
+                       options=AlignmentOptions(surface="box"), **kw)
     grid = align_boxes(frame.left, frame.right, stereo, LOC, HWL, RY, boxes, boxes[:, [0, 2]],
-                       options=AlignmentOptions(subpixel="none"), **kw)
+                       options=AlignmentOptions(subpixel="none", surface="box"), **kw)
     steps = (grid.depth_m - start) / 0.05
     np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)  # on the 5 cm grid
     off_grid = np.abs((para.depth_m - start) / 0.05 - np.round((para.depth_m - start) / 0.05))
@@ -140,3 +142,31 @@ def test_bad_images_raise(scene_frame) -> None:
         align_boxes(frame.left, frame.right[:-1], settings.stereo, LOC, HWL, RY, boxes, boxes[:, [0, 2]])
     with pytest.raises(ShapeError):
         align_boxes(frame.left[..., 0], frame.right, settings.stereo, LOC, HWL, RY, boxes, boxes[:, [0, 2]])
+
+
+@pytest.fixture(scope="module")
+def car_frame():
+    """The same four objects as car bodies (rounded, recessed, wheels, specular paint)."""
+    settings = synth.SynthSettings()
+    return synth.render_scene(synth.Scene.from_boxes(LOC, HWL, RY, seed=3), settings), settings
+
+
+def test_car_bodies_bias_the_paper_alignment_deep_and_the_front_surface_fixes_it(car_frame) -> None:
+    frame, settings = car_frame
+    stereo = settings.stereo
+    boxes = boxes_of(stereo, LOC, HWL, RY)
+    errs = {}
+    for surface in ("box", "front"):
+        res = []
+        for offset in (3.07, -3.07):
+            r = align_boxes(frame.left, frame.right, stereo, LOC, HWL, RY, boxes, boxes[:, [0, 2]],
+                            z_start_m=LOC[:, 2] + offset, options=AlignmentOptions(surface=surface))
+            assert r.aligned.all()
+            res.append(r.depth_m - LOC[:, 2])
+        errs[surface] = np.array(res)
+    print("\nbox:", errs["box"].round(3), "\nfront:", errs["front"].round(3))
+    # the paper's model: the box face sits at a typical pixel's depth, behind the car's front
+    assert np.all(errs["box"][:, :2] > 0.04), errs["box"]
+    # the front surface: the near cars' errors shrink by at least a quarter, none worse than 0.4 m
+    assert np.all(np.abs(errs["front"][:, :2]) < 0.75 * errs["box"][:, :2]), errs
+    assert np.abs(errs["front"]).max() < 0.4

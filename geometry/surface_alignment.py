@@ -1,0 +1,191 @@
+"""Front-surface refinement of the dense alignment: real cars are not their boxes.
+
+The paper's alignment puts every pixel of the valid region on the coarse 3D box's surface and
+minimises the SSD over the box depth. A real car's visible surface lies behind its tight box
+almost everywhere (rounded corners, a receding lower bumper, sloped hood and trunk, wheels set in,
+the road under the car): the SSD minimum is where the box face sits at a typical pixel's depth,
+i.e. too deep by the median recess. The tight box's faces touch the car's *nearest* points.
+
+So, starting from the SSD depth ``z0``:
+
+1. every pixel of the region gets its own depth: the box depth at which a small patch around it
+   matches best (zero-mean NCC on grey values, candidates evenly spaced in disparity around
+   ``z0``, a parabola through the best three);
+2. pixels are kept only where that depth is trustworthy: a textured left patch, a clear NCC peak
+   inside the searched range, and an estimate that disagrees with the box model by no more than
+   the range (pixel selection by per-pixel disparity consistency);
+3. the box depth is a low quantile of the kept pixels' box depths: the box face goes to the
+   front part of the visible surface instead of its median (a pixel behind the face says "the box
+   is at most this deep"; noise spreads the estimates both ways, so not their minimum).
+
+Arrays: N objects, P pixels (the valid region's grid), K candidates, S patch pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from geometry.calib import RectifiedStereo
+from geometry.estimator import camera_offsets
+
+
+@dataclass(frozen=True)
+class FrontSurfaceOptions:
+    """max_forward_m / max_back_m / candidates: the depths searched around the SSD depth; patch_radius:
+    patches are (2r+1)^2 pixels; min_texture: grey standard deviation a left patch needs;
+    min_ncc: the best match must correlate at least this well; quantile: of the kept pixels' box
+    depths; min_pixels: fewer kept pixels and the SSD depth stays."""
+
+    max_forward_m: float = 1.0
+    max_back_m: float = 1.0
+    candidates: int = 33
+    patch_radius: int = 2
+    min_texture: float = 3.0
+    min_ncc: float = 0.6
+    quantile: float = 0.25
+    cells: tuple[int, int] = (6, 4)
+    min_pixels: int = 5
+    min_cells: int = 3
+    max_pixels: int = 300
+
+
+@dataclass(frozen=True)
+class FrontSurfaceResult:
+    """depth_m: (N,) refined box depth (``z0`` where not refined); refined: (N,) bool;
+    n_pixels: (N,) cells kept; pixel_depth_m: (N, C) each cell's box depth (NaN where not kept;
+    cells row-major, ``cells[0]`` per row)."""
+
+    depth_m: np.ndarray
+    refined: np.ndarray
+    n_pixels: np.ndarray
+    pixel_depth_m: np.ndarray
+
+
+def grey_rows(rgb: np.ndarray, rows: tuple[int, int]) -> tuple[np.ndarray, int]:
+    """Rows ``rows[0] .. rows[1] - 1`` (clipped) of an RGB image as float32 grey, and the first row."""
+    h = rgb.shape[0]
+    r0, r1 = max(int(rows[0]), 0), min(int(rows[1]), h)
+    r1 = max(r1, min(r0 + 2, h))
+    return np.ascontiguousarray(rgb[r0:r1].astype(np.float32).mean(axis=2)), r0
+
+
+def _sample(grey: np.ndarray, row0: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a grey row image at full-image positions (u, v of equal shapes; remap maps
+    are 2D with sides < 32767, so the samples go in rows of as many trailing axes as fit)."""
+    shape = u.shape
+    cols = 1
+    for size in shape[::-1]:
+        if cols * size >= 32767:
+            break
+        cols *= size
+    map_u = np.asarray(u, dtype=np.float32).reshape(-1, cols)
+    map_v = (np.asarray(v, dtype=np.float32) - np.float32(row0)).reshape(-1, cols)
+    out = np.empty(map_u.shape, dtype=np.float32)
+    for r0 in range(0, map_u.shape[0], 32000):  # a few calls at most
+        out[r0:r0 + 32000] = cv2.remap(grey, map_u[r0:r0 + 32000], map_v[r0:r0 + 32000],
+                                       interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(shape)
+
+
+def _zero_mean(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x = x - x.mean(axis=-1, keepdims=True)
+    return x, np.sqrt(np.einsum("...s,...s->...", x, x))
+
+
+def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.ndarray, dz_m: np.ndarray,
+                        mask: np.ndarray, z0_m: np.ndarray, stereo: RectifiedStereo,
+                        options: FrontSurfaceOptions = FrontSurfaceOptions()) -> FrontSurfaceResult:
+    """Refine N box depths ``z0_m`` (N,) to the front of the visible surface.
+
+    uv_px: (N, P, 2) left pixels of the valid region; dz_m: (N, P) their depth offsets from the
+    box (the box's own shape); mask: (N, P) bool, pixels in use.
+    """
+    # every stride-th pixel of the region's grid: the cells average their pixels' NCC curves, so a
+    # third of a 600-pixel grid gives the same depths at a third of the cost
+    stride = max(1, -(-mask.shape[1] // max(int(options.max_pixels), 1)))
+    uv_px, dz_m, mask = uv_px[:, ::stride], dz_m[:, ::stride], mask[:, ::stride]
+    n, p = mask.shape
+    z0 = np.asarray(z0_m, dtype=np.float64)
+    out_depth = z0.copy()
+    pixel_depth = np.full((n, p), np.nan)
+    if n == 0 or not mask.any():
+        return FrontSurfaceResult(out_depth, np.zeros(n, bool), np.zeros(n, np.int64), pixel_depth)
+    left, right = camera_offsets(stereo)
+    fb = stereo.fx * stereo.baseline_m
+    r = int(options.patch_radius)
+    du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)))
+    v_used = uv_px[..., 1][mask]
+    rows = (int(v_used.min()) - r - 8, int(v_used.max()) + r + 9)
+    grey_l, row0 = grey_rows(left_rgb, rows)
+    grey_r, _ = grey_rows(right_rgb, rows)
+
+    # candidates: evenly spaced in disparity (the box centre's) from max_back_m behind the SSD depth
+    # to max_forward_m in front of it: the SSD depth is too deep by about the median recess, never
+    # by metres, so a match further away is another surface (an occluder, the background)
+    k = options.candidates
+    z_far = z0 + options.max_back_m
+    z_near = np.maximum(z0 - options.max_forward_m, 0.5 * z0)
+    disp = fb / z_far[:, None] + (fb / z_near - fb / z_far)[:, None] * np.linspace(0.0, 1.0, k)[None, :]
+    z_cand = fb / disp                                                       # (N, K)
+
+    f32 = np.float32
+    u = uv_px[..., 0].astype(f32)
+    v = uv_px[..., 1].astype(f32)
+    lpatch = _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)   # (N, P, S)
+    lz, lnorm = _zero_mean(lpatch)
+    texture = lnorm / np.sqrt(f32(du.size))
+    # the left ray of each pixel, put at depth z_cand + dz and projected with the full P3
+    dz = np.where(mask, dz_m, 0.0).astype(f32)
+    z_pix = z_cand.astype(f32)[:, :, None] + dz[:, None, :]                  # (N, K, P)
+    un = ((u - f32(left.cx)) / f32(left.fx))[:, None, :]
+    vn = ((v - f32(left.cy)) / f32(left.fy))[:, None, :]
+    zl = z_pix + f32(left.offset[2])
+    inv_zr = f32(1.0) / (z_pix + f32(right.offset[2]))
+    u_r = (un * zl + f32(right.offset[0] - left.offset[0])) * (inv_zr * f32(right.fx)) + f32(right.cx)
+    v_r = (vn * zl + f32(right.offset[1] - left.offset[1])) * (inv_zr * f32(right.fy)) + f32(right.cy)
+    rpatch = _sample(grey_r, row0, u_r[..., None] + du, v_r[..., None] + dv)  # (N, K, P, S)
+    rz, rnorm = _zero_mean(rpatch)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ncc = np.einsum("nkps,nps->nkp", rz, lz) / (rnorm * lnorm[:, None, :])
+    ncc = np.where(np.isfinite(ncc), ncc, -1.0)
+    inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
+    ncc = np.where(inside, ncc, -1.0)
+
+    textured = mask & (texture >= options.min_texture)
+    # cells: the region cut into a grid; each cell's NCC curve is the mean of its textured pixels'
+    # (a per-pixel match is too noisy at 20 m and beyond: 0.3 px is 0.7 m at 30 m)
+    ncols, nrows = options.cells
+    big = 1e9
+    u_lo = np.min(np.where(mask, u, big), axis=1, keepdims=True)
+    u_hi = np.max(np.where(mask, u, -big), axis=1, keepdims=True)
+    v_lo = np.min(np.where(mask, v, big), axis=1, keepdims=True)
+    v_hi = np.max(np.where(mask, v, -big), axis=1, keepdims=True)
+    cu = np.clip(((u - u_lo) / np.maximum(u_hi - u_lo + 1, 1) * ncols).astype(np.int64), 0, ncols - 1)
+    cv = np.clip(((v - v_lo) / np.maximum(v_hi - v_lo + 1, 1) * nrows).astype(np.int64), 0, nrows - 1)
+    cell = cv * ncols + cu
+    onehot = (cell[..., None] == np.arange(ncols * nrows)) & textured[..., None]   # (N, P, C)
+    count = onehot.sum(axis=1)                                                       # (N, C)
+    curve = np.einsum("nkp,npc->nkc", ncc, onehot.astype(np.float32)) / np.maximum(count, 1)[:, None, :]
+    best = curve.argmax(axis=1)                                                      # (N, C)
+    take = lambda a, j: np.take_along_axis(a, j[:, None, :], axis=1)[:, 0, :]  # noqa: E731
+    c0 = take(curve, best)
+    interior = (best > 0) & (best < k - 1)
+    cm = take(curve, np.clip(best - 1, 0, k - 1))
+    cp = take(curve, np.clip(best + 1, 0, k - 1))
+    denom = cm - 2.0 * c0 + cp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(denom < 0, 0.5 * (cm - cp) / denom, 0.0)
+    off = np.clip(np.where(np.isfinite(off), off, 0.0), -0.5, 0.5)
+    step = disp[:, 1:2] - disp[:, 0:1]
+    disp_px = np.take_along_axis(disp, best, axis=1) + off * step
+    keep = (count >= options.min_pixels) & interior & (c0 >= options.min_ncc)
+    pixel_depth = np.where(keep, fb / np.maximum(disp_px, 1e-6), np.nan)   # per cell
+    n_kept = keep.sum(axis=1)
+    refined = n_kept >= options.min_cells
+    with np.errstate(all="ignore"):
+        q = np.nanquantile(np.where(refined[:, None], pixel_depth, 0.0), options.quantile, axis=1)
+    out_depth = np.where(refined, q, z0)
+    return FrontSurfaceResult(out_depth, refined, n_kept, pixel_depth)
