@@ -57,6 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian noise (px) on box edges and keypoints")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and of the offset signs")
     p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames of the split")
+    p.add_argument("--surface", choices=("front", "box"), default="front",
+                   help="the alignment's surface model: front (default) or box (the paper's SSD alone)")
     p.add_argument("--json", default=None, help="write the results as JSON to this path")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -260,7 +262,7 @@ def _fmt(v: float | None, spec: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     result = run_oracle(args.data, args.split, args.depth_offset, args.noise_px, args.seed, args.max_frames,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, alignment_options=AlignmentOptions(surface=args.surface))
     print(f"oracle: {result['objects']} cars, depth offset {args.depth_offset} m, noise {args.noise_px} px")
     print(f"{'range m':>9} {'n':>5} {'coarse|dz|':>10} {'aligned|dz|':>11} {'rect|dz|':>9} {'disp px':>8} {'IoU3d':>6}")
     for b in [*result["buckets"], {**result["overall"], "range_m": ["all", ""]}]:

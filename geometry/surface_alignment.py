@@ -8,17 +8,20 @@ i.e. too deep by the median recess. The tight box's faces touch the car's *neare
 
 So, starting from the SSD depth ``z0``:
 
-1. every pixel of the region gets its own depth: the box depth at which a small patch around it
-   matches best (zero-mean NCC on grey values, candidates evenly spaced in disparity around
-   ``z0``, a parabola through the best three);
-2. pixels are kept only where that depth is trustworthy: a textured left patch, a clear NCC peak
-   inside the searched range, and an estimate that disagrees with the box model by no more than
-   the range (pixel selection by per-pixel disparity consistency);
-3. the box depth is a low quantile of the kept pixels' box depths: the box face goes to the
-   front part of the visible surface instead of its median (a pixel behind the face says "the box
-   is at most this deep"; noise spreads the estimates both ways, so not their minimum).
+1. candidate box depths evenly spaced in disparity within 1 m either side of ``z0``; every pixel
+   of the region (every 2nd of a 600-pixel grid) scores each by the zero-mean NCC of a 5 x 5 grey
+   patch warped like the SSD's pixels (robust to the gain and specular differences of the views);
+2. the region is cut into 6 x 4 cells; a cell's curve is the mean NCC of its textured pixels (a
+   single pixel's match is too noisy at range), and the cell's depth the parabola vertex through
+   its best three candidates;
+3. a cell counts only with enough textured pixels, a clear peak (NCC >= 0.6) and that peak inside
+   the searched window: cells that disagree with the box model by more than the window (an
+   occluder, the background) or match nothing are dropped;
+4. the box depth is a low quantile (25 %) of the cells' depths: the box face goes to the front
+   part of the visible surface instead of its median (noise spreads the cells both ways, so not
+   their minimum).
 
-Arrays: N objects, P pixels (the valid region's grid), K candidates, S patch pixels.
+Arrays: N objects, P pixels (the valid region's grid), K candidates, S patch pixels, C cells.
 """
 
 from __future__ import annotations
@@ -36,12 +39,13 @@ from geometry.estimator import camera_offsets
 class FrontSurfaceOptions:
     """max_forward_m / max_back_m / candidates: the depths searched around the SSD depth; patch_radius:
     patches are (2r+1)^2 pixels; min_texture: grey standard deviation a left patch needs;
-    min_ncc: the best match must correlate at least this well; quantile: of the kept pixels' box
-    depths; min_pixels: fewer kept pixels and the SSD depth stays."""
+    min_ncc: a cell's peak must correlate at least this well; quantile: of the kept cells' depths;
+    cells: (columns, rows) of the region's grid; min_pixels: textured pixels a cell needs;
+    min_cells: fewer kept cells and the SSD depth stays; max_pixels: pixels scored per object."""
 
     max_forward_m: float = 1.0
     max_back_m: float = 1.0
-    candidates: int = 33
+    candidates: int = 21
     patch_radius: int = 2
     min_texture: float = 3.0
     min_ncc: float = 0.6
@@ -55,13 +59,13 @@ class FrontSurfaceOptions:
 @dataclass(frozen=True)
 class FrontSurfaceResult:
     """depth_m: (N,) refined box depth (``z0`` where not refined); refined: (N,) bool;
-    n_pixels: (N,) cells kept; pixel_depth_m: (N, C) each cell's box depth (NaN where not kept;
+    n_cells: (N,) cells kept; cell_depth_m: (N, C) each cell's box depth (NaN where not kept;
     cells row-major, ``cells[0]`` per row)."""
 
     depth_m: np.ndarray
     refined: np.ndarray
-    n_pixels: np.ndarray
-    pixel_depth_m: np.ndarray
+    n_cells: np.ndarray
+    cell_depth_m: np.ndarray
 
 
 def grey_rows(rgb: np.ndarray, rows: tuple[int, int]) -> tuple[np.ndarray, int]:
@@ -107,12 +111,12 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     # third of a 600-pixel grid gives the same depths at a third of the cost
     stride = max(1, -(-mask.shape[1] // max(int(options.max_pixels), 1)))
     uv_px, dz_m, mask = uv_px[:, ::stride], dz_m[:, ::stride], mask[:, ::stride]
-    n, p = mask.shape
+    n = mask.shape[0]
     z0 = np.asarray(z0_m, dtype=np.float64)
-    out_depth = z0.copy()
-    pixel_depth = np.full((n, p), np.nan)
+    ncols, nrows = options.cells
     if n == 0 or not mask.any():
-        return FrontSurfaceResult(out_depth, np.zeros(n, bool), np.zeros(n, np.int64), pixel_depth)
+        return FrontSurfaceResult(z0.copy(), np.zeros(n, bool), np.zeros(n, np.int64),
+                                  np.full((n, ncols * nrows), np.nan))
     left, right = camera_offsets(stereo)
     fb = stereo.fx * stereo.baseline_m
     r = int(options.patch_radius)
@@ -146,18 +150,19 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     inv_zr = f32(1.0) / (z_pix + f32(right.offset[2]))
     u_r = (un * zl + f32(right.offset[0] - left.offset[0])) * (inv_zr * f32(right.fx)) + f32(right.cx)
     v_r = (vn * zl + f32(right.offset[1] - left.offset[1])) * (inv_zr * f32(right.fy)) + f32(right.cy)
-    rpatch = _sample(grey_r, row0, u_r[..., None] + du, v_r[..., None] + dv)  # (N, K, P, S)
-    rz, rnorm = _zero_mean(rpatch)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ncc = np.einsum("nkps,nps->nkp", rz, lz) / (rnorm * lnorm[:, None, :])
-    ncc = np.where(np.isfinite(ncc), ncc, -1.0)
     inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
-    ncc = np.where(inside, ncc, -1.0)
+    rpatch = _sample(grey_r, row0, u_r[..., None] + du, v_r[..., None] + dv)  # (N, K, P, S)
+    # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))
+    s = f32(du.size)
+    r_sum = rpatch.sum(axis=-1)
+    r_var = np.einsum("nkps,nkps->nkp", rpatch, rpatch) - r_sum * r_sum / s
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ncc = np.einsum("nkps,nps->nkp", rpatch, lz) / (np.sqrt(np.maximum(r_var, 0)) * lnorm[:, None, :])
+    ncc = np.where(np.isfinite(ncc) & inside, ncc, -1.0)
 
     textured = mask & (texture >= options.min_texture)
     # cells: the region cut into a grid; each cell's NCC curve is the mean of its textured pixels'
     # (a per-pixel match is too noisy at 20 m and beyond: 0.3 px is 0.7 m at 30 m)
-    ncols, nrows = options.cells
     big = 1e9
     u_lo = np.min(np.where(mask, u, big), axis=1, keepdims=True)
     u_hi = np.max(np.where(mask, u, -big), axis=1, keepdims=True)
@@ -182,10 +187,9 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     step = disp[:, 1:2] - disp[:, 0:1]
     disp_px = np.take_along_axis(disp, best, axis=1) + off * step
     keep = (count >= options.min_pixels) & interior & (c0 >= options.min_ncc)
-    pixel_depth = np.where(keep, fb / np.maximum(disp_px, 1e-6), np.nan)   # per cell
+    cell_depth = np.where(keep, fb / np.maximum(disp_px, 1e-6), np.nan)
     n_kept = keep.sum(axis=1)
     refined = n_kept >= options.min_cells
     with np.errstate(all="ignore"):
-        q = np.nanquantile(np.where(refined[:, None], pixel_depth, 0.0), options.quantile, axis=1)
-    out_depth = np.where(refined, q, z0)
-    return FrontSurfaceResult(out_depth, refined, n_kept, pixel_depth)
+        q = np.nanquantile(np.where(refined[:, None], cell_depth, 0.0), options.quantile, axis=1)
+    return FrontSurfaceResult(np.where(refined, q, z0), refined, n_kept, cell_depth)

@@ -167,6 +167,24 @@ def test_car_bodies_bias_the_paper_alignment_deep_and_the_front_surface_fixes_it
     print("\nbox:", errs["box"].round(3), "\nfront:", errs["front"].round(3))
     # the paper's model: the box face sits at a typical pixel's depth, behind the car's front
     assert np.all(errs["box"][:, :2] > 0.04), errs["box"]
-    # the front surface: the near cars' errors shrink by at least a quarter, none worse than 0.4 m
-    assert np.all(np.abs(errs["front"][:, :2]) < 0.75 * errs["box"][:, :2]), errs
+    # the front surface: each near car's error shrinks, together by at least 30 %; none worse than 0.4 m
+    near_front, near_box = np.abs(errs["front"][:, :2]), errs["box"][:, :2]
+    assert np.all(near_front < near_box) and near_front.sum() < 0.7 * near_box.sum(), errs
     assert np.abs(errs["front"]).max() < 0.4
+
+
+def test_front_surface_on_exact_boxes_finds_the_face_and_leaves_what_it_cannot_refine(scene_frame) -> None:
+    from geometry.surface_alignment import front_surface_depth
+
+    frame, settings = scene_frame
+    stereo = settings.stereo
+    boxes = boxes_of(stereo, LOC, HWL, RY)
+    uv, mask = valid_region_pixels(boxes, boxes[:, [0, 2]], (settings.width, settings.height), 600)
+    depth, hit = ray_box_depth(uv, mask, stereo, LOC, HWL, RY, 1.5, 0.2)
+    dz = np.where(hit, depth - LOC[:, 2:3], 0.0)
+    z0 = LOC[:, 2] + np.array([0.3, -0.3, 0.3, -0.3])
+    res = front_surface_depth(frame.left, frame.right, uv, dz, hit, z0, stereo)
+    # on a box every pixel is on the face: the refinement goes back to it from 0.3 m off
+    assert res.refined[:2].all() and np.abs(res.depth_m[:2] - LOC[:2, 2]).max() < 0.05, res.depth_m - LOC[:, 2]
+    none = front_surface_depth(frame.left, frame.right, uv, dz, np.zeros_like(hit), z0, stereo)
+    assert not none.refined.any() and np.array_equal(none.depth_m, z0)
