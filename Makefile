@@ -7,6 +7,10 @@ HOST   ?= 127.0.0.1
 PORT   ?= 8000
 # pytest-xdist workers; CI machines have 2 cores.
 JOBS   ?= 2
+# PyTorch wheel index for the dev install, e.g. https://download.pytorch.org/whl/cpu: PyPI's
+# Linux torch wheel is the CUDA build (several GB of CUDA libraries the CPU tests never load).
+# Empty (the default): torch comes from the ordinary index like every other dependency.
+TORCH_INDEX ?=
 
 .PHONY: serve test test-docker test-browser test-ray test-k8s bench clean install-serve install-dev install-ray
 
@@ -18,6 +22,7 @@ $(VENV)/.serve-installed: pyproject.toml | $(VENV)/bin/python
 	touch $@
 
 $(VENV)/.dev-installed: pyproject.toml | $(VENV)/bin/python
+	$(if $(TORCH_INDEX),$(PIP) install --index-url $(TORCH_INDEX) "$$(sed -n 's/^ *"\(torch==[^"]*\)".*/\1/p' pyproject.toml)")
 	$(PIP) install -e ".[dev]"
 	touch $@ $(VENV)/.serve-installed
 
