@@ -9,11 +9,14 @@ step is what ``stereo-rcnn train`` does per iteration: the next batch from the `
 Variants:
 
 - ``base-fp32``: the training step of another revision of this repository (``--baseline REV``,
-  default ``main``, i.e. what is merged today), exported with ``git archive`` into build/bench/;
-- ``fp32``, ``bf16``: this tree's :func:`model.train.train_step` at each ``--precision``.
+  default the last revision before the training speed-ups), exported with ``git archive`` into build/bench/;
+- ``fp32``, ``bf16``: this tree's :func:`model.train.train_step` at each ``--precision`` (with the
+  model ``channels_last`` as ``train`` holds it).
 
 Reports the median and p95 step time per variant, it/s and the ratio of the medians against
-``base-fp32`` (and ``bf16`` against ``fp32``).
+``base-fp32`` (and ``bf16`` against ``fp32``), for the wall clock and for the worker's process
+CPU time: on a machine loaded beyond its cores the wall clock mostly measures the waiting, the CPU
+time what a step costs (one thread: it is the step's compute).
 
     python bench/bench_train.py [--rounds 12] [--warmup 3] [--threads 1] [--baseline REV]
         [--variants base-fp32 fp32 bf16] [--frames 4] [--json OUT]
@@ -36,6 +39,8 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 VARIANTS = ("base-fp32", "fp32", "bf16")
+# the last revision before bf16 training, the blocked NMS and channels_last: "today's fp32 step"
+BASELINE = "0fa3d49"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -65,9 +70,13 @@ def _worker(tree: str, data: str, precision: str, threads: int, seed: int) -> No
     uncertainty = UncertaintyWeighting(LOSS_NAMES)
     opt = train_mod.make_optimizer(cfg, model, uncertainty)
     gen = torch.Generator().manual_seed(seed)
-    new_api = hasattr(train_mod, "train_step")
-    if new_api and precision != "fp32":
-        train_mod.fp32_head_outputs(model)
+    new_api = hasattr(train_mod, "TrainingObjective")
+    if new_api:  # what train() does before its loop
+        model.to(memory_format=torch.channels_last)
+        if precision != "fp32":
+            train_mod.fp32_head_outputs(model)
+        objective = train_mod.TrainingObjective(model, uncertainty, precision)
+        opt = train_mod.make_optimizer(cfg, model, uncertainty)
 
     def batches():
         while True:
@@ -75,12 +84,12 @@ def _worker(tree: str, data: str, precision: str, threads: int, seed: int) -> No
 
     it = batches()
 
-    def step() -> float:
-        t0 = time.perf_counter()
+    def step() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
         left, right, targets, _ = next(it)
         if new_api:
-            train_mod.train_step(model, uncertainty, opt, left, right, targets, gen, precision=precision,
-                                 grad_clip=cfg.grad_clip, clip_params=model.parameters())
+            train_mod.train_step(objective, opt, left, right, targets, gen, grad_clip=cfg.grad_clip,
+                                 clip_params=model.parameters())
         else:  # the loop body of a revision before train_step existed (fp32 only)
             _, losses = model(left, right, targets, gen)
             total, _ = uncertainty(losses)
@@ -88,12 +97,13 @@ def _worker(tree: str, data: str, precision: str, threads: int, seed: int) -> No
             total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
-        return (time.perf_counter() - t0) * 1e3
+        return (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
 
-    print(json.dumps({"ready": True, "train_step": new_api}), flush=True)
+    print(json.dumps({"ready": True, "objective": new_api}), flush=True)
     for line in sys.stdin:
         n = int(line.strip() or 1)
-        print(json.dumps({"ms": [step() for _ in range(n)]}), flush=True)
+        wall, cpu = zip(*[step() for _ in range(n)])
+        print(json.dumps({"ms": wall, "cpu_ms": cpu}), flush=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -130,10 +140,12 @@ class _Worker:
             raise RuntimeError(f"worker {self.name} died (exit {self.proc.wait()})")
         return json.loads(line)
 
-    def steps(self, n: int) -> list[float]:
+    def steps(self, n: int) -> tuple[list[float], list[float]]:
+        """Wall and process-CPU milliseconds of ``n`` steps."""
         self.proc.stdin.write(f"{n}\n")
         self.proc.stdin.flush()
-        return self._read()["ms"]
+        reply = self._read()
+        return reply["ms"], reply["cpu_ms"]
 
     def close(self) -> None:
         self.proc.stdin.close()
@@ -145,7 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--rounds", type=int, default=12, help="timed steps per variant (alternated)")
     ap.add_argument("--warmup", type=int, default=3, help="untimed steps per variant first")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--baseline", default="main", help="git revision of the base-fp32 variant")
+    ap.add_argument("--baseline", default=BASELINE, help=f"git revision of the base-fp32 variant (default {BASELINE})")
     ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     ap.add_argument("--frames", type=int, default=4, help="synthetic 1242x375 frames to cycle through")
     ap.add_argument("--seed", type=int, default=0)
@@ -164,28 +176,35 @@ def main(argv: list[str] | None = None) -> dict:
         for w in workers.values():
             w.steps(args.warmup)
         times: dict[str, list[float]] = {n: [] for n in workers}
+        cpu: dict[str, list[float]] = {n: [] for n in workers}
         for _ in tqdm(range(args.rounds), desc="rounds", unit="round"):
             for name, w in workers.items():
-                times[name] += w.steps(1)
+                wall_ms, cpu_ms = w.steps(1)
+                times[name] += wall_ms
+                cpu[name] += cpu_ms
     finally:
         for w in workers.values():
             w.close()
     result = {"machine": machine, "load_average_end": common.load_average(), "rounds": args.rounds,
               "baseline": args.baseline, "variants": {}}
     for name, ms in times.items():
-        p = common.percentiles(ms)
-        result["variants"][name] = {**p, "it_per_s": 1e3 / p["p50"], "ms": [round(x, 1) for x in ms]}
-    med = {n: v["p50"] for n, v in result["variants"].items()}
+        p, c = common.percentiles(ms), common.percentiles(cpu[name])
+        result["variants"][name] = {**p, "it_per_s": 1e3 / p["p50"], "cpu_p50": c["p50"],
+                                    "cpu_it_per_s": 1e3 / c["p50"], "ms": [round(x, 1) for x in ms],
+                                    "cpu_ms": [round(x, 1) for x in cpu[name]]}
     ratios = {}
-    if "base-fp32" in med:
-        ratios.update({f"{n} vs base-fp32": med["base-fp32"] / med[n] for n in med if n != "base-fp32"})
-    if "fp32" in med and "bf16" in med:
-        ratios["bf16 vs fp32"] = med["fp32"] / med["bf16"]
+    for key, label in (("p50", "wall"), ("cpu_p50", "cpu")):
+        med = {n: v[key] for n, v in result["variants"].items()}
+        if "base-fp32" in med:
+            ratios.update({f"{n} vs base-fp32 ({label})": med["base-fp32"] / med[n] for n in med if n != "base-fp32"})
+        if "fp32" in med and "bf16" in med:
+            ratios[f"bf16 vs fp32 ({label})"] = med["fp32"] / med["bf16"]
     result["speedup"] = ratios
     print(f"load average {machine['load_average']} -> {result['load_average_end']}, {args.threads} thread(s), "
           f"{args.rounds} alternated rounds")
     for name, v in result["variants"].items():
-        print(f"  {name:10s} median {v['p50']:7.1f} ms  p95 {v['p95']:7.1f} ms  {v['it_per_s']:.2f} it/s")
+        print(f"  {name:10s} wall median {v['p50']:7.1f} ms (p95 {v['p95']:7.1f}) {v['it_per_s']:.2f} it/s; "
+              f"CPU median {v['cpu_p50']:7.1f} ms {v['cpu_it_per_s']:.2f} it/s")
     for k, r in ratios.items():
         print(f"  speed-up {k}: {r:.2f}x")
     if args.json is not None:

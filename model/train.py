@@ -5,24 +5,30 @@ Python API: :func:`train` (the CLI is a thin wrapper). Output folder ``RUN``:
 - ``last.pt`` (written atomically every ``checkpoint_every`` iterations and at the end) and
   ``step_NNNNNNN.pt`` at each validation and at the end: ``torch.save`` dicts with ``model``,
   ``config`` (asdict + ``preset``), ``optimizer``, ``epoch``, ``step``, ``uncertainty``
-  (``{loss name: log-variance}``), ``metrics`` (the last validation result), as in docs/CONTRACTS.md ("Checkpoint");
+  (``{loss name: log-variance}``), ``metrics`` (the last validation result), ``run``
+  (``precision``, ``total_steps``, ``seed``), as in docs/CONTRACTS.md ("Checkpoint");
 - ``log.jsonl``: ``{"type": "train", "step", "epoch", "lr", "loss", <each loss>, "it_per_s"}``
-  lines and ``{"type": "val", "step", "epoch", "metrics": <geometry.kitti_eval JSON>}`` lines.
+  lines, ``{"type": "val", "step", "epoch", "metrics": <geometry.kitti_eval JSON>}`` lines and,
+  when a resume changes a setting, ``{"type": "resume", "step", "changes": {name: [old, new]}}``.
 
 Multi-GPU: run under ``torchrun`` (``WORLD_SIZE > 1``): the process group is initialised from the
-environment, each rank reads its share through a ``DistributedSampler``, rank 0 logs, validates
-and writes checkpoints.
+environment, each rank reads its share of each epoch (:class:`EpochSampler`), the network and the
+uncertainty weights are one DDP module (:class:`TrainingObjective`), rank 0 logs, validates and
+writes checkpoints while the other ranks wait at a barrier.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -60,8 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                   help="bf16: autocast forward with float32 master weights (default fp32)")
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
+                   help="bf16: autocast forward with float32 master weights (default fp32; on --resume "
+                        "the checkpoint's)")
     p.add_argument("--checkpoint-every", type=int, default=200, help="write last.pt every N iterations")
     p.add_argument("--log-every", type=int, default=10, help="log.jsonl line every N iterations")
 
@@ -93,7 +100,9 @@ def _distributed() -> tuple[int, int, int]:
     import torch.distributed as dist
 
     if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo", init_method="env://")
+        # ranks wait at a barrier while rank 0 validates: allow for a long validation
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo", init_method="env://",
+                                timeout=datetime.timedelta(hours=2))
     return dist.get_rank(), world, int(os.environ.get("LOCAL_RANK", "0"))
 
 
@@ -139,33 +148,86 @@ def lr_at(cfg: StereoRCNNConfig, step: int, total_steps: int, iters_per_epoch: i
 
 
 def save_checkpoint(path: Path, model: StereoRCNN, cfg: StereoRCNNConfig, optimizer: torch.optim.Optimizer,
-                    uncertainty: UncertaintyWeighting, epoch: int, step: int, metrics: dict) -> None:
-    """Write the checkpoint dict (docs/CONTRACTS.md) atomically (a temporary file, then ``os.replace``)."""
+                    uncertainty: UncertaintyWeighting, epoch: int, step: int, metrics: dict,
+                    run: dict | None = None) -> None:
+    """Write the checkpoint dict (docs/CONTRACTS.md) atomically (a temporary file, then ``os.replace``).
+    ``run``: the training options that are not in the config (``precision``, ``total_steps``,
+    ``seed``), which ``--resume`` compares against."""
     # NCHW tensors, as a model built by build_model holds them (training runs channels_last)
     state = {k: v.contiguous() for k, v in model.state_dict().items()}
     ckpt = {"model": state, "config": config_to_dict(cfg), "optimizer": optimizer.state_dict(),
-            "epoch": int(epoch), "step": int(step), "uncertainty": uncertainty.as_dict(), "metrics": metrics}
+            "epoch": int(epoch), "step": int(step), "uncertainty": uncertainty.as_dict(), "metrics": metrics,
+            "run": dict(run or {})}
     tmp = path.with_name(path.name + ".tmp")
     torch.save(ckpt, tmp)
     os.replace(tmp, path)
 
 
-def train_step(net: torch.nn.Module, uncertainty: UncertaintyWeighting, opt: torch.optim.Optimizer,
-               left: torch.Tensor, right: torch.Tensor, targets: list[dict[str, torch.Tensor]],
-               generator: torch.Generator | None, *, precision: str = "fp32", grad_clip: float = 0.0,
-               clip_params=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """One optimisation step; returns (total loss, losses), float32 whatever the precision.
+class EpochSampler(torch.utils.data.Sampler):
+    """This rank's share of a permutation drawn from ``(seed, epoch)`` alone, from a position on.
 
-    Only the network's forward runs under autocast: the losses, their uncertainty weighting and
-    the backward's seed stay float32, and the optimizer updates float32 weights."""
-    with autocast(precision, left.device.type):
-        _, losses = net(left, right, targets, generator)
-    losses = fp32_losses(losses)
-    total, _weights = uncertainty(losses)
+    The share is that of ``DistributedSampler`` (the permutation padded to a multiple of the world
+    size, every ``world``-th index from ``rank``); ``set_epoch(epoch, start)`` skips the first
+    ``start`` indices, so that a resumed run sees the frames the interrupted one would have seen."""
+
+    def __init__(self, size: int, seed: int, rank: int = 0, world: int = 1) -> None:
+        self.size, self.seed, self.rank, self.world = size, seed, rank, world
+        self.per_rank = math.ceil(size / world)
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = epoch, start
+
+    def _share(self) -> list[int]:
+        gen = torch.Generator().manual_seed(_step_seed(self.seed, self.epoch, -1))
+        perm = torch.randperm(self.size, generator=gen).tolist()
+        perm += perm[: self.per_rank * self.world - self.size]
+        return perm[self.rank::self.world]
+
+    def __iter__(self):
+        return iter(self._share()[self.start:])
+
+    def __len__(self) -> int:
+        return self.per_rank - self.start
+
+
+def _step_seed(seed: int, a: int, b: int) -> int:
+    """A 63-bit seed from three integers (numpy's SeedSequence: no collisions between nearby tuples)."""
+    return int(np.random.SeedSequence([seed & 0xFFFFFFFF, a + 1, b + 2]).generate_state(2, np.uint64)[0] >> 1)
+
+
+class TrainingObjective(torch.nn.Module):
+    """The network and its uncertainty weighting as one module: ``forward`` returns (total, losses),
+    float32 whatever the precision (only the network runs under autocast).
+
+    One module so that DistributedDataParallel all-reduces the log-variances' gradients along
+    with the network's; the two parts stay reachable as ``.model`` and ``.uncertainty``."""
+
+    def __init__(self, model: StereoRCNN, uncertainty: UncertaintyWeighting, precision: str = "fp32") -> None:
+        super().__init__()
+        self.model = model
+        self.uncertainty = uncertainty
+        self.precision = check_precision(precision)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, targets: list[dict[str, torch.Tensor]],
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        with autocast(self.precision, left.device.type):
+            _, losses = self.model(left, right, targets, generator)
+        losses = fp32_losses(losses)
+        total, _weights = self.uncertainty(losses)
+        return total, losses
+
+
+def train_step(objective: torch.nn.Module, opt: torch.optim.Optimizer, left: torch.Tensor, right: torch.Tensor,
+               targets: list[dict[str, torch.Tensor]], generator: torch.Generator | None, *,
+               grad_clip: float = 0.0, clip_params=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One optimisation step of a :class:`TrainingObjective` (or its DDP wrapper); returns
+    (total loss, losses). ``clip_params``: what ``grad_clip`` clips (default all parameters)."""
+    total, losses = objective(left, right, targets, generator)
     opt.zero_grad(set_to_none=True)
     total.backward()
     if grad_clip > 0:
-        torch.nn.utils.clip_grad_norm_(clip_params if clip_params is not None else net.parameters(), grad_clip)
+        torch.nn.utils.clip_grad_norm_(clip_params if clip_params is not None else objective.parameters(), grad_clip)
     opt.step()
     return total, losses
 
@@ -200,6 +262,42 @@ def _headline(metrics: dict) -> dict:
         return {}
 
 
+def resume_settings(ckpt: dict, where: Path, *, preset: str | StereoRCNNConfig, lr: float | None,
+                    batch_size: int | None, optimizer: str | None, flip: bool, precision: str | None,
+                    backbone_weights: str | Path | None) -> tuple[StereoRCNNConfig, str, dict]:
+    """The config and precision a resumed run trains with, and what changed ``{name: [old, new]}``.
+
+    Honoured: ``lr`` (the schedule's base), ``flip=False``, ``precision`` (master weights are
+    float32 either way). Refused (:class:`TrainError`): another preset, another batch size (the
+    stored step and epoch would count other iterations), another optimizer (its moments do not
+    carry over), ``backbone_weights`` (they would overwrite the trained backbone)."""
+    cfg = config_from_dict(ckpt["config"])
+    name = preset if isinstance(preset, str) else preset.name
+    if name != cfg.name:
+        raise TrainError(f"--resume: {where} was trained with preset {cfg.name!r}, not {name!r}")
+    if batch_size is not None and batch_size != cfg.batch_size:
+        raise TrainError(f"--resume: {where} was trained with --batch-size {cfg.batch_size}; another batch size "
+                         "would change what its step and epoch count (start a new run)")
+    if optimizer is not None and optimizer != cfg.optimizer:
+        raise TrainError(f"--resume: {where} was trained with --optimizer {cfg.optimizer}; "
+                         f"its state cannot continue as {optimizer} (start a new run)")
+    if backbone_weights is not None:
+        raise TrainError("--resume: --backbone-weights would overwrite the trained backbone (drop it)")
+    changes: dict[str, list] = {}
+    if lr is not None and lr != cfg.lr:
+        changes["lr"] = [cfg.lr, lr]
+    if not flip and cfg.flip:
+        changes["flip"] = [True, False]
+    if changes:
+        cfg = replace(cfg, **{k: v[1] for k, v in changes.items()})
+    # checkpoints written before --precision existed trained in float32
+    before = (ckpt.get("run") or {}).get("precision", "fp32")
+    precision = before if precision is None else precision
+    if precision != before:
+        changes["precision"] = [before, precision]
+    return cfg, precision, changes
+
+
 def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, iters: int | None = None,
           epochs: int | None = None, resume: bool = False, device: str | None = None,
           backbone_weights: str | Path | None = None, val_every: int | None = None,
@@ -207,13 +305,17 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
           val_limit: int | None = None, val_align: bool = False, lr: float | None = None,
           batch_size: int | None = None, optimizer: str | None = None, flip: bool = True,
           num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200, log_every: int = 10,
-          progress: bool = True, cache_images: bool = False, precision: str = "fp32") -> dict:
+          progress: bool = True, cache_images: bool = False, precision: str | None = None) -> dict:
     """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
     "it_per_s"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
     ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint.
     ``cache_images`` keeps the decoded training images in memory (small datasets only).
-    ``precision``: ``fp32`` or ``bf16`` (see :mod:`model.precision`)."""
-    check_precision(precision)
+    ``precision``: ``fp32`` or ``bf16`` (see :mod:`model.precision`; default fp32, on resume the
+    checkpoint's). On ``resume`` see :func:`resume_settings` for which options may change;
+    ``iters``/``epochs`` set the schedule's new length (an extended cosine), never below the
+    checkpoint's step."""
+    if precision is not None:
+        check_precision(precision)
     rank, world, local_rank = _distributed()
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -226,14 +328,16 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     out.mkdir(parents=True, exist_ok=True)
     last_path = out / "last.pt"
     ckpt = None
+    resume_changes: dict[str, list] = {}
     if resume:
         if not last_path.is_file():
             raise TrainError(f"--resume: {last_path} does not exist")
         ckpt = torch.load(last_path, map_location="cpu", weights_only=False)
-        cfg = config_from_dict(ckpt["config"])
-        if isinstance(preset, str) and preset != cfg.name:
-            raise TrainError(f"--resume: {last_path} was trained with preset {cfg.name!r}, not {preset!r}")
+        cfg, precision, resume_changes = resume_settings(
+            ckpt, last_path, preset=preset, lr=lr, batch_size=batch_size, optimizer=optimizer, flip=flip,
+            precision=precision, backbone_weights=backbone_weights)
     else:
+        precision = precision or "fp32"
         cfg = get_preset(preset) if isinstance(preset, str) else preset
         changes = {k: v for k, v in (("lr", lr), ("batch_size", batch_size), ("optimizer", optimizer)) if v is not None}
         if not flip:
@@ -255,16 +359,20 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
 
     torch.manual_seed(seed + rank)
     dataset = StereoKittiDataset(data, train_split, cfg, train=True, seed=seed, cache=cache_images)
-    sampler = None
-    if world > 1:
-        sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank, shuffle=True, seed=seed)
-    shuffle_gen = torch.Generator().manual_seed(seed)
+    sampler = EpochSampler(len(dataset), seed, rank, world)
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler, num_workers=num_workers,
-        collate_fn=Collate(cfg.pad_multiple), drop_last=False, generator=shuffle_gen if sampler is None else None,
-        persistent_workers=num_workers > 0)
-    iters_per_epoch = len(loader)
+        dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=num_workers,
+        collate_fn=Collate(cfg.pad_multiple), drop_last=False, persistent_workers=False)
+    iters_per_epoch = math.ceil(sampler.per_rank / cfg.batch_size)
     total_steps = iters if iters is not None else (epochs if epochs is not None else cfg.epochs) * iters_per_epoch
+    if ckpt is not None:
+        if total_steps < int(ckpt["step"]):
+            raise TrainError(f"--resume: {last_path} is at step {int(ckpt['step'])}, past the {total_steps} "
+                             "iterations asked for (pass a larger --iters/--epochs)")
+        before = (ckpt.get("run") or {}).get("total_steps")
+        if before is not None and before != total_steps:
+            resume_changes["total_steps"] = [before, total_steps]
+    run_info = {"precision": precision, "total_steps": total_steps, "seed": seed}
 
     model = build_model(cfg)
     if backbone_weights is not None and ckpt is None:
@@ -277,6 +385,7 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     uncertainty.to(dev)
     if precision != "fp32":
         fp32_head_outputs(model)
+    objective = TrainingObjective(model, uncertainty, precision)
     opt = make_optimizer(cfg, model, uncertainty)
     step, epoch, metrics = 0, 0, {}
     if ckpt is not None:
@@ -285,13 +394,21 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
             for i, name in enumerate(uncertainty.names):
                 uncertainty.log_vars[i] = float(ckpt["uncertainty"].get(name, 0.0))
         step, epoch, metrics = int(ckpt["step"]), int(ckpt["epoch"]), dict(ckpt.get("metrics") or {})
-    net: torch.nn.Module = model
+    net: torch.nn.Module = objective
     if world > 1:
+        import torch.distributed as dist
+
+        # the whole objective: the log-variances' gradients are all-reduced with the network's
         net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    sample_gen = torch.Generator().manual_seed(seed * 1000 + rank + step)
+            objective, device_ids=[dev.index] if dev.type == "cuda" else None)
+    sample_gen = torch.Generator()
 
     log = open(out / "log.jsonl", "a") if rank == 0 else None
+    if log is not None and resume_changes:
+        log.write(json.dumps({"type": "resume", "step": step, "changes": resume_changes}) + "\n")
+        log.flush()
+        tqdm.write("train --resume: " + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in resume_changes.items()),
+                   file=sys.stderr)
     bar = tqdm(total=total_steps, initial=step, desc=f"train {cfg.name}", unit="it",
                disable=not progress or rank != 0)
     last_losses: dict[str, float] = {}
@@ -301,22 +418,27 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     try:
         while step < total_steps:
             dataset.set_epoch(epoch)
-            if sampler is not None:
-                sampler.set_epoch(epoch)
+            # a resumed run starts where the interrupted one was in its epoch
+            done = step - epoch * iters_per_epoch
+            sampler.set_epoch(epoch, done * cfg.batch_size if 0 < done < iters_per_epoch else 0)
             for left, right, targets, _ in loader:
                 if step >= total_steps:
                     break
+                # the anchor/RoI sampling of a step depends on (seed, rank, step) only, so a resumed
+                # run draws what the interrupted one would have drawn
+                sample_gen.manual_seed(_step_seed(seed, rank, step))
                 for g in opt.param_groups:
                     g["lr"] = lr_at(cfg, step, total_steps, iters_per_epoch)
                 targets = [{k: v.to(dev) for k, v in t.items()} for t in targets]
-                total, losses = train_step(net, uncertainty, opt, left.to(dev), right.to(dev), targets, sample_gen,
-                                           precision=precision, grad_clip=cfg.grad_clip,
-                                           clip_params=model.parameters())
+                total, losses = train_step(net, opt, left.to(dev), right.to(dev), targets, sample_gen,
+                                           grad_clip=cfg.grad_clip, clip_params=model.parameters())
                 step += 1
                 last_total = float(total.detach())
                 last_losses = {k: float(v.detach()) for k, v in losses.items()}
                 it_per_s = (step - step_start) / max(1e-9, time.perf_counter() - t_start)
                 bar.update(1)
+                do_val = val_every is not None and val_split is not None and (
+                    step % val_every == 0 or step == total_steps)
                 if rank == 0:
                     bar.set_postfix(loss=f"{last_total:.3f}", **_headline(metrics))
                     if step % log_every == 0 or step == total_steps:
@@ -324,24 +446,27 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
                                               "lr": opt.param_groups[0]["lr"], "loss": last_total,
                                               **last_losses, "it_per_s": it_per_s}) + "\n")
                         log.flush()
-                    do_val = val_every is not None and (step % val_every == 0 or step == total_steps)
-                    if do_val and val_split is not None:
+                    if do_val:
                         metrics = validate(model, cfg, data, val_split, out / f"val_{step:07d}", limit=val_limit,
                                            device=str(dev), align=val_align)
                         log.write(json.dumps({"type": "val", "step": step, "epoch": epoch, "metrics": metrics}) + "\n")
                         log.flush()
                         model.train()
-                        save_checkpoint(out / f"step_{step:07d}.pt", model, cfg, opt, uncertainty, epoch, step, metrics)
+                        save_checkpoint(out / f"step_{step:07d}.pt", model, cfg, opt, uncertainty, epoch, step,
+                                        metrics, run_info)
                     if step % checkpoint_every == 0:
-                        save_checkpoint(last_path, model, cfg, opt, uncertainty, epoch, step, metrics)
+                        save_checkpoint(last_path, model, cfg, opt, uncertainty, epoch, step, metrics, run_info)
+                if do_val and world > 1:
+                    dist.barrier()  # the other ranks wait for rank 0's validation instead of racing ahead
             else:
                 epoch += 1
                 continue
             break
         if rank == 0:
-            save_checkpoint(last_path, model, cfg, opt, uncertainty, epoch, step, metrics)
+            save_checkpoint(last_path, model, cfg, opt, uncertainty, epoch, step, metrics, run_info)
             if not (out / f"step_{step:07d}.pt").exists():
-                save_checkpoint(out / f"step_{step:07d}.pt", model, cfg, opt, uncertainty, epoch, step, metrics)
+                save_checkpoint(out / f"step_{step:07d}.pt", model, cfg, opt, uncertainty, epoch, step, metrics,
+                                run_info)
     finally:
         bar.close()
         if log is not None:

@@ -11,7 +11,7 @@ import torch
 from model.data.synth import SynthSettings, generate_dataset
 from stereo_rcnn.cli import main
 
-CHECKPOINT_KEYS = {"model", "config", "optimizer", "epoch", "step", "uncertainty", "metrics"}
+CHECKPOINT_KEYS = {"model", "config", "optimizer", "epoch", "step", "uncertainty", "metrics", "run"}
 
 
 @pytest.fixture(scope="module")
@@ -43,18 +43,107 @@ def test_checkpoint_holds_the_design_dict(trained_run):
     lines = [json.loads(x) for x in (trained_run / "log.jsonl").read_text().splitlines()]
     train_lines = [x for x in lines if x["type"] == "train"]
     assert [x["step"] for x in train_lines] == [1, 2]
-    assert all(x["loss"] == x["loss"] for x in train_lines)  # finite, not NaN
+    assert all(math.isfinite(x["loss"]) for x in train_lines)  # neither NaN nor inf
+    assert ckpt["run"] == {"precision": "fp32", "total_steps": 2, "seed": 0}
+    assert all(math.isfinite(v) for v in ckpt["uncertainty"].values())
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
     assert any(x["type"] == "val" and "R40" in x["metrics"]["Car"] for x in lines)
 
 
-def test_resume_continues_from_last_checkpoint(trained_run, small_synth):
-    rc = main(["train", "--data", str(small_synth), "--preset", "tiny", "--out", str(trained_run), "--iters", "3",
-               "--resume", "--train-split", "all", "--log-every", "1"])
-    assert rc == 0
-    ckpt = torch.load(trained_run / "last.pt", map_location="cpu", weights_only=False)
-    assert ckpt["step"] == 3
-    lines = [json.loads(x) for x in (trained_run / "log.jsonl").read_text().splitlines()]
+def _train(data, out, *extra):
+    return main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--train-split", "all",
+                 "--device", "cpu", "--log-every", "1", "--threads", "1", *extra])
+
+
+def _weights(run):
+    ckpt = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    return ckpt, ckpt["model"]
+
+
+def test_resume_continues_from_last_checkpoint(small_synth, tmp_path):
+    """2 steps + resume + 1 step give the very weights, moments, uncertainties and losses of 3 steps
+    in one run (CPU, one thread, seed 0). SGD: its schedule does not depend on the run length. The 4
+    frames make a 4-iteration epoch, so the resume lands mid-epoch and must skip the frames seen."""
+    threads = torch.get_num_threads()
+    try:
+        assert _train(small_synth, tmp_path / "straight", "--iters", "3", "--optimizer", "sgd") == 0
+        assert _train(small_synth, tmp_path / "split", "--iters", "2", "--optimizer", "sgd") == 0
+        assert _train(small_synth, tmp_path / "split", "--iters", "3", "--resume") == 0
+    finally:
+        torch.set_num_threads(threads)
+    a, wa = _weights(tmp_path / "straight")
+    b, wb = _weights(tmp_path / "split")
+    assert a["step"] == b["step"] == 3 and a["epoch"] == b["epoch"]
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a["uncertainty"] == b["uncertainty"]
+    moments = [(x["momentum_buffer"], y["momentum_buffer"])
+               for x, y in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values())]
+    assert moments and all(torch.equal(x, y) for x, y in moments)
+    lines = [json.loads(x) for x in (tmp_path / "split" / "log.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines if x["type"] == "train"] == [1, 2, 3]
+    assert [x for x in lines if x["type"] == "resume"] == [
+        {"type": "resume", "step": 2, "changes": {"total_steps": [2, 3]}}]
+    straight = [json.loads(x) for x in (tmp_path / "straight" / "log.jsonl").read_text().splitlines()]
+    assert [x["loss"] for x in straight] == [x["loss"] for x in lines if x["type"] == "train"]
+
+
+def test_resume_honours_lr_precision_and_a_longer_schedule(small_synth, tmp_path, capsys):
+    from model.config import get_preset, replace
+    from model.train import lr_at
+
+    run = tmp_path / "r"
+    assert _train(small_synth, run, "--iters", "2") == 0
+    assert _train(small_synth, run, "--iters", "4", "--resume", "--lr", "0.004", "--precision", "bf16") == 0
+    assert "lr 0.002 -> 0.004" in capsys.readouterr().err
+    ckpt, _ = _weights(run)
+    assert ckpt["config"]["lr"] == 0.004 and ckpt["run"] == {"precision": "bf16", "total_steps": 4, "seed": 0}
+    lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    resume = [x for x in lines if x["type"] == "resume"]
+    assert resume == [{"type": "resume", "step": 2, "changes": {"lr": [0.002, 0.004], "precision": ["fp32", "bf16"],
+                                                                   "total_steps": [2, 4]}}]
+    # the schedule after the resume: the new base lr over the new length (cosine to 4)
+    cfg = get_preset("tiny")
+    want = [lr_at(replace(cfg, lr=0.004), s, 4, 4) for s in (2, 3)]
+    got = [x["lr"] for x in lines if x["type"] == "train"][2:]
+    assert got == pytest.approx(want)
+    # without --precision a resume keeps the checkpoint's
+    assert _train(small_synth, run, "--iters", "5", "--resume") == 0
+    assert _weights(run)[0]["run"]["precision"] == "bf16"
+
+
+def test_resume_refuses_what_it_cannot_honour(small_synth, tmp_path, capsys):
+    run = tmp_path / "r"
+    assert _train(small_synth, run, "--iters", "2") == 0
+    capsys.readouterr()
+    before = (run / "last.pt").read_bytes()
+    for extra in (["--batch-size", "2"], ["--optimizer", "sgd"], ["--backbone-weights", str(run / "x.pth")],
+                  ["--iters", "1"]):
+        assert _train(small_synth, run, "--iters", "3", "--resume", *extra) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("stereo-rcnn train: error: --resume:"), err
+    assert (run / "last.pt").read_bytes() == before   # nothing was trained or written
+
+
+def test_lr_schedule_warm_up_cosine_and_sgd_steps():
+    from model.config import get_preset, replace
+    from model.train import lr_at
+
+    cfg = replace(get_preset("tiny"), optimizer="adamw", lr=1.0, warmup_iters=10)
+    # linear warm-up from lr/10 (step 0) to lr at step 9, times the cosine factor
+    assert lr_at(cfg, 0, 1000, 10) == pytest.approx(0.1 * (0.05 + 0.95 * 0.5 * (1 + math.cos(0.0))))
+    assert lr_at(cfg, 4, 10**9, 10) == pytest.approx(0.5, rel=1e-6)
+    # cosine: full at the start, half way at the middle, 5 % at the end and after it
+    assert lr_at(cfg, 500, 1000, 10) == pytest.approx(0.05 + 0.95 * 0.5)
+    assert lr_at(cfg, 1000, 1000, 10) == pytest.approx(0.05)
+    assert lr_at(cfg, 1500, 1000, 10) == pytest.approx(0.05)
+    lrs = [lr_at(cfg, s, 1000, 10) for s in range(10, 1001)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))        # monotone after the warm-up
+    # a longer schedule (a resume with more iterations) stretches the same curve
+    assert lr_at(cfg, 500, 2000, 10) == pytest.approx(lr_at(cfg, 250, 1000, 10))
+    sgd = replace(cfg, optimizer="sgd", lr_step_epochs=2)
+    # x0.1 every 2 epochs of 5 iterations, whatever the run length
+    assert [lr_at(sgd, s, 10**6, 5) for s in (9, 10, 19, 20)] == pytest.approx([1.0, 0.1, 0.1, 0.01])
+    assert lr_at(sgd, 9, 10, 5) == lr_at(sgd, 9, 10**6, 5) == pytest.approx(1.0)
 
 
 def test_predict_writes_kitti_files_and_records(trained_run, small_synth, tmp_path):
