@@ -101,13 +101,14 @@ def compare_detections(name: str, dets_torch: Detections, dets_onnx: Detections,
     diffs = {
         "boxes_px": float(matched_dist.max()),
         "scores": float(np.abs(dets_torch.scores - o.scores).max()),
+        "keypoint_score": float(np.abs(dets_torch.keypoint_score - o.keypoint_score).max()),
         "keypoint_u_px": float(np.abs(dets_torch.keypoint_u - o.keypoint_u).max()),
         "boundary_u_px": float(np.abs(dets_torch.boundary_u - o.boundary_u).max()),
         "dimensions_m": float(np.abs(dets_torch.dimensions - o.dimensions).max()),
         "alpha_rad": float(np.abs(np.angle(np.exp(1j * (dets_torch.alpha - o.alpha)))).max()),
     }
     result.max_diff = diffs
-    limits = {"boxes_px": BOX_TOL_PX, "scores": SCORE_TOL, "keypoint_u_px": BOX_TOL_PX,
+    limits = {"boxes_px": BOX_TOL_PX, "scores": SCORE_TOL, "keypoint_score": SCORE_TOL, "keypoint_u_px": BOX_TOL_PX,
               "boundary_u_px": BOX_TOL_PX, "dimensions_m": DIM_TOL_M, "alpha_rad": ALPHA_TOL_RAD}
     for key, limit in limits.items():
         if diffs[key] > limit:

@@ -13,6 +13,11 @@ fields refer to (network input pixels straight out of the graph, submitted-image
 - ``keypoint_u``      (N,)   float32, u of the perspective keypoint, left image
 - ``keypoint_corner`` (N,)   int64, which bottom corner (0-3, :mod:`geometry.boxes3d` order)
 - ``boundary_u``      (N, 2) float32, u of the left and right boundary keypoints, left image
+- ``keypoint_score``  (N,)   float32, softmax probability of the perspective keypoint's (corner, bin),
+  NaN where the model does not export it (graphs before this output: no keypoint gating then)
+
+:meth:`Detections.clipped` clips the pixel fields to a submitted image; both the torch and the
+onnxruntime path call it after :meth:`Detections.rescaled`, so that they report the same boxes.
 """
 
 from __future__ import annotations
@@ -24,9 +29,12 @@ import numpy as np
 from geometry.errors import ShapeError
 
 OUTPUT_NAMES = ("scores", "labels", "boxes_left", "boxes_right", "dimensions", "alpha",
-                "keypoint_u", "keypoint_corner", "boundary_u")
+                "keypoint_u", "keypoint_corner", "boundary_u", "keypoint_score")
+# Outputs a graph may lack (exported before they existed); they read as NaN.
+OPTIONAL_OUTPUT_NAMES = ("keypoint_score",)
+REQUIRED_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in OPTIONAL_OUTPUT_NAMES)
 _TRAILING = {"scores": (), "labels": (), "boxes_left": (4,), "boxes_right": (4,), "dimensions": (3,),
-             "alpha": (), "keypoint_u": (), "keypoint_corner": (), "boundary_u": (2,)}
+             "alpha": (), "keypoint_u": (), "keypoint_corner": (), "boundary_u": (2,), "keypoint_score": ()}
 _DTYPES = {"labels": np.int64, "keypoint_corner": np.int64}
 
 
@@ -41,8 +49,11 @@ class Detections:
     keypoint_u: np.ndarray
     keypoint_corner: np.ndarray
     boundary_u: np.ndarray
+    keypoint_score: np.ndarray | None = None  # None: unknown (NaN per row)
 
     def __post_init__(self) -> None:
+        if self.keypoint_score is None:
+            object.__setattr__(self, "keypoint_score", np.full(np.shape(self.scores)[:1], np.nan))
         n = None
         for f in fields(self):
             arr = np.asarray(getattr(self, f.name), dtype=_DTYPES.get(f.name, np.float32))
@@ -56,11 +67,11 @@ class Detections:
 
     @classmethod
     def from_outputs(cls, outputs: dict[str, np.ndarray]) -> "Detections":
-        """Build from a dict keyed by ONNX output name (extra keys ignored)."""
-        missing = [k for k in OUTPUT_NAMES if k not in outputs]
+        """Build from a dict keyed by ONNX output name (extra keys ignored; optional ones may lack)."""
+        missing = [k for k in REQUIRED_OUTPUT_NAMES if k not in outputs]
         if missing:
             raise ShapeError(f"model outputs lack {missing}")
-        return cls(**{k: outputs[k] for k in OUTPUT_NAMES})
+        return cls(**{k: outputs[k] for k in OUTPUT_NAMES if k in outputs})
 
     @classmethod
     def empty(cls) -> "Detections":
@@ -81,4 +92,19 @@ class Detections:
             boxes_left=self.boxes_left * box_scale, boxes_right=self.boxes_right * box_scale,
             dimensions=self.dimensions, alpha=self.alpha,
             keypoint_u=self.keypoint_u * np.float32(scale_x), keypoint_corner=self.keypoint_corner,
-            boundary_u=self.boundary_u * np.float32(scale_x))
+            boundary_u=self.boundary_u * np.float32(scale_x), keypoint_score=self.keypoint_score)
+
+    def clipped(self, width: int, height: int) -> "Detections":
+        """Pixel fields clipped to a (width, height) image: u to [0, width - 1], v to [0, height - 1].
+
+        The network clips to its padded input, which reaches past the submitted image by the
+        padding and by the rounding of the resize; KITTI boxes end at ``width - 1``.
+        """
+        u_max, v_max = np.float32(width - 1), np.float32(height - 1)
+        lim = np.array([u_max, v_max, u_max, v_max], dtype=np.float32)
+        return Detections(
+            scores=self.scores, labels=self.labels,
+            boxes_left=np.clip(self.boxes_left, 0, lim), boxes_right=np.clip(self.boxes_right, 0, lim),
+            dimensions=self.dimensions, alpha=self.alpha, keypoint_u=np.clip(self.keypoint_u, 0, u_max),
+            keypoint_corner=self.keypoint_corner, boundary_u=np.clip(self.boundary_u, 0, u_max),
+            keypoint_score=self.keypoint_score)

@@ -35,18 +35,25 @@ from the solved box and, where any active one changed (an edge-on face, a keypoi
 disagrees with the boxes), the solve is repeated from there, so exact measurements give the exact
 pose.
 
-Keypoint "none": ``keypoint_corner`` outside 0-3, a non-finite ``keypoint_u``, or a ``keypoint_u``
+Keypoint "none": ``keypoint_corner`` outside 0-3, a non-finite ``keypoint_u``, a ``keypoint_u``
 within ``keypoint_edge_margin_px`` of either left-box edge (a bottom corner that projects on the
 box edge is a boundary corner, not a perspective keypoint: it carries no information beyond the
-edge itself).
+edge itself), or a ``keypoint_score`` (the network's softmax probability, when it exports one)
+below ``keypoint_min_score`` (the head always names some corner, also for a one-face view that
+has none). A keypoint that contradicts the boxes is dropped after the fact: every object with a
+keypoint is also solved without it, and where the keypoint solve leaves the box edges more than
+``keypoint_conflict_px`` worse (RMS over the used box slots), the keypoint-free solve is kept.
 
-Truncation: an edge within ``truncation_margin_px`` of its image's border is dropped (its
-measurement slot is masked out).
+Truncation: a u edge within ``truncation_margin_u_px`` (20 px) and a v edge within
+``truncation_margin_v_px`` (10 px) of its image's border is dropped (its measurement slot is
+masked out): the margins of the original implementation, wide enough for a regressed edge that
+stops a few pixels short of the border it was clipped at. The initial depth then comes from the
+disparity of an edge that is measured in both images, not from the box centres.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -60,6 +67,7 @@ SLOT_NAMES = ("u_l", "v_t", "u_r", "v_b", "u_l_right", "u_r_right", "u_p", "alph
 STATUS_OK = "ok"
 STATUS_NOT_CONVERGED = "not_converged"
 STATUS_INVALID = "invalid_input"
+KEYPOINT_CONFLICT = "keypoint contradicts the boxes: solved without it"
 
 # Local corner coordinates (object frame, before yaw) as multiples of (l/2, h, w/2); see boxes3d.
 _SX = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
@@ -71,8 +79,13 @@ _SY = np.array([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0, -1.0])
 class EstimatorOptions:
     """Solver settings.
 
-    truncation_margin_px: an edge this close to the image border (pixels) is treated as truncated.
+    truncation_margin_u_px, truncation_margin_v_px: a u (x1, x2) / v (y1, y2) box edge this close to
+        its image's border (pixels) is treated as truncated.
     keypoint_edge_margin_px: a keypoint u this close to a left-box edge counts as no keypoint.
+    keypoint_min_score: a keypoint whose ``keypoint_score`` is below this counts as no keypoint
+        (NaN scores, from graphs without that output, pass).
+    keypoint_conflict_px: drop a keypoint whose solve fits the box edges this much worse (RMS,
+        pixels) than the solve without it; ``inf`` disables the check.
     alpha_weight: normalised-coordinate residual per radian of viewpoint error (0.05 ~ 36 px/rad at
         KITTI's focal length: a 0.1 rad viewpoint error weighs like a 3.6 px edge error).
     max_iterations: Levenberg-Marquardt iterations per pass; correspondence_passes: how many times
@@ -85,8 +98,11 @@ class EstimatorOptions:
         box adds).
     """
 
-    truncation_margin_px: float = 2.0
+    truncation_margin_u_px: float = 20.0
+    truncation_margin_v_px: float = 10.0
     keypoint_edge_margin_px: float = 2.0
+    keypoint_min_score: float = 0.2
+    keypoint_conflict_px: float = 1.5
     tie_px: float = 1.5
     alpha_weight: float = 0.05
     max_iterations: int = 30
@@ -105,8 +121,11 @@ class BoxEstimate:
     status: (N,) str, ``"ok"``, ``"not_converged"`` or ``"invalid_input"``; reason: (N,) str, why
     (empty when ok). used: (N, 7) bool, the measurement slots 0-6 that took part.
     use_alpha: (N,) bool, whether the viewpoint residual (slot 7) took part.
-    has_keypoint: (N,) bool after the "none" rule.
+    has_keypoint: (N,) bool after the "none" rule and the conflict check.
+    keypoint_conflict: (N,) bool, a keypoint that passed the "none" rule but was dropped because it
+    contradicts the boxes (``reason`` says so too).
     rms_px: (N,) root-mean-square residual of the active box/keypoint slots, in pixels.
+    box_rms_px: (N,) the same over the used box slots 0-5 only.
     iterations: (N,) int, LM iterations spent (all passes).
     Rows with status ``invalid_input`` hold NaN poses.
     """
@@ -122,6 +141,13 @@ class BoxEstimate:
     has_keypoint: np.ndarray
     rms_px: np.ndarray
     iterations: np.ndarray
+    box_rms_px: np.ndarray | None = None
+    keypoint_conflict: np.ndarray | None = None
+
+    def take(self, rows: np.ndarray) -> "BoxEstimate":
+        """The rows ``rows`` (an index array or a boolean mask) of every field."""
+        return BoxEstimate(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[rows]
+                              for f in fields(self)})
 
 
 @dataclass(frozen=True)
@@ -367,7 +393,7 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
                    keypoint_corner: np.ndarray, dimensions_hwl: np.ndarray, alpha_rad: np.ndarray,
                    stereo: RectifiedStereo, image_size: tuple[int, int], *,
                    z_init: np.ndarray | None = None, z_fixed: np.ndarray | None = None,
-                   state_init: np.ndarray | None = None,
+                   state_init: np.ndarray | None = None, keypoint_score: np.ndarray | None = None,
                    options: EstimatorOptions = EstimatorOptions()) -> BoxEstimate:
     """Solve N 3D boxes from their stereo boxes, keypoints, dimensions and viewpoints.
 
@@ -378,7 +404,49 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     z_init: (N,) metres, optional initial depth (default: from the box disparity).
     z_fixed: (N,) metres: solve x, y, theta only with z held (the "rectify" step after alignment).
     state_init: (N, 4) optional full initial state (x, y, z, theta), e.g. the scaled aligned box.
+    keypoint_score: (N,) optional confidence of each keypoint (NaN or None = unknown: not gated).
     """
+    n = np.shape(boxes_left)[0] if np.ndim(boxes_left) == 2 else -1
+    kp_c = np.asarray(keypoint_corner)
+    if keypoint_score is not None:
+        score = _as_float(keypoint_score, (n,) if n >= 0 else ("N",), "keypoint_score")
+        kp_c = np.where(score < options.keypoint_min_score, -1, kp_c)
+    args = (boxes_left, boxes_right, keypoint_u)
+    kw = dict(dimensions_hwl=dimensions_hwl, alpha_rad=alpha_rad, stereo=stereo, image_size=image_size,
+              options=options)
+    est = _estimate(*args, kp_c, z_init=z_init, z_fixed=z_fixed, state_init=state_init, **kw)
+    est = replace(est, keypoint_conflict=np.zeros(len(est.status), dtype=bool))
+    rows = np.flatnonzero(est.has_keypoint)
+    if rows.size == 0 or not np.isfinite(options.keypoint_conflict_px):
+        return est
+    # The same objects without their keypoint: where the keypoint pulls the box off its own
+    # edges by more than keypoint_conflict_px, it names the wrong corner or the wrong place.
+    pick = lambda a: None if a is None else np.asarray(a)[rows]  # noqa: E731
+    free = _estimate(*(np.asarray(a)[rows] for a in args), np.full(rows.size, -1),
+                     z_init=pick(z_init), z_fixed=pick(z_fixed), state_init=pick(state_init),
+                     **{**kw, "dimensions_hwl": pick(dimensions_hwl), "alpha_rad": pick(alpha_rad)})
+    worse = (free.status == STATUS_OK) & ~(est.box_rms_px[rows] <= free.box_rms_px + options.keypoint_conflict_px)
+    if not worse.any():
+        return est
+    out = {f.name: getattr(est, f.name).copy() for f in fields(est)}
+    out["reason"] = out["reason"].astype(object)
+    swap, src = rows[worse], free.take(worse)
+    for f in fields(est):
+        if f.name not in ("keypoint_conflict", "iterations"):
+            out[f.name][swap] = getattr(src, f.name)
+    out["iterations"][rows] += free.iterations
+    out["keypoint_conflict"][swap] = True
+    out["reason"][swap] = KEYPOINT_CONFLICT
+    out["reason"] = out["reason"].astype(str)
+    return BoxEstimate(**out)
+
+
+def _estimate(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.ndarray,
+              keypoint_corner: np.ndarray, dimensions_hwl: np.ndarray, alpha_rad: np.ndarray,
+              stereo: RectifiedStereo, image_size: tuple[int, int], *,
+              z_init: np.ndarray | None, z_fixed: np.ndarray | None, state_init: np.ndarray | None,
+              options: EstimatorOptions) -> BoxEstimate:
+    """:func:`estimate_boxes` without the keypoint conflict check."""
     bl = _as_float(boxes_left, ("N", 4), "boxes_left")
     br = _as_float(boxes_right, ("N", 4), "boxes_right")
     n = bl.shape[0]
@@ -403,7 +471,22 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     flag((bl[:, 2] <= bl[:, 0]) | (bl[:, 3] <= bl[:, 1]), "empty left box")
     flag((br[:, 2] <= br[:, 0]) | (br[:, 3] <= br[:, 1]), "empty right box")
     flag(np.any(hwl <= 0, axis=1), "non-positive dimensions")
-    disparity_px = (bl[:, 0] + bl[:, 2] - br[:, 0] - br[:, 2]) / 2.0 - (left.cx - right.cx)
+    # --- truncation: edges near the border are not measurements ---------------------------------
+    mu, mv = opt.truncation_margin_u_px, opt.truncation_margin_v_px
+    used = np.ones((n, NUM_MEASUREMENTS), dtype=bool)
+    used[:, 0] = bl[:, 0] > mu
+    used[:, 1] = bl[:, 1] > mv
+    used[:, 2] = bl[:, 2] < width - 1 - mu
+    used[:, 3] = bl[:, 3] < height - 1 - mv
+    used[:, 4] = (br[:, 0] > mu) & opt.use_right_box
+    used[:, 5] = (br[:, 2] < width - 1 - mu) & opt.use_right_box
+    # Disparity of an edge seen in both images; the box centres only when neither is (a box cut
+    # by the border in one image and not the other has its centre moved by half the cut).
+    d_pairs = np.stack([bl[:, 0] - br[:, 0], bl[:, 2] - br[:, 2]], axis=1)
+    pair_ok = used[:, [0, 2]] & used[:, [4, 5]]
+    d_centre = (bl[:, 0] + bl[:, 2] - br[:, 0] - br[:, 2]) / 2.0
+    d_edges = np.sum(np.where(pair_ok, d_pairs, 0.0), axis=1) / np.maximum(pair_ok.sum(1), 1)
+    disparity_px = np.where(pair_ok.any(1), d_edges, d_centre) - (left.cx - right.cx)
     if opt.use_right_box:
         flag(~(disparity_px > 0), "non-positive box disparity")
     if z_fixed is not None:
@@ -424,14 +507,7 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     # --- measurements and masks -------------------------------------------------------------
     has_kp = (kp_c >= 0) & (kp_c <= 3) & np.isfinite(kp_u)
     has_kp &= (kp_u > bl[:, 0] + opt.keypoint_edge_margin_px) & (kp_u < bl[:, 2] - opt.keypoint_edge_margin_px)
-    m = opt.truncation_margin_px
-    used = np.ones((n, NUM_MEASUREMENTS), dtype=bool)
-    used[:, 0] = bl[:, 0] > m
-    used[:, 1] = bl[:, 1] > m
-    used[:, 2] = bl[:, 2] < width - 1 - m
-    used[:, 3] = bl[:, 3] < height - 1 - m
-    used[:, 4] = (br[:, 0] > m) & opt.use_right_box
-    used[:, 5] = (br[:, 2] < width - 1 - m) & opt.use_right_box
+    used = safe(used, True)
     meas = np.stack([(bl[:, 0] - left.cx) / left.fx, (bl[:, 1] - left.cy) / left.fy,
                      (bl[:, 2] - left.cx) / left.fx, (bl[:, 3] - left.cy) / left.fy,
                      (br[:, 0] - right.cx) / right.fx, (br[:, 2] - right.cx) / right.fx,
@@ -503,6 +579,9 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     res, _ = _residuals_and_jacobian(state, local, corner_idx, True, *args[1:])
     geo = np.concatenate([used, np.zeros((n, 1), bool)], axis=1)
     rms_px = np.sqrt(np.sum((res * left.fx) ** 2 * geo, 1) / np.maximum(geo.sum(1), 1))
+    box = geo.copy()
+    box[:, 6] = False
+    box_rms_px = np.sqrt(np.sum((res * left.fx) ** 2 * box, 1) / np.maximum(box.sum(1), 1))
     finite = np.all(np.isfinite(state), axis=1) & (state[:, 2] > 0)
     status = np.where(valid, np.where(converged & finite, STATUS_OK, STATUS_NOT_CONVERGED), STATUS_INVALID)
     reason = np.where((status == STATUS_NOT_CONVERGED) & (reason == ""), "iteration limit or bad geometry", reason)
@@ -514,4 +593,5 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     return BoxEstimate(location=location, rotation_y=ry, alpha=alpha_from_ry(ry, location[:, 0], location[:, 2]),
                        corners=corners, status=status.astype(str), reason=reason.astype(str), used=used,
                        use_alpha=use_alpha,
-                       has_keypoint=has_kp, rms_px=np.where(valid, rms_px, np.nan), iterations=total_iters)
+                       has_keypoint=has_kp, rms_px=np.where(valid, rms_px, np.nan), iterations=total_iters,
+                       box_rms_px=np.where(valid, box_rms_px, np.nan))

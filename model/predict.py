@@ -66,13 +66,9 @@ def detect(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray, right
     left, right, (sx, sy) = preprocess(left_rgb, right_rgb, cfg)
     outputs, _ = model(left.to(device), right.to(device))
     fields = {k: outputs[0][k].detach().cpu().numpy() for k in OUTPUT_NAMES}
-    det = Detections.from_outputs(fields).rescaled(1.0 / sx, 1.0 / sy)
-    # the network clips to the padded input; clip again to the submitted image
+    # the network clips to the padded input; clip again to the submitted image (as the service does)
     h, w = left_rgb.shape[:2]
-    lim = np.array([w - 1, h - 1, w - 1, h - 1], np.float32)
-    clip = {"boxes_left": np.clip(det.boxes_left, 0, lim), "boxes_right": np.clip(det.boxes_right, 0, lim),
-            "keypoint_u": np.clip(det.keypoint_u, 0, w - 1), "boundary_u": np.clip(det.boundary_u, 0, w - 1)}
-    return Detections(**{**{k: getattr(det, k) for k in OUTPUT_NAMES}, **clip})
+    return Detections.from_outputs(fields).rescaled(1.0 / sx, 1.0 / sy).clipped(w, h)
 
 
 def write_frame(out_dir: Path, frame_id: str, dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray,

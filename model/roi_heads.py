@@ -8,6 +8,7 @@ Tensors per head (K RoIs, C foreground classes, B keypoint bins):
 - keypoint head: ``keypoint_logits`` (K, 6, B) after summing the (K, 6, B, B) map over its height:
   channels 0-3 the perspective keypoint (one softmax over the 4B values: which bottom corner and
   at which u bin), channels 4, 5 the left and right boundary keypoints (a softmax over B each).
+  The eval path also returns ``keypoint_score``, the perspective softmax's probability at its argmax.
   Bin b of a RoI ``x1..x2`` covers u in ``x1 + [b, b+1) * (x2 - x1) / B``.
 """
 
@@ -130,19 +131,21 @@ def keypoint_bins(u: Tensor, boxes: Tensor, num_bins: int) -> Tensor:
     return torch.floor((u - boxes[:, 0]) / w * num_bins).to(torch.int64)
 
 
-def decode_keypoints(logits: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def decode_keypoints(logits: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(K, 6, B) keypoint logits and (K, 4) left boxes -> keypoint_u (K,), keypoint_corner (K,)
-    int64, boundary_u (K, 2): bin centres of the argmax bins."""
+    int64, boundary_u (K, 2): bin centres of the argmax bins; keypoint_score (K,): the softmax
+    probability (over the 4B perspective bins) of the chosen one, which the 3D estimator gates on."""
     num, _, bins = logits.shape
     x1 = boxes[:, 0]
     w = boxes[:, 2] - boxes[:, 0]
-    persp = logits[:, :4, :].reshape(num, 4 * bins).argmax(dim=1)
+    persp_logits = logits[:, :4, :].reshape(num, 4 * bins)
+    score, persp = F.softmax(persp_logits, dim=1).max(dim=1)
     corner = torch.div(persp, bins, rounding_mode="floor")
     pbin = persp - corner * bins
     keypoint_u = x1 + (pbin.to(boxes.dtype) + 0.5) * w / bins
     bbin = logits[:, 4:, :].argmax(dim=2).to(boxes.dtype)  # (K, 2)
     boundary_u = x1[:, None] + (bbin + 0.5) * w[:, None] / bins
-    return keypoint_u, corner, boundary_u
+    return keypoint_u, corner, boundary_u, score
 
 
 class StereoRoIHeads(nn.Module):
@@ -331,9 +334,9 @@ class StereoRoIHeads(nn.Module):
         start = 0
         for det in results:
             n = det["scores"].shape[0]
-            ku, kc, bu = decode_keypoints(kp_logits[start:start + n], det["boxes_left"])
+            ku, kc, bu, ks = decode_keypoints(kp_logits[start:start + n], det["boxes_left"])
             start += n
-            det["keypoint_u"], det["keypoint_corner"], det["boundary_u"] = ku, kc, bu
+            det["keypoint_u"], det["keypoint_corner"], det["boundary_u"], det["keypoint_score"] = ku, kc, bu, ks
         return results
 
 

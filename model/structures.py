@@ -21,7 +21,7 @@ Per-image **outputs** in eval (``list[dict[str, Tensor]]``, N detections, N may 
 dtypes as ``geometry.detections.OUTPUT_NAMES`` (network-input pixels):
 ``scores`` (N,) f32, ``labels`` (N,) i64, ``boxes_left``/``boxes_right`` (N, 4) f32,
 ``dimensions`` (N, 3) f32 h w l, ``alpha`` (N,) f32, ``keypoint_u`` (N,) f32,
-``keypoint_corner`` (N,) i64, ``boundary_u`` (N, 2) f32.
+``keypoint_corner`` (N,) i64, ``boundary_u`` (N, 2) f32, ``keypoint_score`` (N,) f32.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ TARGET_KEYS = ("boxes_left", "boxes_right", "labels", "dimensions", "alpha", "ke
 RIGHT_VIEW_KEYS = ("alpha_right", "keypoint_corner_right", "keypoint_u_right", "boundary_u_right",
                    "ignore_right")
 OUTPUT_KEYS = ("scores", "labels", "boxes_left", "boxes_right", "dimensions", "alpha", "keypoint_u",
-               "keypoint_corner", "boundary_u")
+               "keypoint_corner", "boundary_u", "keypoint_score")
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import pytest
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
 from geometry.errors import ShapeError
-from geometry.estimator import (STATUS_INVALID, STATUS_OK, EstimatorOptions, camera_offsets,
+from geometry.estimator import (KEYPOINT_CONFLICT, STATUS_INVALID, STATUS_OK, EstimatorOptions, camera_offsets,
                                 estimate_boxes)
 
 W, H = 1242, 375
@@ -71,10 +71,48 @@ def test_keypoint_corner_fixes_the_edge_correspondences() -> None:
     bl, br, ku, kc, alpha = measure(loc, hwl, ry)
     has = kc >= 0
     good = solve(bl[has], br[has], ku[has], kc[has], hwl[has], alpha[has])
-    wrong = solve(bl[has], br[has], ku[has], (kc[has] + 2) % 4, hwl[has], alpha[has])
-    assert np.all(good.has_keypoint)
+    unchecked = EstimatorOptions(keypoint_conflict_px=np.inf)
+    wrong = solve(bl[has], br[has], ku[has], (kc[has] + 2) % 4, hwl[has], alpha[has], options=unchecked)
+    assert np.all(good.has_keypoint) and not good.keypoint_conflict.any()
     assert np.median(good.rms_px) < 1e-6
     assert np.median(wrong.rms_px) > 0.5
+
+
+def test_a_keypoint_that_contradicts_the_boxes_is_dropped() -> None:
+    """A wrong corner (or a keypoint far from its corner) pulls the box off its own edges: the
+    conflict check solves those objects without it and recovers the pose from boxes and viewpoint."""
+    rng = np.random.default_rng(1)
+    loc, hwl, ry = random_boxes(rng, 200, z_range=(6, 25))
+    bl, br, ku, kc, alpha = measure(loc, hwl, ry)
+    has = kc >= 0
+    loc, hwl, bl, br, ku, kc, alpha = (a[has] for a in (loc, hwl, bl, br, ku, kc, alpha))
+    # the neighbouring corner (the opposite one, k + 2, gives the same edges: a 180 degree twin)
+    unchecked = solve(bl, br, ku, (kc + 1) % 4, hwl, alpha, options=EstimatorOptions(keypoint_conflict_px=np.inf))
+    checked = solve(bl, br, ku, (kc + 1) % 4, hwl, alpha)
+    assert checked.keypoint_conflict.mean() > 0.85
+    assert not checked.has_keypoint[checked.keypoint_conflict].any()
+    assert np.all(checked.reason[checked.keypoint_conflict] == KEYPOINT_CONFLICT)
+    assert np.all(checked.status == STATUS_OK)
+    err_unchecked = np.abs(unchecked.location[:, 2] - loc[:, 2])
+    err_checked = np.abs(checked.location[:, 2] - loc[:, 2])
+    assert np.median(err_unchecked) > 1.0 and np.median(err_checked) < 1e-3
+    # the right corner at the wrong place: 25 % of the box width off
+    off = ku + 0.25 * (bl[:, 2] - bl[:, 0])
+    assert solve(bl, br, off, kc, hwl, alpha).keypoint_conflict.mean() > 0.5
+
+
+def test_a_low_keypoint_score_counts_as_none() -> None:
+    rng = np.random.default_rng(7)
+    loc, hwl, ry = random_boxes(rng, 40, z_range=(6, 25))
+    bl, br, ku, kc, alpha = measure(loc, hwl, ry)
+    score = np.where(np.arange(40) % 2 == 0, 0.05, 0.9)
+    score[0] = np.nan  # unknown (a graph without the output): not gated
+    est = solve(bl, br, ku, kc, hwl, alpha, keypoint_score=score)
+    plain = solve(bl, br, ku, kc, hwl, alpha)
+    low = score < EstimatorOptions().keypoint_min_score
+    assert not est.has_keypoint[low].any()
+    np.testing.assert_array_equal(est.has_keypoint[~low], plain.has_keypoint[~low])
+    assert est.has_keypoint[0] == plain.has_keypoint[0] and plain.has_keypoint[low].any()
 
 
 @pytest.mark.parametrize("noise_px", [1.0, 2.0])
@@ -139,6 +177,45 @@ def test_truncated_edges_are_dropped() -> None:
     assert est.used[:, 1].all() and est.used[:, 3].all()
     assert np.all(est.status == STATUS_OK)
     assert np.linalg.norm(est.location - loc, axis=1).max() < 1e-3
+
+
+def test_edges_within_the_official_margins_count_as_truncated() -> None:
+    """A regressed edge stops a few pixels short of the border it was cut at: within 20 px (u) and
+    10 px (v) of the border it is not a measurement. A car cut by the bottom and right borders
+    whose edges stop 8 px / 5 px short is still solved exactly; with 2 px margins it is not."""
+    loc = np.array([[3.2, 1.65, 6.5], [-4.5, 1.65, 7.0]])
+    hwl = np.array([[1.5, 1.6, 4.0]] * 2)
+    ry = np.array([-0.9, 0.6])
+    bl, br, ku, kc, alpha = measure(loc, hwl, ry)
+    assert bl[0, 3] == H - 1 and bl[1, 0] == 0  # cut by the bottom / the left border
+    short_bl, short_br = bl.copy(), br.copy()
+    for b in (short_bl, short_br):
+        b[:, 3] = np.where(b[:, 3] >= H - 1, H - 1 - 5, b[:, 3])
+        b[:, 2] = np.where(b[:, 2] >= W - 1, W - 1 - 8, b[:, 2])
+        b[:, 0] = np.where(b[:, 0] <= 0, 8, b[:, 0])
+    est = solve(short_bl, short_br, ku, kc, hwl, alpha)
+    assert not est.used[0, 3] and not est.used[1, 0] and not est.used[1, 4]
+    assert np.all(est.status == STATUS_OK)
+    assert np.linalg.norm(est.location - loc, axis=1).max() < 1e-3
+    narrow = EstimatorOptions(truncation_margin_u_px=2.0, truncation_margin_v_px=2.0)
+    old = solve(short_bl, short_br, ku, kc, hwl, alpha, options=narrow)
+    assert np.linalg.norm(old.location - loc, axis=1).min() > 0.1
+
+
+def test_initial_depth_from_an_edge_seen_in_both_images() -> None:
+    """A near car cut by the right border of the left image only: the box centres are half the cut
+    apart, the right edges not at all; the initial depth comes from the left edges' disparity."""
+    loc = np.array([[4.0, 1.65, 7.5]])  # its right edge is at u = 1279 in the left image, 1218 in the right
+    hwl = np.array([[1.5, 1.6, 4.0]])
+    ry = np.array([0.2])
+    bl, br, ku, kc, alpha = measure(loc, hwl, ry)
+    assert bl[0, 2] == W - 1 and br[0, 2] < W - 1 - 20
+    start = solve(bl, br, ku, kc, hwl, alpha, options=EstimatorOptions(max_iterations=0, correspondence_passes=0))
+    centre_z = STEREO.fx * STEREO.baseline_m / ((bl[0, 0] + bl[0, 2] - br[0, 0] - br[0, 2]) / 2)
+    # measured: 9.64 m from the left edges (their corner is not the centre), 11.28 m from the centres
+    assert abs(start.location[0, 2] - loc[0, 2]) < 0.6 * abs(centre_z - loc[0, 2])
+    est = solve(bl, br, ku, kc, hwl, alpha)
+    assert est.status[0] == STATUS_OK and np.linalg.norm(est.location - loc) < 1e-3
 
 
 def test_fixed_depth_solves_the_rest() -> None:

@@ -53,8 +53,12 @@ def test_keypoint_decoding_and_bins():
     logits[0, 2, 5] = 10.0      # corner 2, bin 5
     logits[0, 4, 1] = 10.0
     logits[0, 5, 26] = 10.0
-    ku, kc, bu = decode_keypoints(logits, boxes)
+    ku, kc, bu, ks = decode_keypoints(logits, boxes)
     assert kc.tolist() == [2] and kc.dtype == torch.int64
+    # the softmax over the 4 x 28 perspective bins: e^10 against 111 bins at e^0
+    torch.testing.assert_close(ks, torch.tensor([1.0 / (1.0 + 111 * torch.exp(torch.tensor(-10.0)).item())]))
+    logits[0, 1, 7] = 10.0  # a tie with a second corner halves the confidence
+    assert decode_keypoints(logits, boxes)[3].item() < 0.51
     torch.testing.assert_close(ku, torch.tensor([105.5]))
     torch.testing.assert_close(bu, torch.tensor([[101.5, 126.5]]))
     assert keypoint_bins(torch.tensor([105.5, 99.0, 128.5]), boxes.expand(3, 4), 28).tolist() == [5, -1, 28]
