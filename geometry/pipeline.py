@@ -1,20 +1,25 @@
 """The 3D part of the pipeline after the network: estimator -> dense alignment -> rectify.
 
 Shared by ``model.predict`` and the service (docs/CONTRACTS.md). Input detections must already be
-in the pixels of the images passed here (``Detections.rescaled``).
+in the pixels of the images passed here (``Detections.rescaled`` then ``Detections.clipped``).
 
 Stages, per object (all batched over the N detections):
 
-1. :func:`geometry.estimator.estimate_boxes` from the stereo boxes, keypoint, dimensions and
-   viewpoint: the coarse box (``depth_coarse``).
-2. :func:`geometry.alignment.align_boxes`: the depth that best explains the images.
+1. :func:`geometry.estimator.estimate_boxes` from the stereo boxes, keypoint (gated by its score),
+   dimensions and viewpoint: the coarse box (``depth_coarse``). An object whose coarse box did not
+   converge or is outside the :mod:`geometry.plausibility` bounds is solved once more without its
+   keypoint, starting from the depth its box height gives with its dimensions (``retried``); the
+   retry is kept where it converges inside the bounds.
+2. :func:`geometry.alignment.align_boxes`: the depth that best explains the images (objects with
+   a converged coarse box only).
 3. Rectify: x and y are first scaled along the left camera's ray to the aligned depth (the box keeps
    its projection), then the estimator re-solves x, y, theta with z fixed. Where that solve fails,
    the scaled box is kept.
+4. The final box is checked against the bounds again: outside them its status is "implausible".
 
-An object the estimator rejects (``status == "invalid_input"``) has NaN pose fields; records and
-KITTI lines leave it out. An object with too few valid pixels keeps its coarse box
-(``aligned`` False, ``align_status == "too_few_pixels"``).
+Only objects with status "ok" are reported (``Objects3D.valid``); records and KITTI lines leave
+the others out, and ``geometry.records.dropped_records`` says why. An object with too few valid
+pixels keeps its coarse box (``aligned`` False, ``align_status == "too_few_pixels"``).
 """
 
 from __future__ import annotations
@@ -29,8 +34,12 @@ from geometry.boxes3d import alpha_from_ry, corners_from_boxes
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.errors import ShapeError
-from geometry.estimator import STATUS_INVALID, STATUS_OK, EstimatorOptions, camera_offsets, estimate_boxes
+from geometry.estimator import (STATUS_INVALID, STATUS_NOT_CONVERGED, STATUS_OK, EstimatorOptions, camera_offsets,
+                                estimate_boxes)
+from geometry.plausibility import PlausibilityBounds, implausible_reasons
 
+STATUS_IMPLAUSIBLE = "implausible"
+EDGE_NAMES = ("x1", "y1", "x2", "y2", "right x1", "right x2")  # slots 0-5 of the estimator
 ALIGN_DISABLED = "disabled"
 ALIGN_SKIPPED = "skipped"  # the estimator gave no box to align
 
@@ -42,9 +51,12 @@ class Objects3D:
     location: (N, 3) bottom centre in ``rect`` metres (KITTI location); dimensions: (N, 3) h w l;
     rotation_y, alpha: (N,) radians (alpha from the final pose); corners: (N, 8, 3) ``rect``,
     :mod:`geometry.boxes3d` order; depth_coarse: (N,) the estimator's z before alignment;
-    aligned: (N,) bool; status: (N,) str, the estimator's status of the final box ("ok",
-    "not_converged", "invalid_input"); align_status: (N,) str ("aligned", "too_few_pixels",
-    "disabled", "skipped"); timing_ms: {"estimate": ms, "align": ms (alignment and rectify)}.
+    aligned: (N,) bool; status: (N,) str, the status of the final box ("ok", "not_converged",
+    "invalid_input", "implausible"); reason: (N,) str, why (also set for some "ok" boxes, e.g. a
+    dropped keypoint); align_status: (N,) str ("aligned", "too_few_pixels", "disabled",
+    "skipped"); edges_used: (N, 6) bool, the box edges (``EDGE_NAMES``) that were measurements
+    (False: truncated); keypoint_used: (N,) bool; retried: (N,) bool, solved again without the
+    keypoint; timing_ms: {"estimate": ms, "align": ms (alignment and rectify)}.
     """
 
     location: np.ndarray
@@ -56,6 +68,10 @@ class Objects3D:
     aligned: np.ndarray
     status: np.ndarray
     align_status: np.ndarray
+    reason: np.ndarray | None = None
+    edges_used: np.ndarray | None = None
+    keypoint_used: np.ndarray | None = None
+    retried: np.ndarray | None = None
     timing_ms: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -63,9 +79,9 @@ class Objects3D:
 
     @property
     def valid(self) -> np.ndarray:
-        """(N,) bool: rows with a finite box (not ``invalid_input``, finite location and yaw)."""
+        """(N,) bool: the rows that are reported: status "ok" and a finite location and yaw."""
         finite = np.all(np.isfinite(self.location), axis=1) & np.isfinite(self.rotation_y)
-        return (self.status != STATUS_INVALID) & finite
+        return (self.status == STATUS_OK) & finite
 
 
 def scale_along_ray(location: np.ndarray, z_new: np.ndarray, stereo: RectifiedStereo) -> np.ndarray:
@@ -83,11 +99,15 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
                      image_size: tuple[int, int] | None = None,
                      estimator_options: EstimatorOptions = EstimatorOptions(),
                      alignment_options: AlignmentOptions = AlignmentOptions(),
+                     dimension_priors: np.ndarray | None = None,
+                     bounds: PlausibilityBounds = PlausibilityBounds(),
                      z_init_m: np.ndarray | None = None, z_start_m: np.ndarray | None = None) -> Objects3D:
     """3D boxes for the detections ``dets`` of one stereo pair.
 
     left_rgb, right_rgb: (H, W, 3) uint8 RGB (may be None when ``align`` is False and
     ``image_size`` is given). image_size: (W, H), default the images' size.
+    dimension_priors: (C, 3) h w l metres per class (label 1 is row 0), for the dimension bound;
+    None skips that bound. bounds: the :mod:`geometry.plausibility` bounds.
     z_init_m: (N,) optional initial depth of the estimator; z_start_m: (N,) optional start depth of
     the alignment (default: the coarse depth). Both exist for the oracle check.
     """
@@ -101,41 +121,80 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
         raise ShapeError(f"left and right images differ in shape: {left_rgb.shape} vs {right_rgb.shape}")
     n = len(dets)
     hwl = dets.dimensions.astype(np.float64)
+
+    def implausible(location: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+        return implausible_reasons(location, hwl[rows], dets.labels[rows], stereo, image_size,
+                                   dimension_priors, bounds)
+
     t0 = time.perf_counter()
     est = estimate_boxes(dets.boxes_left, dets.boxes_right, dets.keypoint_u, dets.keypoint_corner, hwl,
-                         dets.alpha, stereo, image_size, z_init=z_init_m, options=estimator_options)
-    t1 = time.perf_counter()
+                         dets.alpha, stereo, image_size, z_init=z_init_m, keypoint_score=dets.keypoint_score,
+                         options=estimator_options)
     location = est.location.copy()
     ry = est.rotation_y.copy()
-    status = est.status.copy()
+    status = est.status.astype(object)
+    reason = est.reason.astype(object)
+    keypoint_used = est.has_keypoint.copy()
+    edges_used = est.used[:, :6].copy()
+    depth_coarse = est.location[:, 2].copy()
+    retried = np.zeros(n, dtype=bool)
+    # --- retry: no keypoint, from the depth of the box height --------------------------------
+    bad = (status == STATUS_NOT_CONVERGED) | ((status == STATUS_OK) & (implausible(location) != ""))
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        d = dets[rows]
+        height_px = d.boxes_left[:, 3] - d.boxes_left[:, 1]
+        z_size = np.where(edges_used[rows, 1] & edges_used[rows, 3] & (height_px > 1),
+                          stereo.fy * hwl[rows, 0] / np.maximum(height_px, 1.0), np.nan)
+        again = estimate_boxes(d.boxes_left, d.boxes_right, d.keypoint_u, np.full(rows.size, -1), hwl[rows],
+                               d.alpha, stereo, image_size, z_init=z_size, options=estimator_options)
+        good = (again.status == STATUS_OK) & (implausible(again.location, rows) == "")
+        take = rows[good]
+        retried[rows] = True
+        location[take], ry[take] = again.location[good], again.rotation_y[good]
+        status[take], reason[take] = STATUS_OK, "solved again without the keypoint"
+        keypoint_used[take] = False
+        depth_coarse[take] = again.location[good, 2]
+    t1 = time.perf_counter()
     aligned = np.zeros(n, dtype=bool)
     align_status = np.full(n, ALIGN_DISABLED if not align else ALIGN_SKIPPED, dtype=object)
-    valid = est.status != STATUS_INVALID
-    if align and valid.any():
-        sel = np.flatnonzero(valid)
+    valid = status != STATUS_INVALID
+    solved = status == STATUS_OK
+    if align and solved.any():
+        sel = np.flatnonzero(solved)
         start = None if z_start_m is None else np.asarray(z_start_m, dtype=np.float64)[sel]
-        res = align_boxes(left_rgb, right_rgb, stereo, est.location[sel], hwl[sel], est.rotation_y[sel],
-                          dets.boxes_left[sel], dets.boundary_u[sel], z_start_m=start, options=alignment_options)
+        # errstate: the parabola refinement subtracts the infinite costs of depth candidates
+        # with too few pixels before it masks them out (harmless: those give no offset)
+        with np.errstate(invalid="ignore"):
+            res = align_boxes(left_rgb, right_rgb, stereo, location[sel], hwl[sel], ry[sel],
+                              dets.boxes_left[sel], dets.boundary_u[sel], z_start_m=start,
+                              options=alignment_options)
         align_status[sel] = res.status
         done = sel[res.aligned]
         aligned[done] = True
         if done.size:
             z_al = res.depth_m[res.aligned]
-            scaled = scale_along_ray(est.location[done], z_al, stereo)
-            state0 = np.concatenate([scaled, est.rotation_y[done, None]], axis=1)
+            scaled = scale_along_ray(location[done], z_al, stereo)
+            state0 = np.concatenate([scaled, ry[done, None]], axis=1)
             d = dets[done]
-            rect = estimate_boxes(d.boxes_left, d.boxes_right, d.keypoint_u, d.keypoint_corner, hwl[done],
+            # the rectify step uses the keypoint only where the coarse solve kept it
+            kc = np.where(keypoint_used[done], d.keypoint_corner, -1)
+            rect = estimate_boxes(d.boxes_left, d.boxes_right, d.keypoint_u, kc, hwl[done],
                                   d.alpha, stereo, image_size, z_fixed=z_al, state_init=state0,
                                   options=estimator_options)
             good = rect.status == STATUS_OK
             location[done] = np.where(good[:, None], rect.location, scaled)
-            ry[done] = np.where(good, rect.rotation_y, est.rotation_y[done])
-            status[done] = np.where(good, rect.status, est.status[done])
+            ry[done] = np.where(good, rect.rotation_y, ry[done])
+    # --- what is reported must lie inside the bounds -----------------------------------------
+    why = implausible(location)
+    out = (status == STATUS_OK) & (why != "")
+    status[out], reason[out] = STATUS_IMPLAUSIBLE, why[out]
     t2 = time.perf_counter()
     corners = corners_from_boxes(np.nan_to_num(location), hwl, np.nan_to_num(ry))
     corners = np.where(valid[:, None, None], corners, np.nan)
     return Objects3D(location=location, dimensions=hwl, rotation_y=ry,
                      alpha=alpha_from_ry(ry, location[:, 0], location[:, 2]), corners=corners,
-                     depth_coarse=est.location[:, 2].copy(), aligned=aligned, status=status.astype(str),
-                     align_status=align_status.astype(str),
+                     depth_coarse=depth_coarse, aligned=aligned, status=status.astype(str),
+                     align_status=align_status.astype(str), reason=reason.astype(str), edges_used=edges_used,
+                     keypoint_used=keypoint_used, retried=retried,
                      timing_ms={"estimate": 1e3 * (t1 - t0), "align": 1e3 * (t2 - t1)})

@@ -1,8 +1,9 @@
 """Per-object output records: the /detect object dicts (docs/SERVICE.md) and KITTI result lines (16 fields).
 
 Both take the detections and the :class:`geometry.pipeline.Objects3D` of one image, row for row,
-and leave out the objects whose box could not be estimated (``Objects3D.valid``: not
-``invalid_input`` and a finite pose). Non-finite keypoint values become ``null`` in the dicts.
+and leave out the objects that are not reported (``Objects3D.valid``: status "ok" and a finite
+pose; not converged, rejected input and boxes outside the plausibility bounds are left out);
+:func:`dropped_records` lists those with the reason. Non-finite keypoint values become ``null``.
 Pixel fields are those of the detections (the submitted images' pixels after ``rescaled``).
 """
 
@@ -15,7 +16,7 @@ import numpy as np
 from geometry.detections import Detections
 from geometry.errors import ShapeError
 from geometry.kitti_labels import KittiObject
-from geometry.pipeline import Objects3D
+from geometry.pipeline import EDGE_NAMES, Objects3D
 
 
 def _class_name(label: int, class_names: Sequence[str]) -> str:
@@ -63,7 +64,32 @@ def object_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]
             "depth_coarse": round(float(objs.depth_coarse[i]), 3),
             "aligned": bool(objs.aligned[i]),
             "corners": [_floats(c, 3) for c in objs.corners[i]],
+            "estimate": _estimate_notes(objs, i),
         })
+    return out
+
+
+def _estimate_notes(objs: Objects3D, i: int) -> dict:
+    """How the box of row i was solved: truncated edges, keypoint use, retries, notes."""
+    edges = [] if objs.edges_used is None else [n for n, u in zip(EDGE_NAMES, objs.edges_used[i]) if not u]
+    return {"truncated_edges": edges,
+            "keypoint_used": None if objs.keypoint_used is None else bool(objs.keypoint_used[i]),
+            "retried": None if objs.retried is None else bool(objs.retried[i]),
+            "note": (str(objs.reason[i]) or None) if objs.reason is not None else None}
+
+
+def dropped_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[dict]:
+    """The detections left out of :func:`object_records`, with why: ``class``, ``score``,
+    ``box_left``, ``box_right``, ``status`` ("not_converged", "invalid_input", "implausible") and
+    ``reason``."""
+    _check_rows(dets, objs)
+    out = []
+    for i in np.flatnonzero(~objs.valid):
+        status = str(objs.status[i])
+        reason = "" if objs.reason is None else str(objs.reason[i])
+        out.append({"class": _class_name(int(dets.labels[i]), class_names), "score": round(float(dets.scores[i]), 4),
+                    "box_left": _floats(dets.boxes_left[i], 2), "box_right": _floats(dets.boxes_right[i], 2),
+                    "status": status, "reason": reason or ("non-finite pose" if status == "ok" else status)})
     return out
 
 

@@ -23,7 +23,7 @@ from geometry.dataset import KittiFolder
 from geometry.detections import OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
 from geometry.pipeline import estimate_objects
-from geometry.records import kitti_lines, object_records
+from geometry.records import dropped_records, kitti_lines, object_records
 from model.config import StereoRCNNConfig, config_from_dict
 from model.data.kitti import pad_batch, resize_pair, to_tensor
 from model.stereo_rcnn import StereoRCNN, build_model
@@ -72,16 +72,19 @@ def detect(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray, right
 
 
 def write_frame(out_dir: Path, frame_id: str, dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray,
-                right_rgb: np.ndarray, class_names: tuple[str, ...], align: bool) -> int:
+                right_rgb: np.ndarray, class_names: tuple[str, ...], align: bool,
+                dimension_priors: np.ndarray | None = None) -> int:
     """3D boxes of one frame's detections, written as NNNNNN.txt and NNNNNN.json; returns the
     number of objects written."""
     h, w = left_rgb.shape[:2]
-    objs = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=(w, h))
+    objs = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=(w, h),
+                            dimension_priors=dimension_priors)
     lines = kitti_lines(dets, objs, class_names)
     records = object_records(dets, objs, class_names)
     _atomic_text(out_dir / f"{frame_id}.txt", "".join(line + "\n" for line in lines))
     _atomic_text(out_dir / f"{frame_id}.json", json.dumps(
-        {"frame_id": frame_id, "image": {"width": int(w), "height": int(h)}, "objects": records}))
+        {"frame_id": frame_id, "image": {"width": int(w), "height": int(h)}, "objects": records,
+         "dropped": dropped_records(dets, objs, class_names)}))
     return len(lines)
 
 
@@ -106,7 +109,8 @@ def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, o
             dets = detect(model, cfg, left, right, device)
             if score_threshold is not None:
                 dets = dets[dets.scores >= score_threshold]
-            total += write_frame(out, fid, dets, folder.calib(fid).stereo, left, right, cfg.classes, align)
+            total += write_frame(out, fid, dets, folder.calib(fid).stereo, left, right, cfg.classes, align,
+                                 np.asarray(cfg.dimension_priors, dtype=np.float64))
     finally:
         model.train(was_training)
     return {"frames": len(ids), "objects": total}

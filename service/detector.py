@@ -8,8 +8,13 @@ whole /detect pipeline after decoding:
 1. resize both images by the factor of the model's ``stereo_rcnn.input_policy`` and pad bottom/right
    with zeros to ``pad_multiple`` (:class:`InputPolicy`);
 2. the network (ONNX outputs of docs/CONTRACTS.md, in network-input pixels);
-3. :meth:`geometry.detections.Detections.rescaled` back to the submitted images' pixels;
-4. :func:`geometry.pipeline.estimate_objects` (estimator, dense alignment, rectify).
+3. :meth:`geometry.detections.Detections.rescaled` back to the submitted images' pixels, then
+   :meth:`~geometry.detections.Detections.clipped` to them (the network clips to its padded input);
+4. :func:`geometry.pipeline.estimate_objects` (estimator, dense alignment, rectify, plausibility
+   bounds with the model's ``dimension_priors``).
+
+A graph without the optional ``keypoint_score`` output (exported before it existed) is served
+without keypoint gating; ``/v1/model`` says which (``keypoint_gating``).
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +32,7 @@ import numpy as np
 from service.backends import DEFAULT_BACKEND, BackendInfo, BackendOptions, ModelError, load_backend
 from service.backends.onnxruntime import onnx_metadata, session_options
 from geometry.calib import RectifiedStereo
-from geometry.detections import OUTPUT_NAMES, Detections
+from geometry.detections import OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
 from geometry.input_policy import resize_factor
 from geometry.pipeline import Objects3D, estimate_objects
@@ -132,6 +137,14 @@ class ModelInfo:
     size_bytes: int
     metadata: dict[str, str] = field(repr=False)
     backend: BackendInfo | None = None
+    outputs: tuple[str, ...] = REQUIRED_OUTPUT_NAMES  # the contract outputs the graph has
+
+    def dimension_prior_array(self) -> np.ndarray | None:
+        """(C, 3) h w l per class in ``classes`` order, or None when the metadata lacks one."""
+        try:
+            return np.array([[float(v) for v in self.dimension_priors[c]] for c in self.classes]).reshape(-1, 3)
+        except (KeyError, TypeError, ValueError):
+            return None
 
     def public(self) -> dict[str, Any]:
         """The /v1/model document."""
@@ -143,7 +156,8 @@ class ModelInfo:
                                  "range": list(pol.value_range)},
                 "dimension_priors": self.dimension_priors, "config": self.config, "training": self.training,
                 "exporter_version": self.exporter_version, "sha256": self.sha256,
-                "size_bytes": self.size_bytes, "file": Path(self.path).name}
+                "size_bytes": self.size_bytes, "file": Path(self.path).name, "outputs": list(self.outputs),
+                "keypoint_gating": "keypoint_score" in self.outputs}
 
 
 def _json_meta(meta: dict[str, str], key: str, default: Any) -> Any:
@@ -201,10 +215,11 @@ class Detector:
         inputs, outputs = self.backend.input_names, self.backend.output_names
         if sorted(inputs) != sorted(INPUT_NAMES):
             raise ModelError(f"{path}: inputs must be {list(INPUT_NAMES)}, got {inputs}")
-        missing = [n for n in OUTPUT_NAMES if n not in outputs]
+        missing = [n for n in REQUIRED_OUTPUT_NAMES if n not in outputs]
         if missing:
             raise ModelError(f"{path}: outputs lack {missing}")
-        self.info = model_info_from_metadata(path, meta, data, self.backend.info)
+        self.output_names = tuple(n for n in OUTPUT_NAMES if n in outputs)
+        self.info = replace(model_info_from_metadata(path, meta, data, self.backend.info), outputs=self.output_names)
 
     @property
     def class_names(self) -> list[str]:
@@ -221,8 +236,8 @@ class Detector:
 
     def run_network(self, left_in: np.ndarray, right_in: np.ndarray) -> Detections:
         """Network inputs (1, 3, Hp, Wp) float32 -> Detections in network-input pixels."""
-        values = self.backend.run({"left": left_in, "right": right_in}, list(OUTPUT_NAMES))
-        return Detections.from_outputs(dict(zip(OUTPUT_NAMES, values)))
+        values = self.backend.run({"left": left_in, "right": right_in}, list(self.output_names))
+        return Detections.from_outputs(dict(zip(self.output_names, values)))
 
     def detect(self, left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedStereo, *,
                align: bool = True, score_threshold: float | None = None) -> DetectResult:
@@ -246,11 +261,12 @@ class Detector:
         t1 = time.perf_counter()
         dets = self.run_network(left_in, right_in)
         t2 = time.perf_counter()
-        dets = dets.rescaled(width / new_w, height / new_h)
+        dets = dets.rescaled(width / new_w, height / new_h).clipped(width, height)
         if score_threshold is not None and len(dets):
             dets = dets[dets.scores >= score_threshold]
         objects, geo_timing = run_geometry(dets, stereo, left_rgb, right_rgb, align=align,
-                                           image_size=(width, height))
+                                           image_size=(width, height),
+                                           dimension_priors=self.info.dimension_prior_array())
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3
         timing["network"] = (t2 - t1) * 1e3
@@ -259,7 +275,9 @@ class Detector:
 
 
 def run_geometry(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray, right_rgb: np.ndarray, *,
-                 align: bool, image_size: tuple[int, int]) -> tuple[Objects3D, dict[str, float]]:
+                 align: bool, image_size: tuple[int, int], dimension_priors: np.ndarray | None = None
+                 ) -> tuple[Objects3D, dict[str, float]]:
     """:func:`geometry.pipeline.estimate_objects` and its stage times in ms (estimate, align)."""
-    objects = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=image_size)
+    objects = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=image_size,
+                               dimension_priors=dimension_priors)
     return objects, dict(getattr(objects, "timing_ms", {}) or {})

@@ -9,7 +9,7 @@ import math
 from typing import Any
 
 from geometry.calib import RectifiedStereo
-from geometry.records import kitti_lines, object_records
+from geometry.records import dropped_records, kitti_lines, object_records
 from service.detector import DetectResult, ModelInfo
 from service.projection import add_image_corners
 
@@ -33,6 +33,7 @@ def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, 
     records = object_records(result.detections, result.objects, info.classes)
     doc: dict[str, Any] = {
         "objects": _finite(records),
+        "dropped": _finite(dropped_records(result.detections, result.objects, info.classes)),
         "image": {"width": int(result.image_size[0]), "height": int(result.image_size[1])},
         "model": {"name": info.name, "version": info.version, "preset": info.preset},
     }

@@ -24,6 +24,28 @@ class Dimensions(BaseModel):
     length: NFloat = Field(description="metres")
 
 
+class EstimateNotes(BaseModel):
+    """How the 3D box was solved."""
+
+    truncated_edges: list[str] = Field(description="box edges treated as cut by the image border "
+                                                   "(x1 y1 x2 y2 of the left box, right x1/x2 of the right)")
+    keypoint_used: Optional[bool] = Field(None, description="whether the perspective keypoint took part")
+    retried: Optional[bool] = Field(None, description="solved again without the keypoint (first solve failed "
+                                                      "or was implausible)")
+    note: Optional[str] = Field(None, description="e.g. why the keypoint was dropped")
+
+
+class DroppedObject(BaseModel):
+    """A detection whose 3D box is not reported, and why."""
+
+    class_: str = Field(alias="class")
+    score: NFloat
+    box_left: list[NFloat] = Field(min_length=4, max_length=4)
+    box_right: list[NFloat] = Field(min_length=4, max_length=4)
+    status: str = Field(description='"not_converged", "invalid_input" or "implausible"')
+    reason: str
+
+
 class DetectedObject(BaseModel):
     """One 3D object; pixels are the submitted images', 3D values in the calibration's ``rect`` frame."""
 
@@ -47,6 +69,7 @@ class DetectedObject(BaseModel):
         None, min_length=8, max_length=8,
         description="the 8 corners projected into the left image, [u, v] pixels, same order as corners; "
                     "null when a corner is closer than 0.1 m to the camera plane")
+    estimate: Optional[EstimateNotes] = None
 
 
 class ImageSize(BaseModel):
@@ -75,6 +98,8 @@ class Timing(BaseModel):
 
 class DetectResponse(BaseModel):
     objects: list[DetectedObject]
+    dropped: list[DroppedObject] = Field(default_factory=list,
+                                         description="detections whose 3D box is not reported, with the reason")
     image: ImageSize
     model: ModelSummary
     timing_ms: Timing

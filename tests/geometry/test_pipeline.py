@@ -19,7 +19,7 @@ from geometry.records import kitti_lines, object_records
 from model.data import synth
 
 SECTION5_KEYS = {"class", "score", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
-                 "alpha", "depth_coarse", "aligned", "corners"}
+                 "alpha", "depth_coarse", "aligned", "corners", "estimate"}
 
 
 @pytest.fixture(scope="module")
@@ -163,9 +163,70 @@ def test_garbage_detections_never_raise_or_warn() -> None:
         warnings.simplefilter("error")
         objs = estimate_objects(dets, stereo, left, right)
         recs = object_records(dets, objs, ["Car"])
-    assert set(np.unique(objs.status)) <= {"ok", "not_converged", "invalid_input"}
+    assert set(np.unique(objs.status)) <= {"ok", "not_converged", "invalid_input", "implausible"}
     assert {"ok", "invalid_input"} <= set(np.unique(objs.status))
     ok = objs.status == "ok"
     assert np.all(np.isfinite(objs.location[ok])) and np.all(np.isfinite(objs.corners[ok]))
     assert len(recs) == int(objs.valid.sum())
     json.dumps(recs, allow_nan=False)
+
+
+def test_the_near_demo_car_with_a_wrong_keypoint_stays_where_it_is() -> None:
+    """The nearest car of the demo pair (service/demo, true depth 7.14 m), cut by the bottom border,
+    as the lite-synthetic-6000 network detects it (its boxes, dimensions and viewpoint, submitted
+    pixels). With its keypoint on a wrong corner, or 200 px from where it is, the estimator used to
+    put the car at 12.7 m with a 10 px box misfit, and alignment found too few pixels on that box to
+    correct it: the 11.45 m a shorter-trained model reported. The conflict check drops the keypoint."""
+    import cv2
+
+    from geometry.calib import read_calib
+    from service.settings import demo_dir
+
+    d = demo_dir()
+    left = np.ascontiguousarray(cv2.imread(str(d / "left.png"))[:, :, ::-1])
+    right = np.ascontiguousarray(cv2.imread(str(d / "right.png"))[:, :, ::-1])
+    stereo = read_calib(d / "calib.txt").stereo
+    base = dict(scores=[0.9994], labels=[1], boxes_left=[[881.1, 172.8, 1141.2, 374.0]],
+                boxes_right=[[823.5, 172.8, 1088.9, 374.0]], dimensions=[[1.638, 1.625, 3.855]], alpha=[-1.4317],
+                boundary_u=[[885.75, 1136.52]])
+    z_true = 7.14
+    for corner, u in ((2, 1117.95), (1, 1117.95), (3, 1117.95), (0, 1117.95), (2, 900.0)):
+        dets = Detections(**base, keypoint_u=[u], keypoint_corner=[corner])
+        objs = estimate_objects(dets, stereo, left, right)
+        assert objs.status[0] == "ok", (corner, u, objs.reason)
+        assert abs(objs.location[0, 2] - z_true) <= 0.1 * z_true, (corner, u, objs.location[0])
+        assert objs.edges_used[0, 3] == False  # noqa: E712  the bottom edge is the border's
+        assert objs.keypoint_used[0] == (corner == 2 and u > 1000)
+    with pytest.raises(AssertionError):  # the check is what fixes it
+        from geometry.estimator import EstimatorOptions
+        dets = Detections(**base, keypoint_u=[1117.95], keypoint_corner=[1])
+        objs = estimate_objects(dets, stereo, left, right, estimator_options=EstimatorOptions(keypoint_conflict_px=np.inf))
+        assert abs(objs.location[0, 2] - z_true) <= 0.1 * z_true
+
+
+def test_implausible_boxes_are_dropped_with_the_reason(frame) -> None:
+    """A detection whose geometry cannot be a car (dimensions 3x the prior, a right box that puts
+    it 100s of metres away) is never reported; dropped_records says why; the rest are kept."""
+    from geometry.records import dropped_records
+
+    dets, truth = detections_of(frame)
+    n = len(dets)
+    dims = dets.dimensions.copy()
+    dims[0] = dims[0] * 3.0
+    bl, br = dets.boxes_left.copy(), dets.boxes_right.copy()
+    bl[1], br[1] = [600.0, 180.0, 603.0, 182.0], [599.9, 180.0, 602.9, 182.0]  # 2 px high: ~500 m away
+    bad = Detections(**{**{f: getattr(dets, f) for f in ("scores", "labels", "alpha", "keypoint_u",
+                                                         "keypoint_corner", "boundary_u")},
+                        "dimensions": dims, "boxes_left": bl, "boxes_right": br})
+    priors = np.array([[1.52, 1.63, 3.88]])
+    objs = estimate_objects(bad, frame.stereo, frame.left, frame.right, dimension_priors=priors)
+    assert list(objs.status) == ["implausible", "implausible", "ok"], objs.reason
+    assert "depth" in objs.reason[1]
+    recs = object_records(bad, objs, ["Car"])
+    dropped = dropped_records(bad, objs, ["Car"])
+    assert len(recs) == 1 and len(dropped) == 2 and len(kitti_lines(bad, objs, ["Car"])) == 1
+    assert [r["status"] for r in dropped] == ["implausible", "implausible"]
+    assert dropped[0]["reason"] == objs.reason[0] and "depth" in dropped[1]["reason"]
+    assert recs[0]["estimate"]["keypoint_used"] in (True, False)
+    json.dumps({"objects": recs, "dropped": dropped}, allow_nan=False)
+    assert n == 3

@@ -53,6 +53,13 @@ def contract_model(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def contract_model_no_score(tmp_path_factory) -> Path:
+    """The contract graph without the optional keypoint_score output (an older export)."""
+    return build_contract_model(tmp_path_factory.mktemp("models_ns") / "contract_ns.onnx", scale=0.5,
+                                keypoint_score=None, name="contract-no-score")
+
+
+@pytest.fixture(scope="session")
 def contract_model_short_side(tmp_path_factory) -> Path:
     """Contract graph with a short-side policy (150 px, long side capped at 400): anisotropic rounding."""
     return build_contract_model(tmp_path_factory.mktemp("models_ss") / "contract_ss.onnx", scale=None,

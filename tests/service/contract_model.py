@@ -6,7 +6,8 @@ For each colour present in both images it emits one detection: ``boxes_left`` / 
 are that colour's bounding boxes in the left / right input (pixel-edge coordinates), ``scores`` the
 mean of channel k over the left region / 255, ``boundary_u`` the left box's x1, x2,
 ``keypoint_u`` a point 5 % inside its left edge with ``keypoint_corner`` k, constant dimensions and
-alpha. N is 0 to 3 and depends on the pixels, and the zero padding is never an object, so the
+alpha, and (unless built with ``keypoint_score=None``, like a graph exported before that output
+existed) a constant ``keypoint_score``. N is 0 to 3 and depends on the pixels, and the zero padding is never an object, so the
 boxes it reports scale exactly with the input policy's resize: the service must map them back.
 
 :func:`render_pair` draws such a scene consistently with a stereo camera, so that the depth the
@@ -85,7 +86,7 @@ def _colour_box(g: _Graph, image: str, k: int) -> dict[str, str]:
 
 def build_contract_model(path: str | Path, *, scale: float | None = 0.5, short_side: int | None = None,
                          max_side: int | None = None, pad_multiple: int = 32, name: str = "contract",
-                         version: str = "0.0.1") -> Path:
+                         version: str = "0.0.1", keypoint_score: float | None = 0.9) -> Path:
     """Write the contract graph to ``path`` (opset 18) and return the path."""
     g = _Graph()
     per_k = []
@@ -117,7 +118,10 @@ def build_contract_model(path: str | Path, *, scale: float | None = 0.5, short_s
         "keypoint_corner": g.const([0, 1, 2], np.int64),
         "boundary_u": boundary_u,
     }
-    for out_name in OUTPUT_NAMES:
+    if keypoint_score is not None:
+        full["keypoint_score"] = g.const([keypoint_score] * 3)
+    names = [n for n in OUTPUT_NAMES if n in full]
+    for out_name in names:
         g.op_to(out_name, "Compress", full[out_name], present, axis=0)
 
     image_type = helper.make_tensor_type_proto(TensorProto.FLOAT, [1, 3, "H", "W"])
@@ -126,8 +130,8 @@ def build_contract_model(path: str | Path, *, scale: float | None = 0.5, short_s
                  "boxes_left": (TensorProto.FLOAT, ["N", 4]), "boxes_right": (TensorProto.FLOAT, ["N", 4]),
                  "dimensions": (TensorProto.FLOAT, ["N", 3]), "alpha": (TensorProto.FLOAT, ["N"]),
                  "keypoint_u": (TensorProto.FLOAT, ["N"]), "keypoint_corner": (TensorProto.INT64, ["N"]),
-                 "boundary_u": (TensorProto.FLOAT, ["N", 2])}
-    outputs = [helper.make_tensor_value_info(n, *out_types[n]) for n in OUTPUT_NAMES]
+                 "boundary_u": (TensorProto.FLOAT, ["N", 2]), "keypoint_score": (TensorProto.FLOAT, ["N"])}
+    outputs = [helper.make_tensor_value_info(n, *out_types[n]) for n in names]
     graph = helper.make_graph(g.nodes, "stereo_rcnn_contract", inputs, outputs, initializer=g.inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)],
                               producer_name="tests.service.contract_model")

@@ -5,12 +5,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from conftest import app_client, detect_files, encode_jpeg, encode_png
+from conftest import SCENE_OBJECTS, app_client, detect_files, encode_jpeg, encode_png
+from contract_model import DIMENSIONS_HWL
 
-from geometry.calib import parse_calib
-from geometry.detections import Detections
 from geometry.kitti_labels import parse_labels
-from geometry.pipeline import estimate_objects
 from service.schemas import DetectResponse
 
 RESIZE_TOL_PX = 2.5  # the contract model sees a 0.5x image: box edges are known to 2 px, plus rounding
@@ -27,7 +25,8 @@ def test_detect_json_contract(client, scene) -> None:
     assert resp.status_code == 200, resp.text
     body = resp.json()
     DetectResponse.model_validate(body)  # every field of the result document (docs/SERVICE.md), with its type
-    assert set(body) == {"objects", "image", "model", "timing_ms"}
+    assert set(body) == {"objects", "dropped", "image", "model", "timing_ms"}
+    assert body["dropped"] == []
     assert body["image"] == {"width": scene["left"].shape[1], "height": scene["left"].shape[0]}
     assert body["model"] == {"name": "contract", "version": "0.0.1", "preset": "contract"}
     assert set(body["timing_ms"]) >= {"decode", "preprocess", "network", "estimate", "align", "total"}
@@ -41,6 +40,7 @@ def test_boxes_are_mapped_back_to_the_submitted_pixels(client, scene) -> None:
     """The network sees a 0.5x padded image; boxes come back in the submitted image's pixels."""
     objects = sorted(_post(client, scene).json()["objects"], key=lambda o: o["box_left"][0])
     drawn = sorted(scene["drawn"], key=lambda d: d["box_left"][0])
+    assert len(objects) == len(drawn) == 2
     for obj, ref in zip(objects, drawn):
         np.testing.assert_allclose(obj["box_left"], ref["box_left"], atol=RESIZE_TOL_PX)
         np.testing.assert_allclose(obj["box_right"], ref["box_right"], atol=RESIZE_TOL_PX)
@@ -49,27 +49,35 @@ def test_boxes_are_mapped_back_to_the_submitted_pixels(client, scene) -> None:
         assert obj["score"] == pytest.approx(ref["score"], abs=0.02)
 
 
-def test_3d_result_is_the_geometry_pipeline_on_the_submitted_frame(client, scene) -> None:
-    """location/corners are geometry.pipeline's on the submitted images and the calibration's frame."""
+def test_served_depth_is_the_depth_the_scene_was_drawn_at(client, scene) -> None:
+    """Each toy object is a fronto-parallel w x h face drawn at depth z (conftest.SCENE_OBJECTS);
+    the served box (length l of the contract model) has that face as its near side, so its bottom
+    centre is at z + l / 2. Tolerance: what 1 px of disparity means at that depth, z^2 / (f b)."""
     objects = sorted(_post(client, scene).json()["objects"], key=lambda o: o["box_left"][0])
-    n = len(objects)
-    dets = Detections(
-        scores=[o["score"] for o in objects], labels=np.ones(n, np.int64),
-        boxes_left=[o["box_left"] for o in objects], boxes_right=[o["box_right"] for o in objects],
-        dimensions=[[o["dimensions"][k] for k in ("height", "width", "length")] for o in objects],
-        alpha=np.full(n, -1.5707963), keypoint_u=[o["keypoints"]["perspective_u"] for o in objects],
-        keypoint_corner=[o["keypoints"]["perspective_corner"] for o in objects],
-        boundary_u=[o["keypoints"]["boundary_u"] for o in objects])
-    stereo = parse_calib(scene["calib"]).stereo
-    ref = estimate_objects(dets, stereo, scene["left"], scene["right"], align=True)
-    # the response rounds pixels to 0.01 px; the geometry is smooth in them at the mm level
-    np.testing.assert_allclose([o["location"] for o in objects], ref.location, atol=0.05)
-    np.testing.assert_allclose([o["depth_coarse"] for o in objects], ref.depth_coarse, atol=0.05)
+    truth = sorted(SCENE_OBJECTS, key=lambda o: o["x"])
+    assert len(objects) == len(truth) == 2
+    st = scene["stereo"]
+    for obj, ref in zip(objects, truth):
+        z_face = ref["z"]
+        tol = z_face ** 2 / (st.fx * st.baseline_m)
+        assert obj["aligned"]
+        assert abs(obj["location"][2] - (z_face + DIMENSIONS_HWL[2] / 2)) <= tol, (obj["location"], ref, tol)
+        assert abs(obj["location"][1] - 1.65) <= 0.1  # standing on the ground it was drawn on
+
+
+def test_a_graph_without_keypoint_scores_is_served_ungated(contract_model_no_score, scene) -> None:
+    """A model exported before the keypoint_score output: served, same objects, no gating."""
+    with app_client(contract_model_no_score) as c:
+        doc = c.get("/v1/model").json()
+        assert doc["keypoint_gating"] is False and "keypoint_score" not in doc["outputs"]
+        objects = _post(c, scene).json()["objects"]
+    assert len(objects) == 2
 
 
 def test_align_false_skips_alignment(client, scene) -> None:
     aligned = _post(client, scene).json()
     coarse = _post(client, scene, params={"align": "false"}).json()
+    assert len(aligned["objects"]) == len(coarse["objects"]) == 2
     assert all(o["aligned"] for o in aligned["objects"])
     assert not any(o["aligned"] for o in coarse["objects"])
     for o in coarse["objects"]:
@@ -118,6 +126,7 @@ def test_plain_intrinsics_instead_of_calib(client, scene) -> None:
     assert resp.status_code == 200, resp.text
     with_calib = _post(client, scene, params={"align": "false"}).json()["objects"]
     plain = resp.json()["objects"]
+    assert len(plain) == len(with_calib) == 2
     # same camera up to P2's own translation (~6 cm in x): the rect frame of the KITTI calib
     offset = st.left_translation
     for a, b in zip(plain, with_calib):

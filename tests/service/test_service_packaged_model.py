@@ -63,9 +63,12 @@ def test_packaged_model_on_the_demo_pair(packaged_client, demo_files) -> None:
     assert resp.status_code == 200, resp.text
     body = DetectResponse.model_validate(resp.json())
     assert body.model.preset == "lite"
-    for obj in body.objects:  # objects, when found, lie in front of the camera inside the image
+    assert len(body.objects) >= 1
+    w, h = body.image.width, body.image.height
+    for obj in body.objects:  # in front of the camera, boxes inside the submitted image
         assert obj.location[2] > 0
-        assert -50 <= obj.box_left[0] <= obj.box_left[2] <= body.image.width + 50
+        for box in (obj.box_left, obj.box_right):
+            assert 0 <= box[0] <= box[2] <= w - 1 and 0 <= box[1] <= box[3] <= h - 1, box
     kitti = packaged_client.post("/detect", files=files, params={"format": "kitti"})
     assert len(parse_labels(kitti.text)) == len(body.objects)
     again = packaged_client.post("/detect", files=files).json()

@@ -1,0 +1,121 @@
+"""End to end, torch against ONNX: ``predict --checkpoint`` and ``predict --model`` (the /detect
+pipeline) on frames with cars cut by the right and bottom borders agree on boxes, keypoints, 3D
+locations and on what they leave out. Raw-output parity (export/parity.py) is in network pixels;
+this is the join after it: rescaling, clipping to the submitted image, the geometry."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.data.synth import Scene, SynthSettings, render_scene, write_frame
+from model.predict import load_checkpoint
+from service.detector import Detector
+from stereo_rcnn.cli import main
+
+SETTINGS = SynthSettings(image_scale=0.5)  # 621x188
+FB_M_PX = 0.5 * 721.5377 * 0.5327  # f b of the scaled KITTI cameras
+# (x, y, z, ry): cut by the right border, by the bottom border, by both, and one inside
+CARS = [(7.5, 1.65, 9.0, 0.4), (0.5, 1.65, 3.6, 1.4), (3.0, 1.65, 3.8, -0.3), (-3.0, 1.65, 16.0, 2.0)]
+
+
+def _frames(root: Path) -> Path:
+    for sub in ("image_2", "image_3", "label_2", "calib"):
+        (root / "training" / sub).mkdir(parents=True, exist_ok=True)
+    ids = []
+    for i, shift in enumerate((0.0, 0.6)):
+        loc = np.array([[x + shift, y, z] for x, y, z, _ in CARS])
+        scene = Scene.from_boxes(loc, np.tile([[1.52, 1.63, 3.9]], (len(CARS), 1)), np.array([c[3] for c in CARS]),
+                                 seed=i)
+        write_frame(root, f"{i:06d}", render_scene(scene, SETTINGS))
+        ids.append(f"{i:06d}")
+    (root / "ImageSets").mkdir(exist_ok=True)
+    (root / "ImageSets" / "val.txt").write_text("\n".join(ids) + "\n")
+    return root
+
+
+@pytest.fixture(scope="module")
+def both_paths(exported, tmp_path_factory) -> dict:
+    tmp = tmp_path_factory.mktemp("e2e")
+    data = _frames(tmp / "data")
+    for flag, path, out in (("--checkpoint", exported["checkpoint"], "torch"), ("--model", exported["fp32"], "onnx")):
+        assert main(["predict", flag, str(path), "--data", str(data), "--out", str(tmp / out)]) == 0
+    return {"data": data, "torch": tmp / "torch", "onnx": tmp / "onnx"}
+
+
+def _docs(folder: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+
+
+def test_the_frames_exercise_the_borders(both_paths, exported) -> None:
+    """Without clipping the ONNX path would report boxes past the image: the raw graph outputs,
+    mapped to the submitted pixels, reach beyond it on these frames (so the test below can fail)."""
+    import cv2
+
+    detector = Detector(exported["fp32"], intra_op_threads=1)
+    left = cv2.imread(str(both_paths["data"] / "training/image_2/000000.png"))[:, :, ::-1]
+    right = cv2.imread(str(both_paths["data"] / "training/image_3/000000.png"))[:, :, ::-1]
+    h, w = left.shape[:2]
+    pol = detector.info.input_policy
+    new_w, new_h = pol.resized_size(w, h)
+    raw = detector.run_network(pol.to_tensor(left), pol.to_tensor(right)).rescaled(w / new_w, h / new_h)
+    assert len(raw) > 0
+    past = (raw.boxes_left[:, 2] > w - 1) | (raw.boxes_left[:, 3] > h - 1) | (raw.boxes_right[:, 3] > h - 1)
+    assert past.any()
+
+
+def test_torch_and_onnx_agree_after_the_geometry(both_paths) -> None:
+    torch_docs, onnx_docs = _docs(both_paths["torch"]), _docs(both_paths["onnx"])
+    assert len(torch_docs) == len(onnx_docs) == 2
+    n_objects = 0
+    at_border = 0
+    for t_doc, o_doc in zip(torch_docs, onnx_docs):
+        w, h = t_doc["image"]["width"], t_doc["image"]["height"]
+        assert o_doc["image"] == t_doc["image"]
+        t_all = t_doc["objects"] + t_doc["dropped"]
+        o_all = o_doc["objects"] + o_doc["dropped"]
+        assert len(t_doc["objects"]) == len(o_doc["objects"]) and len(t_all) == len(o_all)
+        for t, o in zip(sorted(t_all, key=lambda r: -r["score"]), sorted(o_all, key=lambda r: -r["score"])):
+            # network pixels are 0.5x these: 0.05 px of raw parity is 0.1 px here, plus rounding
+            np.testing.assert_allclose(o["box_left"], t["box_left"], atol=0.15)
+            np.testing.assert_allclose(o["box_right"], t["box_right"], atol=0.15)
+            for box in (o["box_left"], o["box_right"]):
+                assert 0 <= box[0] <= box[2] <= w - 1 and 0 <= box[1] <= box[3] <= h - 1
+            at_border += int(o["box_left"][2] == w - 1 or o["box_left"][3] == h - 1)
+            assert ("location" in o) == ("location" in t)
+            if "location" in o:
+                n_objects += 1
+                assert o["keypoints"]["perspective_corner"] == t["keypoints"]["perspective_corner"]
+                np.testing.assert_allclose(o["keypoints"]["perspective_u"], t["keypoints"]["perspective_u"],
+                                           atol=0.15)
+                np.testing.assert_allclose(o["keypoints"]["boundary_u"], t["keypoints"]["boundary_u"], atol=0.15)
+                # the same pixels to 0.1 px: the depth agrees to what 0.1 px of disparity is there
+                z = t["location"][2]
+                assert abs(o["location"][2] - z) <= 0.05 + 0.1 * z * z / FB_M_PX, (o["location"], t["location"])
+                np.testing.assert_allclose(o["location"][:2], t["location"][:2], atol=0.05 + 0.01 * z)
+            else:
+                assert o["status"] == t["status"]
+    assert n_objects >= 1 and at_border >= 1
+    torch_lines = sorted((both_paths["torch"]).glob("*.txt"))
+    onnx_lines = sorted((both_paths["onnx"]).glob("*.txt"))
+    assert [len(p.read_text().splitlines()) for p in torch_lines] == [len(p.read_text().splitlines())
+                                                                       for p in onnx_lines]
+
+
+def test_checkpoint_path_clips_like_the_service(both_paths, exported) -> None:
+    """model.predict.detect returns the same clipped pixels (a unit-level view of the same join)."""
+    import cv2
+
+    from model.predict import detect
+
+    model, cfg, _ = load_checkpoint(exported["checkpoint"])
+    left = cv2.imread(str(both_paths["data"] / "training/image_2/000001.png"))[:, :, ::-1]
+    right = cv2.imread(str(both_paths["data"] / "training/image_3/000001.png"))[:, :, ::-1]
+    dets = detect(model, cfg, np.ascontiguousarray(left), np.ascontiguousarray(right))
+    h, w = left.shape[:2]
+    assert len(dets) > 0
+    assert dets.boxes_left[:, 2].max() <= w - 1 and dets.boxes_left[:, 3].max() <= h - 1
+    assert np.all(np.isfinite(dets.keypoint_score)) and np.all((dets.keypoint_score > 0) & (dets.keypoint_score <= 1))
