@@ -10,7 +10,10 @@ measurements a perfect network would give are derived from the 3D label:
   (sampled at 64 u positions);
 - dimensions and alpha from the label.
 
-``--noise-px`` adds Gaussian noise (sigma in pixels) to the box edges and keypoints. With
+``--noise-px`` adds Gaussian noise (sigma in pixels) to the box edges and keypoints; the noisy
+boxes and keypoints are clipped to the image again, as a network's are, so an edge cut by the
+border lands on it or a few pixels inside. ``--truncation-margins U V`` sets the estimator's
+truncation margins (pixels; default 20 10, those of ``EstimatorOptions``) to measure them. With
 ``--depth-offset M`` both the estimator's initial depth and the alignment's start depth are
 ``z_true + s * M`` with a random sign ``s`` per object (so the alignment has to find the depth
 even where the estimator would have); with 0 the estimator starts from the box disparity and the
@@ -20,7 +23,8 @@ alignment from the coarse box. Then estimator -> alignment -> rectify run on the
 (0-20, 20-40, 40-80 m) the medians of |z - z_true| of the coarse, aligned and rectified boxes (rectify
 holds z, so the last two agree), the median disparity error of the aligned depth
 (``|f b / z - f b / z_true|``, pixels) and the mean 3D IoU of the rectified box with the label.
-``overall`` holds the same over all objects plus counts of the statuses.
+``overall`` holds the same over all objects plus counts of the statuses, and ``truncated`` the same
+over the cars whose label says they are cut by the border (truncated > 0).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from geometry.boxes3d import corners_from_boxes
 from geometry.calib import RectifiedStereo
 from geometry.dataset import KittiFolder
 from geometry.detections import Detections
+from geometry.estimator import EstimatorOptions
 from geometry.iou3d import iou3d_pairs
 from geometry.kitti_labels import KittiObject, labels_to_arrays
 from geometry.pipeline import estimate_objects
@@ -56,6 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start the solvers this many metres from the true depth (random sign)")
     p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian noise (px) on box edges and keypoints")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and of the offset signs")
+    p.add_argument("--truncation-margins", type=float, nargs=2, metavar=("U", "V"), default=None,
+                   help="estimator truncation margins in pixels (default: EstimatorOptions, 20 10)")
     p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames of the split")
     p.add_argument("--surface", choices=("front", "box"), default="front",
                    help="the alignment's surface model: front (default) or box (the paper's SSD alone)")
@@ -165,7 +172,7 @@ def oracle_measurements(labels: list[KittiObject], stereo: RectifiedStereo, imag
         dets = replace(dets, boxes_left=dets.boxes_left + rng.normal(0.0, noise_px, (n, 4)),
                        boxes_right=dets.boxes_right + rng.normal(0.0, noise_px, (n, 4)),
                        keypoint_u=dets.keypoint_u + rng.normal(0.0, noise_px, n),
-                       boundary_u=dets.boundary_u + rng.normal(0.0, noise_px, (n, 2)))
+                       boundary_u=dets.boundary_u + rng.normal(0.0, noise_px, (n, 2))).clipped(*image_size)
     return dets, truth
 
 
@@ -198,12 +205,15 @@ def summarise(rows: dict[str, np.ndarray]) -> dict:
     overall["estimator_status"] = {str(s): int(c) for s, c in zip(statuses, counts)}
     statuses, counts = np.unique(rows["align_status"], return_counts=True)
     overall["align_status"] = {str(s): int(c) for s, c in zip(statuses, counts)}
+    if "truncated" in rows:
+        overall["truncated"] = stats(rows["truncated"] > 0)
     return {"objects": int(z.size), "overall": overall, "buckets": buckets}
 
 
 def run_oracle(data: str | Path, split: str | None = None, depth_offset: float = 0.0, noise_px: float = 0.0,
                seed: int = 0, max_frames: int | None = None, progress: bool = True,
-               alignment_options: AlignmentOptions = AlignmentOptions()) -> dict:
+               alignment_options: AlignmentOptions = AlignmentOptions(),
+               estimator_options: EstimatorOptions = EstimatorOptions()) -> dict:
     """Run the oracle check over a dataset folder and return the JSON-ready summary."""
     from tqdm import tqdm
 
@@ -219,7 +229,7 @@ def run_oracle(data: str | Path, split: str | None = None, depth_offset: float =
         raise ValueError(f"{data}: the split has no frames")
     rng = np.random.default_rng(seed)
     keys = ("z_true", "z_start", "z_coarse", "z_aligned", "z_rectified", "disparity_err_px", "iou3d")
-    rows: dict[str, list] = {k: [] for k in (*keys, "aligned", "status", "align_status")}
+    rows: dict[str, list] = {k: [] for k in (*keys, "aligned", "status", "align_status", "truncated")}
     for frame_id in tqdm(ids, desc="oracle", unit="frame", disable=not progress):
         left = folder.read_left(frame_id)
         right = folder.read_right(frame_id)
@@ -233,9 +243,10 @@ def run_oracle(data: str | Path, split: str | None = None, depth_offset: float =
         if depth_offset > 0:
             z_start = z_true + depth_offset * rng.choice([-1.0, 1.0], n)
             objs = estimate_objects(dets, stereo, left, right, z_init_m=z_start, z_start_m=z_start,
-                                    alignment_options=alignment_options)
+                                    alignment_options=alignment_options, estimator_options=estimator_options)
         else:
-            objs = estimate_objects(dets, stereo, left, right, alignment_options=alignment_options)
+            objs = estimate_objects(dets, stereo, left, right, alignment_options=alignment_options,
+                                    estimator_options=estimator_options)
             z_start = objs.depth_coarse
         z_final = objs.location[:, 2]
         fb = stereo.fx * stereo.baseline_m
@@ -248,7 +259,8 @@ def run_oracle(data: str | Path, split: str | None = None, depth_offset: float =
         for k, v in (("z_true", z_true), ("z_start", z_start), ("z_coarse", objs.depth_coarse),
                      ("z_aligned", z_final), ("z_rectified", z_final),
                      ("disparity_err_px", np.abs(fb / z_final - fb / z_true)), ("iou3d", iou),
-                     ("aligned", objs.aligned), ("status", objs.status), ("align_status", objs.align_status)):
+                     ("aligned", objs.aligned), ("status", objs.status), ("align_status", objs.align_status),
+                     ("truncated", truth["truncated"])):
             rows[k].append(np.asarray(v))
     if not rows["z_true"]:
         raise ValueError(f"{data}: no Car passes the oracle's filter (truncation <= 0.3, occlusion <= 1, "
@@ -261,8 +273,15 @@ def _fmt(v: float | None, spec: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    options = EstimatorOptions()
+    if args.truncation_margins is not None:
+        u, v = args.truncation_margins
+        if u < 0 or v < 0:
+            raise ValueError("--truncation-margins must be >= 0")
+        options = EstimatorOptions(truncation_margin_u_px=u, truncation_margin_v_px=v)
     result = run_oracle(args.data, args.split, args.depth_offset, args.noise_px, args.seed, args.max_frames,
-                        progress=not args.no_progress, alignment_options=AlignmentOptions(surface=args.surface))
+                        progress=not args.no_progress, alignment_options=AlignmentOptions(surface=args.surface),
+                        estimator_options=options)
     print(f"oracle: {result['objects']} cars, depth offset {args.depth_offset} m, noise {args.noise_px} px")
     print(f"{'range m':>9} {'n':>5} {'coarse|dz|':>10} {'aligned|dz|':>11} {'rect|dz|':>9} {'disp px':>8} {'IoU3d':>6}")
     for b in [*result["buckets"], {**result["overall"], "range_m": ["all", ""]}]:
