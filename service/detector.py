@@ -36,6 +36,7 @@ from geometry.detections import OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
 from geometry.input_policy import resize_factor
 from geometry.pipeline import Objects3D, estimate_objects
+from geometry.plausibility import PlausibilityBounds
 
 __all__ = ["Detector", "DetectResult", "InputPolicy", "InputSizeError", "ModelError", "ModelInfo",
            "session_options"]
@@ -240,12 +241,13 @@ class Detector:
         return Detections.from_outputs(dict(zip(self.output_names, values)))
 
     def detect(self, left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedStereo, *,
-               align: bool = True, score_threshold: float | None = None) -> DetectResult:
+               align: bool = True, score_threshold: float | None = None,
+               bounds: PlausibilityBounds = PlausibilityBounds()) -> DetectResult:
         """The pipeline on one decoded pair.
 
         left_rgb, right_rgb: (H, W, 3) uint8 RGB, same size. stereo: the pair's calibration in the
-        submitted images' pixels. Returns detections rescaled to those pixels and 3D objects in
-        the calibration's ``rect`` frame.
+        submitted images' pixels. bounds: what a reported 3D box must satisfy. Returns detections
+        rescaled to those pixels and 3D objects in the calibration's ``rect`` frame.
         """
         if left_rgb.shape != right_rgb.shape:
             raise GeometryError(f"left {left_rgb.shape[1]}x{left_rgb.shape[0]} and right "
@@ -266,7 +268,7 @@ class Detector:
             dets = dets[dets.scores >= score_threshold]
         objects, geo_timing = run_geometry(dets, stereo, left_rgb, right_rgb, align=align,
                                            image_size=(width, height),
-                                           dimension_priors=self.info.dimension_prior_array())
+                                           dimension_priors=self.info.dimension_prior_array(), bounds=bounds)
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3
         timing["network"] = (t2 - t1) * 1e3
@@ -275,9 +277,9 @@ class Detector:
 
 
 def run_geometry(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray, right_rgb: np.ndarray, *,
-                 align: bool, image_size: tuple[int, int], dimension_priors: np.ndarray | None = None
-                 ) -> tuple[Objects3D, dict[str, float]]:
+                 align: bool, image_size: tuple[int, int], dimension_priors: np.ndarray | None = None,
+                 bounds: PlausibilityBounds = PlausibilityBounds()) -> tuple[Objects3D, dict[str, float]]:
     """:func:`geometry.pipeline.estimate_objects` and its stage times in ms (estimate, align)."""
     objects = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=image_size,
-                               dimension_priors=dimension_priors)
+                               dimension_priors=dimension_priors, bounds=bounds)
     return objects, dict(getattr(objects, "timing_ms", {}) or {})

@@ -39,7 +39,7 @@ def frame_outputs(detector: Detector, frame_id: str, left, right, stereo, *, ali
     """(KITTI text, JSON text, number of objects) of one frame: what ``OUT/NNNNNN.{txt,json}`` hold."""
     result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
     doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms, stereo)}
-    return result_kitti_text(result, detector.info), json.dumps(doc, indent=1), len(result.detections)
+    return result_kitti_text(result, detector.info), json.dumps(doc, indent=1), int(result.objects.valid.sum())
 
 
 def write_frame(out: Path, frame_id: str, kitti_text: str, json_text: str) -> None:

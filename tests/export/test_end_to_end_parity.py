@@ -6,6 +6,7 @@ this is the join after it: rescaling, clipping to the submitted image, the geome
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,9 @@ FB_M_PX = 0.5 * 721.5377 * 0.5327  # f b of the scaled KITTI cameras
 CARS = [(7.5, 1.65, 9.0, 0.4), (0.5, 1.65, 3.6, 1.4), (3.0, 1.65, 3.8, -0.3), (-3.0, 1.65, 16.0, 2.0)]
 
 
-def _frames(root: Path) -> Path:
+def _frames(root: Path, trained_on: Path) -> Path:
+    """Two hand-made frames with cars cut by the borders, and the fixture model's own training
+    frames (a 30-iteration tiny model detects little elsewhere; there it finds cars at the borders)."""
     for sub in ("image_2", "image_3", "label_2", "calib"):
         (root / "training" / sub).mkdir(parents=True, exist_ok=True)
     ids = []
@@ -32,6 +35,11 @@ def _frames(root: Path) -> Path:
                                  seed=i)
         write_frame(root, f"{i:06d}", render_scene(scene, SETTINGS))
         ids.append(f"{i:06d}")
+    for src in sorted((trained_on / "training" / "image_2").glob("*.png")):
+        new = f"{len(ids):06d}"
+        for sub, ext in (("image_2", "png"), ("image_3", "png"), ("label_2", "txt"), ("calib", "txt")):
+            shutil.copy(trained_on / "training" / sub / f"{src.stem}.{ext}", root / "training" / sub / f"{new}.{ext}")
+        ids.append(new)
     (root / "ImageSets").mkdir(exist_ok=True)
     (root / "ImageSets" / "val.txt").write_text("\n".join(ids) + "\n")
     return root
@@ -40,7 +48,7 @@ def _frames(root: Path) -> Path:
 @pytest.fixture(scope="module")
 def both_paths(exported, tmp_path_factory) -> dict:
     tmp = tmp_path_factory.mktemp("e2e")
-    data = _frames(tmp / "data")
+    data = _frames(tmp / "data", exported["calibration"])
     for flag, path, out in (("--checkpoint", exported["checkpoint"], "torch"), ("--model", exported["fp32"], "onnx")):
         assert main(["predict", flag, str(path), "--data", str(data), "--out", str(tmp / out)]) == 0
     return {"data": data, "torch": tmp / "torch", "onnx": tmp / "onnx"}
@@ -69,7 +77,7 @@ def test_the_frames_exercise_the_borders(both_paths, exported) -> None:
 
 def test_torch_and_onnx_agree_after_the_geometry(both_paths) -> None:
     torch_docs, onnx_docs = _docs(both_paths["torch"]), _docs(both_paths["onnx"])
-    assert len(torch_docs) == len(onnx_docs) == 2
+    assert len(torch_docs) == len(onnx_docs) == 6
     n_objects = 0
     at_border = 0
     for t_doc, o_doc in zip(torch_docs, onnx_docs):
@@ -98,24 +106,49 @@ def test_torch_and_onnx_agree_after_the_geometry(both_paths) -> None:
                 np.testing.assert_allclose(o["location"][:2], t["location"][:2], atol=0.05 + 0.01 * z)
             else:
                 assert o["status"] == t["status"]
-    assert n_objects >= 1 and at_border >= 1
+    assert n_objects >= 1 and at_border >= 2
     torch_lines = sorted((both_paths["torch"]).glob("*.txt"))
     onnx_lines = sorted((both_paths["onnx"]).glob("*.txt"))
     assert [len(p.read_text().splitlines()) for p in torch_lines] == [len(p.read_text().splitlines())
                                                                        for p in onnx_lines]
 
 
-def test_checkpoint_path_clips_like_the_service(both_paths, exported) -> None:
-    """model.predict.detect returns the same clipped pixels (a unit-level view of the same join)."""
-    import cv2
-
+def test_the_3d_boxes_agree_with_the_bounds_open(both_paths, exported) -> None:
+    """The geometry of every detection, reported or not: both paths with the plausibility bounds
+    opened (a barely trained model's boxes are mostly implausible) give the same 3D boxes, and the
+    torch path's detections are the service's after its rescale and clip."""
+    from geometry.dataset import KittiFolder
+    from geometry.pipeline import estimate_objects
+    from geometry.plausibility import PlausibilityBounds
     from model.predict import detect
 
+    wide = PlausibilityBounds(max_depth_m=1e5, lateral_margin_m=1e5, ground_y_m=None, dimension_ratio=(0.0, np.inf))
     model, cfg, _ = load_checkpoint(exported["checkpoint"])
-    left = cv2.imread(str(both_paths["data"] / "training/image_2/000001.png"))[:, :, ::-1]
-    right = cv2.imread(str(both_paths["data"] / "training/image_3/000001.png"))[:, :, ::-1]
-    dets = detect(model, cfg, np.ascontiguousarray(left), np.ascontiguousarray(right))
-    h, w = left.shape[:2]
-    assert len(dets) > 0
-    assert dets.boxes_left[:, 2].max() <= w - 1 and dets.boxes_left[:, 3].max() <= h - 1
-    assert np.all(np.isfinite(dets.keypoint_score)) and np.all((dets.keypoint_score > 0) & (dets.keypoint_score <= 1))
+    detector = Detector(exported["fp32"], intra_op_threads=1)
+    folder = KittiFolder(both_paths["data"])
+    solved = 0
+    for fid in folder.split_ids("val"):
+        left, right, stereo = folder.read_left(fid), folder.read_right(fid), folder.calib(fid).stereo
+        h, w = left.shape[:2]
+        dets = detect(model, cfg, left, right)
+        torch_objs = estimate_objects(dets, stereo, left, right, bounds=wide,
+                                      dimension_priors=np.asarray(cfg.dimension_priors))
+        served = detector.detect(left, right, stereo, bounds=wide)
+        assert len(served.detections) == len(dets)
+        if not len(dets):
+            continue
+        order_t, order_o = np.argsort(-dets.scores), np.argsort(-served.detections.scores)
+        for name in ("boxes_left", "boxes_right", "keypoint_u", "boundary_u"):
+            np.testing.assert_allclose(getattr(served.detections, name)[order_o], getattr(dets, name)[order_t],
+                                       atol=0.1)
+        assert dets.boxes_left[:, 2].max() <= w - 1 and dets.boxes_left[:, 3].max() <= h - 1
+        assert np.all((dets.keypoint_score > 0) & (dets.keypoint_score <= 1))
+        st_t, st_o = torch_objs.status[order_t], served.objects.status[order_o]
+        np.testing.assert_array_equal(st_o, st_t)
+        ok = st_t == "ok"
+        solved += int(ok.sum())
+        z = torch_objs.location[order_t][ok, 2]
+        np.testing.assert_allclose(served.objects.location[order_o][ok, 2], z, atol=0.05, rtol=1e-3)
+        np.testing.assert_allclose(served.objects.location[order_o][ok, :2],
+                                   torch_objs.location[order_t][ok, :2], atol=0.05, rtol=1e-3)
+    assert solved >= 2
