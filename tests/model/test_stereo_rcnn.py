@@ -45,7 +45,7 @@ def test_eval_outputs_match_the_onnx_output_contract():
     n = det["scores"].shape[0]
     assert 0 < n <= cfg.detections_per_image
     shapes = {"scores": (n,), "labels": (n,), "boxes_left": (n, 4), "boxes_right": (n, 4), "dimensions": (n, 3),
-              "alpha": (n,), "keypoint_u": (n,), "keypoint_corner": (n,), "boundary_u": (n, 2)}
+              "alpha": (n,), "keypoint_u": (n,), "keypoint_corner": (n,), "boundary_u": (n, 2), "keypoint_score": (n,)}
     assert {k: tuple(v.shape) for k, v in det.items()} == shapes
     ints = {"labels", "keypoint_corner"}
     assert all(v.dtype == (torch.int64 if k in ints else torch.float32) for k, v in det.items())
@@ -58,6 +58,10 @@ def test_eval_outputs_match_the_onnx_output_contract():
     torch.testing.assert_close(det["dimensions"], torch.tensor(cfg.dimension_priors).expand(n, 3), atol=0.05, rtol=0)
     bl = det["boxes_left"]
     assert bool(((det["boundary_u"] >= bl[:, :1] - 1e-3) & (det["boundary_u"] <= bl[:, 2:3] + 1e-3)).all())
+    # a probability, and near uniform (1 / 4B) for near-uniform keypoint logits
+    bins = 2 * cfg.keypoint_roi_size
+    assert bool(((det["keypoint_score"] > 0) & (det["keypoint_score"] <= 1)).all())
+    assert float(det["keypoint_score"].max()) < 4.0 / (4 * bins)
 
 
 def test_eval_with_nothing_above_threshold_gives_empty_outputs():
