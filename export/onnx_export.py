@@ -42,15 +42,18 @@ class ExportError(GeometryError):
 
 
 class DetectionGraph(nn.Module):
-    """The exported function: (left, right) (1, 3, H, W) -> the 9 detection tensors of image 0."""
+    """The exported function: (left, right) (1, 3, H, W) -> the detection tensors of image 0, those
+    of ``OUTPUT_NAMES`` the model gives (``names``; an architecture without ``keypoint_score``
+    exports the other nine)."""
 
-    def __init__(self, model: StereoRCNN) -> None:
+    def __init__(self, model: StereoRCNN, names: tuple[str, ...] = OUTPUT_NAMES) -> None:
         super().__init__()
         self.model = model
+        self.names = tuple(names)
 
     def forward(self, left: Tensor, right: Tensor) -> tuple[Tensor, ...]:
         detections, _ = self.model(left, right)
-        return tuple(detections[0][name] for name in OUTPUT_NAMES)
+        return tuple(detections[0][name] for name in self.names)
 
 
 def exporter_version() -> str:
@@ -128,15 +131,19 @@ def export_model(model: StereoRCNN, cfg: StereoRCNNConfig, out: str | Path, *, t
         raise ExportError(f"--out {out}: is a directory; give a file name such as model.onnx")
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    graph = DetectionGraph(model.cpu().eval()).eval()
     gen = torch.Generator().manual_seed(0)
     example = tuple(torch.rand((1, 3, *EXAMPLE_HW), generator=gen) * 255.0 for _ in INPUT_NAMES)
+    model = model.cpu().eval()
+    with torch.no_grad():
+        given = model(*example)[0][0]
+    names = tuple(n for n in OUTPUT_NAMES if n in given)
+    graph = DetectionGraph(model, names).eval()
     with torch.no_grad():
         program = _export_program(graph, example)
     onnx_program = torch.onnx.export(
         program, example, dynamo=True, opset_version=ONNX_OPSET,
         custom_translation_table=CUSTOM_TRANSLATION_TABLE, input_names=list(INPUT_NAMES),
-        output_names=list(OUTPUT_NAMES), optimize=True, verbose=False)
+        output_names=list(names), optimize=True, verbose=False)
     tmp = out.with_name(out.name + ".tmp")
     onnx_program.save(str(tmp))
     metadata = build_metadata(cfg, training, name=name, version=version)

@@ -101,7 +101,10 @@ def compare_detections(name: str, dets_torch: Detections, dets_onnx: Detections,
     diffs = {
         "boxes_px": float(matched_dist.max()),
         "scores": float(np.abs(dets_torch.scores - o.scores).max()),
-        "keypoint_score": float(np.abs(dets_torch.keypoint_score - o.keypoint_score).max()),
+        # NaN on both sides where the architecture gives no score; NaN on one side is a mismatch
+        "keypoint_score": float(np.nan_to_num(np.abs(dets_torch.keypoint_score - o.keypoint_score), nan=0.0).max()
+                                if np.array_equal(np.isnan(dets_torch.keypoint_score), np.isnan(o.keypoint_score))
+                                else np.inf),
         "keypoint_u_px": float(np.abs(dets_torch.keypoint_u - o.keypoint_u).max()),
         "boundary_u_px": float(np.abs(dets_torch.boundary_u - o.boundary_u).max()),
         "dimensions_m": float(np.abs(dets_torch.dimensions - o.dimensions).max()),
@@ -123,13 +126,14 @@ def run_torch(model: StereoRCNN, left: np.ndarray, right: np.ndarray) -> Detecti
     """Network-input (1, 3, H, W) float32 arrays -> the model's detections (network pixels)."""
     with torch.no_grad():
         outputs, _ = model.eval()(torch.from_numpy(left), torch.from_numpy(right))
-    return Detections.from_outputs({k: outputs[0][k].cpu().numpy() for k in OUTPUT_NAMES})
+    return Detections.from_outputs({k: outputs[0][k].cpu().numpy() for k in OUTPUT_NAMES if k in outputs[0]})
 
 
 def run_onnx(session, left: np.ndarray, right: np.ndarray) -> Detections:
     """The same through an onnxruntime InferenceSession."""
-    values = session.run(list(OUTPUT_NAMES), {"left": left, "right": right})
-    return Detections.from_outputs(dict(zip(OUTPUT_NAMES, values)))
+    names = [n for n in OUTPUT_NAMES if n in {o.name for o in session.get_outputs()}]
+    values = session.run(names, {"left": left, "right": right})
+    return Detections.from_outputs(dict(zip(names, values)))
 
 
 def make_session(model_path: str, threads: int = 1, overrides: dict[str, np.ndarray] | None = None):

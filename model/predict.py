@@ -65,7 +65,7 @@ def detect(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray, right
     """Network detections of one pair, in the submitted images' pixels."""
     left, right, (sx, sy) = preprocess(left_rgb, right_rgb, cfg)
     outputs, _ = model(left.to(device), right.to(device))
-    fields = {k: outputs[0][k].detach().cpu().numpy() for k in OUTPUT_NAMES}
+    fields = {k: outputs[0][k].detach().cpu().numpy() for k in OUTPUT_NAMES if k in outputs[0]}
     # the network clips to the padded input; clip again to the submitted image (as the service does)
     h, w = left_rgb.shape[:2]
     return Detections.from_outputs(fields).rescaled(1.0 / sx, 1.0 / sy).clipped(w, h)
