@@ -68,15 +68,10 @@ def low_precision_peaks(threads: int, size: int = 2048, repeats: int = 5) -> dic
     return out
 
 
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area = lambda x: np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=1)  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
-
-
 def matched(ref_objects: list[dict], objects: list[dict]) -> tuple[int, int]:
+    """(reference objects with score >= 0.5, of them returned with the same class at left-box IoU >= 0.9)."""
+    from bench_backend_accuracy import box_iou
+
     ref = [o for o in ref_objects if o["score"] >= 0.5]
     if not ref:
         return 0, 0
