@@ -27,6 +27,7 @@ from geometry.estimator import camera_offsets
 from geometry.errors import ShapeError
 from geometry.shapes import check_shape
 from geometry.surface_alignment import FrontSurfaceOptions, front_surface_depth
+from geometry.warp import warp_to_right
 
 # Rows converted above and below the left pixels used: covers the right view's row offset.
 _ROW_MARGIN = 6
@@ -259,25 +260,15 @@ def photometric_cost(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray,
     between calls). Returns cost (N, K) float64 (inf where fewer than ``min_pixels`` pixels land
     inside the right image or a pixel would be nearer than ``min_depth_m``) and count (N, K) int.
     """
-    left, right = camera_offsets(stereo)
     if left_values is None:
         left_values, _ = bilinear_sample(left_img, uv_px[..., 0], uv_px[..., 1])
-    # float32 from here on: (N, K, P) arrays dominate, and 1e-4 px is ample for the warp.
-    f32 = np.float32
-    dz = np.where(mask, dz_m, 0.0).astype(f32)
-    z_pix = z_candidates_m.astype(f32)[:, :, None] + dz[:, None, :]  # (N, K, P) rect depth of each pixel
-    un = ((uv_px[..., 0] - left.cx) / left.fx).astype(f32)[:, None, :]
-    vn = ((uv_px[..., 1] - left.cy) / left.fy).astype(f32)[:, None, :]
-    zl = z_pix + f32(left.offset[2])
-    inv_zr = f32(1.0) / (z_pix + f32(right.offset[2]))
-    u_r = (un * zl + f32(right.offset[0] - left.offset[0])) * (inv_zr * f32(right.fx)) + f32(right.cx)
-    v_r = (vn * zl + f32(right.offset[1] - left.offset[1])) * (inv_zr * f32(right.fy)) + f32(right.cy)
+    u_r, v_r = warp_to_right(uv_px, dz_m, mask, z_candidates_m, stereo)
     samples, inside = bilinear_sample(right_img, u_r, v_r)
     diff = samples - left_values[:, None, :, :]
     ssd = np.einsum("nkpc,nkpc->nkp", diff, diff)
     valid = inside & mask[:, None, :]
     count = valid.sum(axis=-1)
-    cost = np.einsum("nkp,nkp->nk", ssd, valid.astype(f32), dtype=np.float64) / np.maximum(count, 1)
+    cost = np.einsum("nkp,nkp->nk", ssd, valid.astype(np.float32), dtype=np.float64) / np.maximum(count, 1)
     # the nearest pixel of a candidate is its depth plus the smallest offset of the object
     min_dz = np.min(np.where(mask, dz_m, np.inf), axis=1, initial=np.inf)
     too_near = z_candidates_m + np.where(np.isfinite(min_dz), min_dz, 0.0)[:, None] < min_depth_m

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from geometry.calib import RectifiedStereo
-from geometry.estimator import camera_offsets
+from geometry.warp import warp_to_right
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,6 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     if n == 0 or not mask.any():
         return FrontSurfaceResult(z0.copy(), np.zeros(n, bool), np.zeros(n, np.int64),
                                   np.full((n, ncols * nrows), np.nan))
-    left, right = camera_offsets(stereo)
     fb = stereo.fx * stereo.baseline_m
     r = int(options.patch_radius)
     du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)))
@@ -141,15 +140,7 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     lpatch = _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)   # (N, P, S)
     lz, lnorm = _zero_mean(lpatch)
     texture = lnorm / np.sqrt(f32(du.size))
-    # the left ray of each pixel, put at depth z_cand + dz and projected with the full P3
-    dz = np.where(mask, dz_m, 0.0).astype(f32)
-    z_pix = z_cand.astype(f32)[:, :, None] + dz[:, None, :]                  # (N, K, P)
-    un = ((u - f32(left.cx)) / f32(left.fx))[:, None, :]
-    vn = ((v - f32(left.cy)) / f32(left.fy))[:, None, :]
-    zl = z_pix + f32(left.offset[2])
-    inv_zr = f32(1.0) / (z_pix + f32(right.offset[2]))
-    u_r = (un * zl + f32(right.offset[0] - left.offset[0])) * (inv_zr * f32(right.fx)) + f32(right.cx)
-    v_r = (vn * zl + f32(right.offset[1] - left.offset[1])) * (inv_zr * f32(right.fy)) + f32(right.cy)
+    u_r, v_r = warp_to_right(uv_px, dz_m, mask, z_cand, stereo)             # (N, K, P)
     inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
     rpatch = _sample(grey_r, row0, u_r[..., None] + du, v_r[..., None] + dv)  # (N, K, P, S)
     # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))

@@ -58,7 +58,6 @@ Labelling rules (documented choices):
 
 from __future__ import annotations
 
-import itertools
 import json
 import shutil
 from dataclasses import asdict, dataclass, field
