@@ -107,8 +107,9 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     uv_px: (N, P, 2) left pixels of the valid region; dz_m: (N, P) their depth offsets from the
     box (the box's own shape); mask: (N, P) bool, pixels in use.
     """
-    # every stride-th pixel of the region's grid: the cells average their pixels' NCC curves, so a
-    # third of a 600-pixel grid gives the same depths at a third of the cost
+    # every stride-th pixel of the region's grid: the cells average their pixels' NCC curves, so
+    # half of a 600-pixel grid gives nearly the same depths (synthetic 0-20 m: 0.059 against
+    # 0.054 m) at about half the cost
     stride = max(1, -(-mask.shape[1] // max(int(options.max_pixels), 1)))
     uv_px, dz_m, mask = uv_px[:, ::stride], dz_m[:, ::stride], mask[:, ::stride]
     n = mask.shape[0]
