@@ -143,13 +143,12 @@ def body_shapes(types: np.ndarray, dimensions: np.ndarray, location: np.ndarray,
     vz = np.concatenate([qz, qz[:, ::-1][:, 1:], -qz[:, 1:], -qz[:, ::-1][:, 1:-1]], axis=1)
     ex = np.roll(vx, -1, axis=1) - vx
     ez = np.roll(vz, -1, axis=1) - vz
-    # outward normal of a counter-clockwise (x, z) edge is (ez, -ex) ... in the x-z plane
+    # the outward normal of a counter-clockwise edge (ex, ez) in the x-z plane is (ez, -ex)
     bev_n = np.stack([ez, np.zeros_like(ez), -ex], axis=-1)
     bev_d = bev_n[..., 0] * vx + bev_n[..., 2] * vz
     bev = np.concatenate([bev_n / np.linalg.norm(bev_n, axis=-1, keepdims=True),
                           (bev_d / np.linalg.norm(bev_n, axis=-1))[..., None]], axis=-1)
-    centre_sign = np.sign(bev[..., 3])
-    if np.any(centre_sign <= 0):  # the origin must be inside every edge: a convex outline
+    if np.any(bev[..., 3] <= 0):  # the origin must be inside every edge: a convex outline
         raise ValueError("body outline is not convex around its centre")
 
     clearance = np.where(van, 0.11, 0.13) * h
