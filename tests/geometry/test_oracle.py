@@ -95,3 +95,17 @@ def test_oracle_split_and_bad_input(dataset, tmp_path, capsys) -> None:
     assert main(["oracle", "--data", str(dataset), "--split", "nosuchsplit", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 3 and "stereo-rcnn oracle: error:" in err
+
+
+def test_oracle_surface_flag_picks_the_alignment_model(dataset, tmp_path) -> None:
+    medians = {}
+    for surface in ("box", "front"):
+        out = tmp_path / f"{surface}.json"
+        assert main(["oracle", "--data", str(dataset), "--depth-offset", "3", "--surface", surface,
+                     "--json", str(out), "--no-progress"]) == 0
+        medians[surface] = json.loads(out.read_text())["overall"]["aligned_abs_dz_median"]
+    # car bodies: the paper's SSD alone is biased deep, the front-surface refinement less so
+    assert medians["front"] < medians["box"], medians
+    with pytest.raises(SystemExit) as exc:  # argparse: usage and a one-line error, exit 2
+        main(["oracle", "--data", str(dataset), "--surface", "nosuch", "--no-progress"])
+    assert exc.value.code == 2
