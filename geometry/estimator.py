@@ -68,6 +68,7 @@ STATUS_OK = "ok"
 STATUS_NOT_CONVERGED = "not_converged"
 STATUS_INVALID = "invalid_input"
 KEYPOINT_CONFLICT = "keypoint contradicts the boxes: solved without it"
+KEYPOINT_GATED = "keypoint score below the gate: solved without it"
 
 # Local corner coordinates (object frame, before yaw) as multiples of (l/2, h, w/2); see boxes3d.
 _SX = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
@@ -408,14 +409,17 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     """
     n = np.shape(boxes_left)[0] if np.ndim(boxes_left) == 2 else -1
     kp_c = np.asarray(keypoint_corner)
+    gated = np.zeros(max(n, 0), dtype=bool)
     if keypoint_score is not None:
         score = _as_float(keypoint_score, (n,) if n >= 0 else ("N",), "keypoint_score")
-        kp_c = np.where(score < options.keypoint_min_score, -1, kp_c)
+        gated = (score < options.keypoint_min_score) & (kp_c >= 0)
+        kp_c = np.where(gated, -1, kp_c)
     args = (boxes_left, boxes_right, keypoint_u)
     kw = dict(dimensions_hwl=dimensions_hwl, alpha_rad=alpha_rad, stereo=stereo, image_size=image_size,
               options=options)
     est = _estimate(*args, kp_c, z_init=z_init, z_fixed=z_fixed, state_init=state_init, **kw)
-    est = replace(est, keypoint_conflict=np.zeros(len(est.status), dtype=bool))
+    est = replace(est, keypoint_conflict=np.zeros(len(est.status), dtype=bool),
+                  reason=np.where(gated & (est.reason == ""), KEYPOINT_GATED, est.reason.astype(object)).astype(str))
     rows = np.flatnonzero(est.has_keypoint)
     if rows.size == 0 or not np.isfinite(options.keypoint_conflict_px):
         return est

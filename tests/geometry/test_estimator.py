@@ -8,8 +8,8 @@ import pytest
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
 from geometry.errors import ShapeError
-from geometry.estimator import (KEYPOINT_CONFLICT, STATUS_INVALID, STATUS_OK, EstimatorOptions, camera_offsets,
-                                estimate_boxes)
+from geometry.estimator import (KEYPOINT_CONFLICT, KEYPOINT_GATED, STATUS_INVALID, STATUS_OK, EstimatorOptions,
+                                camera_offsets, estimate_boxes)
 
 W, H = 1242, 375
 STEREO = RectifiedStereo(KITTI_P2, KITTI_P3)
@@ -111,6 +111,7 @@ def test_a_low_keypoint_score_counts_as_none() -> None:
     plain = solve(bl, br, ku, kc, hwl, alpha)
     low = score < EstimatorOptions().keypoint_min_score
     assert not est.has_keypoint[low].any()
+    assert all(r == KEYPOINT_GATED for r in est.reason[low & plain.has_keypoint])
     np.testing.assert_array_equal(est.has_keypoint[~low], plain.has_keypoint[~low])
     assert est.has_keypoint[0] == plain.has_keypoint[0] and plain.has_keypoint[low].any()
 

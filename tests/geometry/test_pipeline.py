@@ -200,7 +200,8 @@ def test_the_near_demo_car_with_a_wrong_keypoint_stays_where_it_is() -> None:
     with pytest.raises(AssertionError):  # the check is what fixes it
         from geometry.estimator import EstimatorOptions
         dets = Detections(**base, keypoint_u=[1117.95], keypoint_corner=[1])
-        objs = estimate_objects(dets, stereo, left, right, estimator_options=EstimatorOptions(keypoint_conflict_px=np.inf))
+        unchecked = EstimatorOptions(keypoint_conflict_px=np.inf)
+        objs = estimate_objects(dets, stereo, left, right, estimator_options=unchecked)
         assert abs(objs.location[0, 2] - z_true) <= 0.1 * z_true
 
 
