@@ -96,15 +96,20 @@ def _image_headers(left_bytes: bytes, right_bytes: bytes, settings: ServiceSetti
 
 
 def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
-              right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None):
-    """Decode and detect (runs in a worker thread). Returns (DetectResult, stage times in ms, left RGB)."""
+              right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None,
+              keep_left: bool = False):
+    """Decode and detect (runs in a worker thread).
+
+    Returns (DetectResult, stage times in ms, the left RGB image if ``keep_left`` (format=png) else None)."""
     try:
         t0 = time.perf_counter()
         left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
         decode_ms = (time.perf_counter() - t0) * 1e3
         result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
         del right
-        return result, {"decode": decode_ms, **result.timing_ms}, left
+        kept_left = left if keep_left else None
+        del left  # freed before release_memory unless the picture needs it
+        return result, {"decode": decode_ms, **result.timing_ms}, kept_left
     finally:
         release_memory()
 
@@ -163,7 +168,8 @@ async def detect(
     threshold = settings.score_threshold if score_threshold is None else score_threshold
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
     result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
-                                                 do_align, threshold, client_gone=request.is_disconnected)
+                                                 do_align, threshold, format == "png",
+                                                 client_gone=request.is_disconnected)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))
