@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"inference backend in local mode (default: $STEREO_RCNN_BACKEND or {DEFAULT_BACKEND})")
     p.add_argument("--threads", type=int, default=2, help="inference threads (local mode)")
     p.add_argument("--timeout", type=float, default=60.0, help="HTTP timeout in seconds (--url)")
+    p.add_argument("--retries", type=int, default=3,
+                   help="retries of a 503 or a refused connection, after the server's Retry-After (--url)")
     p.add_argument("--output", "-o", help="write the result here instead of stdout")
 
 
@@ -71,7 +73,7 @@ def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
     from service.client import DetectClient
 
     options = {"calib": args.calib, "align": not args.no_align, "score_threshold": args.score_threshold}
-    with DetectClient(args.url, timeout=args.timeout) as client:
+    with DetectClient(args.url, timeout=args.timeout, retries=args.retries) as client:
         if fmt == "json":
             return client.detect_document(args.left, args.right, **options)
         return client.detect_kitti(args.left, args.right, **options)

@@ -207,3 +207,6 @@ def test_cli_url_uses_the_client(server_url, scene, tmp_path, capsys) -> None:
                  str(tmp_path / "c.txt"), "--url", server_url]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "400 invalid_image" in err[0] and "Traceback" not in err[0]
+    assert main(["detect", "--left", str(tmp_path / "l.png"), "--right", str(tmp_path / "r.png"), "--calib",
+                 str(tmp_path / "c.txt"), "--url", server_url, "--retries", "-1"]) == 2
+    assert "retries must be >= 0" in capsys.readouterr().err
