@@ -180,7 +180,9 @@
     els.empty.hidden = true;
     els.figure.hidden = false;
     els.lower.hidden = false;
-    els.summary.textContent = `${res.objects.length} object${res.objects.length === 1 ? "" : "s"} · ` +
+    const dropped = Array.isArray(res.dropped) && res.dropped.length
+      ? ` · ${res.dropped.length} dropped (no plausible 3D box)` : "";
+    els.summary.textContent = `${res.objects.length} object${res.objects.length === 1 ? "" : "s"}${dropped} · ` +
       `${res.image.width}×${res.image.height} px · ${res.model.name} ${res.model.version}`;
     drawCamera();
     drawBirdsEye();
