@@ -14,13 +14,13 @@ cluster and leaves it running.
 from __future__ import annotations
 
 import argparse
-import logging
 import tempfile
 from pathlib import Path
 
 from tqdm import tqdm
 
 from service.predict import frame_outputs, select_frames, write_frame
+from service.ray_serve import connect
 
 IN_FLIGHT_PER_ACTOR = 2  # one running, one waiting: the actor never idles on the driver's reads
 LOCAL_OBJECT_STORE_BYTES = 512 * 1024 * 1024
@@ -72,10 +72,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     import ray
 
-    address = getattr(args, "address", None)
-    init_kwargs = ({"address": "local", "include_dashboard": False,
-                    "object_store_memory": LOCAL_OBJECT_STORE_BYTES} if address is None else {"address": address})
-    ray.init(logging_level=logging.WARNING, **init_kwargs)
+    connect(getattr(args, "address", None), LOCAL_OBJECT_STORE_BYTES)
     try:
         n_actors = actor_count(ray.cluster_resources().get("CPU", 0.0), threads, len(frame_ids))
         worker_cls = ray.remote(num_cpus=threads)(FrameWorker)

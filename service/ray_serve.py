@@ -17,6 +17,7 @@ Backpressure has two layers, both 503 with ``Retry-After``:
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -124,3 +125,15 @@ def check_cluster_cpus(available: float, settings: ServiceSettings, options: Ray
     if math.floor(available + 1e-9) < need:
         raise ValueError(f"{need} CPUs needed ({need // settings.threads} replicas x --threads "
                          f"{settings.threads}), the Ray cluster has {available:g}; lower --replicas or --threads")
+
+
+def connect(address: str | None, object_store_bytes: int) -> None:
+    """``ray.init``: a new local cluster (this machine's cores, no dashboard, a small object store)
+    when ``address`` is None, else a connection to that running cluster."""
+    import ray
+
+    if address is None:
+        ray.init(address="local", include_dashboard=False, object_store_memory=object_store_bytes,
+                 logging_level=logging.WARNING)
+    else:
+        ray.init(address=address, logging_level=logging.WARNING)

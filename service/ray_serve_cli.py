@@ -12,14 +12,13 @@ SIGTERM and Ctrl-C shut the application (and a cluster it started) down before e
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
 import threading
 from types import FrameType
 
 from service.cli_serve import add_arguments as add_serve_arguments
 from service.cli_serve import settings_from_args
-from service.ray_serve import APP_NAME, RayServeOptions, build_application, check_cluster_cpus
+from service.ray_serve import APP_NAME, RayServeOptions, build_application, check_cluster_cpus, connect
 from service.settings import ServiceSettings
 
 DEFAULT_THREADS = 1
@@ -80,13 +79,15 @@ def run(args: argparse.Namespace) -> int:
     settings, options = options_from_args(args)
     if not settings.model.is_file():
         raise FileNotFoundError(f"model file not found: {settings.model} (use --model or STEREO_RCNN_MODEL)")
+    from service.app import load_detector
+
+    # a file the backend cannot load fails here, in one line, not as replicas dying one after another
+    load_detector(settings.model_copy(update={"threads": 1}))
     import ray
     from ray import serve
 
     local = options.address is None
-    init_kwargs = ({"address": "local", "include_dashboard": False,
-                    "object_store_memory": LOCAL_OBJECT_STORE_BYTES} if local else {"address": options.address})
-    ray.init(logging_level=logging.WARNING, **init_kwargs)
+    connect(options.address, LOCAL_OBJECT_STORE_BYTES)
     try:
         # after ray.init, which installs its own SIGTERM handler (sys.exit)
         with _StopSignal() as stop:

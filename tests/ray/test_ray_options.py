@@ -72,3 +72,14 @@ def test_a_deployment_that_cannot_be_placed_is_refused() -> None:
     with pytest.raises(ValueError, match="4 CPUs needed"):
         check_cluster_cpus(2.0, settings, RayServeOptions(replicas=2))
     check_cluster_cpus(2.0, settings, RayServeOptions(replicas=3, min_replicas=1, max_replicas=3))
+
+
+def test_a_model_that_cannot_load_exits_2_before_any_ray(tmp_path, capsys) -> None:
+    from stereo_rcnn.cli import main
+
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    assert main(["ray-serve", "--model", str(bad), "--port", "8123"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.onnx" in err[0], err
+    assert main(["ray-serve", "--model", str(tmp_path / "missing.onnx"), "--port", "8123"]) == 2
