@@ -1,6 +1,11 @@
 """An honest convergence test: the tiny preset overfits a handful of synthetic frames on the CPU, and
 predict -> geometry.kitti_eval on the same frames gives AP_2d@0.7 (moderate, R40) >= 90.
 
+The 3D heads must learn as well: the dimension and viewpoint losses (from which the 3D boxes are
+built) must fall to under half of where they start (mean of the last tenth of the logged steps
+against the first tenth). Measured on this setup at step 570 of 800 (a run on a loaded machine):
+dimensions 0.053 -> 0.016 (x0.30), viewpoint 0.53 -> 0.093 (x0.17).
+
 The frames are rendered at half KITTI resolution with many near cars, so that the moderate
 difficulty holds >= 41 ground-truth cars (the devkit's threshold sampling needs that many for an
 AP of 90 to be reachable); tiny runs at its own input scale (0.5) on them, i.e. 320x96. One torch
@@ -8,6 +13,8 @@ thread: under ``pytest -n 2`` (and on a shared machine) OpenMP threads would spi
 """
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -22,6 +29,7 @@ from model.train import train
 
 FRAMES = 12
 ITERS = 800
+FALL = 0.5  # last tenth of the logged 3D-head losses below this fraction of the first tenth
 
 
 def _moderate_cars(root) -> int:
@@ -53,6 +61,13 @@ def _run(tmp_path):
     summary = train(data, cfg, tmp_path / "run", iters=ITERS, train_split="train", val_split=None,
                     checkpoint_every=10**9, progress=False, seed=0, cache_images=True)
     assert summary["step"] == ITERS and np.isfinite(summary["loss"])
+    logged = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    steps = [x for x in logged if x["type"] == "train"]
+    tenth = max(1, len(steps) // 10)
+    for term in ("dimensions", "viewpoint"):
+        first = float(np.mean([x[term] for x in steps[:tenth]]))
+        last = float(np.mean([x[term] for x in steps[-tenth:]]))
+        assert np.isfinite(first) and first > 0 and last < FALL * first, f"{term} loss {first:.4f} -> {last:.4f}"
     model, cfg_loaded, _ = load_checkpoint(tmp_path / "run" / "last.pt")
     assert cfg_loaded == cfg
     predict_folder(model, cfg_loaded, data, tmp_path / "pred", split="train", align=False, progress=False)
