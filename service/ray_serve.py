@@ -127,13 +127,25 @@ def check_cluster_cpus(available: float, settings: ServiceSettings, options: Ray
                          f"{settings.threads}), the Ray cluster has {available:g}; lower --replicas or --threads")
 
 
-def connect(address: str | None, object_store_bytes: int) -> None:
+def connect(address: str | None, object_store_bytes: int, attempts: int = 3) -> None:
     """``ray.init``: a new local cluster (this machine's cores, no dashboard, a small object store)
-    when ``address`` is None, else a connection to that running cluster."""
+    when ``address`` is None, else a connection to that running cluster.
+
+    Ray gives a starting local node a fixed 30 s to register, which a heavily loaded machine can
+    miss: a local start is tried ``attempts`` times. Failure is one line (ValueError), not a traceback."""
     import ray
 
-    if address is None:
-        ray.init(address="local", include_dashboard=False, object_store_memory=object_store_bytes,
-                 logging_level=logging.WARNING)
-    else:
-        ray.init(address=address, logging_level=logging.WARNING)
+    for attempt in range(1, attempts + 1):
+        try:
+            if address is None:
+                ray.init(address="local", include_dashboard=False, object_store_memory=object_store_bytes,
+                         logging_level=logging.WARNING)
+            else:
+                ray.init(address=address, logging_level=logging.WARNING)
+            return
+        except Exception as exc:  # Ray raises bare Exception / ConnectionError / RuntimeError here
+            ray.shutdown()
+            message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            if address is not None or attempt == attempts:
+                where = "a local Ray cluster" if address is None else f"the Ray cluster at {address}"
+                raise ValueError(f"could not start or reach {where}: {message}") from None
