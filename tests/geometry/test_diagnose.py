@@ -59,7 +59,9 @@ def test_substitute_changes_only_the_named_fields_of_matched_rows():
 
 
 def test_perfect_detections_score_the_same_in_every_variant(dataset):
-    acc = DiagnoseAccumulator(("Car",))
+    # without alignment the estimator is exact on perfect measurements, so this checks the
+    # substitution and scoring alone (the alignment's own accuracy is the oracle's business)
+    acc = DiagnoseAccumulator(("Car",), align=False)
     for labels, stereo, left, right, truth in _frames(dataset):
         acc.add_frame(truth, labels, stereo, left, right)
     s = acc.summary()
@@ -67,7 +69,7 @@ def test_perfect_detections_score_the_same_in_every_variant(dataset):
     assert s["frames"] == 4 and s["detections"] > 5 and s["matched"] >= s["detections"] - 2
     net, perfect = s["variants"]["network"], s["variants"]["all"]
     assert net == perfect
-    assert net["mean_iou3d_matched"] > 0.7
+    assert net["mean_iou3d_matched"] > 0.95
     # With ~10 moderate cars the devkit's R40 sampling caps AP near n_gt / 40 even for the labels
     # themselves as detections: compare with that cap, not with 100.
     cap = evaluate(acc.gt_frames, [[replace(o, score=1.0 - 0.01 * i) for i, o in enumerate(g) if o.type == "Car"]
@@ -79,7 +81,7 @@ def test_perfect_detections_score_the_same_in_every_variant(dataset):
 def test_wrong_dimensions_are_blamed_on_the_dimension_head(dataset):
     """Detections whose only error is their size: substituting dimensions restores the 3D boxes,
     substituting another group does not."""
-    acc = DiagnoseAccumulator(("Car",))
+    acc = DiagnoseAccumulator(("Car",), align=False)
     for labels, stereo, left, right, truth in _frames(dataset):
         acc.add_frame(replace(truth, dimensions=truth.dimensions * np.float32(1.35)), labels, stereo, left, right)
     v = acc.summary()["variants"]
@@ -94,13 +96,17 @@ def test_wrong_dimensions_are_blamed_on_the_dimension_head(dataset):
 
 
 def test_false_positives_stay_in_every_variant(dataset):
-    """An unmatched detection is not replaced by anything and still counts as a false positive."""
+    """An unmatched detection (here a lower-scored duplicate of a found car, whose label is taken)
+    is not replaced by anything and still counts as a false positive."""
     labels, stereo, left, right, truth = next(_frames(dataset))
-    fp = replace(truth[:1], boxes_left=np.array([[5, 5, 40, 40]], np.float32),
-                 boxes_right=np.array([[1, 5, 36, 40]], np.float32), scores=np.array([0.99], np.float32))
-    dets = Detections(**{k: np.concatenate([getattr(truth, k), getattr(fp, k)]) for k in truth.__dataclass_fields__})
-    acc = DiagnoseAccumulator(("Car",))
+    shift = np.array([3, 0, 3, 0], np.float32)
+    dup = replace(truth[:1], boxes_left=truth.boxes_left[:1] + shift, boxes_right=truth.boxes_right[:1] + shift,
+                  scores=np.array([0.3], np.float32))
+    dets = Detections(**{k: np.concatenate([getattr(truth, k), getattr(dup, k)]) for k in truth.__dataclass_fields__})
+    acc = DiagnoseAccumulator(("Car",), align=False)
     acc.add_frame(dets, labels, stereo, left, right)
+    assert acc.matched == len(truth)
+    x1 = float(dup.boxes_left[0, 0])
     for variant in VARIANTS:
         boxes = [o.bbox for o in acc.pred_frames[variant][0]]
-        assert any(abs(b[0] - 5) < 1e-3 for b in boxes), variant
+        assert len(boxes) == len(dets) and any(abs(b[0] - x1) < 1e-3 for b in boxes), variant
