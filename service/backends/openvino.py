@@ -21,6 +21,7 @@ takes an idle one or creates one, and gives it back afterwards (concurrent calls
 from __future__ import annotations
 
 import queue
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -115,6 +116,19 @@ def split_at_heads(model, start_types: tuple[str, ...] = ("ROIAlign",)):
     return body, head, list(params)
 
 
+@contextmanager
+def _pooled_request(pool: queue.SimpleQueue, compiled):
+    """An idle infer request of ``compiled`` from ``pool`` (a new one if none), given back after."""
+    try:
+        request = pool.get_nowait()
+    except queue.Empty:
+        request = compiled.create_infer_request()
+    try:
+        yield request
+    finally:
+        pool.put(request)
+
+
 def _precision_label(hint) -> str:
     """OpenVINO's element type (``<Type: 'bfloat16'>``, ``f32``) as this project writes it."""
     text = str(hint).lower()
@@ -163,17 +177,11 @@ class OpenVinoBackend:
         return label
 
     def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
-        try:
-            request = self._requests.get_nowait()
-        except queue.Empty:
-            request = self.compiled.create_infer_request()
-        try:
+        with _pooled_request(self._requests, self.compiled) as request:
             result = request.infer(feeds)
             by_name = {port.get_any_name(): value for port, value in result.items()}
             # copies: the request's output buffers are reused by its next inference
             return [np.array(by_name[name], copy=True) for name in outputs]
-        finally:
-            self._requests.put(request)
 
 
 class OpenVinoMixedBackend(OpenVinoBackend):
@@ -198,16 +206,10 @@ class OpenVinoMixedBackend(OpenVinoBackend):
     def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
         if not hasattr(self, "_body"):
             return super().run(feeds, outputs)
-        try:
-            request = self._body_requests.get_nowait()
-        except queue.Empty:
-            request = self._body.create_infer_request()
-        try:
+        with _pooled_request(self._body_requests, self._body) as request:
             result = request.infer(feeds)
             mid = {key: result[port] for key, port in zip(self._keys, self._body.outputs)}
             return super().run(mid, outputs)  # copies the outputs before the request is reused
-        finally:
-            self._body_requests.put(request)
 
 
 class OpenVinoFp32Backend(OpenVinoBackend):
