@@ -119,7 +119,7 @@ def test_runs_in_an_install_without_torch(exported, tmp_path) -> None:
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.split()
-    assert lines[0] == "9" and lines[2] == "9"
+    assert lines[0] == str(len(OUTPUT_NAMES)) and lines[2] == str(len(OUTPUT_NAMES))
 
 
 def test_cli_bad_input(tmp_path, capsys, exported) -> None:
