@@ -102,8 +102,8 @@ def _worker(tree: str, data: str, precision: str, threads: int, seed: int) -> No
     print(json.dumps({"ready": True, "objective": new_api}), flush=True)
     for line in sys.stdin:
         n = int(line.strip() or 1)
-        wall, cpu = zip(*[step() for _ in range(n)])
-        print(json.dumps({"ms": wall, "cpu_ms": cpu}), flush=True)
+        done = [step() for _ in range(n)]
+        print(json.dumps({"ms": [w for w, _ in done], "cpu_ms": [c for _, c in done]}), flush=True)
 
 
 # ---------------------------------------------------------------------------------------------
