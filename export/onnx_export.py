@@ -111,8 +111,9 @@ def _export_program(graph: DetectionGraph, example: tuple[Tensor, Tensor]) -> to
     dynamic = {"left": {2: height, 3: width}, "right": {2: height, 3: width}}
     errors = []
     # strict (dynamo) capture first: it copes with the int() of data-dependent sizes in the
-    # eval path (len(StereoBoxes)), where the non-strict tracer stops
-    for strict in (True, False):
+    # eval path (len(StereoBoxes)), where the non-strict tracer stops; a model without such
+    # int() (the official architecture) says so and skips the slower strict attempt
+    for strict in ((False,) if getattr(graph.model, "export_non_strict", False) else (True, False)):
         try:
             return torch.export.export(graph, example, dynamic_shapes=dynamic, strict=strict)
         except Exception as exc:  # noqa: BLE001 - report both attempts together

@@ -121,6 +121,8 @@ class OfficialStereoRCNN(nn.Module):
     # the smallest input side the exported graph accepts (the release's RoIAlign reads 2x2
     # neighbourhoods on P5, stride 32); KITTI at 600 px is far above it
     export_min_side = 128
+    # no int() of data-dependent sizes in the eval path: torch.export's non-strict tracer suffices
+    export_non_strict = True
 
     def __init__(self, cfg: StereoRCNNConfig) -> None:
         super().__init__()

@@ -99,10 +99,26 @@ def test_official_structure_is_the_release_resnet101():
     assert 1.0e8 < params < 1.1e8  # about 420 MB in float32
 
 
-def test_release_file_holds_python2_strings(pair, tmp_path):
+def test_release_file_holds_python2_strings(tmp_path):
     save_release_file(tmp_path / "f.pth", {"a.weight": torch.zeros(2)})
     raw = (tmp_path / "f.pth").read_bytes()
     assert raw[:1] == b"\x80" and pickle.SHORT_BINSTRING + bytes([8]) + b"a.weight" in raw
+
+
+def test_release_file_saved_from_cuda_tensors_loads_on_cpu(tmp_path):
+    """The release saved CUDA tensors (storage type torch.cuda.FloatStorage, location cuda:0):
+    they load on a CPU-only machine, tensors-only unpickler included."""
+    from model.official.importer import read_release_file
+
+    path = tmp_path / "cuda.pth"
+    save_release_file(path, {"a.weight": torch.arange(4.0)})
+    raw = path.read_bytes()
+    assert raw.count(b"ctorch\nFloatStorage\n") == 1 and raw.count(b"U\x03cpu") == 1
+    path.write_bytes(raw.replace(b"ctorch\nFloatStorage\n", b"ctorch.cuda\nFloatStorage\n")
+                     .replace(b"U\x03cpu", b"U\x06cuda:0"))
+    obj = read_release_file(path)
+    assert obj["epoch"] == 13 and torch.equal(obj["model"]["a.weight"], torch.arange(4.0))
+    assert obj["model"]["a.weight"].device.type == "cpu"
 
 
 def test_import_writes_a_project_checkpoint(pair):
