@@ -199,7 +199,9 @@ def check_parity(model: StereoRCNN, model_path: str, pairs: list[tuple[str, np.n
         results.append(compare_detections(name, dets_t, dets_o, int(left.shape[2]), int(left.shape[3])))
     if forced_empty and pairs:
         name, left, right = pairs[0]
-        bias = model.roi_heads.box_head.cls_score.bias
+        # a model may name its class-logit bias differently (the official architecture's)
+        bias_name = getattr(model, "class_bias_name", CLASS_BIAS_INITIALIZER[len("model."):])
+        bias = model.get_parameter(bias_name)
         rejecting = bias.detach().clone()
         rejecting[1:] -= REJECT_LOGIT
         original = bias.detach().clone()
@@ -211,7 +213,7 @@ def check_parity(model: StereoRCNN, model_path: str, pairs: list[tuple[str, np.n
             with torch.no_grad():
                 bias.copy_(original)
         value = rejecting.cpu().numpy().astype(np.float32)
-        dets_o = run_onnx(make_session(model_path, threads, overrides={CLASS_BIAS_INITIALIZER: value}), left, right)
+        dets_o = run_onnx(make_session(model_path, threads, overrides={"model." + bias_name: value}), left, right)
         result = compare_detections(f"{name}+rejecting", dets_t, dets_o, int(left.shape[2]), int(left.shape[3]))
         if len(dets_t) or len(dets_o):
             result.problems.append("the rejecting variant must give no detection")

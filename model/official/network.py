@@ -123,6 +123,8 @@ class OfficialStereoRCNN(nn.Module):
     export_min_side = 128
     # no int() of data-dependent sizes in the eval path: torch.export's non-strict tracer suffices
     export_non_strict = True
+    # the class-logit bias (export --check pushes it down to force an empty result)
+    class_bias_name = "RCNN_cls_score.bias"
 
     def __init__(self, cfg: StereoRCNNConfig) -> None:
         super().__init__()
