@@ -23,7 +23,8 @@ the release's conventions live in the forward pass, where the parity tests check
   (256 channels), ReLU, the 1x1 ``kpts_class`` to 6 channels, summed over the height. Argmax
   bin ``b`` of a proposal ``x1..x2`` decodes to ``u = x1 + b (x2 - x1 + 1) / 28`` (bin starts, as
   the release); the perspective channel ``k`` (release corner order) becomes the project's
-  corner ``(k + 3) % 4`` (:data:`RELEASE_TO_PROJECT_CORNER`).
+  corner ``(k + 3) % 4`` (:data:`RELEASE_TO_PROJECT_CORNER`); ``keypoint_score`` is the perspective
+  softmax at its argmax (test_net.py's ``max_prob``).
 - Test time (test_net.py): score > 0.05, "+1" NMS 0.3 on the clipped left boxes.
 
 Deliberate differences from test_net.py (docs/MODEL.md): padded zero proposals (when fewer than
@@ -266,24 +267,26 @@ class OfficialStereoRCNN(nn.Module):
             order = det["scores"].argsort(descending=True)[: self.cfg.detections_per_image]
             det = {k: v[order] for k, v in det.items()}
         rois = det.pop("rois")
-        ku, kc, bu = decode_keypoints(self.keypoint_logits(feats_left, rois, h), rois)
-        det["keypoint_u"], det["keypoint_corner"], det["boundary_u"] = ku, kc, bu
+        ku, kc, bu, ks = decode_keypoints(self.keypoint_logits(feats_left, rois, h), rois)
+        det["keypoint_u"], det["keypoint_corner"], det["boundary_u"], det["keypoint_score"] = ku, kc, bu, ks
         return det
 
 
-def decode_keypoints(logits: Tensor, rois: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def decode_keypoints(logits: Tensor, rois: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """test_net.py's ``kpts_transform_inv`` / ``border_transform_inv`` on (K, 6, B) logits and the
-    (K, 4) left proposals: argmax bins -> keypoint_u (K,), project corner (K,) int64, boundary_u (K, 2)."""
+    (K, 4) left proposals: argmax bins -> keypoint_u (K,), project corner (K,) int64, boundary_u
+    (K, 2), and keypoint_score (K,): the perspective softmax at its argmax (test_net's ``max_prob``)."""
     num, _, bins = logits.shape
     width = rois[:, 2] - rois[:, 0] + 1.0
-    persp = logits[:, :4, :].reshape(num, 4 * bins).argmax(dim=1)
+    flat = logits[:, :4, :].reshape(num, 4 * bins)
+    keypoint_score, persp = torch.softmax(flat, dim=1).max(dim=1)
     kind = torch.div(persp, bins, rounding_mode="floor")
     pbin = (persp - kind * bins).to(rois.dtype)
     keypoint_u = pbin * width / bins + rois[:, 0]
     corner = torch.tensor(RELEASE_TO_PROJECT_CORNER, dtype=torch.int64, device=rois.device)[kind]
     bbin = logits[:, 4:, :].argmax(dim=2).to(rois.dtype)
     boundary_u = bbin * width[:, None] / bins + rois[:, :1]
-    return keypoint_u, corner, boundary_u
+    return keypoint_u, corner, boundary_u, keypoint_score
 
 
 __all__ = ["OfficialStereoRCNN", "RELEASE_TO_PROJECT_CORNER", "decode_keypoints"]

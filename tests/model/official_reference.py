@@ -345,7 +345,8 @@ def test_net_decode(o: dict, im_h: int, im_w: int, num: int) -> dict:
     d = dim[sel][:, 5:10]
     return {"scores": scores[sel], "boxes_left": pl[sel][:, 4:8], "boxes_right": pr[sel][:, 4:8],
             "dim_whl": d[:, :3], "alpha": torch.atan2(d[:, 3], d[:, 4]), "kpts_u": kpts_u[sel],
-            "kpts_type": kpts_type[sel].long(), "border_u": torch.stack([left_u[sel], right_u[sel]], 1)}
+            "kpts_type": kpts_type[sel].long(), "border_u": torch.stack([left_u[sel], right_u[sel]], 1),
+            "max_prob": max_prob[sel]}
 
 
 def randomize(net: nn.Module, seed: int) -> dict:

@@ -196,6 +196,7 @@ def test_detections_match_test_net(pair, stages):
     close(det["alpha"], rd["alpha"])
     close(det["keypoint_u"], rd["kpts_u"])
     close(det["boundary_u"], rd["border_u"])
+    close(det["keypoint_score"], rd["max_prob"])
     mapped = torch.tensor(RELEASE_TO_PROJECT_CORNER)[rd["kpts_type"]]
     assert torch.equal(det["keypoint_corner"], mapped)
     # forward() is the stages chained
