@@ -389,7 +389,10 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     opt = make_optimizer(cfg, model, uncertainty)
     step, epoch, metrics = 0, 0, {}
     if ckpt is not None:
-        load_optimizer_state(opt, ckpt["optimizer"])
+        if ckpt.get("optimizer") is not None:
+            load_optimizer_state(opt, ckpt["optimizer"])
+        elif rank == 0:  # a weights-only checkpoint (scripts/slim_checkpoint.py): moments start at zero
+            print(f"train: {last_path} has no optimizer state; the optimizer starts afresh", file=sys.stderr)
         with torch.no_grad():
             for i, name in enumerate(uncertainty.names):
                 uncertainty.log_vars[i] = float(ckpt["uncertainty"].get(name, 0.0))

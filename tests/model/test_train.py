@@ -208,3 +208,22 @@ def test_bf16_training_keeps_fp32_weights_and_finite_losses(small_synth, tmp_pat
     assert all(v.dtype in (torch.float32, torch.int64) and v.is_contiguous() for v in ckpt["model"].values())
     lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert all(math.isfinite(x["loss"]) for x in lines if x["type"] == "train")
+
+
+def test_a_weights_only_checkpoint_resumes(trained_run, small_synth, tmp_path):
+    """scripts/slim_checkpoint.py drops the optimizer and halves the weights; --resume continues
+    from it with a fresh optimizer, from its step, with its weights."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = tmp_path / "slim"
+    run.mkdir()
+    script = Path(__file__).resolve().parents[2] / "scripts" / "slim_checkpoint.py"
+    subprocess.run([sys.executable, str(script), str(trained_run / "last.pt"), str(run / "last.pt")], check=True)
+    slim = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    assert slim["optimizer"] is None and all(v.dtype != torch.float32 for v in slim["model"].values())
+    assert _train(small_synth, run, "--iters", "3", "--resume", "--val-every", "0") == 0
+    ckpt, weights = _weights(run)
+    assert ckpt["step"] == 3 and ckpt["optimizer"] is not None
+    assert all(torch.isfinite(v).all() for v in weights.values() if v.is_floating_point())
