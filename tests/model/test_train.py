@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 import math
 
 import pytest
@@ -146,19 +147,28 @@ def test_lr_schedule_warm_up_cosine_and_sgd_steps():
     assert lr_at(sgd, 9, 10, 5) == lr_at(sgd, 9, 10**6, 5) == pytest.approx(1.0)
 
 
-def test_predict_writes_kitti_files_and_records(trained_run, small_synth, tmp_path):
+def test_predict_writes_kitti_files_and_records(tmp_path):
+    """With a trained checkpoint (the committed weights behind the default model) on full-size
+    synthetic frames, predict writes 16-field lines, one JSON record per line."""
+    data = tmp_path / "frames"
+    generate_dataset(data, 2, seed=31, val_fraction=1.0, progress=False)
+    ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "lite-synthetic-12000.fp16.pt"
     out = tmp_path / "pred"
-    rc = main(["predict", "--checkpoint", str(trained_run / "last.pt"), "--data", str(small_synth), "--split", "all",
-               "--out", str(out), "--no-align", "--score-threshold", "0.0"])
+    rc = main(["predict", "--checkpoint", str(ckpt), "--data", str(data), "--split", "val", "--out", str(out)])
     assert rc == 0
     txts = sorted(out.glob("*.txt"))
-    assert [p.stem for p in txts] == ["000000", "000001", "000002", "000003"]
+    assert [p.stem for p in txts] == ["000000", "000001"]
+    n_lines = 0
     for p in txts:
         lines = p.read_text().splitlines()
+        n_lines += len(lines)
         assert all(len(line.split()) == 16 for line in lines)
         record = json.loads(p.with_suffix(".json").read_text())
         assert record["frame_id"] == p.stem and len(record["objects"]) == len(lines)
         assert all("box_right" in o and "keypoints" in o for o in record["objects"])
+    labels = sum(1 for p in (data / "training" / "label_2").glob("*.txt")
+                 for line in p.read_text().splitlines() if line.startswith("Car"))
+    assert n_lines >= max(1, labels // 2), f"{n_lines} lines for {labels} labelled cars"
 
 
 def test_predict_writes_empty_files_when_nothing_is_found(trained_run, small_synth, tmp_path):
