@@ -70,6 +70,11 @@ def _run(tmp_path):
         assert np.isfinite(first) and first > 0 and last < FALL * first, f"{term} loss {first:.4f} -> {last:.4f}"
     model, cfg_loaded, _ = load_checkpoint(tmp_path / "run" / "last.pt")
     assert cfg_loaded == cfg
-    predict_folder(model, cfg_loaded, data, tmp_path / "pred", split="train", align=False, progress=False)
-    ap = evaluate_folders(data, tmp_path / "pred", "train")["Car"]["R40"]["2d@0.7"]
+    predict_folder(model, cfg_loaded, data, tmp_path / "pred", split="train", align=True, progress=False)
+    r40 = evaluate_folders(data, tmp_path / "pred", "train")["Car"]["R40"]
+    ap = r40["2d@0.7"]
     assert ap[1] >= 90.0, f"AP_2d@0.7 easy/moderate/hard = {ap}"
+    # the 3D heads learn too (measured with this seed: AP_bev@0.5 32.9, AP_3d@0.5 25.3 moderate,
+    # with alignment); the floors leave room for CPU-to-CPU float differences
+    assert r40["bev@0.5"][1] >= 15.0, f"AP_bev@0.5 = {r40['bev@0.5']}"
+    assert r40["3d@0.5"][1] >= 10.0, f"AP_3d@0.5 = {r40['3d@0.5']}"
