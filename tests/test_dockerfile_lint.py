@@ -162,3 +162,20 @@ def test_healthcheck_prefers_the_server_command_line(tmp_path: Path, monkeypatch
     assert hc.readyz_url() == "http://127.0.0.1:8123/readyz"
     cmdline.write_bytes(b"stereo-rcnn\0serve\0--host\0fd00::5\0")
     assert hc.readyz_url() == "http://[fd00::5]:9999/readyz"
+
+
+def test_dependency_layer_creates_every_package_and_every_package_is_declared():
+    """The image installs the dependencies before copying the code, from empty package folders:
+    each package of pyproject.toml must be among them (setuptools refuses a missing one), and each
+    folder with an __init__.py must be a declared package (a wheel would silently lack it)."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    declared = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    line = next(x for x in (root / "docker" / "Dockerfile").read_text().splitlines() if "mkdir -p" in x)
+    made = {p.replace("/", ".") for p in line.split("mkdir -p", 1)[1].split("\\")[0].split()}
+    parents = {".".join(p.split(".")[:i]) for p in made for i in range(1, p.count(".") + 1)}
+    assert declared <= made | parents, f"not created in the Dockerfile: {sorted(declared - made - parents)}"
+    found = {".".join(p.parent.relative_to(root).parts) for pkg in ("stereo_rcnn", "geometry", "model", "export",
+                                                                    "service") for p in (root / pkg).rglob("__init__.py")}
+    assert found <= declared, f"packages not declared in pyproject.toml: {sorted(found - declared)}"
