@@ -344,6 +344,25 @@ def test_readyz_turns_503_when_the_queue_is_stalled() -> None:
     assert not lim.stalled(now + 60)
 
 
+def _read_http_response(sock: socket.socket) -> bytes:
+    """Head and body of one HTTP/1.1 answer: the body may arrive in a later segment than the head."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(4096)
+        if not chunk:
+            return data
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    length = next((int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
+                   if line.lower().startswith(b"content-length:")), 0)
+    while len(body) < length:
+        chunk = sock.recv(4096)
+        if not chunk:
+            break
+        body += chunk
+    return head + b"\r\n\r\n" + body
+
+
 def test_stalled_uploads_get_408_and_free_their_places(contract_model, scene) -> None:
     """Uploads that announce 30 MB and stop: 408 after the grace period; a valid request then runs."""
     app = create_app(ServiceSettings(model=contract_model, max_concurrent=1, max_queue=1,
@@ -363,7 +382,7 @@ def test_stalled_uploads_get_408_and_free_their_places(contract_model, scene) ->
         with httpx.Client(base_url=url, timeout=30) as c:
             assert c.post("/detect", files=files).status_code == 503  # places held while uploading
             t0 = time.monotonic()
-            answers = [s.recv(4096) for s in socks]
+            answers = [_read_http_response(s) for s in socks]
             waited = time.monotonic() - t0
             assert all(a.startswith(b"HTTP/1.1 408") for a in answers), answers
             assert b"request_timeout" in answers[0] and waited < 15
