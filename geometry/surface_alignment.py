@@ -16,10 +16,14 @@ So, starting from the SSD depth ``z0``:
    its best three candidates;
 3. a cell counts only with enough textured pixels, a clear peak (NCC >= 0.6) and that peak inside
    the searched window: cells that disagree with the box model by more than the window (an
-   occluder, the background) or match nothing are dropped;
-4. the box depth is a low quantile (25 %) of the cells' depths: the box face goes to the front
-   part of the visible surface instead of its median (noise spreads the cells both ways, so not
-   their minimum).
+   occluder, the background) or match nothing are dropped, and so is a cell more than 3 robust
+   standard deviations (at least 0.3 m) in front of the cells' median: nothing of a car lies in
+   front of its box face, so that is a mismatch, and a low quantile of few cells would follow it;
+4. the box depth is a low quantile of the cells' depths: the box face goes to the front part of
+   the visible surface instead of its median. Not their minimum: noise spreads the cells both
+   ways. How low depends on that noise, which grows with the square of the depth at a fixed
+   disparity error: 10 % up to 15 m, where the cells are precise to a few centimetres, rising
+   to 25 % at 30 m and beyond (a lower quantile there would follow the noise in front of the car).
 
 Arrays: N objects, P pixels (the valid region's grid), K candidates, S patch pixels, C cells.
 """
@@ -35,21 +39,30 @@ from geometry.calib import RectifiedStereo
 from geometry.warp import warp_to_right
 
 
+_CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, dtype=np.float32)
+
+
 @dataclass(frozen=True)
 class FrontSurfaceOptions:
     """max_forward_m / max_back_m / candidates: the depths searched around the SSD depth; patch_radius:
     patches are (2r+1)^2 pixels; min_texture: grey standard deviation a left patch needs;
-    min_ncc: a cell's peak must correlate at least this well; quantile: of the kept cells' depths;
-    cells: (columns, rows) of the region's grid; min_pixels: textured pixels a cell needs;
-    min_cells: fewer kept cells and the SSD depth stays; max_pixels: pixels scored per object."""
+    min_ncc: a cell's peak must correlate at least this well; quantile_near / quantile_far: of the
+    kept cells' depths, at SSD depths up to ``quantile_ramp_m[0]`` / from ``quantile_ramp_m[1]``
+    (linear between); cells: (columns, rows) of the region's grid; min_pixels: textured pixels a
+    cell needs; min_cells: fewer kept cells and the SSD depth stays; max_pixels: pixels scored per
+    object."""
 
     max_forward_m: float = 1.0
     max_back_m: float = 1.0
-    candidates: int = 21
+    candidates: int = 13
     patch_radius: int = 2
     min_texture: float = 3.0
     min_ncc: float = 0.6
-    quantile: float = 0.25
+    quantile_near: float = 0.10
+    quantile_far: float = 0.25
+    quantile_ramp_m: tuple[float, float] = (15.0, 30.0)
+    outlier_sigmas: float = 3.0
+    outlier_floor_m: float = 0.3
     cells: tuple[int, int] = (6, 4)
     min_pixels: int = 5
     min_cells: int = 3
@@ -69,11 +82,31 @@ class FrontSurfaceResult:
 
 
 def grey_rows(rgb: np.ndarray, rows: tuple[int, int]) -> tuple[np.ndarray, int]:
-    """Rows ``rows[0] .. rows[1] - 1`` (clipped) of an RGB image as float32 grey, and the first row."""
+    """Rows ``rows[0] .. rows[1] - 1`` (clipped) of an RGB image as float32 grey (the channels' mean),
+    and the first row."""
     h = rgb.shape[0]
     r0, r1 = max(int(rows[0]), 0), min(int(rows[1]), h)
     r1 = max(r1, min(r0 + 2, h))
-    return np.ascontiguousarray(rgb[r0:r1].astype(np.float32).mean(axis=2)), r0
+    band = np.ascontiguousarray(rgb[r0:r1], dtype=np.float32)
+    # OpenCV's per-pixel 1 x 3 transform: the same mean as numpy's (to 2e-5), 15x faster than a
+    # reduction over a trailing axis of 3, which was a third of the refinement's cost
+    return cv2.transform(band, _CHANNEL_MEAN), r0
+
+
+def low_quantile(values: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Per-row linear-interpolation quantile ``q`` (N,) of (N, C) values ignoring NaN (NaN where a row
+    has none); ``np.nanquantile`` with one level per row, without its per-row Python loop."""
+    srt = np.sort(np.where(np.isnan(values), np.inf, values), axis=1)
+    m = np.isfinite(srt).sum(axis=1)
+    pos = np.clip(q, 0.0, 1.0) * np.maximum(m - 1, 0)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, np.maximum(m - 1, 0))
+    rows = np.arange(values.shape[0])
+    frac = pos - lo
+    a, b = srt[rows, lo], srt[rows, hi]
+    with np.errstate(invalid="ignore"):  # rows without values: inf - inf, replaced below
+        out = a + np.where(frac > 0, (b - a) * frac, 0.0)
+    return np.where(m > 0, out, np.nan)
 
 
 def _sample(grey: np.ndarray, row0: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -86,7 +119,8 @@ def _sample(grey: np.ndarray, row0: int, u: np.ndarray, v: np.ndarray) -> np.nda
             break
         cols *= size
     map_u = np.asarray(u, dtype=np.float32).reshape(-1, cols)
-    map_v = (np.asarray(v, dtype=np.float32) - np.float32(row0)).reshape(-1, cols)
+    map_v = np.asarray(v, dtype=np.float32)
+    map_v = (map_v if row0 == 0 else map_v - np.float32(row0)).reshape(-1, cols)
     out = np.empty(map_u.shape, dtype=np.float32)
     for r0 in range(0, map_u.shape[0], 32000):  # a few calls at most
         out[r0:r0 + 32000] = cv2.remap(grey, map_u[r0:r0 + 32000], map_v[r0:r0 + 32000],
@@ -138,12 +172,19 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     f32 = np.float32
     u = uv_px[..., 0].astype(f32)
     v = uv_px[..., 1].astype(f32)
-    lpatch = _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)   # (N, P, S)
+    if np.array_equal(uv_px, np.rint(uv_px)):
+        # the valid region's grid is integer pixels: their patches are plain gathers
+        ui = np.clip(uv_px[..., 0].astype(np.int64)[..., None] + du.astype(np.int64), 0, grey_l.shape[1] - 1)
+        vi = np.clip(uv_px[..., 1].astype(np.int64)[..., None] - row0 + dv.astype(np.int64), 0, grey_l.shape[0] - 1)
+        lpatch = grey_l[vi, ui]                                              # (N, P, S)
+    else:
+        lpatch = _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)
     lz, lnorm = _zero_mean(lpatch)
     texture = lnorm / np.sqrt(f32(du.size))
     u_r, v_r = warp_to_right(uv_px, dz_m, mask, z_cand, stereo)             # (N, K, P)
     inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
-    rpatch = _sample(grey_r, row0, u_r[..., None] + du, v_r[..., None] + dv)  # (N, K, P, S)
+    # the maps built row-relative in one pass each (the (N, K, P, S) arrays dominate the cost)
+    rpatch = _sample(grey_r, 0, u_r[..., None] + du, (v_r - f32(row0))[..., None] + dv)  # (N, K, P, S)
     # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))
     s = f32(du.size)
     r_sum = rpatch.sum(axis=-1)
@@ -180,8 +221,18 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     disp_px = np.take_along_axis(disp, best, axis=1) + off * step
     keep = (count >= options.min_pixels) & interior & (c0 >= options.min_ncc)
     cell_depth = np.where(keep, fb / np.maximum(disp_px, 1e-6), np.nan)
+    # nothing of a car lies in front of its box face: a cell far in front of the others is a
+    # mismatch (or an occluder), and a low quantile of few cells would follow it
+    some = keep.any(axis=1, keepdims=True)  # rows without cells: zeros, not an all-NaN median
+    centre = np.nanmedian(np.where(some, cell_depth, 0.0), axis=1, keepdims=True)
+    spread = 1.4826 * np.nanmedian(np.where(some, np.abs(cell_depth - centre), 0.0), axis=1, keepdims=True)
+    front_limit = centre - np.maximum(options.outlier_sigmas * spread, options.outlier_floor_m)
+    keep &= ~(cell_depth < front_limit)
+    cell_depth = np.where(keep, cell_depth, np.nan)
     n_kept = keep.sum(axis=1)
     refined = n_kept >= options.min_cells
-    with np.errstate(all="ignore"):
-        q = np.nanquantile(np.where(refined[:, None], cell_depth, 0.0), options.quantile, axis=1)
+    z_a, z_b = options.quantile_ramp_m
+    level = options.quantile_near + (options.quantile_far - options.quantile_near) * np.clip(
+        (z0 - z_a) / max(z_b - z_a, 1e-9), 0.0, 1.0)
+    q = low_quantile(cell_depth, level)
     return FrontSurfaceResult(np.where(refined, q, z0), refined, n_kept, cell_depth)
