@@ -10,7 +10,11 @@ before its pixels are allocated and let :func:`decode_bytes` size the request's 
 The walk is not the only guard: the decoders themselves refuse images over the pixel and side limits
 from their own headers (``OPENCV_IO_MAX_IMAGE_*``, see :mod:`service.decoder_env`), and the decoded
 size must equal the walk's. :func:`decode_rgb8` decodes with OpenCV (8 or 16 bit; gray, RGB or RGBA)
-and converts with :func:`geometry.dataset.to_rgb8`.
+straight to RGB8 (``IMREAD_COLOR_RGB``: the decoder writes the final layout, no BGR result, no
+channel flip copy); the pixels equal those of ``IMREAD_UNCHANGED`` + :func:`geometry.dataset.to_rgb8`
+(what the training and evaluation readers use) for every PNG and JPEG kind, which a test checks.
+EXIF orientation is ignored, as ``IMREAD_UNCHANGED`` does: a rotated image would no longer match
+its calibration.
 """
 
 from __future__ import annotations
@@ -43,6 +47,10 @@ _MARKER_AT = re.compile(rb"\xff+(.)", re.DOTALL)
 _SCAN_END = re.compile(rb"\xff+[^\x00\xd0-\xd7\xff]")
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels after palette expansion
 DEFAULT_MAX_SCANS = 64
+# OpenCV >= 4.10 decodes to RGB itself (a third less CPU per PNG than BGR + flip, measured in
+# docs/BENCHMARKS.md); older releases take the UNCHANGED + to_rgb8 path, same pixels.
+_DECODE_FLAGS = (cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION if hasattr(cv2, "IMREAD_COLOR_RGB")
+                 else cv2.IMREAD_UNCHANGED)
 # Segments (JPEG) or chunks (PNG) walked before giving up: real files have tens; millions of tiny
 # ones would make the walk itself the slow part.
 MAX_SEGMENTS = 4096
@@ -194,7 +202,7 @@ def decode_rgb8(data: bytes, header: ImageHeader, field: str) -> np.ndarray:
     """Decode to (H, W, 3) uint8 RGB (16 bit scaled, gray replicated, alpha dropped)."""
     buf = np.frombuffer(data, dtype=np.uint8)
     try:
-        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        img = cv2.imdecode(buf, _DECODE_FLAGS)
     except cv2.error as exc:
         if "CV_IO_MAX_IMAGE" in str(exc):  # the decoder's own header is over the process limits
             raise too_large(field, f"{field}: the decoder refused the image's size (over the pixel or "
@@ -205,6 +213,8 @@ def decode_rgb8(data: bytes, header: ImageHeader, field: str) -> np.ndarray:
     if img.shape[:2] != (header.height, header.width):
         raise invalid_image(field, f"decoded size {img.shape[1]}x{img.shape[0]} differs from the header's "
                                    f"{header.width}x{header.height}")
+    if _DECODE_FLAGS != cv2.IMREAD_UNCHANGED:
+        return img
     try:
         return to_rgb8(img)
     except DatasetError as exc:

@@ -129,6 +129,16 @@ def _pooled_request(pool: queue.SimpleQueue, compiled):
         pool.put(request)
 
 
+def _infer(request, feeds: dict[str, np.ndarray], index: dict[str, int], outputs: list[str]) -> list[np.ndarray]:
+    """One inference; the named outputs as arrays of their own.
+
+    The inputs are shared, not copied into the request's tensors: they are C-contiguous float32
+    arrays that nothing writes while the request runs. The outputs are copied out of the request
+    (``share_outputs`` off), since its buffers are reused by its next inference."""
+    values = request.infer(feeds, share_inputs=True, share_outputs=False).to_tuple()
+    return [values[index[name]] for name in outputs]
+
+
 def _precision_label(hint) -> str:
     """OpenVINO's element type (``<Type: 'bfloat16'>``, ``f32``) as this project writes it."""
     text = str(hint).lower()
@@ -162,6 +172,7 @@ class OpenVinoBackend:
         except Exception as exc:
             raise ModelError(f"{path}: OpenVINO cannot compile it: {str(exc).splitlines()[0]}") from None
         self.output_names = [o.get_any_name() for o in self.compiled.outputs]
+        self._output_index = {name: k for k, name in enumerate(self.output_names)}
         self.metadata = metadata
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         label = self._precision(_precision_label(self.compiled.get_property("INFERENCE_PRECISION_HINT")))
@@ -178,10 +189,7 @@ class OpenVinoBackend:
 
     def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
         with _pooled_request(self._requests, self.compiled) as request:
-            result = request.infer(feeds)
-            by_name = {port.get_any_name(): value for port, value in result.items()}
-            # copies: the request's output buffers are reused by its next inference
-            return [np.array(by_name[name], copy=True) for name in outputs]
+            return _infer(request, feeds, self._output_index, outputs)
 
 
 class OpenVinoMixedBackend(OpenVinoBackend):
@@ -207,9 +215,9 @@ class OpenVinoMixedBackend(OpenVinoBackend):
         if not hasattr(self, "_body"):
             return super().run(feeds, outputs)
         with _pooled_request(self._body_requests, self._body) as request:
-            result = request.infer(feeds)
-            mid = {key: result[port] for key, port in zip(self._keys, self._body.outputs)}
-            return super().run(mid, outputs)  # copies the outputs before the request is reused
+            # the body's outputs are copies (share_outputs off), so the heads may share them
+            mid = dict(zip(self._keys, request.infer(feeds, share_inputs=True, share_outputs=False).to_tuple()))
+        return super().run(mid, outputs)
 
 
 class OpenVinoFp32Backend(OpenVinoBackend):
