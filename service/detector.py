@@ -226,6 +226,7 @@ class Detector:
             raise ModelError(f"{path}: outputs lack {missing}")
         self.output_names = tuple(n for n in OUTPUT_NAMES if n in outputs)
         self.info = replace(model_info_from_metadata(path, meta, data, self.backend.info), outputs=self.output_names)
+        self._dimension_priors = self.info.dimension_prior_array()  # parsed once, not per request
 
     @property
     def class_names(self) -> list[str]:
@@ -273,7 +274,7 @@ class Detector:
             dets = dets[dets.scores >= score_threshold]
         objects, geo_timing = run_geometry(dets, stereo, left_rgb, right_rgb, align=align,
                                            image_size=(width, height),
-                                           dimension_priors=self.info.dimension_prior_array(), bounds=bounds)
+                                           dimension_priors=self._dimension_priors, bounds=bounds)
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3
         timing["network"] = (t2 - t1) * 1e3

@@ -147,6 +147,9 @@ class BodyLimitMiddleware:
 
 
 ROUTE_HINT_KEY = "stereo_rcnn.route"
+# perf_counter() when the request reached the app (MetricsMiddleware); /detect reports the time from
+# there to its handler's start (the body's upload and the multipart parsing) as timing_ms.receive
+ARRIVAL_KEY = "stereo_rcnn.arrival"
 
 
 class AdmissionMiddleware:
@@ -220,6 +223,7 @@ class MetricsMiddleware:
             return
         status = 500
         t0 = time.perf_counter()
+        scope[ARRIVAL_KEY] = t0
 
         async def recording_send(message: Message) -> None:
             nonlocal status

@@ -12,7 +12,7 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
 
 # Stage latencies span ~1 ms (decode of a small image) to seconds (a big model on a busy CPU).
 _BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
-STAGES = ("decode", "preprocess", "network", "estimate", "align", "total")
+STAGES = ("receive", "decode", "preprocess", "network", "estimate", "align", "total")
 
 
 class ServiceMetrics:

@@ -14,19 +14,27 @@ Splitting is the only way: OpenVINO 2026.4's CPU plugin ignores the per-node
 marked RoIAlign and FullyConnected nodes in bf16, with bit-identical outputs). The accuracy of
 each is gated like any other precision (``bench/bench_backend_accuracy.py``, docs/BENCHMARKS.md).
 
-An ``InferRequest`` serves one inference at a time, so the backend keeps a pool of them: a call
-takes an idle one or creates one, and gives it back afterwards (concurrent calls are safe).
+An ``InferRequest`` serves one inference at a time, so each compile keeps a pool of them: a call
+takes an idle one or creates one, and gives it back afterwards (concurrent calls are safe). Each
+input shape gets a compile with that shape fixed (:class:`OpenVinoBackend`).
 """
 
 from __future__ import annotations
 
+import logging
 import queue
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from service.backends.base import BackendInfo, BackendOptions, BackendUnavailable, ModelError
+
+log = logging.getLogger("service")
+# Input shapes that get a compile of their own (each holds its own weights copy and buffers: about
+# the model's size in memory); a service sees one or a few image sizes.
+MAX_STATIC_SHAPES = 4
 
 
 def _import_openvino():
@@ -149,47 +157,108 @@ def _precision_label(hint) -> str:
     return text
 
 
+class _Compiled:
+    """One compiled network and a pool of its infer requests."""
+
+    def __init__(self, compiled) -> None:
+        self.compiled = compiled
+        self.input_names = [i.get_any_name() for i in compiled.inputs]
+        self.output_names = [o.get_any_name() for o in compiled.outputs]
+        self._index = {name: k for k, name in enumerate(self.output_names)}
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()
+
+    def precision(self) -> str:
+        return _precision_label(self.compiled.get_property("INFERENCE_PRECISION_HINT"))
+
+    def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
+        with _pooled_request(self._requests, self.compiled) as request:
+            return _infer(request, feeds, self._index, outputs)
+
+
+class _Split:
+    """A bf16 body and fp32 heads (:func:`split_at_heads`), run in turn as one network."""
+
+    def __init__(self, body: _Compiled, heads: _Compiled, keys: list[str]) -> None:
+        self.body, self.heads, self._keys = body, heads, keys
+        self.input_names, self.output_names = body.input_names, heads.output_names
+
+    def precision(self) -> str:
+        return "bf16+fp32"
+
+    def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
+        # the body's outputs are copies (share_outputs off), so the heads may share them
+        mid = dict(zip(self._keys, self.body.run(feeds, self.body.output_names)))
+        return self.heads.run(mid, outputs)
+
+
 class OpenVinoBackend:
-    """One OpenVINO ``CompiledModel`` on the CPU device and a pool of its infer requests."""
+    """The ONNX file compiled by OpenVINO for the CPU device, with a pool of infer requests per compile.
+
+    The graph's inputs have dynamic height and width. Besides the dynamic compile, each input
+    shape seen gets a compile of its own with that shape fixed (the first :data:`MAX_STATIC_SHAPES`
+    shapes; later new shapes run on the dynamic one): OpenVINO then plans the backbone's kernels
+    and memory once, and the network takes about a sixth less CPU (docs/BENCHMARKS.md). The first
+    request of a new shape waits for its compile (seconds); a shape's compile never changes for
+    the life of the process, so one pair always gets the same answer.
+    """
 
     name = "openvino"
     force_fp32 = False
 
     def __init__(self, path: Path, data: bytes, options: BackendOptions, metadata: dict[str, str]) -> None:
         ov = _import_openvino()
-        core = ov.Core()
+        self._core = ov.Core()
+        self._path = path
         try:
-            model = core.read_model(str(path))
+            model = self._core.read_model(str(path))
         except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
             raise ModelError(f"{path}: OpenVINO cannot read it: {str(exc).splitlines()[0]}") from None
-        capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        capabilities = self._core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
         bf16 = not self.force_fp32 and "BF16" in capabilities
-        config = {"INFERENCE_PRECISION_HINT": "bf16" if bf16 else "f32",
-                  "INFERENCE_NUM_THREADS": options.intra_op_threads,
-                  "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY"}
+        self._config = {"INFERENCE_PRECISION_HINT": "bf16" if bf16 else "f32",
+                        "INFERENCE_NUM_THREADS": options.intra_op_threads,
+                        "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY"}
         try:
-            self._compile(core, model, config)
+            self._dynamic = self._build(model)
         except Exception as exc:
             raise ModelError(f"{path}: OpenVINO cannot compile it: {str(exc).splitlines()[0]}") from None
-        self.output_names = [o.get_any_name() for o in self.compiled.outputs]
-        self._output_index = {name: k for k, name in enumerate(self.output_names)}
+        self.input_names = self._dynamic.input_names
+        self.output_names = self._dynamic.output_names
         self.metadata = metadata
-        self._requests: queue.SimpleQueue = queue.SimpleQueue()
-        label = self._precision(_precision_label(self.compiled.get_property("INFERENCE_PRECISION_HINT")))
-        self.info = BackendInfo(self.name, label, f"openvino {ov.__version__.split('-')[0]}", str(path),
-                                {"device": "CPU", "threads": options.intra_op_threads,
-                                 "cpu_capabilities": list(capabilities)})
+        self._static: dict[tuple, _Compiled | _Split | None] = {}
+        self._lock = threading.Lock()
+        self.info = BackendInfo(self.name, self._dynamic.precision(), f"openvino {ov.__version__.split('-')[0]}",
+                                str(path), {"device": "CPU", "threads": options.intra_op_threads,
+                                            "static_shapes": MAX_STATIC_SHAPES,
+                                            "cpu_capabilities": list(capabilities)})
 
-    def _compile(self, core, model, config: dict) -> None:
-        self.compiled = core.compile_model(model, "CPU", config)
-        self.input_names = [i.get_any_name() for i in self.compiled.inputs]
+    def _build(self, model) -> _Compiled | _Split:
+        return _Compiled(self._core.compile_model(model, "CPU", self._config))
 
-    def _precision(self, label: str) -> str:
-        return label
+    def _network_for(self, feeds: dict[str, np.ndarray]) -> _Compiled | _Split:
+        key = tuple(sorted((name, tuple(value.shape)) for name, value in feeds.items()))
+        net = self._static.get(key)
+        if net is not None:
+            return net
+        with self._lock:  # one compile at a time; a request of a known shape does not wait here
+            if key not in self._static:
+                if len(self._static) >= MAX_STATIC_SHAPES:
+                    return self._dynamic
+                self._static[key] = self._compile_static(dict(key))
+            return self._static[key] or self._dynamic
+
+    def _compile_static(self, shapes: dict[str, tuple]) -> _Compiled | _Split | None:
+        try:
+            model = self._core.read_model(str(self._path))
+            model.reshape({name: list(shape) for name, shape in shapes.items()})
+            return self._build(model)
+        except Exception as exc:  # a shape the graph cannot be specialised to runs dynamic, as before
+            log.warning("openvino: no static compile for %s (%s); using the dynamic one", shapes,
+                        str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+            return None
 
     def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
-        with _pooled_request(self._requests, self.compiled) as request:
-            return _infer(request, feeds, self._output_index, outputs)
+        return self._network_for(feeds).run(feeds, outputs)
 
 
 class OpenVinoMixedBackend(OpenVinoBackend):
@@ -198,26 +267,13 @@ class OpenVinoMixedBackend(OpenVinoBackend):
 
     name = "openvino-mixed"
 
-    def _compile(self, core, model, config: dict) -> None:
-        if config["INFERENCE_PRECISION_HINT"] != "bf16":
-            super()._compile(core, model, config)
-            return
-        body, head, self._keys = split_at_heads(model)
-        self._body = core.compile_model(body, "CPU", config)
-        self.compiled = core.compile_model(head, "CPU", {**config, "INFERENCE_PRECISION_HINT": "f32"})
-        self._body_requests: queue.SimpleQueue = queue.SimpleQueue()
-        self.input_names = [i.get_any_name() for i in self._body.inputs]
-
-    def _precision(self, label: str) -> str:
-        return "bf16+fp32" if hasattr(self, "_body") else label
-
-    def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
-        if not hasattr(self, "_body"):
-            return super().run(feeds, outputs)
-        with _pooled_request(self._body_requests, self._body) as request:
-            # the body's outputs are copies (share_outputs off), so the heads may share them
-            mid = dict(zip(self._keys, request.infer(feeds, share_inputs=True, share_outputs=False).to_tuple()))
-        return super().run(mid, outputs)
+    def _build(self, model) -> _Compiled | _Split:
+        if self._config["INFERENCE_PRECISION_HINT"] != "bf16":
+            return super()._build(model)
+        body, heads, keys = split_at_heads(model)
+        return _Split(_Compiled(self._core.compile_model(body, "CPU", self._config)),
+                      _Compiled(self._core.compile_model(heads, "CPU", {**self._config,
+                                                                         "INFERENCE_PRECISION_HINT": "f32"})), keys)
 
 
 class OpenVinoFp32Backend(OpenVinoBackend):

@@ -30,6 +30,7 @@ from service.errors import ServiceError, calibration_error
 from service.imageio import ImageHeader, check_limits, decode_pair, read_header
 from service.limits import InferenceLimiter
 from service.memory import check_budget, release_memory, request_bytes
+from service.middleware import ARRIVAL_KEY
 from service.results import result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
@@ -171,6 +172,9 @@ async def detect(
                                                  do_align, threshold, format == "png",
                                                  client_gone=request.is_disconnected)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
+    arrival = request.scope.get(ARRIVAL_KEY)
+    if arrival is not None:  # before the handler: the upload, multipart parsing, the dependencies
+        timing = {"receive": (t_start - arrival) * 1e3, **timing}
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))
     if format == "kitti":

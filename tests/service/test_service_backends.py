@@ -76,6 +76,34 @@ def test_openvino_fp32_gives_the_reference_outputs(reference) -> None:
     np.testing.assert_array_equal(out.labels, ref.labels)
 
 
+def test_openvino_compiles_each_input_shape_once(reference, demo_rgb, monkeypatch) -> None:
+    """A shape seen first gets its own fixed-shape compile, kept for later requests of that shape and
+    giving the dynamic compile's outputs (fp32); a new shape over the cap runs on the dynamic compile."""
+    from service.backends import openvino as ov_backend
+
+    monkeypatch.setattr(ov_backend, "MAX_STATIC_SHAPES", 1)
+    inputs, _ = reference
+    det = Detector(default_model_path(), intra_op_threads=1, backend="openvino-fp32")
+    backend = det.backend
+    feeds = {"left": inputs[0], "right": inputs[1]}
+    dynamic = backend._dynamic.run(feeds, list(det.output_names))
+    out = det.run_network(*inputs)
+    assert len(backend._static) == 1
+    static = next(iter(backend._static.values()))
+    assert static is not backend._dynamic and backend._network_for(feeds) is static
+    assert [i.get_partial_shape().is_static for i in static.compiled.inputs] == [True, True]
+    by_name = dict(zip(det.output_names, dynamic))
+    assert len(out) == len(by_name["scores"]) > 0
+    np.testing.assert_allclose(out.boxes_left, by_name["boxes_left"], atol=0.01)
+    np.testing.assert_allclose(out.scores, by_name["scores"], atol=1e-4)
+    policy = det.info.input_policy
+    smaller = [policy.to_tensor(np.ascontiguousarray(img[:, :900])) for img in demo_rgb]
+    assert smaller[0].shape != inputs[0].shape
+    assert backend._network_for({"left": smaller[0], "right": smaller[1]}) is backend._dynamic
+    det.run_network(*smaller)
+    assert len(backend._static) == 1 and backend._network_for(feeds) is static
+
+
 def test_openvino_default_keeps_the_confident_objects(reference) -> None:
     """bf16 where the CPU has it: every confident reference object (score >= 0.5) found again with
     its label. bf16 moves boxes: on this model one demo box lands at IoU 0.70 (the IoU >= 0.9

@@ -29,8 +29,9 @@ def test_detect_json_contract(client, scene) -> None:
     assert body["dropped"] == []
     assert body["image"] == {"width": scene["left"].shape[1], "height": scene["left"].shape[0]}
     assert body["model"] == {"name": "contract", "version": "0.0.1", "preset": "contract"}
-    assert set(body["timing_ms"]) >= {"decode", "preprocess", "network", "estimate", "align", "total"}
+    assert set(body["timing_ms"]) >= {"receive", "decode", "preprocess", "network", "estimate", "align", "total"}
     assert body["timing_ms"]["total"] >= body["timing_ms"]["network"] > 0
+    assert body["timing_ms"]["receive"] > 0  # upload + multipart parsing, before the handler's total
     assert len(body["objects"]) == 2
     obj = body["objects"][0]
     assert obj["class"] == "Car" and len(obj["corners"]) == 8 and obj["aligned"] is True
