@@ -6,9 +6,11 @@ pair), so load that drifts during the run hits every backend alike. Client wall 
 and the response's ``timing_ms`` stages give, per backend:
 
 - network p50, end-to-end p50, and the ratio to the ``onnxruntime`` reference (fp32);
-- the non-network share of the end-to-end time and its profile: decode, preprocess, estimate,
-  align, the rest of the handler (multipart parsing, checks, result document) and transport
-  (client time minus the handler's ``total``: HTTP, JSON encoding and parsing);
+- the non-network share of the end-to-end time and its profile: receive (the upload and the
+  multipart parsing, before the handler), decode, preprocess, estimate, align, the rest of the
+  handler (checks, result document) and transport (client time minus receive and the handler's
+  ``total``: the client's multipart encoding, HTTP, the response's validation, JSON encoding and
+  parsing);
 - the reference's objects (score >= 0.5) returned with a left box at IoU >= 0.9;
 - then, in this process, the network alone with the backends alternating on the same inputs:
   p50 wall time and p50 CPU time of the process (the steadier measure on a shared machine).
@@ -122,13 +124,15 @@ def run(model: Path, backends: list[str], pairs: list[common.Pair], demo_repeats
         client_ms, total = col("client_ms"), col("total")
         stages = {s: float(np.median(col(s))) for s in STAGES}
         rest = total - sum(col(s) for s in STAGES)
+        receive = col("receive") if all("receive" in x for x in r) else np.zeros(len(r))
         n_ref, n_match = int(col("ref_objects").sum()), int(col("matched").sum())
         out[b] = {"requests": len(r), "precision": model_docs[b].get("precision"),
                   "runtime": (model_docs[b].get("backend") or {}).get("runtime"),
                   "client_p50_ms": float(np.median(client_ms)), "client_p95_ms": float(np.percentile(client_ms, 95)),
                   "network_p50_ms": stages["network"], "stages_p50_ms": stages,
                   "handler_rest_p50_ms": float(np.median(rest)),
-                  "transport_p50_ms": float(np.median(client_ms - total)),
+                  "receive_p50_ms": float(np.median(receive)),
+                  "transport_p50_ms": float(np.median(client_ms - total - receive)),
                   "overhead_share_p50": float(np.median((client_ms - col("network")) / client_ms)),
                   "ref_objects": n_ref, "matched": n_match, "rows": r}
     ref = out[REFERENCE]
@@ -187,14 +191,15 @@ def markdown(res: dict) -> str:
          f"{res['synthetic']} synthetic 1242x375), {res['threads']} threads each; load average "
          f"{res['load_start']} at the start, {res['load_end']} at the end.", "",
          "| backend | precision | network p50 ms | end-to-end p50 / p95 ms | network speed-up | end-to-end speed-up |"
-         " non-network share | decode | preprocess | estimate | align | handler rest | transport |"
+         " non-network share | receive | decode | preprocess | estimate | align | handler rest | transport |"
          " reference objects kept (IoU >= 0.9) |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for b, x in r.items():
         s = x["stages_p50_ms"]
         L.append(f"| {b} | {x['precision']} | {x['network_p50_ms']:.0f} | {x['client_p50_ms']:.0f} / "
                  f"{x['client_p95_ms']:.0f} | {x['network_speedup']:.2f}x | {x['e2e_speedup']:.2f}x | "
-                 f"{100 * x['overhead_share_p50']:.0f} % | {s['decode']:.1f} | {s['preprocess']:.1f} | "
+                 f"{100 * x['overhead_share_p50']:.0f} % | {x['receive_p50_ms']:.1f} | {s['decode']:.1f} | "
+                 f"{s['preprocess']:.1f} | "
                  f"{s['estimate']:.1f} | {s['align']:.1f} | {x['handler_rest_p50_ms']:.1f} | "
                  f"{x['transport_p50_ms']:.1f} | {x['matched']}/{x['ref_objects']} |")
     L += ["", f"Network alone, in one process, backends alternating on the same {res['alone_pairs']} inputs "
