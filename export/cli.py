@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration-count", type=int, default=32, help="calibration pairs (default 32)")
     p.add_argument("--calibration-split", default=None,
                    help="ImageSets name or list file for calibration (default: every frame)")
+    p.add_argument("--silhouette-data", default=None,
+                   help="KITTI-layout folder whose labels set the box silhouette (default: the checkpoint's)")
+    p.add_argument("--silhouette-split", default="train", help="split of --silhouette-data (default train)")
     p.add_argument("--check", action="store_true",
                    help="compare onnxruntime with PyTorch on test pairs; exit 1 on any difference")
     p.add_argument("--name", default=None, help="model name in the metadata (default stereo-rcnn-<preset>)")
@@ -55,13 +58,24 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     threads = args.threads or 1
+    silhouette = None
+    if args.silhouette_data:
+        from geometry.silhouette import fit_box_silhouette_folder
+        from model.predict import load_checkpoint
+
+        classes = load_checkpoint(checkpoint)[1].classes
+        silhouette, counts = fit_box_silhouette_folder(args.silhouette_data, args.silhouette_split, classes)
+        print("export: box silhouette (left, top, right, bottom) from "
+              + ", ".join(f"{c} {n} labels: {[round(float(v), 4) for v in row]}"
+                          for c, n, row in zip(classes, counts, silhouette)))
     fp32_out = out.with_name(out.stem + ".fp32.onnx") if args.quantize else out
     steps = 1 + bool(args.quantize) + bool(args.check)
     record: dict = {}
     ok = True
     with tqdm(total=steps, desc="export", unit="step") as bar:
         bar.set_postfix_str("torch.export + ONNX conversion")
-        exported, model, cfg = export_checkpoint(checkpoint, fp32_out, name=args.name, version=args.model_version)
+        exported, model, cfg = export_checkpoint(checkpoint, fp32_out, name=args.name, version=args.model_version,
+                                                box_silhouette=silhouette)
         record["fp32"] = {k: exported[k] for k in ("path", "seconds", "bytes")}
         record["preset"] = cfg.name
         bar.update(1)

@@ -17,6 +17,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import onnx
 import torch
 from torch import Tensor, nn
@@ -25,6 +26,7 @@ from export.onnx_ops import CUSTOM_TRANSLATION_TABLE, ONNX_OPSET
 from geometry.detections import OUTPUT_NAMES
 from geometry.errors import GeometryError
 from model.config import StereoRCNNConfig, config_to_dict
+from model.config import replace as config_replace
 from model.predict import load_checkpoint
 from model.stereo_rcnn import StereoRCNN
 
@@ -79,6 +81,8 @@ def build_metadata(cfg: StereoRCNNConfig, training: dict | None = None, *, name:
         "stereo_rcnn.input_policy": json.dumps(cfg.input_policy),
         "stereo_rcnn.dimension_priors": json.dumps(
             {c: [float(v) for v in p] for c, p in zip(cfg.classes, cfg.dimension_priors)}),
+        "stereo_rcnn.box_silhouette": json.dumps(
+            {c: [float(v) for v in row] for c, row in zip(cfg.classes, cfg.silhouette_array())}),
         "stereo_rcnn.training": json.dumps(training, default=float),
         "stereo_rcnn.exporter_version": exporter_version(),
         "stereo_rcnn.name": name or f"stereo-rcnn-{cfg.name}",
@@ -172,9 +176,15 @@ def _rename_dynamic_dims(model_path: Path) -> None:
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | None = None,
-                      version: str | None = None) -> tuple[dict, StereoRCNN, StereoRCNNConfig]:
-    """Export a ``train`` checkpoint; returns (the :func:`export_model` record, model, config)."""
+                      version: str | None = None, box_silhouette: np.ndarray | None = None
+                      ) -> tuple[dict, StereoRCNN, StereoRCNNConfig]:
+    """Export a ``train`` checkpoint; returns (the :func:`export_model` record, model, config).
+
+    box_silhouette: (C, 4) replaces the checkpoint's (e.g. measured for a checkpoint made before
+    ``train`` recorded it, or for imported weights)."""
     model, cfg, ckpt = load_checkpoint(checkpoint, device="cpu")
+    if box_silhouette is not None:
+        cfg = config_replace(cfg, box_silhouette=tuple(tuple(float(v) for v in row) for row in box_silhouette))
     training = {"epoch": ckpt.get("epoch"), "step": ckpt.get("step"), "metrics": ckpt.get("metrics") or {}}
     record = export_model(model, cfg, out, training=training, name=name, version=version)
     return record, model, cfg

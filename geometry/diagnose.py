@@ -2,7 +2,9 @@
 
 For every frame, the network's detections are matched to the Car labels (greedy by score, left-box
 IoU >= ``MATCH_IOU``). For each *variant* the matched detections get one group of their outputs
-replaced by the value a perfect network would give (:func:`geometry.oracle.truth_measurements`),
+replaced by the value a perfect network would give (:func:`geometry.oracle.truth_measurements`;
+with a model's box silhouette the boxes are given in the network's label-box form, which the
+pipeline maps back to exactly the projected 3D boxes),
 then the same geometry (estimator, dense alignment, rectify) runs and the frame's KITTI result
 objects are scored as usual. Unmatched detections (false positives) are kept unchanged in every
 variant, so the AP differences isolate what each group costs on the cars that were found.
@@ -35,6 +37,7 @@ from geometry.kitti_labels import KittiObject, labels_to_arrays
 from geometry.oracle import truth_measurements
 from geometry.pipeline import estimate_objects
 from geometry.records import kitti_objects
+from geometry.silhouette import to_label_boxes
 
 MATCH_IOU = 0.5
 # variant -> Detections fields taken from the ground truth
@@ -91,6 +94,7 @@ class DiagnoseAccumulator:
     class_names: tuple[str, ...]
     alignment_options: AlignmentOptions = AlignmentOptions()
     align: bool = True
+    silhouette: np.ndarray | None = None  # the model's (C, 4) box silhouette (geometry/silhouette.py)
     gt_frames: list[list[KittiObject]] = field(default_factory=list)
     pred_frames: dict[str, list[list[KittiObject]]] = field(default_factory=lambda: {v: [] for v in VARIANTS})
     iou3d: dict[str, list[np.ndarray]] = field(default_factory=lambda: {v: [] for v in VARIANTS})
@@ -109,6 +113,11 @@ class DiagnoseAccumulator:
             sub = match_to_labels(dets.boxes_left[is_car], dets.scores[is_car], arr["bbox"][cars])
             match[np.flatnonzero(is_car)] = sub
         truth = truth_measurements(arr, cars, stereo, image_size) if cars.size else None
+        if truth is not None and self.silhouette is not None:
+            # the network's boxes are label-style: the pipeline maps them back with the silhouette,
+            # so the substituted boxes give the geometry exactly the projected 3D boxes
+            truth = replace(truth, boxes_left=to_label_boxes(truth.boxes_left, truth.labels, self.silhouette),
+                            boxes_right=to_label_boxes(truth.boxes_right, truth.labels, self.silhouette))
         gt_box7 = (np.concatenate([arr["location"], arr["dimensions"], arr["rotation_y"][:, None]], axis=1)[cars]
                    if cars.size else np.zeros((0, 7)))
         self.gt_frames.append(list(labels))
@@ -117,7 +126,7 @@ class DiagnoseAccumulator:
         for variant, names in VARIANTS.items():
             d = substitute(dets, truth, match, names) if truth is not None else dets
             objs = estimate_objects(d, stereo, left_rgb, right_rgb, align=self.align, image_size=image_size,
-                                    alignment_options=self.alignment_options)
+                                    alignment_options=self.alignment_options, silhouette=self.silhouette)
             self.pred_frames[variant].append(kitti_objects(d, objs, self.class_names))
             rows = np.flatnonzero(match >= 0)
             iou = np.zeros(rows.size)

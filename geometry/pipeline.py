@@ -5,6 +5,8 @@ in the pixels of the images passed here (``Detections.rescaled`` then ``Detectio
 
 Stages, per object (all batched over the N detections):
 
+0. With a model's box silhouette, the detected (label-style) boxes become the projected 3D boxes
+   the estimator models (:mod:`geometry.silhouette`).
 1. :func:`geometry.estimator.estimate_boxes` from the stereo boxes, keypoint (gated by its score),
    dimensions and viewpoint: the coarse box (``depth_coarse``). An object whose coarse box did not
    converge or is outside the :mod:`geometry.plausibility` bounds is solved once more without its
@@ -25,7 +27,7 @@ pixels keeps its coarse box (``aligned`` False, ``align_status == "too_few_pixel
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -37,6 +39,7 @@ from geometry.errors import ShapeError
 from geometry.estimator import (STATUS_INVALID, STATUS_NOT_CONVERGED, STATUS_OK, EstimatorOptions, camera_offsets,
                                 estimate_boxes)
 from geometry.plausibility import PlausibilityBounds, implausible_reasons
+from geometry.silhouette import to_projected_boxes
 
 STATUS_IMPLAUSIBLE = "implausible"
 EDGE_NAMES = ("x1", "y1", "x2", "y2", "right x1", "right x2")  # slots 0-5 of the estimator
@@ -101,7 +104,8 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
                      alignment_options: AlignmentOptions = AlignmentOptions(),
                      dimension_priors: np.ndarray | None = None,
                      bounds: PlausibilityBounds = PlausibilityBounds(),
-                     z_init_m: np.ndarray | None = None, z_start_m: np.ndarray | None = None) -> Objects3D:
+                     z_init_m: np.ndarray | None = None, z_start_m: np.ndarray | None = None,
+                     silhouette: np.ndarray | None = None) -> Objects3D:
     """3D boxes for the detections ``dets`` of one stereo pair.
 
     left_rgb, right_rgb: (H, W, 3) uint8 RGB (may be None when ``align`` is False and
@@ -110,6 +114,9 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     None skips that bound. bounds: the :mod:`geometry.plausibility` bounds.
     z_init_m: (N,) optional initial depth of the estimator; z_start_m: (N,) optional start depth of
     the alignment (default: the coarse depth). Both exist for the oracle check.
+    silhouette: (C, 4) the model's box silhouette (:mod:`geometry.silhouette`): the detections'
+    label-style boxes are first mapped to the projected 3D boxes the estimator models. None (or
+    zeros): the boxes are taken as projected boxes (e.g. ground-truth projections).
     """
     if image_size is None:
         if left_rgb is None:
@@ -120,6 +127,9 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     if left_rgb is not None and right_rgb is not None and left_rgb.shape != right_rgb.shape:
         raise ShapeError(f"left and right images differ in shape: {left_rgb.shape} vs {right_rgb.shape}")
     n = len(dets)
+    if silhouette is not None and n and np.any(np.asarray(silhouette) != 0):
+        dets = replace(dets, boxes_left=to_projected_boxes(dets.boxes_left, dets.labels, silhouette),
+                       boxes_right=to_projected_boxes(dets.boxes_right, dets.labels, silhouette))
     hwl = dets.dimensions.astype(np.float64)
 
     def implausible(location: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:

@@ -16,6 +16,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
+
 from geometry.input_policy import resize_factor
 
 
@@ -27,6 +29,10 @@ class StereoRCNNConfig:
     # (h, w, l) metres per class, same order as ``classes``; dimensions are regressed as
     # log(d / prior).
     dimension_priors: tuple[tuple[float, float, float], ...] = ((1.5, 1.6, 3.9),)
+    # (left, top, right, bottom) per class: the fractions of the projected 3D box's width / height
+    # by which a label box lies inside it (geometry/silhouette.py). ``train`` measures it on the
+    # training labels; None (a config that was never trained here) leaves boxes as they are.
+    box_silhouette: tuple[tuple[float, float, float, float], ...] | None = None
 
     # "stereo-rcnn" (this project's network, model/stereo_rcnn.py) or "official" (the released
     # network, model/official/; inference only)
@@ -106,6 +112,12 @@ class StereoRCNNConfig:
     min_box_height_px: float = 0.0     # in original pixels; smaller GT cars are ignored regions
 
     # ------------------------------------------------------------------------------------------
+    def silhouette_array(self) -> np.ndarray:
+        """(C, 4) ``box_silhouette`` as float64 (zeros where it is None)."""
+        if self.box_silhouette is None:
+            return np.zeros((len(self.classes), 4))
+        return np.array(self.box_silhouette, dtype=np.float64)
+
     @property
     def num_classes(self) -> int:
         """Foreground classes (labels are 1-based; 0 is background)."""
@@ -131,6 +143,11 @@ class StereoRCNNConfig:
             raise ValueError("anchor_sizes needs one size per FPN level P2..P6 (5)")
         if len(self.dimension_priors) != len(self.classes):
             raise ValueError("dimension_priors needs one (h, w, l) per class")
+        if self.box_silhouette is not None:
+            if len(self.box_silhouette) != len(self.classes) or any(len(s) != 4 for s in self.box_silhouette):
+                raise ValueError("box_silhouette needs one (left, top, right, bottom) per class")
+            if not all(0.0 <= v <= 0.3 for s in self.box_silhouette for v in s):
+                raise ValueError(f"box_silhouette fractions must lie in [0, 0.3], got {self.box_silhouette}")
         if self.architecture not in ("stereo-rcnn", "official"):
             raise ValueError(f"architecture must be stereo-rcnn or official, got {self.architecture!r}")
         if self.normalization not in ("caffe_bgr", "imagenet_rgb"):

@@ -73,12 +73,12 @@ def detect(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray, right
 
 def write_frame(out_dir: Path, frame_id: str, dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray,
                 right_rgb: np.ndarray, class_names: tuple[str, ...], align: bool,
-                dimension_priors: np.ndarray | None = None) -> int:
+                dimension_priors: np.ndarray | None = None, silhouette: np.ndarray | None = None) -> int:
     """3D boxes of one frame's detections, written as NNNNNN.txt and NNNNNN.json; returns the
     number of objects written."""
     h, w = left_rgb.shape[:2]
     objs = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=(w, h),
-                            dimension_priors=dimension_priors)
+                            dimension_priors=dimension_priors, silhouette=silhouette)
     lines = kitti_lines(dets, objs, class_names)
     records = object_records(dets, objs, class_names)
     _atomic_text(out_dir / f"{frame_id}.txt", "".join(line + "\n" for line in lines))
@@ -110,7 +110,7 @@ def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, o
             if score_threshold is not None:
                 dets = dets[dets.scores >= score_threshold]
             total += write_frame(out, fid, dets, folder.calib(fid).stereo, left, right, cfg.classes, align,
-                                 np.asarray(cfg.dimension_priors, dtype=np.float64))
+                                 np.asarray(cfg.dimension_priors, dtype=np.float64), cfg.silhouette_array())
     finally:
         model.train(was_training)
     return {"frames": len(ids), "objects": total}

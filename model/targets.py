@@ -35,6 +35,7 @@ import numpy as np
 from geometry.boxes3d import corners_from_boxes, wrap_angle
 from geometry.calib import KittiCalib, RectifiedStereo
 from geometry.kitti_labels import KittiObject
+from geometry.silhouette import label_right_box
 
 OCCLUDER_TYPES = ("Car", "Van", "Truck", "Misc")
 IGNORE_TYPES = ("Van", "DontCare")
@@ -128,10 +129,7 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
         views[name] = {"uv": uv, "depth_ok": depth_ok, "dist": np.linalg.norm(in_cam[:, :4], axis=2),
                        "loc_dist": np.linalg.norm(loc_cam, axis=1),
                        "alpha": wrap_angle(ry - np.arctan2(loc_cam[:, 0], loc_cam[:, 2]))}
-    ul, ur = views["left"]["uv"][..., 0], views["right"]["uv"][..., 0]
-    x1_r = bbox[:, 0] + (ur.min(1) - ul.min(1))
-    x2_r = bbox[:, 2] + (ur.max(1) - ul.max(1))
-    right = np.stack([np.clip(x1_r, 0, width - 1), bbox[:, 1], np.clip(x2_r, 0, width - 1), bbox[:, 3]], axis=1)
+    right = label_right_box(bbox, views["left"]["uv"][..., 0], views["right"]["uv"][..., 0], width)
     boxes = {"left": bbox, "right": right}
     usable = (np.isin(types, classes) & views["left"]["depth_ok"] & views["right"]["depth_ok"]
               & (right[:, 2] - right[:, 0] > 1.0) & (bbox[:, 2] - bbox[:, 0] > 1.0)

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from geometry.silhouette import fit_box_silhouette_folder
 from model.backbone import load_backbone_weights
 from model.config import StereoRCNNConfig, config_from_dict, config_to_dict, get_preset, replace
 from model.data.kitti import Collate, StereoKittiDataset
@@ -356,6 +357,16 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
         if not KittiFolder(data).split_ids(val_split):
             raise TrainError(f"validation split {val_split!r} of {data} has no frames "
                              "(pass another --val-split, or --val-every 0 to train without validation)")
+
+    if cfg.box_silhouette is None:
+        # measured once per run on its training labels and kept in the config (checkpoints, ONNX):
+        # the geometry maps predicted label-style boxes to projected 3D boxes with it
+        silhouette, counts = fit_box_silhouette_folder(data, train_split, cfg.classes, progress=progress and rank == 0)
+        cfg = replace(cfg, box_silhouette=tuple(tuple(round(float(v), 5) for v in row) for row in silhouette))
+        if rank == 0:
+            print("train: box silhouette (left, top, right, bottom) " + ", ".join(
+                f"{c}: {list(row)} from {n} labels" for c, row, n in zip(cfg.classes, cfg.box_silhouette, counts)),
+                file=sys.stderr)
 
     torch.manual_seed(seed + rank)
     dataset = StereoKittiDataset(data, train_split, cfg, train=True, seed=seed, cache=cache_images)

@@ -33,10 +33,11 @@ from service.backends import DEFAULT_BACKEND, BackendInfo, BackendOptions, Model
 from service.backends.onnxruntime import onnx_metadata, session_options
 from geometry.calib import RectifiedStereo
 from geometry.detections import OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
-from geometry.errors import GeometryError
+from geometry.errors import GeometryError, ShapeError
 from geometry.input_policy import resize_factor
 from geometry.pipeline import Objects3D, estimate_objects
 from geometry.plausibility import PlausibilityBounds
+from geometry.silhouette import check_silhouette
 
 __all__ = ["Detector", "DetectResult", "InputPolicy", "InputSizeError", "ModelError", "ModelInfo",
            "session_options"]
@@ -144,6 +145,17 @@ class ModelInfo:
     metadata: dict[str, str] = field(repr=False)
     backend: BackendInfo | None = None
     outputs: tuple[str, ...] = REQUIRED_OUTPUT_NAMES  # the contract outputs the graph has
+    box_silhouette: dict[str, list[float]] = field(default_factory=dict)
+
+    def silhouette_array(self) -> np.ndarray | None:
+        """(C, 4) box silhouette per class in ``classes`` order (geometry/silhouette.py), or None
+        when the metadata has none (boxes are then taken as projected 3D boxes)."""
+        if not self.box_silhouette:
+            return None
+        try:
+            return check_silhouette([[float(v) for v in self.box_silhouette[c]] for c in self.classes], len(self.classes))
+        except (KeyError, TypeError, ValueError, ShapeError) as exc:
+            raise ModelError(f"{self.path}: metadata stereo_rcnn.box_silhouette is unusable ({exc})") from None
 
     def dimension_prior_array(self) -> np.ndarray | None:
         """(C, 3) h w l per class in ``classes`` order, or None when the metadata lacks one."""
@@ -160,7 +172,8 @@ class ModelInfo:
                 "input_policy": {"scale": pol.scale, "short_side": pol.short_side, "max_side": pol.max_side,
                                  "pad_multiple": pol.pad_multiple, "color": pol.color,
                                  "range": list(pol.value_range)},
-                "dimension_priors": self.dimension_priors, "config": self.config, "training": self.training,
+                "dimension_priors": self.dimension_priors, "box_silhouette": self.box_silhouette or None,
+                "config": self.config, "training": self.training,
                 "exporter_version": self.exporter_version, "sha256": self.sha256,
                 "size_bytes": self.size_bytes, "file": Path(self.path).name, "outputs": list(self.outputs),
                 "keypoint_gating": "keypoint_score" in self.outputs}
@@ -191,6 +204,7 @@ def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes,
         version=meta.get(META_PREFIX + "version", "unknown"), preset=preset, classes=classes,
         input_policy=InputPolicy.from_metadata(policy),
         dimension_priors=_json_meta(meta, "dimension_priors", {}),
+        box_silhouette=_json_meta(meta, "box_silhouette", {}),
         config=config if isinstance(config, dict) else {}, training=_json_meta(meta, "training", {}),
         exporter_version=meta.get(META_PREFIX + "exporter_version", "unknown"),
         sha256=hashlib.sha256(data).hexdigest(), size_bytes=len(data), metadata=dict(meta), backend=backend)
@@ -227,6 +241,7 @@ class Detector:
         self.output_names = tuple(n for n in OUTPUT_NAMES if n in outputs)
         self.info = replace(model_info_from_metadata(path, meta, data, self.backend.info), outputs=self.output_names)
         self._dimension_priors = self.info.dimension_prior_array()  # parsed once, not per request
+        self.silhouette = self.info.silhouette_array()  # checked once: a bad value fails at load, not per request
 
     @property
     def class_names(self) -> list[str]:
@@ -274,7 +289,8 @@ class Detector:
             dets = dets[dets.scores >= score_threshold]
         objects, geo_timing = run_geometry(dets, stereo, left_rgb, right_rgb, align=align,
                                            image_size=(width, height),
-                                           dimension_priors=self._dimension_priors, bounds=bounds)
+                                           dimension_priors=self._dimension_priors, bounds=bounds,
+                                           silhouette=self.silhouette)
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3
         timing["network"] = (t2 - t1) * 1e3
@@ -284,8 +300,9 @@ class Detector:
 
 def run_geometry(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray, right_rgb: np.ndarray, *,
                  align: bool, image_size: tuple[int, int], dimension_priors: np.ndarray | None = None,
-                 bounds: PlausibilityBounds = PlausibilityBounds()) -> tuple[Objects3D, dict[str, float]]:
+                 bounds: PlausibilityBounds = PlausibilityBounds(), silhouette: np.ndarray | None = None
+                 ) -> tuple[Objects3D, dict[str, float]]:
     """:func:`geometry.pipeline.estimate_objects` and its stage times in ms (estimate, align)."""
     objects = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=image_size,
-                               dimension_priors=dimension_priors, bounds=bounds)
+                               dimension_priors=dimension_priors, bounds=bounds, silhouette=silhouette)
     return objects, dict(getattr(objects, "timing_ms", {}) or {})

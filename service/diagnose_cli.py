@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     if not ids:
         raise ValueError(f"split {args.split!r} of {args.data} has no frames")
     detector = Detector(args.model, intra_op_threads=args.threads)
-    acc = DiagnoseAccumulator(tuple(detector.class_names), align=not args.no_align)
+    acc = DiagnoseAccumulator(tuple(detector.class_names), align=not args.no_align, silhouette=detector.silhouette)
     for frame_id in tqdm(ids, desc="diagnose", unit="frame", disable=args.no_progress):
         left, right = folder.read_left(frame_id), folder.read_right(frame_id)
         stereo = folder.calib(frame_id).stereo

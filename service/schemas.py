@@ -137,6 +137,7 @@ class ModelDocument(BaseModel):
     classes: list[str]
     input_policy: dict
     dimension_priors: dict
+    box_silhouette: dict | None = None
     config: dict
     training: dict
     exporter_version: str

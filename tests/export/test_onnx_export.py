@@ -68,6 +68,9 @@ def test_metadata(exported) -> None:
     assert policy == {"scale": 0.5, "short_side": None, "max_side": None, "pad_multiple": 32,
                       "color": "RGB", "range": [0, 255]}
     assert json.loads(meta["stereo_rcnn.dimension_priors"]) == {"Car": list(cfg.dimension_priors[0])}
+    # train measured the box silhouette on its labels; export carries it (service/detector.py reads it)
+    silhouette = json.loads(meta["stereo_rcnn.box_silhouette"])
+    assert cfg.box_silhouette is not None and silhouette == {"Car": list(cfg.box_silhouette[0])}
     training = json.loads(meta["stereo_rcnn.training"])
     assert training["step"] == ckpt["step"] > 0 and training["epoch"] == ckpt["epoch"]
     assert training["metrics"] == ckpt["metrics"]
