@@ -10,13 +10,17 @@ policy makes of a large image.
 
 :func:`release_memory` hands freed heap pages back to the system (glibc ``malloc_trim``): the
 decoded images and tensors of a large pair are freed, but glibc keeps them in its arenas, and
-resident memory would stay at the largest request's peak.
+resident memory would stay at the largest request's peak. The trim walks the whole heap (about
+2 ms of CPU per /detect measured here), so requests call :func:`release_memory_soon`: one daemon
+thread trims after them, off their critical path (a burst of requests gets one trim at its end,
+not one each).
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import threading
 from functools import lru_cache
 
 from service.errors import too_large
@@ -52,3 +56,35 @@ def release_memory() -> None:
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
+
+
+class _Trimmer:
+    """A daemon thread running :func:`release_memory` whenever it is asked to (asks coalesce)."""
+
+    def __init__(self) -> None:
+        self._wanted = threading.Event()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    def ask(self) -> None:
+        if _malloc_trim() is None:
+            return
+        with self._lock:  # started lazily: each uvicorn worker process gets its own
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._loop, name="malloc-trim", daemon=True)
+                self._thread.start()
+        self._wanted.set()
+
+    def _loop(self) -> None:
+        while True:
+            self._wanted.wait()
+            self._wanted.clear()
+            release_memory()
+
+
+_TRIMMER = _Trimmer()
+
+
+def release_memory_soon() -> None:
+    """:func:`release_memory` in the background, after the caller has moved on."""
+    _TRIMMER.ask()

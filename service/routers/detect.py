@@ -29,7 +29,7 @@ from service.detector import Detector, InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.imageio import ImageHeader, check_limits, decode_pair, read_header
 from service.limits import InferenceLimiter
-from service.memory import check_budget, release_memory, request_bytes
+from service.memory import check_budget, release_memory_soon, request_bytes
 from service.middleware import ARRIVAL_KEY
 from service.results import result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
@@ -109,10 +109,10 @@ def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, r
         result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
         del right
         kept_left = left if keep_left else None
-        del left  # freed before release_memory unless the picture needs it
+        del left  # freed before the heap is trimmed unless the picture needs it
         return result, {"decode": decode_ms, **result.timing_ms}, kept_left
     finally:
-        release_memory()
+        release_memory_soon()
 
 
 @router.post(
