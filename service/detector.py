@@ -224,13 +224,14 @@ class Detector:
     """One model on one backend, and its metadata. ``detect`` may be called from several threads."""
 
     def __init__(self, model_path: str | Path, *, intra_op_threads: int = 2, inter_op_threads: int = 1,
-                 backend: str = DEFAULT_BACKEND, max_concurrent: int = 1, arena: bool = False) -> None:
+                 backend: str = DEFAULT_BACKEND, max_concurrent: int = 1, arena: bool = False,
+                 static_shapes: int = BackendOptions.static_shapes) -> None:
         path = Path(model_path)
         if not path.is_file():
             raise ModelError(f"model file not found: {path}")
         data = path.read_bytes()
         meta = onnx_metadata(data, path)
-        options = BackendOptions(intra_op_threads, inter_op_threads, max_concurrent, arena)
+        options = BackendOptions(intra_op_threads, inter_op_threads, max_concurrent, arena, static_shapes)
         self.backend = load_backend(backend, path, data, meta, options)
         inputs, outputs = self.backend.input_names, self.backend.output_names
         if sorted(inputs) != sorted(INPUT_NAMES):

@@ -65,6 +65,8 @@ class ServiceSettings(BaseSettings):
                                          description="activation bytes per network-input pixel counted in "
                                                      "max_request_bytes (measured for the lite model)")
     ort_arena: bool = Field(False, description="onnxruntime CPU memory arena (keeps its peak for the process)")
+    openvino_static_shapes: int = Field(2, ge=0, le=16, description="input shapes that get an OpenVINO compile "
+                                        "of their own (about 100 MB each for lite; 0: dynamic only)")
     max_calib_bytes: int = Field(16 * 1024, ge=1, description="calibration text limit (413)")
     max_calib_lines: int = Field(64, ge=1, description="non-blank lines of a calibration text (422)")
     min_upload_rate: int = Field(65_536, ge=0,

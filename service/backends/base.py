@@ -34,6 +34,8 @@ class BackendOptions:
     max_concurrent: int = 1
     # onnxruntime's CPU memory arena keeps the largest request's peak for the life of the process
     arena: bool = False
+    # OpenVINO: input shapes that get a compile with the shape fixed (each costs about 100 MB for lite)
+    static_shapes: int = 2
 
 
 @dataclass(frozen=True)

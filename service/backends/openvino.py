@@ -32,9 +32,6 @@ import numpy as np
 from service.backends.base import BackendInfo, BackendOptions, BackendUnavailable, ModelError
 
 log = logging.getLogger("service")
-# Input shapes that get a compile of their own (each holds its own weights copy and buffers: about
-# the model's size in memory); a service sees one or a few image sizes.
-MAX_STATIC_SHAPES = 4
 
 
 def _import_openvino():
@@ -195,9 +192,10 @@ class OpenVinoBackend:
     """The ONNX file compiled by OpenVINO for the CPU device, with a pool of infer requests per compile.
 
     The graph's inputs have dynamic height and width. Besides the dynamic compile, each input
-    shape seen gets a compile of its own with that shape fixed (the first :data:`MAX_STATIC_SHAPES`
+    shape seen gets a compile of its own with that shape fixed (the first ``options.static_shapes``
     shapes; later new shapes run on the dynamic one): OpenVINO then plans the backbone's kernels
-    and memory once, and the network takes about a sixth less CPU (docs/BENCHMARKS.md). The first
+    and memory once, and the network takes about a sixth less CPU (docs/BENCHMARKS.md), for about
+    100 MB of resident memory per shape (lite; its own weights and buffers). The first
     request of a new shape waits for its compile (seconds); a shape's compile never changes for
     the life of the process, so one pair always gets the same answer.
     """
@@ -226,10 +224,11 @@ class OpenVinoBackend:
         self.output_names = self._dynamic.output_names
         self.metadata = metadata
         self._static: dict[tuple, _Compiled | _Split | None] = {}
+        self._max_static = options.static_shapes
         self._lock = threading.Lock()
         self.info = BackendInfo(self.name, self._dynamic.precision(), f"openvino {ov.__version__.split('-')[0]}",
                                 str(path), {"device": "CPU", "threads": options.intra_op_threads,
-                                            "static_shapes": MAX_STATIC_SHAPES,
+                                            "static_shapes": options.static_shapes,
                                             "cpu_capabilities": list(capabilities)})
 
     def _build(self, model) -> _Compiled | _Split:
@@ -242,7 +241,7 @@ class OpenVinoBackend:
             return net
         with self._lock:  # one compile at a time; a request of a known shape does not wait here
             if key not in self._static:
-                if len(self._static) >= MAX_STATIC_SHAPES:
+                if len(self._static) >= self._max_static:
                     return self._dynamic
                 self._static[key] = self._compile_static(dict(key))
             return self._static[key] or self._dynamic

@@ -76,14 +76,12 @@ def test_openvino_fp32_gives_the_reference_outputs(reference) -> None:
     np.testing.assert_array_equal(out.labels, ref.labels)
 
 
-def test_openvino_compiles_each_input_shape_once(reference, demo_rgb, monkeypatch) -> None:
+def test_openvino_compiles_each_input_shape_once(reference, demo_rgb) -> None:
     """A shape seen first gets its own fixed-shape compile, kept for later requests of that shape and
     giving the dynamic compile's outputs (fp32); a new shape over the cap runs on the dynamic compile."""
-    from service.backends import openvino as ov_backend
-
-    monkeypatch.setattr(ov_backend, "MAX_STATIC_SHAPES", 1)
     inputs, _ = reference
-    det = Detector(default_model_path(), intra_op_threads=1, backend="openvino-fp32")
+    det = Detector(default_model_path(), intra_op_threads=1, backend="openvino-fp32", static_shapes=1)
+    assert det.info.backend.details["static_shapes"] == 1
     backend = det.backend
     feeds = {"left": inputs[0], "right": inputs[1]}
     dynamic = backend._dynamic.run(feeds, list(det.output_names))
