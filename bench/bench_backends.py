@@ -147,9 +147,13 @@ def network_alone(model: Path, backends: list[str], pairs: list[common.Pair], th
     p50 process CPU ms (all threads; CPU time grows far less than wall time when other jobs share
     the cores, so its ratios are the steadier speed measure on a loaded machine)."""
     from geometry.dataset import read_rgb
+    from service.backends import BackendOptions
     from service.detector import Detector
 
-    dets = {b: Detector(model, intra_op_threads=threads, backend=b) for b in backends}
+    # "NAME@dynamic": an OpenVINO backend without its fixed-shape compiles (static_shapes=0)
+    dets = {b: Detector(model, intra_op_threads=threads, backend=b.split("@")[0],
+                        static_shapes=0 if b.endswith("@dynamic") else BackendOptions.static_shapes)
+            for b in backends}
     policy = dets[backends[0]].info.input_policy
     feeds = [(policy.to_tensor(read_rgb(p.left_path)), policy.to_tensor(read_rgb(p.right_path))) for p in pairs]
     wall = {b: [] for b in backends}
@@ -232,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demo-repeats", type=int, default=5)
     p.add_argument("--alone-repeats", type=int, default=3, help="rounds of the network-alone section")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--alone-dynamic", action="store_true",
+                   help="network-alone section: also each OpenVINO backend on its dynamic-shape compile only")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     from bench_backend_accuracy import ensure_int8
@@ -247,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     results = run(model, args.backends, pairs, args.demo_repeats, args.threads)
     names = [REFERENCE] + [b for b in args.backends if b != REFERENCE]
     alone_pairs = [common.demo_pair()] + pairs[:3]
-    alone = network_alone(model, names, alone_pairs, args.threads, args.alone_repeats)
+    alone_names = names + ([f"{b}@dynamic" for b in names if b.startswith("openvino")] if args.alone_dynamic else [])
+    alone = network_alone(model, alone_names, alone_pairs, args.threads, args.alone_repeats)
     res = {"model": str(model), "threads": args.threads, "pairs": args.demo_repeats + len(pairs),
            "demo_repeats": args.demo_repeats, "synthetic": len(pairs), "load_start": load_start,
            "fp32_peak": fp32_peak, "peaks": peaks, "backends": results, "network_alone": alone,
