@@ -178,7 +178,7 @@ def profile(model: Path, backend: str, threads: int, pairs: list[common.Pair], r
                 return d[d.scores >= threshold] if threshold is not None and len(d) else d
 
             dets = timed("rescale", rescale)
-            geo_args = dict(image_size=(w, h), dimension_priors=det._dimension_priors)
+            geo_args = dict(image_size=(w, h), dimension_priors=det._dimension_priors, silhouette=det.silhouette)
             # estimate alone, then the whole geometry (estimate + align): align = the difference,
             # so both get a CPU time (the geometry's own timing_ms clocks are wall time only)
             timed("estimate", lambda: run_geometry(dets, stereo, left, right, align=False, **geo_args))
