@@ -4,6 +4,8 @@ Each pair (the demo pair x ``--demo-repeats`` + ``--synthetic`` 1242x375 pairs) 
 served code path one stage at a time, with the wall time and the CPU time of each stage:
 
 ===================  =======================================================================
+http                 uvicorn's HTTP parser on the request's bytes: httptools (what the serve
+                     extra installs), with h11's time beside it
 multipart            starlette's ``MultiPartParser`` on the body httpx sends (64 KiB chunks)
 checks               calib parse (``read_calib_bytes`` + ``stereo_from_text``), both images'
                      structure walks and limits (``read_header`` + ``check_limits``)
@@ -16,6 +18,8 @@ estimate / align     ``geometry.pipeline.estimate_objects`` without alignment, t
 document             ``service.results.result_document`` (records, corners)
 response             what FastAPI does with it: validate against ``DetectResponse``, dump to
                      JSON types, ``json.dumps`` (``--orjson``: orjson's time beside it)
+trim                 ``service.memory.release_memory`` (glibc ``malloc_trim``) after the pair:
+                     now run by a background thread, so not summed into the request
 ===================  =======================================================================
 
 "before" rows time the code these stages replaced on the same inputs, alternating with the
@@ -45,7 +49,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-STAGES = ("multipart", "checks", "decode", "preprocess", "network", "rescale", "estimate", "align",
+STAGES = ("http", "multipart", "checks", "decode", "preprocess", "network", "rescale", "estimate", "align",
           "document", "response")
 PROCESS_CPU = {"decode", "decode (before)", "network"}  # stages that run on several threads
 
@@ -75,6 +79,40 @@ def before_preprocess(policy, rgb: np.ndarray) -> np.ndarray:
     out = np.zeros((1, 3, pad_h, pad_w), dtype=np.float32)
     for c in range(3):
         out[0, c, :new_h, :new_w] = rgb[:, :, c]
+    return out
+
+
+def http_parsers(body: bytes, content_type: str) -> dict:
+    """Functions feeding the whole request (head + body, 64 KiB reads) to httptools and to h11."""
+    head = (f"POST /detect HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {content_type}\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n").encode()
+    chunks = [(head + body)[i:i + 65536] for i in range(0, len(head) + len(body), 65536)]
+    out = {}
+    try:
+        import httptools
+
+        class _Sink:
+            def on_body(self, data: bytes) -> None:
+                pass
+
+        def with_httptools():
+            parser = httptools.HttpRequestParser(_Sink())
+            for chunk in chunks:
+                parser.feed_data(chunk)
+
+        out["http"] = with_httptools
+    except ImportError:
+        pass
+    import h11
+
+    def with_h11():
+        conn = h11.Connection(h11.SERVER)
+        for chunk in chunks:
+            conn.receive_data(chunk)
+            while conn.next_event() not in (h11.NEED_DATA, h11.PAUSED):
+                pass
+
+    out["http" if "http" not in out else "http (h11)"] = with_h11
     return out
 
 
@@ -108,6 +146,7 @@ def profile(model: Path, backend: str, threads: int, pairs: list[common.Pair], r
     from service.calibcheck import read_calib_bytes, stereo_from_text
     from service.detector import DetectResult, Detector, run_geometry
     from service.imageio import check_limits, decode_pair, read_header
+    from service.memory import release_memory
     from service.results import result_document
     from service.schemas import DetectResponse
     from service.settings import ServiceSettings
@@ -142,6 +181,8 @@ def profile(model: Path, backend: str, threads: int, pairs: list[common.Pair], r
     for r in range(rounds):
         for k, p in enumerate(pairs):
             body, ctype = blobs[p.name]
+            for stage, fn in http_parsers(body, ctype).items():
+                timed(stage, fn)
             left_b, right_b, calib_b = timed("multipart", multipart_parser(body, ctype))
 
             def checks():
@@ -198,6 +239,8 @@ def profile(model: Path, backend: str, threads: int, pairs: list[common.Pair], r
             timed("response", response)
             if orjson is not None:
                 timed("response (orjson, no validation)", orjson.dumps, doc)
+            del left, right, left_in, right_in, dets, objs, result, doc
+            timed("trim", release_memory)
     return {"backend": det.info.backend.public(), "rows": rows, "objects": objects}
 
 
@@ -234,10 +277,13 @@ def markdown(res: dict) -> str:
     for stage in STAGES:
         x = st[stage]
         L.append(f"| {stage} | {x['wall_p50_ms']:.2f} | {x['cpu_p50_ms']:.2f} | {100 * x['share_wall']:.1f} % |")
-        for extra in (f"{stage} (before)", f"{stage} (orjson, no validation)"):
+        for extra in (f"{stage} (before)", f"{stage} (orjson, no validation)", f"{stage} (h11)"):
             if extra in st:
                 y = st[extra]
                 L.append(f"| {extra} | {y['wall_p50_ms']:.2f} | {y['cpu_p50_ms']:.2f} | |")
+    if "trim" in st:
+        L.append(f"| trim (background thread, not summed) | {st['trim']['wall_p50_ms']:.2f} | "
+                 f"{st['trim']['cpu_p50_ms']:.2f} | |")
     L += ["", f"Sum of the stages' p50: {s['sum_wall_p50_ms']:.1f} ms wall ({s['sum_cpu_p50_ms']:.1f} ms CPU); "
           f"non-network {s['non_network_wall_ms']:.1f} ms = {100 * s['non_network_share_wall']:.0f} %, of which "
           f"everything but the network and the geometry {s['non_network_without_geometry_ms']:.1f} ms. "
