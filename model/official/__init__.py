@@ -5,4 +5,5 @@
 - :mod:`model.official.ops`: the release's anchors, box coding, RoI level rule and RoIAlign.
 - :mod:`model.official.importer`: the release's pickle -> a checkpoint of this project
   (``stereo-rcnn import-official``).
+- :mod:`model.official.release_file`: writes a file in the release's format (tests, benchmarks).
 """

@@ -6,9 +6,7 @@ from __future__ import annotations
 
 import math
 import pickle
-import struct
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +20,7 @@ from geometry.boxes3d import corners_from_boxes  # noqa: E402
 from model.config import get_preset  # noqa: E402
 from model.official.importer import expected_shapes, import_official  # noqa: E402
 from model.official.network import RELEASE_TO_PROJECT_CORNER, OfficialStereoRCNN  # noqa: E402
+from model.official.release_file import save_release_file  # noqa: E402
 from model.predict import load_checkpoint  # noqa: E402
 from model.stereo_rcnn import build_model  # noqa: E402
 from stereo_rcnn.cli import main  # noqa: E402
@@ -38,34 +37,6 @@ def close(a: torch.Tensor, b: torch.Tensor, tol: float = 1e-4) -> float:
     err = float((a.double() - b.double()).abs().max()) / max(1.0, float(b.abs().max())) if a.numel() else 0.0
     assert err <= tol, err
     return err
-
-
-class _Py2Pickler(pickle._Pickler):
-    """Writes str as Python 2 did (BINSTRING opcodes of raw bytes), as the release's files hold."""
-
-    dispatch = dict(pickle._Pickler.dispatch)
-
-    def _save_py2_str(self, obj):
-        data = obj.encode("latin1")
-        if len(data) < 256:
-            self.write(pickle.SHORT_BINSTRING + bytes([len(data)]) + data)
-        else:
-            self.write(pickle.BINSTRING + struct.pack("<i", len(data)) + data)
-        self.memoize(obj)
-
-    dispatch[str] = _save_py2_str
-
-
-_PY2_PICKLE = types.SimpleNamespace(
-    __name__="py2_pickle", Pickler=_Py2Pickler, dump=lambda obj, f, protocol=2: _Py2Pickler(f, protocol).dump(obj))
-
-
-def save_release_file(path: Path, state: dict) -> None:
-    """The release's checkpoint layout, in the legacy (non-zip) format of PyTorch 0.3/0.4 with
-    Python 2 strings."""
-    torch.save({"epoch": 13, "model": state, "optimizer": {"state": {}, "param_groups": []},
-                "uncert": torch.full((6,), -1.0)}, path, pickle_module=_PY2_PICKLE, pickle_protocol=2,
-               _use_new_zipfile_serialization=False)
 
 
 @pytest.fixture(scope="module")
