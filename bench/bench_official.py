@@ -30,6 +30,7 @@ common.pin_threads(THREADS)
 import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
+from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -113,37 +114,59 @@ def roi_align_gap(seed: int = 0) -> dict:
 def serve_once(path: Path, backend: str) -> dict:
     """``stereo-rcnn serve --model path --backend backend`` in a subprocess: seconds until ready,
     one ``POST /detect`` of the service's demo pair (status, seconds, objects, the server's own
-    timing) and the server's peak resident memory (VmHWM of its processes)."""
+    timing), and the server's resident memory once ready and at its peak (VmRSS, VmHWM)."""
     import httpx
 
     demo = common.REPO / "service" / "demo"
     t0 = time.perf_counter()
     with common.Server(path, threads=THREADS, backend=backend, ready_timeout_s=1800.0) as server:
         ready_s = time.perf_counter() - t0
+        ready_rss = _rss_mb(server.proc.pid, "VmRSS:")
         files = {name: (f"{name}{ext}", (demo / f"{name}{ext}").read_bytes())
                  for name, ext in (("left", ".png"), ("right", ".png"), ("calib", ".txt"))}
         t1 = time.perf_counter()
         # no deadline on the server side; the client's must outlast one full-size inference
-        response = httpx.post(server.url + "/detect", files=files, timeout=1800.0)
+        with ThreadPoolExecutor(1) as pool:
+            pending = pool.submit(httpx.post, server.url + "/detect", files=files, timeout=1800.0)
+            health = _probe_while(server.url + "/healthz", pending)
+            response = pending.result()
         out = {"ready_s": round(ready_s, 1), "status": response.status_code,
-               "detect_s": round(time.perf_counter() - t1, 2)}
+               "detect_s": round(time.perf_counter() - t1, 2), "healthz_during_detect": health}
         body = response.json()
         if response.status_code == 200:
             out.update(objects=len(body["objects"]), dropped=len(body["dropped"]), timing_ms=body["timing_ms"])
         else:
             out["error"] = body
-        out["server_peak_rss_mb"] = _peak_rss_mb(server.proc.pid)
+        out["server_rss_ready_mb"] = ready_rss
+        out["server_peak_rss_mb"] = _rss_mb(server.proc.pid, "VmHWM:")
     return out
 
 
-def _peak_rss_mb(pid: int) -> int:
-    """VmHWM of a process and its children (MB)."""
+def _probe_while(url: str, pending) -> dict:
+    """GET ``url`` once a second until ``pending`` is done: the health endpoint must keep
+    answering while one long inference runs (the probes of docker/ and docker/k8s/ allow 2-5 s)."""
+    import httpx
+
+    codes, worst = [], 0.0
+    while not pending.done():
+        t0 = time.perf_counter()
+        try:
+            codes.append(httpx.get(url, timeout=5.0).status_code)
+        except httpx.HTTPError:
+            codes.append(None)
+        worst = max(worst, time.perf_counter() - t0)
+        time.sleep(1.0)
+    return {"probes": len(codes), "ok": sum(c == 200 for c in codes), "max_s": round(worst, 3)}
+
+
+def _rss_mb(pid: int, field: str) -> int:
+    """VmRSS (now) or VmHWM (peak) of a process and its children, summed (MB)."""
     total = 0
     children = Path(f"/proc/{pid}/task/{pid}/children")
     for p in [pid] + [int(c) for c in (children.read_text().split() if children.exists() else [])]:
         try:
             for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmHWM:"):
+                if line.startswith(field):
                     total += int(line.split()[1]) * 1024
         except OSError:
             pass
