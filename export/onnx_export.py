@@ -186,6 +186,9 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | No
     if box_silhouette is not None:
         cfg = config_replace(cfg, box_silhouette=tuple(tuple(float(v) for v in row) for row in box_silhouette))
     training = {"epoch": ckpt.get("epoch"), "step": ckpt.get("step"), "metrics": ckpt.get("metrics") or {}}
+    if ckpt.get("source"):
+        # imported weights (import-official): the file they came from, so a served graph names them
+        training["source"] = ckpt["source"]
     record = export_model(model, cfg, out, training=training, name=name, version=version)
     return record, model, cfg
 

@@ -4,6 +4,7 @@ random release-layout weights must give the same numbers stage by stage."""
 
 from __future__ import annotations
 
+import json
 import math
 import pickle
 import sys
@@ -221,6 +222,24 @@ def test_import_cli_writes_a_checkpoint(tmp_path, capsys):
     assert code == 0, capsys.readouterr().err
     model, cfg, _ = load_checkpoint(tmp_path / "o.pt")
     assert cfg.name == "official-tiny" and isinstance(model, OfficialStereoRCNN)
+
+
+def test_export_metadata_names_the_imported_file(tmp_path, monkeypatch):
+    """An exported official graph carries the release file's name and sha256 in its training
+    record (what the service's /model reports), so a served model says which weights it holds.
+    The ONNX conversion itself is stubbed: it takes minutes and is not what is checked here."""
+    import export.onnx_export as onnx_export
+
+    save_release_file(tmp_path / "stereo_rcnn_12_6477.pth", _tiny_release_state())
+    rec = import_official(tmp_path / "stereo_rcnn_12_6477.pth", tmp_path / "o.pt", preset="official-tiny")
+    seen = {}
+    monkeypatch.setattr(onnx_export, "export_model", lambda model, cfg, out, **kw: seen.update(kw) or {})
+    onnx_export.export_checkpoint(tmp_path / "o.pt", tmp_path / "o.onnx")
+    source = seen["training"]["source"]
+    assert source["file"] == "stereo_rcnn_12_6477.pth" and source["sha256"] == rec["sha256"]
+    assert seen["training"]["epoch"] == 13
+    meta = onnx_export.build_metadata(get_preset("official-tiny"), seen["training"])
+    assert json.loads(meta["stereo_rcnn.training"])["source"]["sha256"] == rec["sha256"]
 
 
 def test_import_of_a_non_checkpoint_is_a_one_line_error(tmp_path, capsys):
