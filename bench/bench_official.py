@@ -216,13 +216,17 @@ def main() -> int:
         record["rss_mb"][f"warm-up {name}"] = rss_mb()
     for _ in tqdm(range(args.repeats), desc="rounds", unit="round"):
         for name, det in detectors.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = det.detect(left, right, stereo, align=False)
+            # CPU seconds of every thread of this process: on a loaded machine the wall clock
+            # measures the queue for the cores as much as the work
             times[name].append({"total_s": round(time.perf_counter() - t0, 2),
-                                "network_s": round(res.timing_ms["network"] / 1e3, 2)})
+                                "network_s": round(res.timing_ms["network"] / 1e3, 2),
+                                "cpu_s": round(time.process_time() - c0, 2)})
         print(json.dumps(times), flush=True)
     record["backends"] = {name: {"runs": t, "median_network_s": float(np.median([r["network_s"] for r in t])),
                                  "median_total_s": float(np.median([r["total_s"] for r in t])),
+                                 "median_cpu_s": float(np.median([r["cpu_s"] for r in t])),
                                  "detections": counts[name],
                                  "precision": getattr(detectors[name].info.backend, "precision", None)}
                           for name, t in times.items()}
@@ -238,10 +242,10 @@ def main() -> int:
         torch.set_num_threads(THREADS)
         runs = []
         for _ in tqdm(range(max(1, args.repeats - 1)), desc="torch", unit="run"):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             dets = detect(model, cfg, left, right)
-            runs.append(round(time.perf_counter() - t0, 2))
-        record["torch"] = {"runs_s": runs, "detections": len(dets)}
+            runs.append({"total_s": round(time.perf_counter() - t0, 2), "cpu_s": round(time.process_time() - c0, 2)})
+        record["torch"] = {"runs": runs, "detections": len(dets)}
         record["rss_mb"]["torch"] = rss_mb()
         # the served graph against PyTorch on the demo pair at its network size (1987x600 for
         # KITTI), and with the class bias pushed down (both must then find nothing)
