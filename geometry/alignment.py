@@ -26,8 +26,8 @@ from geometry.boxes3d import matrix_from_ry
 from geometry.estimator import camera_offsets
 from geometry.errors import ShapeError
 from geometry.shapes import check_shape
-from geometry.surface_alignment import FrontSurfaceOptions, front_surface_depth
-from geometry.warp import warp_to_right
+from geometry.surface_alignment import FrontSurfaceOptions, front_surface_depth, grey_margin, grey_of
+from geometry.warp import compact_pixels, warp_to_right
 
 # Rows converted above and below the left pixels used: covers the right view's row offset.
 _ROW_MARGIN = 6
@@ -294,17 +294,22 @@ def search_depth(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray, dz_
     """
     n = uv_px.shape[0]
     z_start = np.asarray(z_start_m, dtype=np.float64)
-    left_values, _ = bilinear_sample(left_img, uv_px[..., 0], uv_px[..., 1])
-    kw = dict(min_pixels=options.min_pixels, min_depth_m=options.min_depth_m, left_values=left_values)
     rows = np.arange(n)
     coarse = z_start[:, None] + options.coarse_step_m * (np.arange(options.coarse_count) - options.coarse_count // 2)
+    # The coarse stage scores every k-th pixel of the grid, the fine stage all; each stage warps only
+    # the pixels in use (compact_pixels: the same values without the grid's padding).
     k = max(int(options.coarse_pixel_stride), 1)
-    kw_c = dict(kw, left_values=left_values[:, ::k], min_pixels=max(options.min_pixels // k, 1))
-    cost_c, _ = photometric_cost(left_img, right_img, uv_px[:, ::k], dz_m[:, ::k], mask[:, ::k], coarse, stereo,
-                                 **kw_c)
+    stages = []
+    for stride in (k, 1):
+        m, uv, dz = compact_pixels(mask[:, ::stride], uv_px[:, ::stride], dz_m[:, ::stride])
+        left_values, _ = bilinear_sample(left_img, uv[..., 0], uv[..., 1])
+        stages.append((uv, dz, m, dict(min_pixels=max(options.min_pixels // stride, 1),
+                                       min_depth_m=options.min_depth_m, left_values=left_values)))
+    (uv_c, dz_c, m_c, kw_c), (uv_f, dz_f, m_f, kw_f) = stages
+    cost_c, _ = photometric_cost(left_img, right_img, uv_c, dz_c, m_c, coarse, stereo, **kw_c)
     best_c = coarse[rows, np.argmin(cost_c, axis=1)]
     fine = best_c[:, None] + options.fine_step_m * (np.arange(options.fine_count) - options.fine_count // 2)
-    cost_f, _ = photometric_cost(left_img, right_img, uv_px, dz_m, mask, fine, stereo, **kw)
+    cost_f, _ = photometric_cost(left_img, right_img, uv_f, dz_f, m_f, fine, stereo, **kw_f)
     j = np.argmin(cost_f, axis=1)
     depth = fine[rows, j]
     best = cost_f[rows, j]
@@ -341,10 +346,13 @@ def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedSt
     h, w = left_rgb.shape[:2]
     uv, mask = valid_region_pixels(boxes_left, boundary_u, (w, h), options.max_pixels)
     # Only the rows the valid regions span are converted (the right image's rows differ from
-    # the left's by a fraction of a pixel for KITTI's P2/P3; a margin covers it).
+    # the left's by a fraction of a pixel for KITTI's P2/P3; a margin covers it). The front-surface
+    # refinement's grey bands come from the same rows (its patches need a few more).
+    front = options.surface == "front"
+    margin = max(_ROW_MARGIN, grey_margin(options.front)) if front else _ROW_MARGIN
     if mask.any():
         v_used = uv[..., 1][mask]
-        rows = (int(v_used.min()) - _ROW_MARGIN, int(v_used.max()) + _ROW_MARGIN + 1)
+        rows = (int(v_used.min()) - margin, int(v_used.max()) + margin + 1)
     else:
         rows = (0, 2)
     left_img = row_image(left_rgb, rows)
@@ -361,9 +369,10 @@ def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedSt
     if enough.any():
         sel = np.flatnonzero(enough)
         d, c = search_depth(left_img, right_img, uv[sel], dz[sel], hit[sel], start[sel], stereo, options)
-        if options.surface == "front":
+        if front:
+            grey = (grey_of(left_img.pixels), grey_of(right_img.pixels), left_img.row0)
             d = np.where(np.isfinite(c), front_surface_depth(left_rgb, right_rgb, uv[sel], dz[sel], hit[sel], d,
-                                                             stereo, options.front).depth_m, d)
+                                                             stereo, options.front, grey=grey).depth_m, d)
         elif options.surface != "box":
             raise ValueError(f"unknown surface model {options.surface!r}")
         depth[sel] = d

@@ -234,17 +234,37 @@ def _residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np
     box posed at ``state`` instead (the exact "box = extent of the projected corners" model).
     meas: (N, 7) normalised measurements.
     """
-    n = state.shape[0]
     if dynamic:
         xyz, _ = _pose_corners(state, local)
         corner_idx = corner_idx.copy()
         corner_idx[:, :6] = _extremes_from_corners(_project_norm(xyz, left.offset),
                                                    _project_norm(xyz, right.offset))
     sel = np.take_along_axis(local, corner_idx[..., None], axis=1)  # (N, 7, 3) object-frame corners
+    return _residuals_at(state, sel, meas, _slot_mask(used, use_alpha), alpha, _slot_offsets(left, right),
+                         alpha_weight)
+
+
+def _slot_mask(used: np.ndarray, use_alpha: np.ndarray) -> np.ndarray:
+    """(N, 8) float: 1 for the residual slots that take part."""
+    mask = np.empty((used.shape[0], NUM_MEASUREMENTS + 1))
+    mask[:, :7] = used
+    mask[:, 7] = use_alpha
+    return mask
+
+
+def _slot_offsets(left: _Camera, right: _Camera) -> np.ndarray:
+    """(7, 3): the camera offset of each measurement slot."""
+    return np.where(_IS_RIGHT[:, None], right.offset[None, :], left.offset[None, :])
+
+
+def _residuals_at(state: np.ndarray, sel: np.ndarray, meas: np.ndarray, mask: np.ndarray, alpha: np.ndarray,
+                  offs: np.ndarray, alpha_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_residuals_and_jacobian` with the slots' object-frame corners ``sel`` (N, 7, 3), the
+    slot mask (N, 8) and offsets (7, 3) given (fixed during a solve with fixed correspondences)."""
+    n = state.shape[0]
     a, b, d = sel[..., 0], sel[..., 1], sel[..., 2]
     c = np.cos(state[:, 3:4])
     s = np.sin(state[:, 3:4])
-    offs = np.where(_IS_RIGHT[:, None], right.offset[None, :], left.offset[None, :])  # (7, 3)
     # X = x + c a + s d, Z = z - s a + c d, so dX/dtheta = Z - z and dZ/dtheta = -(X - x).
     x_rel = a * c + d * s
     z_rel = d * c - a * s
@@ -269,9 +289,6 @@ def _residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np
     jac[:, 7, 1] = 0.0
     jac[:, 7, 2] = alpha_weight * x / r2
     jac[:, 7, 3] = alpha_weight
-    mask = np.empty((n, NUM_MEASUREMENTS + 1))
-    mask[:, :7] = used
-    mask[:, 7] = use_alpha
     return res * mask, jac * mask[..., None]
 
 
@@ -290,7 +307,18 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
     converged = np.zeros(n, dtype=bool)
     iters = np.zeros(n, dtype=np.int64)
     fixed_diag = np.diag((~free).astype(np.float64))  # pins fixed components: their step is 0
-    res, jac = _residuals_and_jacobian(state, local, corner_idx, dynamic, *rest)
+    if dynamic:
+        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return _residuals_and_jacobian(x, local, corner_idx, True, *rest)
+    else:
+        # fixed correspondences: the slots' corners, mask and offsets are the same at every evaluation
+        meas, used, use_alpha, alpha, _, right, weight = rest
+        sel = np.take_along_axis(local, corner_idx[..., None], axis=1)
+        mask, offs = _slot_mask(used, use_alpha), _slot_offsets(left, right)
+
+        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return _residuals_at(x, sel, meas, mask, alpha, offs, weight)
+    res, jac = model(state)
     cost = np.einsum("ni,ni->n", res, res)
     running = active.copy()
     for _ in range(options.max_iterations):
@@ -307,7 +335,7 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
         step = np.where(running[:, None], step, 0.0)
         trial = state + step
         trial[:, 3] = wrap_angle(trial[:, 3])
-        res_t, jac_t = _residuals_and_jacobian(trial, local, corner_idx, dynamic, *rest)
+        res_t, jac_t = model(trial)
         cost_t = np.einsum("ni,ni->n", res_t, res_t)
         better = running & np.isfinite(cost_t) & (cost_t <= cost) & (trial[:, 2] + left.offset[2] > 0.1)
         state = np.where(better[:, None], trial, state)
@@ -390,6 +418,10 @@ def _as_float(arr: np.ndarray, spec: tuple, name: str) -> np.ndarray:
     return out
 
 
+_INPUT_SHAPES = {"boxes_left": (4,), "boxes_right": (4,), "keypoint_u": (), "dimensions_hwl": (3,),
+                 "alpha_rad": (), "z_init": (), "z_fixed": (), "state_init": (4,)}
+
+
 def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.ndarray,
                    keypoint_corner: np.ndarray, dimensions_hwl: np.ndarray, alpha_rad: np.ndarray,
                    stereo: RectifiedStereo, image_size: tuple[int, int], *,
@@ -414,10 +446,27 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
         score = _as_float(keypoint_score, (n,) if n >= 0 else ("N",), "keypoint_score")
         gated = (score < options.keypoint_min_score) & (kp_c >= 0)
         kp_c = np.where(gated, -1, kp_c)
-    args = (boxes_left, boxes_right, keypoint_u)
-    kw = dict(dimensions_hwl=dimensions_hwl, alpha_rad=alpha_rad, stereo=stereo, image_size=image_size,
-              options=options)
-    est = _estimate(*args, kp_c, z_init=z_init, z_fixed=z_fixed, state_init=state_init, **kw)
+    kw = dict(stereo=stereo, image_size=image_size, options=options)
+    arrays = dict(boxes_left=boxes_left, boxes_right=boxes_right, keypoint_u=keypoint_u, keypoint_corner=kp_c,
+                  dimensions_hwl=dimensions_hwl, alpha_rad=alpha_rad, z_init=z_init, z_fixed=z_fixed,
+                  state_init=state_init)
+    # The keypoint-free solves of the conflict check run in the same batch as the main solves: rows
+    # are independent, and one LM loop instead of two halves the estimator's numpy calls. They are
+    # needed where the keypoint survives the "none" rule: a subset of the rows with a corner 0-3
+    # and a finite u, known before the solve.
+    extra = np.zeros(0, dtype=np.int64)
+    if n > 0 and np.isfinite(options.keypoint_conflict_px) and np.shape(keypoint_u) == (n,) and kp_c.shape == (n,):
+        with np.errstate(invalid="ignore"):
+            extra = np.flatnonzero((kp_c >= 0) & (kp_c <= 3) & np.isfinite(np.asarray(keypoint_u, dtype=np.float64)))
+    if extra.size:
+        for name, spec in _INPUT_SHAPES.items():
+            if arrays[name] is not None:
+                check_shape(np.asarray(arrays[name]), (n, *spec), name)
+        arrays = {k: None if v is None else np.concatenate([np.asarray(v), np.asarray(v)[extra]])
+                  for k, v in arrays.items()}
+        arrays["keypoint_corner"][n:] = -1
+    est_all = _estimate(**arrays, **kw)
+    est = est_all.take(np.arange(n)) if extra.size else est_all
     est = replace(est, keypoint_conflict=np.zeros(len(est.status), dtype=bool),
                   reason=np.where(gated & (est.reason == ""), KEYPOINT_GATED, est.reason.astype(object)).astype(str))
     rows = np.flatnonzero(est.has_keypoint)
@@ -425,10 +474,7 @@ def estimate_boxes(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
         return est
     # The same objects without their keypoint: where the keypoint pulls the box off its own
     # edges by more than keypoint_conflict_px, it names the wrong corner or the wrong place.
-    pick = lambda a: None if a is None else np.asarray(a)[rows]  # noqa: E731
-    free = _estimate(*(np.asarray(a)[rows] for a in args), np.full(rows.size, -1),
-                     z_init=pick(z_init), z_fixed=pick(z_fixed), state_init=pick(state_init),
-                     **{**kw, "dimensions_hwl": pick(dimensions_hwl), "alpha_rad": pick(alpha_rad)})
+    free = est_all.take(n + np.searchsorted(extra, rows))
     worse = (free.status == STATUS_OK) & ~(est.box_rms_px[rows] <= free.box_rms_px + options.keypoint_conflict_px)
     if not worse.any():
         return est

@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from geometry.calib import RectifiedStereo
-from geometry.warp import warp_to_right
+from geometry.warp import compact_pixels, warp_to_right
 
 
 _CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, dtype=np.float32)
@@ -87,10 +87,20 @@ def grey_rows(rgb: np.ndarray, rows: tuple[int, int]) -> tuple[np.ndarray, int]:
     h = rgb.shape[0]
     r0, r1 = max(int(rows[0]), 0), min(int(rows[1]), h)
     r1 = max(r1, min(r0 + 2, h))
-    band = np.ascontiguousarray(rgb[r0:r1], dtype=np.float32)
+    return grey_of(np.ascontiguousarray(rgb[r0:r1], dtype=np.float32)), r0
+
+
+def grey_of(band: np.ndarray) -> np.ndarray:
+    """(rows, W, 3) float32 RGB -> (rows, W) float32 grey, the channels' mean."""
     # OpenCV's per-pixel 1 x 3 transform: the same mean as numpy's (to 2e-5), 15x faster than a
     # reduction over a trailing axis of 3, which was a third of the refinement's cost
-    return cv2.transform(band, _CHANNEL_MEAN), r0
+    return cv2.transform(band, _CHANNEL_MEAN)
+
+
+def grey_margin(options: FrontSurfaceOptions) -> int:
+    """Rows of grey band needed above and below the region's rows: the patch radius, and the right
+    view's row offset (a fraction of a pixel in KITTI) with room to spare."""
+    return int(options.patch_radius) + 8
 
 
 def low_quantile(values: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -135,17 +145,20 @@ def _zero_mean(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.ndarray, dz_m: np.ndarray,
                         mask: np.ndarray, z0_m: np.ndarray, stereo: RectifiedStereo,
-                        options: FrontSurfaceOptions = FrontSurfaceOptions()) -> FrontSurfaceResult:
+                        options: FrontSurfaceOptions = FrontSurfaceOptions(),
+                        grey: tuple[np.ndarray, np.ndarray, int] | None = None) -> FrontSurfaceResult:
     """Refine N box depths ``z0_m`` (N,) to the front of the visible surface.
 
     uv_px: (N, P, 2) left pixels of the valid region; dz_m: (N, P) their depth offsets from the
-    box (the box's own shape); mask: (N, P) bool, pixels in use.
+    box (the box's own shape); mask: (N, P) bool, pixels in use. grey: optional (left, right, row0)
+    grey bands (:func:`grey_rows` of both images, the same rows, covering the region's rows with
+    ``grey_margin(options)`` above and below): the caller's, instead of converting the images again.
     """
     # every stride-th pixel of the region's grid: the cells average their pixels' NCC curves, so
     # half of a 600-pixel grid gives nearly the same depths (synthetic 0-20 m: 0.059 against
     # 0.054 m) at about half the cost
     stride = max(1, -(-mask.shape[1] // max(int(options.max_pixels), 1)))
-    uv_px, dz_m, mask = uv_px[:, ::stride], dz_m[:, ::stride], mask[:, ::stride]
+    mask, uv_px, dz_m = compact_pixels(mask[:, ::stride], uv_px[:, ::stride], dz_m[:, ::stride])
     n = mask.shape[0]
     z0 = np.asarray(z0_m, dtype=np.float64)
     ncols, nrows = options.cells
@@ -155,10 +168,14 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     fb = stereo.fx * stereo.baseline_m
     r = int(options.patch_radius)
     du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)))
-    v_used = uv_px[..., 1][mask]
-    rows = (int(v_used.min()) - r - 8, int(v_used.max()) + r + 9)
-    grey_l, row0 = grey_rows(left_rgb, rows)
-    grey_r, _ = grey_rows(right_rgb, rows)
+    if grey is None:
+        v_used = uv_px[..., 1][mask]
+        m = grey_margin(options)
+        rows = (int(v_used.min()) - m, int(v_used.max()) + m + 1)
+        grey_l, row0 = grey_rows(left_rgb, rows)
+        grey_r, _ = grey_rows(right_rgb, rows)
+    else:
+        grey_l, grey_r, row0 = grey
 
     # candidates: evenly spaced in disparity (the box centre's) from max_back_m behind the SSD depth
     # to max_forward_m in front of it: the SSD depth is too deep by about the median recess, never
@@ -224,8 +241,9 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     # nothing of a car lies in front of its box face: a cell far in front of the others is a
     # mismatch (or an occluder), and a low quantile of few cells would follow it
     some = keep.any(axis=1, keepdims=True)  # rows without cells: zeros, not an all-NaN median
-    centre = np.nanmedian(np.where(some, cell_depth, 0.0), axis=1, keepdims=True)
-    spread = 1.4826 * np.nanmedian(np.where(some, np.abs(cell_depth - centre), 0.0), axis=1, keepdims=True)
+    half = np.full(n, 0.5)  # the median, as the sort-based quantile (np.nanmedian loops over rows)
+    centre = low_quantile(np.where(some, cell_depth, 0.0), half)[:, None]
+    spread = 1.4826 * low_quantile(np.where(some, np.abs(cell_depth - centre), 0.0), half)[:, None]
     front_limit = centre - np.maximum(options.outlier_sigmas * spread, options.outlier_floor_m)
     keep &= ~(cell_depth < front_limit)
     cell_depth = np.where(keep, cell_depth, np.nan)

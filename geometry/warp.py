@@ -1,4 +1,5 @@
-"""Left pixels at candidate depths, projected into the right image with the full P3 (float32)."""
+"""Left pixels at candidate depths, projected into the right image with the full P3 (float32); the
+objects' pixels packed for that."""
 
 from __future__ import annotations
 
@@ -28,3 +29,16 @@ def warp_to_right(uv_px: np.ndarray, dz_m: np.ndarray, mask: np.ndarray, z_candi
     u_r = (un * zl + f32(right.offset[0] - left.offset[0])) * (inv_zr * f32(right.fx)) + f32(right.cx)
     v_r = (vn * zl + f32(right.offset[1] - left.offset[1])) * (inv_zr * f32(right.fy)) + f32(right.cy)
     return u_r, v_r
+
+
+def compact_pixels(mask: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Each object's masked-in pixels moved to the front of its row, in their order, and the pixel
+    axis cut to the largest count: (N, P) mask and (N, P, ...) arrays -> (N, P') mask and arrays.
+
+    Every per-pixel value is unchanged; the padded grid (about 40 % of it unused on cars) no longer
+    costs warps and samples."""
+    n = mask.shape[0]
+    width = int(mask.sum(axis=1).max()) if n and mask.size else 0
+    order = np.argsort(~mask, axis=1, kind="stable")[:, :width]
+    rows = np.arange(n)[:, None]
+    return (mask[rows, order], *(a[rows, order] for a in arrays))
