@@ -602,23 +602,27 @@ def _estimate(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.nd
     used[:, 6] = has_kp
     free = np.array([True, True, z_fixed is None, True])
     args = (local, meas, used, use_alpha, alpha, left, right, opt.alpha_weight)
-    state, converged, total_iters, cost, corner_idx = _solve(state, valid, has_kp, k, free, args, opt)
     # Without a keypoint the viewpoint alone picks the corners, and near an edge-on face (two
     # corners within ``tie_px`` of the same edge) a small yaw error picks the wrong one: those
-    # objects are solved again from yaws +-0.15 rad and the lowest cost is kept.
+    # objects are solved again from yaws +-0.15 rad and the lowest cost is kept. Which objects
+    # need it is known only after the solve, but the retries do not depend on it (they start from
+    # the initial guess): every candidate's retries run in the main solve's batch (rows are
+    # independent; one LM loop instead of two) and are used where the tie test asks for them.
     candidates = valid & ~has_kp
-    if state_init is None and candidates.any():
-        tie = _near_ties(state, local, left, right, opt.tie_px / left.fx)
-        retry = np.flatnonzero(candidates & tie)
-    else:
-        retry = np.zeros(0, dtype=np.int64)
-    if retry.size:
-        # both retry yaws in one batch: rows [0, r) start at +0.15 rad, rows [r, 2r) at -0.15 rad
-        both = np.concatenate([retry, retry])
-        start = state0[both].copy()
-        start[:, 3] = wrap_angle(start[:, 3] + np.repeat([0.15, -0.15], retry.size))
-        st_r, conv_r, it_r, cost_r, idx_r = _solve(start, np.ones(both.size, bool), has_kp[both], k[both], free,
-                                                  _take_args(args, both), opt)
+    spec = np.flatnonzero(candidates) if state_init is None else np.zeros(0, dtype=np.int64)
+    # rows [n, n + c) start at +0.15 rad, rows [n + c, n + 2c) at -0.15 rad (c candidates)
+    both = np.concatenate([spec, spec])
+    start = state0[both].copy()
+    start[:, 3] = wrap_angle(start[:, 3] + np.repeat([0.15, -0.15], spec.size))
+    batch = np.concatenate([np.arange(n), both])
+    out = _solve(np.concatenate([state, start]), np.concatenate([valid, np.ones(both.size, bool)]),
+                 has_kp[batch], k[batch], free, _take_args(args, batch) if spec.size else args, opt)
+    state, converged, total_iters, cost, corner_idx = (a[:n] for a in out)
+    if spec.size:
+        tie = _near_ties(state[spec], local[spec], left, right, opt.tie_px / left.fx)
+        c = spec.size
+        retry, at = spec[tie], np.flatnonzero(tie)
+        st_r, conv_r, it_r, cost_r, idx_r = (np.concatenate([a[n + at], a[n + c + at]]) for a in out)
         r = retry.size
         pick = np.where(cost_r[r:] < cost_r[:r], np.arange(r, 2 * r), np.arange(r))
         total_iters[retry] += it_r[:r] + it_r[r:]
