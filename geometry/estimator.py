@@ -109,7 +109,7 @@ class EstimatorOptions:
     max_iterations: int = 30
     correspondence_passes: int = 1
     step_tolerance: float = 1e-7
-    cost_rtol: float = 1e-9
+    cost_rtol: float = 1e-7
     use_right_box: bool = True
 
 

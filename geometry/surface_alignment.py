@@ -138,6 +138,33 @@ def _sample(grey: np.ndarray, row0: int, u: np.ndarray, v: np.ndarray) -> np.nda
     return out.reshape(shape)
 
 
+def shifted_patches(grey: np.ndarray, u: np.ndarray, v: np.ndarray, radius: int) -> np.ndarray:
+    """Bilinear (2r+1)^2 patches of a grey band around positions (u, v) (equal shapes, band pixels),
+    as (S, *shape) float32, S in the row-major order of the patch offsets (dv, then du).
+
+    One remap per patch offset, of the band shifted by it (a view of the band padded by r pixels
+    of its border), at the positions themselves: the same samples as one remap at the positions
+    plus each offset (the fractional part is the same), without building (..., S) maps, which
+    cost as much as the sampling. Positions within the band are exact; outside it the border
+    is replicated from the shifted view."""
+    r = int(radius)
+    pad = cv2.copyMakeBorder(grey, r, r, r, r, cv2.BORDER_REPLICATE)
+    h, w = grey.shape
+    shape = np.shape(u)
+    cols = shape[-1] if len(shape) else 1
+    map_u = np.asarray(u, dtype=np.float32).reshape(-1, cols)
+    map_v = np.asarray(v, dtype=np.float32).reshape(-1, cols)
+    side = 2 * r + 1
+    out = np.empty((side * side, *map_u.shape), dtype=np.float32)
+    for s in range(side * side):
+        dv, du = divmod(s, side)
+        view = pad[dv:dv + h, du:du + w]
+        for r0 in range(0, map_u.shape[0], 32000):  # remap maps are 2D with sides < 32767
+            out[s, r0:r0 + 32000] = cv2.remap(view, map_u[r0:r0 + 32000], map_v[r0:r0 + 32000],
+                                              interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(side * side, *shape)
+
+
 def _zero_mean(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x = x - x.mean(axis=-1, keepdims=True)
     return x, np.sqrt(np.einsum("...s,...s->...", x, x))
@@ -200,14 +227,13 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     texture = lnorm / np.sqrt(f32(du.size))
     u_r, v_r = warp_to_right(uv_px, dz_m, mask, z_cand, stereo)             # (N, K, P)
     inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
-    # the maps built row-relative in one pass each (the (N, K, P, S) arrays dominate the cost)
-    rpatch = _sample(grey_r, 0, u_r[..., None] + du, (v_r - f32(row0))[..., None] + dv)  # (N, K, P, S)
+    rpatch = shifted_patches(grey_r, u_r, v_r - f32(row0), r)                # (S, N, K, P)
     # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))
     s = f32(du.size)
-    r_sum = rpatch.sum(axis=-1)
-    r_var = np.einsum("nkps,nkps->nkp", rpatch, rpatch) - r_sum * r_sum / s
+    r_sum = rpatch.sum(axis=0)
+    r_var = np.einsum("snkp,snkp->nkp", rpatch, rpatch) - r_sum * r_sum / s
     with np.errstate(divide="ignore", invalid="ignore"):
-        ncc = np.einsum("nkps,nps->nkp", rpatch, lz) / (np.sqrt(np.maximum(r_var, 0)) * lnorm[:, None, :])
+        ncc = np.einsum("snkp,nps->nkp", rpatch, lz) / (np.sqrt(np.maximum(r_var, 0)) * lnorm[:, None, :])
     ncc = np.where(np.isfinite(ncc) & inside, ncc, -1.0)
 
     textured = mask & (texture >= options.min_texture)
