@@ -16,6 +16,7 @@ Arrays: N objects, K depth candidates, P pixels per object (padded; ``mask`` say
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -105,6 +106,7 @@ def row_image(rgb: np.ndarray, rows: tuple[int, int] | None = None) -> RowImage:
     return RowImage(pixels=np.ascontiguousarray(img[r0:r1], dtype=np.float32), row0=r0)
 
 
+_CHANNEL_SUM = np.ones((1, 3), dtype=np.float32)
 _MAP_COLS = 1024  # cv2.remap maps are 2D with sides < 32767: samples go in rows of this length
 
 
@@ -120,7 +122,7 @@ def bilinear_sample(image: RowImage, u_px: np.ndarray, v_px: np.ndarray) -> tupl
     w, h = image.width, image.height
     v_local = np.asarray(v_px) - image.row0
     inside = (u_px >= 0) & (u_px <= w - 1) & (v_local >= 0) & (v_local <= h - 1)
-    m = int(np.prod(shape))
+    m = math.prod(shape)
     if len(shape) >= 2 and 0 < shape[-1] < 32767 and m // shape[-1] < 32767:
         # the sample array itself is the 2D map (no copy when it is already float32)
         map_u = np.asarray(u_px, dtype=np.float32).reshape(-1, shape[-1])
@@ -265,7 +267,10 @@ def photometric_cost(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray,
     u_r, v_r = warp_to_right(uv_px, dz_m, mask, z_candidates_m, stereo)
     samples, inside = bilinear_sample(right_img, u_r, v_r)
     diff = samples - left_values[:, None, :, :]
-    ssd = np.einsum("nkpc,nkpc->nkp", diff, diff)
+    np.multiply(diff, diff, out=diff)
+    # the sum over the channels by OpenCV's per-pixel 1 x 3 transform (numpy reduces a trailing
+    # axis of 3 slowly)
+    ssd = cv2.transform(diff.reshape(-1, 1, 3), _CHANNEL_SUM).reshape(diff.shape[:-1])
     valid = inside & mask[:, None, :]
     count = valid.sum(axis=-1)
     cost = np.einsum("nkp,nkp->nk", ssd, valid.astype(np.float32), dtype=np.float64) / np.maximum(count, 1)

@@ -20,14 +20,20 @@ def warp_to_right(uv_px: np.ndarray, dz_m: np.ndarray, mask: np.ndarray, z_candi
     """
     left, right = camera_offsets(stereo)
     f32 = np.float32
-    dz = np.where(mask, dz_m, 0.0).astype(f32)
-    z_pix = np.asarray(z_candidates_m).astype(f32)[:, :, None] + dz[:, None, :]
-    un = ((uv_px[..., 0] - left.cx) / left.fx).astype(f32)[:, None, :]
-    vn = ((uv_px[..., 1] - left.cy) / left.fy).astype(f32)[:, None, :]
-    zl = z_pix + f32(left.offset[2])
-    inv_zr = f32(1.0) / (z_pix + f32(right.offset[2]))
-    u_r = (un * zl + f32(right.offset[0] - left.offset[0])) * (inv_zr * f32(right.fx)) + f32(right.cx)
-    v_r = (vn * zl + f32(right.offset[1] - left.offset[1])) * (inv_zr * f32(right.fy)) + f32(right.cy)
+    # With zl = z + ol_z, zr = z + or_z: u_r = fx_r (un zl + dx) / zr + cx_r
+    #   = (fx_r un + cx_r) + fx_r (un (ol_z - or_z) + dx) / zr, so per candidate only 1 / zr and one
+    # multiply-add per coordinate are (N, K, P) work; the per-pixel terms are formed once in float64.
+    un = (uv_px[..., 0] - left.cx) / left.fx
+    vn = (uv_px[..., 1] - left.cy) / left.fy
+    dzo = left.offset[2] - right.offset[2]
+    a_u = (right.fx * un + right.cx).astype(f32)[:, None, :]
+    b_u = (right.fx * (un * dzo + right.offset[0] - left.offset[0])).astype(f32)[:, None, :]
+    a_v = (right.fy * vn + right.cy).astype(f32)[:, None, :]
+    b_v = (right.fy * (vn * dzo + right.offset[1] - left.offset[1])).astype(f32)[:, None, :]
+    dz = (np.where(mask, dz_m, 0.0) + right.offset[2]).astype(f32)
+    inv_zr = f32(1.0) / (np.asarray(z_candidates_m).astype(f32)[:, :, None] + dz[:, None, :])
+    u_r = a_u + b_u * inv_zr
+    v_r = a_v + b_v * inv_zr
     return u_r, v_r
 
 
