@@ -201,22 +201,31 @@ def _project_norm(xyz: np.ndarray, offset: np.ndarray) -> np.ndarray:
     return np.stack([(xyz[..., 0] + offset[0]) / zc, (xyz[..., 1] + offset[1]) / zc], axis=-1)
 
 
-def _extremes_from_corners(uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
-    """(N, 8, 2) normalised corner projections, left and right -> (N, 6) corner of slots 0-5."""
-    return np.stack([np.argmin(uv_l[..., 0], 1),
-                     4 + np.argmin(uv_l[:, 4:, 1], 1),
-                     np.argmax(uv_l[..., 0], 1),
-                     np.argmax(uv_l[:, :4, 1], 1),
-                     np.argmin(uv_r[..., 0], 1),
-                     np.argmax(uv_r[..., 0], 1)], axis=1)
-
-
 def _extreme_corners(state: np.ndarray, local: np.ndarray, left: _Camera, right: _Camera) -> np.ndarray:
-    """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes)."""
-    xyz, _ = _pose_corners(state, local)
-    return _extremes_from_corners(_project_norm(xyz, left.offset), _project_norm(xyz, right.offset))
+    """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes).
+
+    The arithmetic of :func:`_pose_corners` and :func:`_project_norm` (the same values), without the
+    stacked arrays and the derivative: it runs at every evaluation of the exact extent model."""
+    c = np.cos(state[:, 3:4])
+    s = np.sin(state[:, 3:4])
+    a, d = local[..., 0], local[..., 2]
+    x = state[:, 0:1] + c * a + s * d
+    z = state[:, 2:3] - s * a + c * d
+    z_l = z + left.offset[2]
+    u_l = (x + left.offset[0]) / z_l
+    v_l = (state[:, 1:2] + local[..., 1] + left.offset[1]) / z_l
+    u_r = (x + right.offset[0]) / (z + right.offset[2])
+    out = np.empty((state.shape[0], 6), dtype=np.int64)
+    out[:, 0] = np.argmin(u_l, 1)
+    out[:, 1] = 4 + np.argmin(v_l[:, 4:], 1)
+    out[:, 2] = np.argmax(u_l, 1)
+    out[:, 3] = np.argmax(v_l[:, :4], 1)
+    out[:, 4] = np.argmin(u_r, 1)
+    out[:, 5] = np.argmax(u_r, 1)
+    return out
 
 
+_EYE4 = np.eye(4)
 _IS_RIGHT = np.array([False, False, False, False, True, True, False])
 _IS_V = np.array([False, True, False, True, False, False, False])
 _V_F = _IS_V.astype(np.float64)
@@ -235,11 +244,9 @@ def _residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np
     meas: (N, 7) normalised measurements.
     """
     if dynamic:
-        xyz, _ = _pose_corners(state, local)
         corner_idx = corner_idx.copy()
-        corner_idx[:, :6] = _extremes_from_corners(_project_norm(xyz, left.offset),
-                                                   _project_norm(xyz, right.offset))
-    sel = np.take_along_axis(local, corner_idx[..., None], axis=1)  # (N, 7, 3) object-frame corners
+        corner_idx[:, :6] = _extreme_corners(state, local, left, right)
+    sel = local[np.arange(local.shape[0])[:, None], corner_idx]  # (N, 7, 3) object-frame corners
     return _residuals_at(state, sel, meas, _slot_mask(used, use_alpha), alpha, _slot_offsets(left, right),
                          alpha_weight)
 
@@ -307,30 +314,36 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
     converged = np.zeros(n, dtype=bool)
     iters = np.zeros(n, dtype=np.int64)
     fixed_diag = np.diag((~free).astype(np.float64))  # pins fixed components: their step is 0
+    # the slot mask and offsets are the same at every evaluation, and with fixed correspondences
+    # (not ``dynamic``) so are the slots' corners
+    meas, used, use_alpha, alpha, _, right, weight = rest
+    mask, offs = _slot_mask(used, use_alpha), _slot_offsets(left, right)
+    rows = np.arange(n)[:, None]
     if dynamic:
+        idx = corner_idx.copy()
+
         def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return _residuals_and_jacobian(x, local, corner_idx, True, *rest)
+            idx[:, :6] = _extreme_corners(x, local, left, right)
+            return _residuals_at(x, local[rows, idx], meas, mask, alpha, offs, weight)
     else:
-        # fixed correspondences: the slots' corners, mask and offsets are the same at every evaluation
-        meas, used, use_alpha, alpha, _, right, weight = rest
-        sel = np.take_along_axis(local, corner_idx[..., None], axis=1)
-        mask, offs = _slot_mask(used, use_alpha), _slot_offsets(left, right)
+        sel = local[rows, corner_idx]
 
         def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return _residuals_at(x, sel, meas, mask, alpha, offs, weight)
     res, jac = model(state)
     cost = np.einsum("ni,ni->n", res, res)
     running = active.copy()
+    all_free = bool(free.all())
     for _ in range(options.max_iterations):
         if not running.any():
             break
-        jac_f = jac * free
+        jac_f = jac if all_free else jac * free
         jac_t_f = jac_f.transpose(0, 2, 1)
         jtj = jac_t_f @ jac_f
         jtr = (jac_t_f @ res[..., None])[..., 0]
         diag = np.einsum("nkk->nk", jtj)
         damp = lam[:, None] * np.maximum(diag, 1e-12)
-        a = jtj + damp[:, :, None] * np.eye(4) + fixed_diag
+        a = jtj + damp[:, :, None] * _EYE4 + fixed_diag
         step = -np.linalg.solve(a, jtr[..., None])[..., 0]
         step = np.where(running[:, None], step, 0.0)
         trial = state + step
