@@ -10,14 +10,17 @@ detections of random weights are meaningless, their count is reported as is). Gi
 built here.
 
     python bench/bench_official.py [--checkpoint CKPT.pt] [--onnx /tmp/official_random.onnx] [--reuse]
-        [--repeats 3] [--backends onnxruntime,openvino-fp32,openvino] [--torch] [--json OUT] [--threads 2]
+        [--repeats 3] [--backends onnxruntime,openvino-fp32,openvino] [--torch] [--serve onnxruntime]
+        [--json OUT] [--threads 2]
 
 The ONNX file is about 420 MB: keep it out of the repository (default /tmp). Backends run in turn,
 ``--repeats`` rounds, alternating, after one warm-up each; the machine is shared, so read the
 numbers beside the load average that the record holds. ``--torch`` also times the PyTorch forward
 and runs ``export.parity.check_parity`` (what ``export --check`` runs) on the demo pair: the same
 detections one to one in PyTorch and onnxruntime, and none in either with the class bias pushed
-down. ``rss_mb`` holds the process's resident memory after each step (current, and the peak so far).
+down. ``--serve`` starts ``stereo-rcnn serve`` per named backend and sends it one /detect of the
+service's demo pair. ``rss_mb`` holds the process's resident memory after each step (current, and
+the peak so far); each run records wall and process CPU seconds.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 DEMO = common.REPO / "tests" / "data" / "kitti_demo"
+
+
 def demo_pair():
     """(frame id, left RGB, right RGB, RectifiedStereo) of the real KITTI frame in tests/data."""
     from geometry.dataset import KittiFolder
