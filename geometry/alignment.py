@@ -289,12 +289,14 @@ def _parabola_offset(c_minus: np.ndarray, c0: np.ndarray, c_plus: np.ndarray) ->
     return np.where(ok, np.clip(off, -0.5, 0.5), 0.0)
 
 
-def search_depth(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray, dz_m: np.ndarray,
+def search_depth(left_img: RowImage | None, right_img: RowImage, uv_px: np.ndarray, dz_m: np.ndarray,
                  mask: np.ndarray, z_start_m: np.ndarray, stereo: RectifiedStereo,
-                 options: AlignmentOptions = AlignmentOptions()) -> tuple[np.ndarray, np.ndarray]:
+                 options: AlignmentOptions = AlignmentOptions(),
+                 left_values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Coarse grid, fine grid, then sub-step refinement of each object's depth.
 
-    Arguments as :func:`photometric_cost`; z_start_m: (N,) metres. Returns depth (N,) metres
+    Arguments as :func:`photometric_cost`; z_start_m: (N,) metres; left_values: optional (N, P, 3)
+    left samples at ``uv_px`` (then ``left_img`` is not used). Returns depth (N,) metres
     (``z_start_m`` where no candidate could be scored) and the best fine cost (N,).
     """
     n = uv_px.shape[0]
@@ -306,10 +308,14 @@ def search_depth(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray, dz_
     k = max(int(options.coarse_pixel_stride), 1)
     stages = []
     for stride in (k, 1):
-        m, uv, dz = compact_pixels(mask[:, ::stride], uv_px[:, ::stride], dz_m[:, ::stride])
-        left_values, _ = bilinear_sample(left_img, uv[..., 0], uv[..., 1])
+        if left_values is None:
+            m, uv, dz = compact_pixels(mask[:, ::stride], uv_px[:, ::stride], dz_m[:, ::stride])
+            lv, _ = bilinear_sample(left_img, uv[..., 0], uv[..., 1])
+        else:
+            m, uv, dz, lv = compact_pixels(mask[:, ::stride], uv_px[:, ::stride], dz_m[:, ::stride],
+                                           left_values[:, ::stride])
         stages.append((uv, dz, m, dict(min_pixels=max(options.min_pixels // stride, 1),
-                                       min_depth_m=options.min_depth_m, left_values=left_values)))
+                                       min_depth_m=options.min_depth_m, left_values=lv)))
     (uv_c, dz_c, m_c, kw_c), (uv_f, dz_f, m_f, kw_f) = stages
     cost_c, _ = photometric_cost(left_img, right_img, uv_c, dz_c, m_c, coarse, stereo, **kw_c)
     best_c = coarse[rows, np.argmin(cost_c, axis=1)]
@@ -360,7 +366,9 @@ def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedSt
         rows = (int(v_used.min()) - margin, int(v_used.max()) + margin + 1)
     else:
         rows = (0, 2)
-    left_img = row_image(left_rgb, rows)
+    # the left image is read only at the grid's integer pixels (bilinear there is the pixel itself):
+    # gathered straight from it, no band converted
+    left_values = np.asarray(left_rgb)[uv[..., 1].astype(np.int64), uv[..., 0].astype(np.int64)].astype(np.float32)
     right_img = row_image(right_rgb, rows)
     depth_px, hit = ray_box_depth(uv, mask, stereo, loc, dimensions_hwl, rotation_y,
                                   options.edge_margin_px, options.min_incidence_cos)
@@ -373,9 +381,10 @@ def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedSt
     cost = np.full(n, np.inf)
     if enough.any():
         sel = np.flatnonzero(enough)
-        d, c = search_depth(left_img, right_img, uv[sel], dz[sel], hit[sel], start[sel], stereo, options)
+        d, c = search_depth(None, right_img, uv[sel], dz[sel], hit[sel], start[sel], stereo, options,
+                            left_values=left_values[sel])
         if front:
-            grey = (grey_of(left_img.pixels), grey_of(right_img.pixels), left_img.row0)
+            grey = (None, grey_of(right_img.pixels), right_img.row0)
             d = np.where(np.isfinite(c), front_surface_depth(left_rgb, right_rgb, uv[sel], dz[sel], hit[sel], d,
                                                              stereo, options.front, grey=grey).depth_m, d)
         elif options.surface != "box":

@@ -179,7 +179,9 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     uv_px: (N, P, 2) left pixels of the valid region; dz_m: (N, P) their depth offsets from the
     box (the box's own shape); mask: (N, P) bool, pixels in use. grey: optional (left, right, row0)
     grey bands (:func:`grey_rows` of both images, the same rows, covering the region's rows with
-    ``grey_margin(options)`` above and below): the caller's, instead of converting the images again.
+    ``grey_margin(options)`` above and below): the caller's, instead of converting the images again;
+    left may be None: then the left patches come straight from ``left_rgb`` where the pixels are
+    integer (the valid region's grid), with no band converted.
     """
     # every stride-th pixel of the region's grid: the cells average their pixels' NCC curves, so
     # half of a 600-pixel grid gives nearly the same depths (synthetic 0-20 m: 0.059 against
@@ -216,11 +218,19 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     f32 = np.float32
     u = uv_px[..., 0].astype(f32)
     v = uv_px[..., 1].astype(f32)
-    if np.array_equal(uv_px, np.rint(uv_px)):
+    integer = np.array_equal(uv_px, np.rint(uv_px))
+    if grey_l is None and not integer:
+        grey_l, _ = grey_rows(left_rgb, (row0, row0 + grey_r.shape[0]))
+    if integer:
         # the valid region's grid is integer pixels: their patches are plain gathers
-        ui = np.clip(uv_px[..., 0].astype(np.int64)[..., None] + du.astype(np.int64), 0, grey_l.shape[1] - 1)
-        vi = np.clip(uv_px[..., 1].astype(np.int64)[..., None] - row0 + dv.astype(np.int64), 0, grey_l.shape[0] - 1)
-        lpatch = grey_l[vi, ui]                                              # (N, P, S)
+        ui = uv_px[..., 0].astype(np.int64)[..., None] + du.astype(np.int64)
+        vi = uv_px[..., 1].astype(np.int64)[..., None] + dv.astype(np.int64)
+        if grey_l is None:  # the grey of the patches' pixels only (the mean per pixel, as grey_rows)
+            h, w = left_rgb.shape[:2]
+            rgb = left_rgb[np.clip(vi, max(row0, 0), min(row0 + grey_r.shape[0], h) - 1), np.clip(ui, 0, w - 1)]
+            lpatch = grey_of(rgb.reshape(-1, du.size, 3).astype(f32)).reshape(ui.shape)  # (N, P, S)
+        else:
+            lpatch = grey_l[np.clip(vi - row0, 0, grey_l.shape[0] - 1), np.clip(ui, 0, grey_l.shape[1] - 1)]
     else:
         lpatch = _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)
     lz, lnorm = _zero_mean(lpatch)
