@@ -227,7 +227,8 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
         vi = uv_px[..., 1].astype(np.int64)[..., None] + dv.astype(np.int64)
         if grey_l is None:  # the grey of the patches' pixels only (the mean per pixel, as grey_rows)
             h, w = left_rgb.shape[:2]
-            rgb = left_rgb[np.clip(vi, max(row0, 0), min(row0 + grey_r.shape[0], h) - 1), np.clip(ui, 0, w - 1)]
+            flat = np.clip(vi, max(row0, 0), min(row0 + grey_r.shape[0], h) - 1) * w + np.clip(ui, 0, w - 1)
+            rgb = np.take(np.ascontiguousarray(left_rgb).reshape(-1, 3), flat.ravel(), axis=0)
             lpatch = grey_of(rgb.reshape(-1, du.size, 3).astype(f32)).reshape(ui.shape)  # (N, P, S)
         else:
             lpatch = grey_l[np.clip(vi - row0, 0, grey_l.shape[0] - 1), np.clip(ui, 0, grey_l.shape[1] - 1)]
