@@ -236,17 +236,6 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
         lpatch = _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)
     lz, lnorm = _zero_mean(lpatch)
     texture = lnorm / np.sqrt(f32(du.size))
-    u_r, v_r = warp_to_right(uv_px, dz_m, mask, z_cand, stereo)             # (N, K, P)
-    inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
-    rpatch = shifted_patches(grey_r, u_r, v_r - f32(row0), r)                # (S, N, K, P)
-    # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))
-    s = f32(du.size)
-    r_sum = rpatch.sum(axis=0)
-    r_var = np.einsum("snkp,snkp->nkp", rpatch, rpatch) - r_sum * r_sum / s
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ncc = np.einsum("snkp,nps->nkp", rpatch, lz) / (np.sqrt(np.maximum(r_var, 0)) * lnorm[:, None, :])
-    ncc = np.where(np.isfinite(ncc) & inside, ncc, -1.0)
-
     textured = mask & (texture >= options.min_texture)
     # cells: the region cut into a grid; each cell's NCC curve is the mean of its textured pixels'
     # (a per-pixel match is too noisy at 20 m and beyond: 0.3 px is 0.7 m at 30 m)
@@ -258,6 +247,21 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     cu = np.clip(((u - u_lo) / np.maximum(u_hi - u_lo + 1, 1) * ncols).astype(np.int64), 0, ncols - 1)
     cv = np.clip(((v - v_lo) / np.maximum(v_hi - v_lo + 1, 1) * nrows).astype(np.int64), 0, nrows - 1)
     cell = cv * ncols + cu
+    if not textured.any():
+        return FrontSurfaceResult(z0.copy(), np.zeros(n, bool), np.zeros(n, np.int64),
+                                  np.full((n, ncols * nrows), np.nan))
+    # only the textured pixels enter a curve: the right image is matched for them alone
+    textured, uv_px, dz_m, lz, lnorm, cell = compact_pixels(textured, uv_px, dz_m, lz, lnorm, cell)
+    u_r, v_r = warp_to_right(uv_px, dz_m, textured, z_cand, stereo)         # (N, K, P)
+    inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
+    rpatch = shifted_patches(grey_r, u_r, v_r - f32(row0), r)                # (S, N, K, P)
+    # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))
+    s = f32(du.size)
+    r_sum = rpatch.sum(axis=0)
+    r_var = np.einsum("snkp,snkp->nkp", rpatch, rpatch) - r_sum * r_sum / s
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ncc = np.einsum("snkp,nps->nkp", rpatch, lz) / (np.sqrt(np.maximum(r_var, 0)) * lnorm[:, None, :])
+    ncc = np.where(np.isfinite(ncc) & inside, ncc, -1.0)
     onehot = (cell[..., None] == np.arange(ncols * nrows)) & textured[..., None]   # (N, P, C)
     count = onehot.sum(axis=1)                                                       # (N, C)
     curve = np.einsum("nkp,npc->nkc", ncc, onehot.astype(np.float32)) / np.maximum(count, 1)[:, None, :]
