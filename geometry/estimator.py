@@ -277,9 +277,9 @@ def _residuals_at(state: np.ndarray, sel: np.ndarray, meas: np.ndarray, mask: np
     z_rel = d * c - a * s
     dx_dtheta, dz_dtheta = z_rel, -x_rel
     inv_z = 1.0 / (state[:, 2:3] + z_rel + offs[:, 2])
-    u = (state[:, 0:1] + x_rel + offs[:, 0]) * inv_z
-    v = (state[:, 1:2] + b + offs[:, 1]) * inv_z
-    pred = u * _U_F + v * _V_F
+    # u slots: (x + X_rel + o_x) / Z, v slots: (y + b + o_y) / Z, each slot computing only its own
+    num = np.where(_IS_V, state[:, 1:2] + b, state[:, 0:1] + x_rel)
+    pred = (num + np.where(_IS_V, offs[:, 1], offs[:, 0])) * inv_z
     jac = np.empty((n, NUM_MEASUREMENTS + 1, 4))
     # du/dx = 1/Z, du/dz = -u/Z, du/dtheta = (dX - u dZ)/Z; dv/dy = 1/Z, dv/dz = -v/Z, dv/dtheta = -v dZ/Z
     jac[:, :7, 0] = inv_z * _U_F
