@@ -22,9 +22,10 @@ trim                 ``service.memory.release_memory`` (glibc ``malloc_trim``) a
                      now run by a background thread, so not summed into the request
 ===================  =======================================================================
 
-"before" rows time the code these stages replaced on the same inputs, alternating with the
-current code: decode via ``IMREAD_UNCHANGED`` + ``to_rgb8`` (BGR result, flip copy) and the
-strided per-channel preprocessing into a zeroed canvas. CPU time is the process's (all
+"before" rows time the code a stage replaced on the same inputs, alternating with the current
+code: decode via ``IMREAD_UNCHANGED`` + ``to_rgb8`` (BGR result, flip copy); "preprocess (split)"
+times an alternative that was tried and not kept (each channel written once from a ``cv2.split``
+plane, only the padding zeroed). CPU time is the process's (all
 threads) for the multi-threaded stages (decode, network) and the calling thread's for the
 others. HTTP itself (uvicorn, loopback, the client) is not in this process: bench_backends.py
 measures it over a real server ("handler rest" and "transport").
@@ -67,8 +68,17 @@ def before_decode(data: bytes) -> np.ndarray:
     return to_rgb8(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
 
 
-def before_preprocess(policy, rgb: np.ndarray) -> np.ndarray:
-    """The preprocessing this replaced: a zeroed canvas, three stride-3 channel gathers."""
+def before_decode_pair(left: bytes, right: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Both images the old way, at once as decode_pair does (the right one on its pool)."""
+    from service.imageio import _DECODE_POOL
+
+    future = _DECODE_POOL.submit(before_decode, right)
+    return before_decode(left), future.result()
+
+
+def split_preprocess(policy, rgb: np.ndarray) -> np.ndarray:
+    """The alternative tried (RGB, range 0-255 only): each channel from a cv2.split plane into an
+    uninitialised canvas whose padding alone is zeroed."""
     import cv2
 
     h, w = rgb.shape[:2]
@@ -76,9 +86,11 @@ def before_preprocess(policy, rgb: np.ndarray) -> np.ndarray:
     if (new_w, new_h) != (w, h):
         rgb = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
     pad_w, pad_h = policy.padded_size(new_w, new_h)
-    out = np.zeros((1, 3, pad_h, pad_w), dtype=np.float32)
-    for c in range(3):
-        out[0, c, :new_h, :new_w] = rgb[:, :, c]
+    out = np.empty((1, 3, pad_h, pad_w), dtype=np.float32)
+    out[0, :, new_h:, :] = 0.0
+    out[0, :, :new_h, new_w:] = 0.0
+    for c, plane in enumerate(cv2.split(rgb)):
+        out[0, c, :new_h, :new_w] = plane
     return out
 
 
@@ -198,13 +210,13 @@ def profile(model: Path, backend: str, threads: int, pairs: list[common.Pair], r
             stereo, (lh, rh) = timed("checks", checks)
             # the replaced code and the current code alternate, so drifting load hits both alike
             variants = [("decode", lambda: decode_pair(left_b, lh, right_b, rh)),
-                        ("decode (before)", lambda: (before_decode(left_b), before_decode(right_b)))]
+                        ("decode (before)", lambda: before_decode_pair(left_b, right_b))]
             for name, fn in (variants if (r + k) % 2 == 0 else variants[::-1]):
                 out = timed(name, fn)
                 if name == "decode":
                     left, right = out
             pre = [("preprocess", lambda: (policy.to_tensor(left), policy.to_tensor(right))),
-                   ("preprocess (before)", lambda: (before_preprocess(policy, left), before_preprocess(policy, right)))]
+                   ("preprocess (split)", lambda: (split_preprocess(policy, left), split_preprocess(policy, right)))]
             for name, fn in (pre if (r + k) % 2 == 0 else pre[::-1]):
                 out = timed(name, fn)
                 if name == "preprocess":
@@ -277,7 +289,7 @@ def markdown(res: dict) -> str:
     for stage in STAGES:
         x = st[stage]
         L.append(f"| {stage} | {x['wall_p50_ms']:.2f} | {x['cpu_p50_ms']:.2f} | {100 * x['share_wall']:.1f} % |")
-        for extra in (f"{stage} (before)", f"{stage} (orjson, no validation)", f"{stage} (h11)"):
+        for extra in (f"{stage} (before)", f"{stage} (split)", f"{stage} (orjson, no validation)", f"{stage} (h11)"):
             if extra in st:
                 y = st[extra]
                 L.append(f"| {extra} | {y['wall_p50_ms']:.2f} | {y['cpu_p50_ms']:.2f} | |")

@@ -109,20 +109,18 @@ class InputPolicy:
             # INTER_LINEAR like model.data.kitti.resize_pair: the pixels the network was trained on
             rgb = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
         pad_w, pad_h = self.padded_size(new_w, new_h)
-        # Only the padding is zeroed; each channel is written once, converted on the way from a
-        # contiguous uint8 plane (cv2.split) rather than gathered at a stride of 3 from HWC.
-        out = np.empty((1, 3, pad_h, pad_w), dtype=np.float32)
-        out[0, :, new_h:, :] = 0.0
-        out[0, :, :new_h, new_w:] = 0.0
-        planes = cv2.split(rgb)
+        # One float32 canvas, three strided copies (uint8 -> float32 on the way). Writing each
+        # channel from a cv2.split plane instead was not faster inside the pipeline (measured in
+        # docs/BENCHMARKS.md), so the plain form stays.
+        out = np.zeros((1, 3, pad_h, pad_w), dtype=np.float32)
         order = (2, 1, 0) if self.color == "BGR" else (0, 1, 2)
-        lo, hi = self.value_range
         for c_out, c_in in enumerate(order):
-            valid = out[0, c_out, :new_h, :new_w]
-            valid[...] = planes[c_in]
-            if (lo, hi) != (0.0, 255.0):
-                valid *= (hi - lo) / 255.0
-                valid += lo
+            out[0, c_out, :new_h, :new_w] = rgb[:, :, c_in]
+        lo, hi = self.value_range
+        if (lo, hi) != (0.0, 255.0):
+            valid = out[0, :, :new_h, :new_w]
+            valid *= (hi - lo) / 255.0
+            valid += lo
         return out
 
 

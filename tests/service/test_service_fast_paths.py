@@ -2,8 +2,9 @@
 
 - :func:`service.imageio.decode_rgb8` decodes straight to RGB; the reference is what the training
   and evaluation readers do (``IMREAD_UNCHANGED`` then :func:`geometry.dataset.to_rgb8`).
-- :meth:`service.detector.InputPolicy.to_tensor` writes each channel once into a padded buffer;
-  the reference is the plain formula (resize, zero canvas, per-channel copy, affine range).
+- :meth:`service.detector.InputPolicy.to_tensor` against the plain formula (resize, zero canvas,
+  per-channel copy, affine range), for policies the torch parity test does not cover (BGR,
+  other value ranges, no resize, no padding).
 """
 
 from __future__ import annotations
