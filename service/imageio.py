@@ -47,7 +47,7 @@ _MARKER_AT = re.compile(rb"\xff+(.)", re.DOTALL)
 _SCAN_END = re.compile(rb"\xff+[^\x00\xd0-\xd7\xff]")
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels after palette expansion
 DEFAULT_MAX_SCANS = 64
-# OpenCV >= 4.10 decodes to RGB itself (a third less CPU per PNG than BGR + flip, measured in
+# OpenCV >= 4.10 decodes to RGB itself (about 12 % less CPU per PNG pair than BGR + flip, measured in
 # docs/BENCHMARKS.md); older releases take the UNCHANGED + to_rgb8 path, same pixels.
 _DECODE_FLAGS = (cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION if hasattr(cv2, "IMREAD_COLOR_RGB")
                  else cv2.IMREAD_UNCHANGED)
