@@ -69,7 +69,8 @@ def _run(tmp_path):
         last = float(np.mean([x[term] for x in steps[-tenth:]]))
         assert np.isfinite(first) and first > 0 and last < FALL * first, f"{term} loss {first:.4f} -> {last:.4f}"
     model, cfg_loaded, _ = load_checkpoint(tmp_path / "run" / "last.pt")
-    assert cfg_loaded == cfg
+    # the checkpoint's config is the run's: the preset plus the box silhouette train measured
+    assert cfg_loaded.box_silhouette is not None and replace(cfg_loaded, box_silhouette=None) == cfg
     predict_folder(model, cfg_loaded, data, tmp_path / "pred", split="train", align=True, progress=False)
     r40 = evaluate_folders(data, tmp_path / "pred", "train")["Car"]["R40"]
     ap = r40["2d@0.7"]
