@@ -79,14 +79,6 @@ def to_label_boxes(boxes: np.ndarray, labels: np.ndarray, silhouette: np.ndarray
     return np.stack([b[:, 0] + s[:, 0] * w, b[:, 1] + s[:, 1] * h, b[:, 2] - s[:, 2] * w, b[:, 3] - s[:, 3] * h], axis=1)
 
 
-def project_corners(P: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 8, 3) ``rect`` corners -> (N, 8, 2) pixels through the (3, 4) ``P`` and (N, 8) depth."""
-    uvw = corners @ P[:, :3].T + P[:, 3]
-    depth = uvw[..., 2]
-    uv = uvw[..., :2] / np.where(np.abs(depth) > 1e-9, depth, 1e-9)[..., None]
-    return uv, depth
-
-
 def label_right_box(bbox_left: np.ndarray, u_left: np.ndarray, u_right: np.ndarray, width: int) -> np.ndarray:
     """(N, 4) right-image boxes of labels: the left label box (N, 4), each vertical edge moved by the
     disparity of the extreme 3D box corner on its side (u_left, u_right: (N, 8) corner u in the
@@ -111,9 +103,8 @@ def silhouette_samples(labels: list[KittiObject], stereo: RectifiedStereo,
     if not keep.any():
         return np.zeros(0, np.int64), np.zeros((0, 4))
     corners = corners_from_boxes(a["location"][keep], a["dimensions"][keep], a["rotation_y"][keep])
-    uv, depth = project_corners(stereo.P2, corners)
-    ok = np.all(depth > 0.1, axis=1)
-    uv, bbox = uv[ok], a["bbox"][keep][ok]
+    ok = np.all(corners[..., 2] > 0.1, axis=1)  # every corner in front of the camera
+    uv, bbox = stereo.project_left(corners[ok]), a["bbox"][keep][ok]
     proj = np.stack([uv[..., 0].min(1), uv[..., 1].min(1), uv[..., 0].max(1), uv[..., 1].max(1)], axis=1)
     w = np.maximum(proj[:, 2] - proj[:, 0], 1e-6)
     h = np.maximum(proj[:, 3] - proj[:, 1], 1e-6)
@@ -163,4 +154,4 @@ def fit_box_silhouette_folder(root, split: str | None, classes: tuple[str, ...],
 
 
 __all__ = ["SIDES", "check_silhouette", "to_projected_boxes", "to_label_boxes", "label_right_box",
-           "silhouette_samples", "fit_box_silhouette", "fit_box_silhouette_folder", "project_corners"]
+           "silhouette_samples", "fit_box_silhouette", "fit_box_silhouette_folder"]

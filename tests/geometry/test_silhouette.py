@@ -15,8 +15,8 @@ from geometry.errors import ShapeError
 from geometry.kitti_labels import labels_to_arrays
 from geometry.oracle import truth_measurements
 from geometry.pipeline import estimate_objects
-from geometry.silhouette import (check_silhouette, fit_box_silhouette_folder, label_right_box, project_corners,
-                                 to_label_boxes, to_projected_boxes)
+from geometry.silhouette import (check_silhouette, fit_box_silhouette_folder, label_right_box, to_label_boxes,
+                                 to_projected_boxes)
 from model.data.synth import SynthSettings, generate_dataset
 
 
@@ -67,7 +67,7 @@ def label_measurements(arr, cars, stereo, size):
     viewpoint, but the label boxes (and their right-image boxes, as the training targets define them)."""
     truth = truth_measurements(arr, cars, stereo, size)
     corners = corners_from_boxes(arr["location"][cars], arr["dimensions"][cars], arr["rotation_y"][cars])
-    u_left, u_right = project_corners(stereo.P2, corners)[0][..., 0], project_corners(stereo.P3, corners)[0][..., 0]
+    u_left, u_right = stereo.project_left(corners)[..., 0], stereo.project_right(corners)[..., 0]
     bbox = arr["bbox"][cars]
     return replace(truth, boxes_left=bbox, boxes_right=label_right_box(bbox, u_left, u_right, size[0]))
 
