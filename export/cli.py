@@ -58,16 +58,6 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     threads = args.threads or 1
-    silhouette = None
-    if args.silhouette_data:
-        from geometry.silhouette import fit_box_silhouette_folder
-        from model.predict import load_checkpoint
-
-        classes = load_checkpoint(checkpoint)[1].classes
-        silhouette, counts = fit_box_silhouette_folder(args.silhouette_data, args.silhouette_split, classes)
-        print("export: box silhouette (left, top, right, bottom) from "
-              + ", ".join(f"{c} {n} labels: {[round(float(v), 4) for v in row]}"
-                          for c, n, row in zip(classes, counts, silhouette)))
     fp32_out = out.with_name(out.stem + ".fp32.onnx") if args.quantize else out
     steps = 1 + bool(args.quantize) + bool(args.check)
     record: dict = {}
@@ -75,8 +65,11 @@ def run(args: argparse.Namespace) -> int:
     with tqdm(total=steps, desc="export", unit="step") as bar:
         bar.set_postfix_str("torch.export + ONNX conversion")
         exported, model, cfg = export_checkpoint(checkpoint, fp32_out, name=args.name, version=args.model_version,
-                                                box_silhouette=silhouette)
+                                                silhouette_data=args.silhouette_data,
+                                                silhouette_split=args.silhouette_split)
         record["fp32"] = {k: exported[k] for k in ("path", "seconds", "bytes")}
+        if "box_silhouette" in exported:
+            record["box_silhouette"] = exported["box_silhouette"]
         record["preset"] = cfg.name
         bar.update(1)
         if args.quantize:
@@ -100,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
                 record["check_int8"] = [r.as_dict() for r in int8]
             bar.update(1)
     print(f"export: {fp32_out} ({exported['bytes'] / 1e6:.1f} MB, preset {cfg.name}) in {exported['seconds']:.1f} s")
+    for c, fit in exported.get("box_silhouette", {}).items():
+        print(f"export: box silhouette of {c} (left, top, right, bottom) "
+              f"{[round(v, 4) for v in fit['fractions']]} from {fit['labels']} labels")
     if args.quantize:
         q = record["int8"]
         print(f"export: {out} int8 ({q['bytes'] / 1e6:.1f} MB, {q['num_quantized_conv']}/{q['num_conv']} Conv quantised)")

@@ -17,7 +17,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import onnx
 import torch
 from torch import Tensor, nn
@@ -25,6 +24,7 @@ from torch import Tensor, nn
 from export.onnx_ops import CUSTOM_TRANSLATION_TABLE, ONNX_OPSET
 from geometry.detections import OUTPUT_NAMES
 from geometry.errors import GeometryError
+from geometry.silhouette import fit_box_silhouette_folder
 from model.config import StereoRCNNConfig, config_to_dict
 from model.config import replace as config_replace
 from model.predict import load_checkpoint
@@ -176,20 +176,27 @@ def _rename_dynamic_dims(model_path: Path) -> None:
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | None = None,
-                      version: str | None = None, box_silhouette: np.ndarray | None = None
-                      ) -> tuple[dict, StereoRCNN, StereoRCNNConfig]:
+                      version: str | None = None, silhouette_data: str | Path | None = None,
+                      silhouette_split: str = "train") -> tuple[dict, StereoRCNN, StereoRCNNConfig]:
     """Export a ``train`` checkpoint; returns (the :func:`export_model` record, model, config).
 
-    box_silhouette: (C, 4) replaces the checkpoint's (e.g. measured for a checkpoint made before
-    ``train`` recorded it, or for imported weights)."""
+    silhouette_data: a KITTI-layout folder whose ``silhouette_split`` labels give the box silhouette
+    instead of the checkpoint's (e.g. for a checkpoint made before ``train`` recorded it, or for
+    imported weights); the record then has ``box_silhouette`` = {class: {"fractions", "labels"}}."""
     model, cfg, ckpt = load_checkpoint(checkpoint, device="cpu")
-    if box_silhouette is not None:
-        cfg = config_replace(cfg, box_silhouette=tuple(tuple(float(v) for v in row) for row in box_silhouette))
+    fitted = None
+    if silhouette_data is not None:
+        silhouette, counts = fit_box_silhouette_folder(silhouette_data, silhouette_split, cfg.classes)
+        cfg = config_replace(cfg, box_silhouette=tuple(tuple(float(v) for v in row) for row in silhouette))
+        fitted = {c: {"fractions": [float(v) for v in row], "labels": int(n)}
+                  for c, row, n in zip(cfg.classes, silhouette, counts)}
     training = {"epoch": ckpt.get("epoch"), "step": ckpt.get("step"), "metrics": ckpt.get("metrics") or {}}
     if ckpt.get("source"):
         # imported weights (import-official): the file they came from, so a served graph names them
         training["source"] = ckpt["source"]
     record = export_model(model, cfg, out, training=training, name=name, version=version)
+    if fitted is not None:
+        record["box_silhouette"] = fitted
     return record, model, cfg
 
 

@@ -153,3 +153,25 @@ def test_calibration_data_errors(bad, tmp_path, exported) -> None:
         (folder / "training" / "image_2").mkdir(parents=True)
     with pytest.raises(CalibrationError):
         calibration_pairs(folder, cfg, 4)
+
+
+def test_silhouette_data_replaces_the_checkpoints_silhouette(exported, tmp_path) -> None:
+    """`export --silhouette-data DIR` measures the silhouette on DIR's labels (car bodies: each
+    side several % inside the projection) and writes it to the metadata and the record."""
+    from geometry.silhouette import fit_box_silhouette_folder
+    from model.data.synth import generate_dataset
+    from stereo_rcnn.cli import main
+
+    _, cfg, _ = load_checkpoint(exported["checkpoint"])
+    cars = tmp_path / "cars"
+    generate_dataset(cars, 14, seed=41, val_fraction=0.0, progress=False)
+    want, counts = fit_box_silhouette_folder(cars, "train", cfg.classes, progress=False)
+    assert counts[0] >= 20 and want[0, 0] > 0.04
+    assert cfg.silhouette_array()[0, 0] < 0.04  # the fixture's own (few, small cars) differs
+    out, record = tmp_path / "sil.onnx", tmp_path / "record.json"
+    assert main(["export", "--checkpoint", str(exported["checkpoint"]), "--out", str(out), "--silhouette-data",
+                 str(cars), "--json", str(record)]) == 0
+    meta = json.loads(read_metadata(out)["stereo_rcnn.box_silhouette"])
+    np.testing.assert_allclose(meta["Car"], want[0])
+    assert json.loads(record.read_text())["box_silhouette"]["Car"]["labels"] == counts[0]
+    assert config_from_dict(json.loads(read_metadata(out)["stereo_rcnn.config"])).box_silhouette is not None
