@@ -5,7 +5,8 @@ IoU >= ``MATCH_IOU``). For each *variant* the matched detections get one group o
 replaced by the value a perfect network would give (:func:`geometry.oracle.truth_measurements`;
 with a model's box silhouette the boxes are given in the network's label-box form, which the
 pipeline maps back to exactly the projected 3D boxes),
-then the same geometry (estimator, dense alignment, rectify) runs and the frame's KITTI result
+then the same geometry (estimator, dense alignment, rectify, and the width/length refit except
+where the dimensions are the substituted ones) runs and the frame's KITTI result
 objects are scored as usual. Unmatched detections (false positives) are kept unchanged in every
 variant, so the AP differences isolate what each group costs on the cars that were found.
 
@@ -31,6 +32,7 @@ import numpy as np
 from geometry.alignment import AlignmentOptions
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
+from geometry.dimension_fit import DimensionFitOptions
 from geometry.iou3d import iou2d_matrix, iou3d_pairs
 from geometry.kitti_eval import evaluate
 from geometry.kitti_labels import KittiObject, labels_to_arrays
@@ -125,8 +127,12 @@ class DiagnoseAccumulator:
         self.matched += int(np.sum(match >= 0))
         for variant, names in VARIANTS.items():
             d = substitute(dets, truth, match, names) if truth is not None else dets
+            # substituted dimensions are the truth: the width/length refit (stage 3b) would only
+            # pull them towards what the network's boxes say
+            fit = DimensionFitOptions(enabled="dimensions" not in names)
             objs = estimate_objects(d, stereo, left_rgb, right_rgb, align=self.align, image_size=image_size,
-                                    alignment_options=self.alignment_options, silhouette=self.silhouette)
+                                    alignment_options=self.alignment_options, silhouette=self.silhouette,
+                                    dimension_fit=fit)
             self.pred_frames[variant].append(kitti_objects(d, objs, self.class_names))
             rows = np.flatnonzero(match >= 0)
             iou = np.zeros(rows.size)

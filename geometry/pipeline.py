@@ -17,6 +17,12 @@ Stages, per object (all batched over the N detections):
 3. Rectify: x and y are first scaled along the left camera's ray to the aligned depth (the box keeps
    its projection), then the estimator re-solves x, y, theta with z fixed. Where that solve fails,
    the scaled box is kept.
+3b. Width and length (:mod:`geometry.dimension_fit`): for aligned objects with a perspective
+   keypoint, the image extents of the aligned box give width and length (a prior keeps them near
+   the network's values); stages 1-3 then run again with them, the alignment starting from the
+   first one's depth (the visible corner kept in place) and searching only around it. Rows whose
+   second solve fails keep the first result. ``dimension_fit=DimensionFitOptions(enabled=False)``
+   skips this stage.
 4. The final box is checked against the bounds again: outside them its status is "implausible".
 
 Only objects with status "ok" are reported (``Objects3D.valid``); records and KITTI lines leave
@@ -27,7 +33,7 @@ pixels keeps its coarse box (``aligned`` False, ``align_status == "too_few_pixel
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -35,9 +41,10 @@ from geometry.alignment import AlignmentOptions, align_boxes
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
+from geometry.dimension_fit import DimensionFitOptions, fit_dimensions
 from geometry.errors import ShapeError
-from geometry.estimator import (STATUS_INVALID, STATUS_NOT_CONVERGED, STATUS_OK, EstimatorOptions, camera_offsets,
-                                estimate_boxes)
+from geometry.estimator import (KEYPOINT_CONFLICT, STATUS_INVALID, STATUS_NOT_CONVERGED, STATUS_OK,
+                                EstimatorOptions, camera_offsets, estimate_boxes)
 from geometry.plausibility import PlausibilityBounds, implausible_reasons
 from geometry.silhouette import to_projected_boxes
 
@@ -45,6 +52,8 @@ STATUS_IMPLAUSIBLE = "implausible"
 EDGE_NAMES = ("x1", "y1", "x2", "y2", "right x1", "right x2")  # slots 0-5 of the estimator
 ALIGN_DISABLED = "disabled"
 ALIGN_SKIPPED = "skipped"  # the estimator gave no box to align
+# coarse depth candidates of the second alignment (stage 3b), around the first one's result
+REFIT_COARSE_COUNT = 5
 
 
 @dataclass(frozen=True)
@@ -59,7 +68,8 @@ class Objects3D:
     dropped keypoint); align_status: (N,) str ("aligned", "too_few_pixels", "disabled",
     "skipped"); edges_used: (N, 6) bool, the box edges (``EDGE_NAMES``) that were measurements
     (False: truncated); keypoint_used: (N,) bool; retried: (N,) bool, solved again without the
-    keypoint; timing_ms: {"estimate": ms, "align": ms (alignment and rectify)}.
+    keypoint; dimensions_fitted: (N,) bool, width and length from the image extents (stage 3b);
+    timing_ms: {"estimate": ms, "align": ms (alignment and rectify)}.
     """
 
     location: np.ndarray
@@ -75,6 +85,7 @@ class Objects3D:
     edges_used: np.ndarray | None = None
     keypoint_used: np.ndarray | None = None
     retried: np.ndarray | None = None
+    dimensions_fitted: np.ndarray | None = None
     timing_ms: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -85,6 +96,11 @@ class Objects3D:
         """(N,) bool: the rows that are reported: status "ok" and a finite location and yaw."""
         finite = np.all(np.isfinite(self.location), axis=1) & np.isfinite(self.rotation_y)
         return (self.status == STATUS_OK) & finite
+
+    def take(self, rows: np.ndarray) -> "Objects3D":
+        """The rows ``rows`` (an index array or a boolean mask) of every per-object field."""
+        return replace(self, **{f.name: getattr(self, f.name)[rows] for f in fields(self)
+                                if isinstance(getattr(self, f.name), np.ndarray)})
 
 
 def scale_along_ray(location: np.ndarray, z_new: np.ndarray, stereo: RectifiedStereo) -> np.ndarray:
@@ -105,7 +121,8 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
                      dimension_priors: np.ndarray | None = None,
                      bounds: PlausibilityBounds = PlausibilityBounds(),
                      z_init_m: np.ndarray | None = None, z_start_m: np.ndarray | None = None,
-                     silhouette: np.ndarray | None = None) -> Objects3D:
+                     silhouette: np.ndarray | None = None,
+                     dimension_fit: DimensionFitOptions = DimensionFitOptions()) -> Objects3D:
     """3D boxes for the detections ``dets`` of one stereo pair.
 
     left_rgb, right_rgb: (H, W, 3) uint8 RGB (may be None when ``align`` is False and
@@ -117,6 +134,8 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     silhouette: (C, 4) the model's box silhouette (:mod:`geometry.silhouette`): the detections'
     label-style boxes are first mapped to the projected 3D boxes the estimator models. None (or
     zeros): the boxes are taken as projected boxes (e.g. ground-truth projections).
+    dimension_fit: the width/length refinement of stage 3b (``enabled=False`` keeps the
+    detections' dimensions, e.g. ground-truth ones).
     """
     if image_size is None:
         if left_rgb is None:
@@ -130,7 +149,71 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     if silhouette is not None and n and np.any(np.asarray(silhouette) != 0):
         dets = replace(dets, boxes_left=to_projected_boxes(dets.boxes_left, dets.labels, silhouette),
                        boxes_right=to_projected_boxes(dets.boxes_right, dets.labels, silhouette))
-    hwl = dets.dimensions.astype(np.float64)
+    kw = dict(align=align, image_size=image_size, estimator_options=estimator_options,
+              alignment_options=alignment_options, dimension_priors=dimension_priors, bounds=bounds)
+    objs = _estimate_and_align(dets, dets.dimensions.astype(np.float64), stereo, left_rgb, right_rgb,
+                               z_init_m=z_init_m, z_start_m=z_start_m, **kw)
+    if not (align and dimension_fit.enabled and n):
+        return objs
+    # --- 3b: width and length from the aligned box's image extents, then solve those again -----
+    t0 = time.perf_counter()
+    # a keypoint the estimator dropped as contradicting the boxes takes part: wrong dimensions
+    # are a cause of that contradiction
+    with_keypoint = objs.keypoint_used | (objs.reason == KEYPOINT_CONFLICT)
+    rows = np.flatnonzero(objs.valid & objs.aligned & with_keypoint)
+    if rows.size == 0:
+        return objs
+    d = dets[rows]
+    corner = objs.corners[rows, np.clip(d.keypoint_corner, 0, 3)]
+    fit = fit_dimensions(d.boxes_left, d.boxes_right, d.keypoint_u, d.keypoint_corner, objs.edges_used[rows],
+                         corner[:, [0, 2]], objs.rotation_y[rows], objs.dimensions[rows], stereo, dimension_fit)
+    rows, hwl = rows[fit.fitted], fit.dimensions[fit.fitted]
+    if rows.size == 0:
+        return objs
+    # the alignment starts where the first one ended, with the centre moved so that the visible
+    # corner stays put (the new dimensions change the centre's offset from it), and searches
+    # only the neighbourhood of that depth
+    moved = corners_from_boxes(objs.location[rows], hwl, objs.rotation_y[rows])
+    moved_corner = moved[np.arange(rows.size), d.keypoint_corner[fit.fitted]]
+    z_start = objs.location[rows, 2] + corner[fit.fitted, 2] - moved_corner[:, 2]
+    near = replace(alignment_options, coarse_count=min(alignment_options.coarse_count, REFIT_COARSE_COUNT))
+    kw["alignment_options"] = near
+    again = _estimate_and_align(dets[rows], hwl, stereo, left_rgb, right_rgb,
+                                z_init_m=None if z_init_m is None else np.asarray(z_init_m, np.float64)[rows],
+                                z_start_m=z_start, **kw)
+    t1 = time.perf_counter()
+    keep = rows[again.valid]
+    merged = _replace_rows(objs, keep, again.take(again.valid))
+    # the fit's own time counts as estimation; depth_coarse stays that of the detections' own
+    # dimensions (what the alignment improved on)
+    fit_ms = 1e3 * (t1 - t0) - again.timing_ms["estimate"] - again.timing_ms["align"]
+    timing = {"estimate": objs.timing_ms["estimate"] + again.timing_ms["estimate"] + fit_ms,
+              "align": objs.timing_ms["align"] + again.timing_ms["align"]}
+    fitted = np.zeros(n, dtype=bool)
+    fitted[keep] = True
+    return replace(merged, depth_coarse=objs.depth_coarse, dimensions_fitted=fitted, timing_ms=timing)
+
+
+def _replace_rows(objs: Objects3D, rows: np.ndarray, new: Objects3D) -> Objects3D:
+    """``objs`` with rows ``rows`` taken from ``new`` (``len(new) == len(rows)``)."""
+    changes = {}
+    for f in fields(objs):
+        value = getattr(objs, f.name)
+        if isinstance(value, np.ndarray):
+            strings = value.dtype.kind == "U"  # a fixed-width str array would cut longer notes
+            value = value.astype(object) if strings else value.copy()
+            value[rows] = getattr(new, f.name)
+            changes[f.name] = value.astype(str) if strings else value
+    return replace(objs, **changes)
+
+
+def _estimate_and_align(dets: Detections, hwl: np.ndarray, stereo: RectifiedStereo, left_rgb: np.ndarray | None,
+                        right_rgb: np.ndarray | None, *, align: bool, image_size: tuple[int, int],
+                        estimator_options: EstimatorOptions, alignment_options: AlignmentOptions,
+                        dimension_priors: np.ndarray | None, bounds: PlausibilityBounds,
+                        z_init_m: np.ndarray | None, z_start_m: np.ndarray | None) -> Objects3D:
+    """Stages 1-4 for detections with projected boxes and the dimensions ``hwl`` (N, 3)."""
+    n = len(dets)
 
     def implausible(location: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
         return implausible_reasons(location, hwl[rows], dets.labels[rows], stereo, image_size,
@@ -206,5 +289,5 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
                      alpha=alpha_from_ry(ry, location[:, 0], location[:, 2]), corners=corners,
                      depth_coarse=depth_coarse, aligned=aligned, status=status.astype(str),
                      align_status=align_status.astype(str), reason=reason.astype(str), edges_used=edges_used,
-                     keypoint_used=keypoint_used, retried=retried,
+                     keypoint_used=keypoint_used, retried=retried, dimensions_fitted=np.zeros(n, dtype=bool),
                      timing_ms={"estimate": 1e3 * (t1 - t0), "align": 1e3 * (t2 - t1)})

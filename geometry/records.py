@@ -75,6 +75,7 @@ def _estimate_notes(objs: Objects3D, i: int) -> dict:
     return {"truncated_edges": edges,
             "keypoint_used": None if objs.keypoint_used is None else bool(objs.keypoint_used[i]),
             "retried": None if objs.retried is None else bool(objs.retried[i]),
+            "dimensions_fitted": None if objs.dimensions_fitted is None else bool(objs.dimensions_fitted[i]),
             "note": (str(objs.reason[i]) or None) if objs.reason is not None else None}
 
 

@@ -32,6 +32,8 @@ class EstimateNotes(BaseModel):
     keypoint_used: Optional[bool] = Field(None, description="whether the perspective keypoint took part")
     retried: Optional[bool] = Field(None, description="solved again without the keypoint (first solve failed "
                                                       "or was implausible)")
+    dimensions_fitted: Optional[bool] = Field(None, description="width and length measured from the images "
+                                                                "(docs/GEOMETRY.md 1c) instead of the network's")
     note: Optional[str] = Field(None, description="e.g. why the keypoint was dropped")
 
 
