@@ -1,4 +1,4 @@
-"""Time the geometry after the network: estimator + dense alignment + rectify, per object, one core.
+"""Time the geometry after the network (estimator, alignment, rectify, width/length refit), per object.
 
 Usage::
 
@@ -28,6 +28,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from geometry.dimension_fit import DimensionFitOptions  # noqa: E402
 from geometry.oracle import oracle_measurements  # noqa: E402
 from geometry.pipeline import estimate_objects  # noqa: E402
 
@@ -57,7 +58,10 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=5, help="timed runs per frame (the fastest is kept)")
     p.add_argument("--seed", type=int, default=3)
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.add_argument("--no-dimension-fit", action="store_true",
+                   help="skip the width/length refit (pipeline stage 3b) to time the stages before it")
     args = p.parse_args()
+    fit = DimensionFitOptions(enabled=not args.no_dimension_fit)
     cv2.setNumThreads(1)  # remap would otherwise use a thread pool
     rng = np.random.default_rng(args.seed)
     per_frame = []
@@ -70,11 +74,11 @@ def main() -> int:
         if n == 0:
             continue
         z_start = truth["location"][:, 2] + 3.0 * rng.choice([-1.0, 1.0], n)
-        estimate_objects(dets, stereo, left, right, z_start_m=z_start)  # warm-up
+        estimate_objects(dets, stereo, left, right, z_start_m=z_start, dimension_fit=fit)  # warm-up
         runs = []
         for _ in range(args.repeats):
             t0, c0 = time.perf_counter(), time.process_time()
-            objs = estimate_objects(dets, stereo, left, right, z_start_m=z_start)
+            objs = estimate_objects(dets, stereo, left, right, z_start_m=z_start, dimension_fit=fit)
             runs.append((1e3 * (time.perf_counter() - t0), objs.timing_ms["estimate"], objs.timing_ms["align"],
                          1e3 * (time.process_time() - c0)))
         # the fastest run: on a machine shared with other jobs the others measure the neighbours
@@ -90,7 +94,7 @@ def main() -> int:
         "cpu_ms_per_object": cpu / n_objects,
         "estimate_ms_per_object": est / n_objects, "align_and_rectify_ms_per_object": align / n_objects,
         "max_ms_per_object_in_a_frame": float(np.max(arr[:, 1] / arr[:, 0])),
-        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "dimension_fit": not args.no_dimension_fit,
     }
     print(f"{result['frames']} frames, {n_objects} objects ({result['objects_per_frame']:.1f} per frame), one core")
     print(f"  total   {result['ms_per_frame']:.2f} ms/frame  {result['ms_per_object']:.3f} ms/object wall, "

@@ -77,11 +77,35 @@ class MultiScaleRoIAlign(nn.Module):
         return torch.cat(chunks)[inverse]
 
 
+NUM_BOX_GEOMETRY = 4
+
+
+def box_geometry_features(left: Tensor, right: Tensor) -> Tensor:
+    """(K, 4) left and (K, 4) right RoI boxes -> (K, 4) what RoIAlign's fixed-size crop discards:
+    log aspect ratio of the left box, log width ratio right / left, and the left box's log height
+    and log width per pixel of disparity (the disparity of the box centres). For a box that fits
+    its object the last two are metric: height / baseline and extent / baseline, whatever the
+    distance or the input scale."""
+    w_l = (left[:, 2] - left[:, 0]).clamp(min=1.0)
+    h_l = (left[:, 3] - left[:, 1]).clamp(min=1.0)
+    w_r = (right[:, 2] - right[:, 0]).clamp(min=1.0)
+    disparity = (0.5 * (left[:, 0] + left[:, 2] - right[:, 0] - right[:, 2])).clamp(min=0.5)
+    return torch.stack([torch.log(w_l / h_l), torch.log(w_r / w_l), torch.log(h_l / disparity),
+                        torch.log(w_l / disparity)], dim=1)
+
+
 class StereoBoxHead(nn.Module):
     """Two FC layers (ReLU) on the concatenated left and right pooled features, then the four
-    sibling outputs."""
+    sibling outputs.
 
-    def __init__(self, in_channels: int, roi_size: int, fc_dim: int, num_classes: int) -> None:
+    With ``geometry_features`` a third branch sees the fc7 features together with the RoI pair's
+    :func:`box_geometry_features` and adds to the dimension and viewpoint outputs: a crop resized
+    to ``roi_size`` shows a car's proportions but not its size, which the box sizes per pixel of
+    disparity measure. Its output layers start at zero, so a network trained without the branch
+    starts from the same outputs."""
+
+    def __init__(self, in_channels: int, roi_size: int, fc_dim: int, num_classes: int,
+                 geometry_features: bool = False) -> None:
         super().__init__()
         self.fc6 = nn.Linear(2 * in_channels * roi_size * roi_size, fc_dim)
         self.fc7 = nn.Linear(fc_dim, fc_dim)
@@ -93,12 +117,29 @@ class StereoBoxHead(nn.Module):
                            (self.viewpoint_pred, 0.001)):
             nn.init.normal_(layer.weight, std=std)
             nn.init.zeros_(layer.bias)
+        self.geometry: nn.Module | None = None
+        if geometry_features:
+            self.geometry = nn.Sequential(nn.Linear(fc_dim + NUM_BOX_GEOMETRY, fc_dim // 2), nn.ReLU())
+            self.geometry_dim = nn.Linear(fc_dim // 2, 3 * num_classes)
+            self.geometry_viewpoint = nn.Linear(fc_dim // 2, 2 * num_classes)
+            for layer in (self.geometry_dim, self.geometry_viewpoint):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
-    def forward(self, pooled_left: Tensor, pooled_right: Tensor) -> dict[str, Tensor]:
+    def forward(self, pooled_left: Tensor, pooled_right: Tensor, rois_left: Tensor | None = None,
+                rois_right: Tensor | None = None) -> dict[str, Tensor]:
         x = torch.cat([pooled_left, pooled_right], dim=1).flatten(1)
         x = F.relu(self.fc7(F.relu(self.fc6(x))))
+        dims, viewpoint = self.dim_pred(x), self.viewpoint_pred(x)
+        if self.geometry is not None:
+            if rois_left is None or rois_right is None:
+                raise ValueError("this box head needs the RoI boxes (geometry_features)")
+            g = box_geometry_features(rois_left, rois_right).to(x.dtype)
+            t = self.geometry(torch.cat([x, g], dim=1))
+            dims = dims + self.geometry_dim(t)
+            viewpoint = viewpoint + self.geometry_viewpoint(t)
         return {"class_logits": self.cls_score(x), "box_deltas": self.bbox_pred(x),
-                "dim_deltas": self.dim_pred(x), "viewpoint": self.viewpoint_pred(x)}
+                "dim_deltas": dims, "viewpoint": viewpoint}
 
 
 class KeypointHead(nn.Module):
@@ -230,7 +271,8 @@ class StereoRoIHeads(nn.Module):
         left = [r.left for r in rois]
         pooled_l = self.box_roi_pool(feats_left, left)
         pooled_r = self.box_roi_pool(feats_right, [r.right for r in rois], left)
-        preds = self.box_head(pooled_l, pooled_r)
+        all_rois = StereoBoxes.cat(rois)
+        preds = self.box_head(pooled_l, pooled_r, all_rois.left, all_rois.right)
         if self.training:
             losses = self.box_losses(preds, rois, labels, matched, targets)
             losses["keypoints"] = self.keypoint_loss(feats_left, rois, labels, matched, targets)
@@ -344,5 +386,5 @@ def dimension_prior_tensor(priors: tuple[tuple[float, float, float], ...]) -> Te
     return torch.tensor(priors, dtype=torch.float32).reshape(-1, 3)
 
 
-__all__ = ["MultiScaleRoIAlign", "StereoBoxHead", "KeypointHead", "StereoRoIHeads", "decode_keypoints",
+__all__ = ["MultiScaleRoIAlign", "StereoBoxHead", "box_geometry_features", "KeypointHead", "StereoRoIHeads", "decode_keypoints",
            "keypoint_bins", "dimension_prior_tensor"]
