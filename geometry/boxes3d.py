@@ -18,9 +18,10 @@ import numpy as np
 from geometry.errors import ShapeError
 from geometry.shapes import check_shape
 
-_SX = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
-_SZ = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
-_SY = np.array([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0, -1.0])
+# The 8 corners in the object frame (before yaw) as multiples of (l/2, h, w/2): bottom 0-3, top 4-7.
+CORNER_SIGNS = np.array([[1.0, 0.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 0.0, -1.0], [-1.0, 0.0, 1.0],
+                         [1.0, -1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, -1.0, -1.0], [-1.0, -1.0, 1.0]])
+_SX, _SY, _SZ = CORNER_SIGNS.T
 
 
 def wrap_angle(rad: np.ndarray) -> np.ndarray:

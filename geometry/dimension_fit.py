@@ -30,13 +30,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geometry.boxes3d import CORNER_SIGNS
 from geometry.calib import RectifiedStereo
 from geometry.estimator import camera_offsets
 from geometry.shapes import check_shape
 
-# bottom corners 0-3 in the object frame are (l/2 * SX, 0, w/2 * SZ) (geometry.boxes3d)
-_SX = np.array([1.0, 1.0, -1.0, -1.0])
-_SZ = np.array([1.0, -1.0, -1.0, 1.0])
+# bottom corners 0-3 in the object frame are (l/2 * SX, 0, w/2 * SZ)
+_SX, _SZ = CORNER_SIGNS[:4, 0], CORNER_SIGNS[:4, 2]
 
 
 @dataclass(frozen=True)

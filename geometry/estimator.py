@@ -57,7 +57,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
+from geometry.boxes3d import CORNER_SIGNS, alpha_from_ry, corners_from_boxes, wrap_angle
 from geometry.calib import RectifiedStereo
 from geometry.shapes import check_shape
 
@@ -70,10 +70,7 @@ STATUS_INVALID = "invalid_input"
 KEYPOINT_CONFLICT = "keypoint contradicts the boxes: solved without it"
 KEYPOINT_GATED = "keypoint score below the gate: solved without it"
 
-# Local corner coordinates (object frame, before yaw) as multiples of (l/2, h, w/2); see boxes3d.
-_SX = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
-_SZ = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
-_SY = np.array([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0, -1.0])
+_SX, _SY, _SZ = CORNER_SIGNS.T
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,11 @@ So, starting from the SSD depth ``z0``:
    the visible surface instead of its median. Not their minimum: noise spreads the cells both
    ways. How low depends on that noise, which grows with the square of the depth at a fixed
    disparity error: 10 % up to 15 m, where the cells are precise to a few centimetres, rising
-   to 25 % at 30 m and beyond (a lower quantile there would follow the noise in front of the car).
+   to 25 % at 30 m and beyond (a lower quantile there would follow the noise in front of the car);
+5. near, that quantile's cell still lies behind the face by the recess of the surface it covers (a
+   cell averages its area; a tight face touches only a bumper line): a calibrated residual recess,
+   4 cm up to 10 m fading to none at 20 m (beyond, the cells' noise already puts the quantile in
+   front of the recess), is taken off.
 
 Arrays: N objects, P pixels (the valid region's grid), K candidates, S patch pixels, C cells.
 """
@@ -50,7 +54,9 @@ class FrontSurfaceOptions:
     kept cells' depths, at SSD depths up to ``quantile_ramp_m[0]`` / from ``quantile_ramp_m[1]``
     (linear between); cells: (columns, rows) of the region's grid; min_pixels: textured pixels a
     cell needs; min_cells: fewer kept cells and the SSD depth stays; max_pixels: pixels scored per
-    object."""
+    object; residual_recess_m: taken off the refined depth at SSD depths up to
+    ``residual_recess_ramp_m[0]``, fading linearly to zero at ``residual_recess_ramp_m[1]``
+    (calibrated on training scenes, docs/GEOMETRY.md section 2a; 0 disables it)."""
 
     max_forward_m: float = 1.0
     max_back_m: float = 1.0
@@ -67,6 +73,8 @@ class FrontSurfaceOptions:
     min_pixels: int = 5
     min_cells: int = 3
     max_pixels: int = 300
+    residual_recess_m: float = 0.04
+    residual_recess_ramp_m: tuple[float, float] = (10.0, 20.0)
 
 
 @dataclass(frozen=True)
@@ -293,5 +301,7 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     z_a, z_b = options.quantile_ramp_m
     level = options.quantile_near + (options.quantile_far - options.quantile_near) * np.clip(
         (z0 - z_a) / max(z_b - z_a, 1e-9), 0.0, 1.0)
-    q = low_quantile(cell_depth, level)
+    r_a, r_b = options.residual_recess_ramp_m
+    recess = options.residual_recess_m * np.clip((r_b - z0) / max(r_b - r_a, 1e-9), 0.0, 1.0)
+    q = low_quantile(cell_depth, level) - recess
     return FrontSurfaceResult(np.where(refined, q, z0), refined, n_kept, cell_depth)

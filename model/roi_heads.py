@@ -271,21 +271,23 @@ class StereoRoIHeads(nn.Module):
         left = [r.left for r in rois]
         pooled_l = self.box_roi_pool(feats_left, left)
         pooled_r = self.box_roi_pool(feats_right, [r.right for r in rois], left)
-        all_rois = StereoBoxes.cat(rois)
-        preds = self.box_head(pooled_l, pooled_r, all_rois.left, all_rois.right)
+        # the RoI boxes as one tensor: for the training targets and the box-geometry branch only
+        uses_boxes = self.box_head.geometry is not None
+        all_rois = StereoBoxes.cat(rois) if self.training or uses_boxes else None
+        preds = self.box_head(pooled_l, pooled_r, *((all_rois.left, all_rois.right) if uses_boxes else ()))
         if self.training:
-            losses = self.box_losses(preds, rois, labels, matched, targets)
+            losses = self.box_losses(preds, all_rois, labels, matched, targets)
             losses["keypoints"] = self.keypoint_loss(feats_left, rois, labels, matched, targets)
             return [], losses
         return self.postprocess(preds, rois, feats_left, image_size), {}
 
     # ------------------------------------------------------------------------------------------
-    def box_losses(self, preds: dict[str, Tensor], rois: list[StereoBoxes], labels: list[Tensor],
+    def box_losses(self, preds: dict[str, Tensor], all_rois: StereoBoxes, labels: list[Tensor],
                    matched: list[Tensor], targets: list[dict[str, Tensor]]) -> dict[str, Tensor]:
-        """``rcnn_cls`` CE over all sampled RoIs; ``rcnn_box`` smooth L1 of the class's six deltas
-        over foreground RoIs / number sampled; ``dimensions`` and ``viewpoint`` smooth L1 means
-        over foreground RoIs only (the original also trained them on background: a bug)."""
-        all_rois = StereoBoxes.cat(rois)
+        """``rcnn_cls`` CE over all sampled RoIs (``all_rois``: every image's, concatenated in
+        image order); ``rcnn_box`` smooth L1 of the class's six deltas over foreground RoIs /
+        number sampled; ``dimensions`` and ``viewpoint`` smooth L1 means over foreground RoIs only
+        (the original also trained them on background: a bug)."""
         lab = torch.cat(labels)
         # GT fields of the foreground RoIs, image by image (an image may have no GT at all)
         fg_per_image = [torch.nonzero(l > 0).flatten() for l in labels]

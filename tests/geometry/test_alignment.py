@@ -174,7 +174,7 @@ def test_car_bodies_bias_the_paper_alignment_deep_and_the_front_surface_fixes_it
 
 
 def test_front_surface_on_exact_boxes_finds_the_face_and_leaves_what_it_cannot_refine(scene_frame) -> None:
-    from geometry.surface_alignment import front_surface_depth
+    from geometry.surface_alignment import FrontSurfaceOptions, front_surface_depth
 
     frame, settings = scene_frame
     stereo = settings.stereo
@@ -183,8 +183,15 @@ def test_front_surface_on_exact_boxes_finds_the_face_and_leaves_what_it_cannot_r
     depth, hit = ray_box_depth(uv, mask, stereo, LOC, HWL, RY, 1.5, 0.2)
     dz = np.where(hit, depth - LOC[:, 2:3], 0.0)
     z0 = LOC[:, 2] + np.array([0.3, -0.3, 0.3, -0.3])
-    res = front_surface_depth(frame.left, frame.right, uv, dz, hit, z0, stereo)
+    exact = FrontSurfaceOptions(residual_recess_m=0.0)
+    res = front_surface_depth(frame.left, frame.right, uv, dz, hit, z0, stereo, exact)
     # on a box every pixel is on the face: the refinement goes back to it from 0.3 m off
     assert res.refined[:2].all() and np.abs(res.depth_m[:2] - LOC[:2, 2]).max() < 0.05, res.depth_m - LOC[:, 2]
+    # the default takes the calibrated residual recess of car bodies off, fading out with depth
+    default = FrontSurfaceOptions()
+    res_car = front_surface_depth(frame.left, frame.right, uv, dz, hit, z0, stereo)
+    (r_a, r_b), r_m = default.residual_recess_ramp_m, default.residual_recess_m
+    recess = r_m * np.clip((r_b - z0) / (r_b - r_a), 0.0, 1.0)
+    assert recess[0] > 0.03 and np.allclose(res_car.depth_m, np.where(res.refined, res.depth_m - recess, z0))
     none = front_surface_depth(frame.left, frame.right, uv, dz, np.zeros_like(hit), z0, stereo)
     assert not none.refined.any() and np.array_equal(none.depth_m, z0)

@@ -23,11 +23,13 @@ import cv2
 import numpy as np
 import pytest
 
+from geometry.alignment import AlignmentOptions
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
 from geometry.dimension_fit import DimensionFitOptions
 from geometry.estimator import EstimatorOptions, camera_offsets, estimate_boxes
 from geometry.oracle import oracle_measurements
 from geometry.pipeline import estimate_objects
+from geometry.surface_alignment import FrontSurfaceOptions
 
 REFERENCE = Path(__file__).parent / "data" / "fast_paths_reference.npz"
 SEED, FRAMES = 41, 8
@@ -47,8 +49,9 @@ def _run(frame, i: int):
     size = (frame.left.shape[1], frame.left.shape[0])
     dets, truth = oracle_measurements(frame.labels, frame.stereo, size, rng, noise_px=0.5)
     z_start = truth["location"][:, 2] + 3.0 * rng.choice([-1.0, 1.0], len(dets))
-    # stages 1-4 only: the width/length refit (stage 3b) came after the speed work
+    # stages 1-4 only: the width/length refit (stage 3b) and the residual recess came after the speed work
     return estimate_objects(dets, frame.stereo, frame.left, frame.right, z_start_m=z_start,
+                            alignment_options=AlignmentOptions(front=FrontSurfaceOptions(residual_recess_m=0.0)),
                             dimension_fit=DimensionFitOptions(enabled=False)), truth
 
 

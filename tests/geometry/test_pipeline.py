@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from geometry.alignment import AlignmentOptions
 from geometry.boxes3d import corners_from_boxes, wrap_angle
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
 from geometry.detections import Detections
@@ -16,6 +17,7 @@ from geometry.kitti_labels import parse_label_line
 from geometry.oracle import oracle_measurements
 from geometry.pipeline import ALIGN_DISABLED, estimate_objects, scale_along_ray
 from geometry.records import kitti_lines, object_records
+from geometry.surface_alignment import FrontSurfaceOptions
 from model.data import synth
 
 SECTION5_KEYS = {"class", "score", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
@@ -52,7 +54,10 @@ def test_pipeline_aligns_from_3m_off_and_rectifies(frame) -> None:
     assert len(dets) == 3
     z_true = truth["location"][:, 2]
     start = z_true + np.array([3.07, -3.07, 3.07])
-    objs = estimate_objects(dets, frame.stereo, frame.left, frame.right, z_init_m=start, z_start_m=start)
+    # box bodies have no recess: the correction calibrated on car bodies would put them 4 cm near
+    exact = AlignmentOptions(front=FrontSurfaceOptions(residual_recess_m=0.0))
+    objs = estimate_objects(dets, frame.stereo, frame.left, frame.right, z_init_m=start, z_start_m=start,
+                            alignment_options=exact)
     assert objs.aligned.all() and np.all(objs.status == "ok")
     err = np.abs(objs.location[:, 2] - z_true)
     assert err[:2].max() < 0.05 and err[2] < 0.4, err

@@ -9,7 +9,7 @@ import pytest
 
 from geometry.alignment import AlignmentOptions, align_boxes
 from geometry.oracle import oracle_measurements
-from geometry.surface_alignment import low_quantile
+from geometry.surface_alignment import FrontSurfaceOptions, low_quantile
 from model.data import synth
 
 # two frames of three cars each, spread across the image so that each is mostly visible
@@ -24,7 +24,9 @@ SCENES = [
 @pytest.fixture(scope="module")
 def near_errors():
     settings = synth.SynthSettings()
-    errors = {"box": [], "front": []}
+    variants = {"box": AlignmentOptions(surface="box"), "front": AlignmentOptions(surface="front"),
+                "front_no_recess": AlignmentOptions(surface="front", front=FrontSurfaceOptions(residual_recess_m=0.0))}
+    errors = {name: [] for name in variants}
     for k, (loc, hwl, ry) in enumerate(SCENES):
         frame = synth.render_scene(synth.Scene.from_boxes(loc, hwl, ry, seed=20 + k), settings)
         size = (frame.left.shape[1], frame.left.shape[0])
@@ -34,7 +36,7 @@ def near_errors():
             for offset in (2.93, -2.93):
                 r = align_boxes(frame.left, frame.right, frame.stereo, t, truth["dimensions"], truth["rotation_y"],
                                 dets.boxes_left, dets.boundary_u, z_start_m=t[:, 2] + offset,
-                                options=AlignmentOptions(surface=surface))
+                                options=variants[surface])
                 assert r.aligned.all()
                 errors[surface].append(r.depth_m - t[:, 2])
     return {s: np.concatenate(e) for s, e in errors.items()}
@@ -51,6 +53,16 @@ def test_front_surface_puts_near_cars_on_their_box_face(near_errors) -> None:
     assert np.median(np.abs(front)) <= 0.075
     assert (np.abs(front) <= 0.075).sum() >= 7
     assert np.all(np.abs(front) <= np.abs(box) + 0.01)  # and none worse than the paper's
+
+
+def test_residual_recess_removes_the_near_cars_deep_bias(near_errors) -> None:
+    # without the calibrated residual recess the refined faces stay a few cm deep (measured here:
+    # median |dz| 0.051 m, every error >= 0, 2 of 12 within 3 cm); with it: 0.030 m, 6 of 12
+    front, plain = near_errors["front"], near_errors["front_no_recess"]
+    print("\nno recess:", plain.round(3))
+    assert np.all(plain > -0.01) and np.median(plain) > 0.03
+    assert np.median(np.abs(front)) < 0.75 * np.median(np.abs(plain))
+    assert (np.abs(front) < 0.03).sum() >= (np.abs(plain) < 0.03).sum() + 3
 
 
 def test_low_quantile_is_numpys_nanquantile_per_row() -> None:
