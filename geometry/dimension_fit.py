@@ -46,13 +46,18 @@ class DimensionFitOptions:
     relative_std_wl: relative spread of width and length of a class around its mean (KITTI Car
         labels: 0.10 / 1.63 m and 0.43 / 3.88 m).
     max_sigma: the refined value stays within this many relative spreads of the network's.
-    max_iterations: Levenberg-Marquardt iterations."""
+    max_iterations: Levenberg-Marquardt iterations.
+    keypoint_conflict_px: the estimator's keypoint conflict threshold in the second solve with the
+        fitted dimensions (``EstimatorOptions.keypoint_conflict_px`` in the first): looser, since a
+        keypoint that contradicted the network's dimensions may fit the refitted ones, yet finite, so
+        that a keypoint on a wrong corner is still dropped."""
 
     enabled: bool = True
     prior_px: float = 8.0
     relative_std_wl: tuple[float, float] = (0.06, 0.11)
     max_sigma: float = 3.0
     max_iterations: int = 20
+    keypoint_conflict_px: float = 4.0
 
 
 @dataclass(frozen=True)

@@ -20,9 +20,12 @@ Stages, per object (all batched over the N detections):
 3b. Width and length (:mod:`geometry.dimension_fit`): for aligned objects with a perspective
    keypoint, the image extents of the aligned box give width and length (a prior keeps them near
    the network's values); stages 1-3 then run again with them, the alignment starting from the
-   first one's depth (the visible corner kept in place) and searching only around it. Rows whose
-   second solve fails keep the first result. ``dimension_fit=DimensionFitOptions(enabled=False)``
-   skips this stage.
+   first one's depth (the visible corner kept in place) and searching only around it. A keypoint
+   that stage 1 dropped as contradicting the boxes takes part and is kept in the second solve
+   (the contradiction was measured against the network's dimensions, which the fit replaced); of
+   the two opposite yaws that give the same box, such a row takes the one nearer the network's
+   viewpoint (its keypoint's corner is in doubt). Rows whose second solve fails keep the first
+   result. ``dimension_fit=DimensionFitOptions(enabled=False)`` skips this stage.
 4. The final box is checked against the bounds again: outside them its status is "implausible".
 
 Only objects with status "ok" are reported (``Objects3D.valid``); records and KITTI lines leave
@@ -38,7 +41,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from geometry.alignment import AlignmentOptions, align_boxes
-from geometry.boxes3d import alpha_from_ry, corners_from_boxes
+from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.dimension_fit import DimensionFitOptions, fit_dimensions
@@ -159,7 +162,8 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     t0 = time.perf_counter()
     # a keypoint the estimator dropped as contradicting the boxes takes part: wrong dimensions
     # are a cause of that contradiction
-    with_keypoint = objs.keypoint_used | (objs.reason == KEYPOINT_CONFLICT)
+    conflict = objs.reason == KEYPOINT_CONFLICT
+    with_keypoint = objs.keypoint_used | conflict
     rows = np.flatnonzero(objs.valid & objs.aligned & with_keypoint)
     if rows.size == 0:
         return objs
@@ -178,12 +182,16 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     z_start = objs.location[rows, 2] + corner[fit.fitted, 2] - moved_corner[:, 2]
     near = replace(alignment_options, coarse_count=min(alignment_options.coarse_count, REFIT_COARSE_COUNT))
     kw["alignment_options"] = near
+    # the dimensions now fit the keypoint: the conflict check (made against the network's
+    # dimensions) is repeated with a looser threshold (docs/GEOMETRY.md section 1c)
+    kw["estimator_options"] = replace(estimator_options, keypoint_conflict_px=dimension_fit.keypoint_conflict_px)
     again = _estimate_and_align(dets[rows], hwl, stereo, left_rgb, right_rgb,
                                 z_init_m=None if z_init_m is None else np.asarray(z_init_m, np.float64)[rows],
                                 z_start_m=z_start, **kw)
     t1 = time.perf_counter()
     keep = rows[again.valid]
     merged = _replace_rows(objs, keep, again.take(again.valid))
+    merged = _face_viewpoint(merged, keep[conflict[keep] & again.keypoint_used[again.valid]], dets.alpha)
     # the fit's own time counts as estimation; depth_coarse stays that of the detections' own
     # dimensions (what the alignment improved on)
     fit_ms = 1e3 * (t1 - t0) - again.timing_ms["estimate"] - again.timing_ms["align"]
@@ -192,6 +200,20 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     fitted = np.zeros(n, dtype=bool)
     fitted[keep] = True
     return replace(merged, depth_coarse=objs.depth_coarse, dimensions_fitted=fitted, timing_ms=timing)
+
+
+def _face_viewpoint(objs: Objects3D, rows: np.ndarray, alpha: np.ndarray) -> Objects3D:
+    """``objs`` with the boxes of ``rows`` turned by pi where that brings their alpha nearer to
+    ``alpha`` (N,): the same box in space, facing the other way."""
+    flip = np.zeros(len(objs), dtype=bool)
+    flip[rows] = np.abs(wrap_angle(objs.alpha[rows] - alpha[rows])) > np.pi / 2
+    if not flip.any():
+        return objs
+    ry = np.where(flip, wrap_angle(objs.rotation_y + np.pi), objs.rotation_y)
+    corners = objs.corners.copy()
+    corners[flip] = corners_from_boxes(objs.location[flip], objs.dimensions[flip], ry[flip])
+    return replace(objs, rotation_y=ry, alpha=np.where(flip, wrap_angle(objs.alpha + np.pi), objs.alpha),
+                   corners=corners)
 
 
 def _replace_rows(objs: Objects3D, rows: np.ndarray, new: Objects3D) -> Objects3D:

@@ -7,9 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geometry.boxes3d import corners_from_boxes
+from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
+from geometry.detections import Detections
 from geometry.dimension_fit import DimensionFitOptions, fit_dimensions
+from geometry.estimator import KEYPOINT_CONFLICT
 from geometry.iou3d import iou3d_pairs
 from geometry.oracle import oracle_measurements
 from geometry.pipeline import estimate_objects
@@ -107,3 +109,47 @@ def test_pipeline_recovers_length_from_the_images(car_frame) -> None:
     assert np.median(dl_off) > 0.5
     assert np.median(dl_fit) < 0.5 * np.median(dl_off), (dl_fit, dl_off)
     assert iou_fit.mean() > iou_off.mean() + 0.05, (iou_fit, iou_off)
+
+
+def test_a_keypoint_that_contradicted_wrong_dimensions_is_used_after_the_refit(car_frame) -> None:
+    """Dimensions 15 % too wide and 35 % too long: stage 1 drops the nearest car's (right) keypoint
+    as contradicting the boxes. After the refit the second solve keeps it, and the box is better
+    than the one solved without it."""
+    size = (car_frame.left.shape[1], car_frame.left.shape[0])
+    dets, truth = oracle_measurements(car_frame.labels, car_frame.stereo, size, np.random.default_rng(0), 0.5)
+    dets = replace(dets, dimensions=(truth["dimensions"] * [1.0, 1.15, 1.35]).astype(np.float32),
+                   alpha=(truth["alpha"] + 0.3).astype(np.float32))
+    true_box = np.concatenate([truth["location"], truth["dimensions"], truth["rotation_y"][:, None]], 1)
+    first = estimate_objects(dets, car_frame.stereo, car_frame.left, car_frame.right,
+                             dimension_fit=DimensionFitOptions(enabled=False))
+    conflict = first.reason == KEYPOINT_CONFLICT
+    assert conflict.any() and not first.keypoint_used[conflict].any()
+    objs = estimate_objects(dets, car_frame.stereo, car_frame.left, car_frame.right)
+    assert objs.dimensions_fitted[conflict].all() and objs.keypoint_used[conflict].all()
+    iou = {name: iou3d_pairs(np.concatenate([o.location, o.dimensions, o.rotation_y[:, None]], 1), true_box)
+           for name, o in (("first", first), ("refit", objs))}
+    # measured: 0.48 -> 0.69 (0.61 when the second solve dropped the keypoint again)
+    assert np.all(iou["refit"][conflict] > iou["first"][conflict] + 0.15), iou
+    # the direction of those rows agrees with the viewpoint (here the truth's, 0.3 rad off)
+    assert np.all(np.abs(wrap_angle(objs.alpha[conflict] - dets.alpha[conflict])) < np.pi / 2)
+
+
+def test_face_viewpoint_turns_only_the_rows_that_disagree_and_keeps_the_box() -> None:
+    from geometry.pipeline import _face_viewpoint
+
+    n = 3
+    loc = np.array([[-3.0, 1.6, 10.0], [2.0, 1.6, 15.0], [4.0, 1.6, 20.0]])
+    hwl = np.tile(MEAN_HWL, (n, 1))
+    ry = np.array([0.4, -1.0, 2.0])
+    objs = estimate_objects(Detections.empty(), STEREO, None, None, align=False, image_size=(1242, 375))
+    objs = replace(objs, location=loc, dimensions=hwl, rotation_y=ry, alpha=alpha_from_ry(ry, loc[:, 0], loc[:, 2]),
+                   corners=corners_from_boxes(loc, hwl, ry), **{k: np.resize(getattr(objs, k), n) for k in
+                                                                ("status", "reason", "align_status")})
+    viewpoint = objs.alpha + np.array([np.pi - 0.2, np.pi - 0.2, 0.1])  # rows 0, 1 disagree; row 2 agrees
+    out = _face_viewpoint(objs, np.array([0, 2]), viewpoint)  # row 1 is not asked
+    np.testing.assert_allclose(wrap_angle(out.rotation_y - ry), [-np.pi, 0.0, 0.0], atol=1e-9)
+    assert np.all(np.abs(wrap_angle(out.alpha[[0, 2]] - viewpoint[[0, 2]])) < np.pi / 2)
+    # the same box in space: the same eight corners, in another order
+    np.testing.assert_allclose(np.sort(out.corners[0], axis=0), np.sort(objs.corners[0], axis=0), atol=1e-9)
+    np.testing.assert_allclose(iou3d_pairs(np.concatenate([out.location, hwl, out.rotation_y[:, None]], 1),
+                                           np.concatenate([loc, hwl, ry[:, None]], 1)), 1.0, atol=1e-6)
