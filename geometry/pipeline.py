@@ -21,9 +21,10 @@ Stages, per object (all batched over the N detections):
    keypoint, the image extents of the aligned box give width and length (a prior keeps them near
    the network's values); stages 1-3 then run again with them, the alignment starting from the
    first one's depth (the visible corner kept in place) and searching only around it. A keypoint
-   that stage 1 dropped as contradicting the boxes takes part and is kept in the second solve
-   (the contradiction was measured against the network's dimensions, which the fit replaced); of
-   the two opposite yaws that give the same box, such a row takes the one nearer the network's
+   that stage 1 dropped as contradicting the boxes takes part, and the second solve checks it
+   with a looser threshold (``DimensionFitOptions.keypoint_conflict_px``: the contradiction was
+   measured against the network's dimensions, which the fit replaced); of the two opposite yaws
+   that give the same box, a row that keeps such a keypoint takes the one nearer the network's
    viewpoint (its keypoint's corner is in doubt). Rows whose second solve fails keep the first
    result. ``dimension_fit=DimensionFitOptions(enabled=False)`` skips this stage.
 4. The final box is checked against the bounds again: outside them its status is "implausible".
