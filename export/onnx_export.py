@@ -31,7 +31,7 @@ from model.predict import load_checkpoint
 from model.stereo_rcnn import StereoRCNN
 
 # bump when the graph layout or the metadata written here changes
-EXPORTER_VERSION = "2"  # 2: the keypoint_score output
+EXPORTER_VERSION = "3"  # 2: the keypoint_score output; 3: each RoI pooled on its own level only
 INPUT_NAMES = ("left", "right")
 METADATA_PREFIX = "stereo_rcnn."
 # the example pair traced by torch.export: any size works (H, W are dynamic); KITTI at 0.5

@@ -27,10 +27,10 @@ class MultiScaleRoIAlign(nn.Module):
     """RoIAlign on P2-P5 at the level chosen by the RoI size:
     ``k = floor(4 + log2(sqrt(w h) / canonical_size))`` clamped to 2..5 (log2, not the original's ln).
 
-    In eval every RoI is pooled on every level and the right level is picked with a one-hot weight:
-    no data-dependent shapes, so the eval path exports as is (a few hundred RoIs: cheap next to the
-    backbone). In training, where RoIAlign's backward dominates the step time, each RoI is pooled on
-    its own level only; both give the same numbers (tests/model/test_roi_heads.py).
+    Each RoI is pooled on its own level only: the RoIs are split by level (``nonzero``, which
+    exports as ONNX ``NonZero`` + ``Gather``), pooled level by level and put back in their order.
+    Pooling every RoI on every level and keeping one by a one-hot weight (the static-shape form)
+    gave the same numbers at four times the RoIAlign work: a fifth of the lite network's time.
     """
 
     def __init__(self, output_size: int, sampling_ratio: int, canonical_size: float,
@@ -57,17 +57,6 @@ class MultiScaleRoIAlign(nn.Module):
                           for i, b in enumerate(boxes_per_image)], dim=0)
         ref = torch.cat(level_boxes_per_image if level_boxes_per_image is not None else boxes_per_image, dim=0)
         levels = self.levels(ref)
-        if self.training:
-            return self._pool_selected(feats, rois, levels)
-        out = None
-        for lvl, stride in enumerate(self.strides):
-            pooled = roi_align(feats[lvl], rois, self.output_size, 1.0 / stride,
-                               self.sampling_ratio, True)
-            weight = (levels == lvl).to(pooled.dtype).reshape(-1, 1, 1, 1)
-            out = pooled * weight if out is None else out + pooled * weight
-        return out
-
-    def _pool_selected(self, feats: list[Tensor], rois: Tensor, levels: Tensor) -> Tensor:
         chunks, order = [], []
         for lvl, stride in enumerate(self.strides):
             idx = torch.nonzero(levels == lvl).flatten()

@@ -4,7 +4,7 @@
 # predict and evaluate on a separate synthetic validation set, with and without alignment -> oracle.
 # Every step is skipped when its output exists, so an interrupted run continues where it stopped.
 # Usage: scripts/build_default_model.sh [WORK_DIR]   (default /work; needs `make install-dev`)
-# This is the from-scratch recipe. The shipped model 2.1.0 continued a warm start instead (its steps are
+# This is the from-scratch recipe. The shipped weights (2.1.0, re-exported as 2.1.1) continued a warm start (steps
 # in service/models/MODEL_CARD.md); to continue it, copy checkpoints/lite-synthetic-23000.fp16.pt to
 # WORK_DIR/runs/lite/last.pt first and set ITERS above 23000.
 set -euo pipefail
@@ -25,7 +25,7 @@ $SR train --data "$W/data/train" --preset lite --out "$W/runs/lite" --iters "$IT
 
 mkdir -p service/models
 $SR export --checkpoint "$W/runs/lite/last.pt" --out service/models/default.onnx --check \
-    --name stereo-rcnn-lite-synthetic --model-version 2.1.0 --json "$W/eval/export_fp32.json"
+    --name stereo-rcnn-lite-synthetic --model-version 2.1.1 --json "$W/eval/export_fp32.json"
 $SR export --checkpoint "$W/runs/lite/last.pt" --out "$W/runs/lite_int8.onnx" --quantize int8 \
     --calibration-data "$W/data/train" --name stereo-rcnn-lite-synthetic-int8 --model-version 1.0.0 \
     --json "$W/eval/export_int8.json"

@@ -31,6 +31,9 @@ def main(src: str, dst: str, *fields: str) -> int:
         print(f"grow_checkpoint: fields must be among {', '.join(NEW_MODULES)}; got {', '.join(fields) or 'none'}",
               file=sys.stderr)
         return 2
+    if not Path(src).is_file():
+        print(f"grow_checkpoint: {src}: no such file", file=sys.stderr)
+        return 2
     ckpt = torch.load(src, map_location="cpu", weights_only=False)
     cfg = replace(config_from_dict(ckpt["config"]), **{f: True for f in fields})
     model = build_model(cfg)

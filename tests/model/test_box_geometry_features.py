@@ -81,6 +81,9 @@ def test_grow_checkpoint_keeps_the_outputs_and_refuses_what_does_not_fit(tmp_pat
     stray = subprocess.run(run + [str(tmp_path / "stray.pt"), str(tmp_path / "z.pt"), "box_geometry_features"],
                            capture_output=True, text=True)
     assert stray.returncode == 2 and "does not fit" in stray.stderr and not (tmp_path / "z.pt").exists()
+    missing = subprocess.run(run + [str(tmp_path / "none.pt"), str(tmp_path / "y.pt"), "box_geometry_features"],
+                             capture_output=True, text=True)
+    assert missing.returncode == 2 and missing.stderr.strip() == f"grow_checkpoint: {tmp_path / 'none.pt'}: no such file"
 
 
 def test_export_with_the_branch_matches_pytorch(tmp_path: Path) -> None:

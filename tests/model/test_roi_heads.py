@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from model.config import get_preset
+from model.ops import roi_align
 from model.roi_heads import KeypointHead, MultiScaleRoIAlign, StereoBoxHead, decode_keypoints, keypoint_bins
 from model.stereo_rcnn import build_model
 from model.structures import StereoBoxes
@@ -34,17 +35,25 @@ def test_level_assignment_uses_log2():
     assert pool.levels(boxes).tolist() == [0, 1, 2, 3, 3]
 
 
-def test_training_and_eval_pooling_agree():
+def test_each_roi_is_pooled_on_its_own_level_in_training_and_eval():
+    """The per-level pooling equals pooling every RoI on every level and keeping its own level's
+    result (the static-shape form exported before), in eval and in training, with a level that
+    gets no RoI and with no RoI at all."""
     pool = MultiScaleRoIAlign(7, 2, canonical_size=56.0)
     torch.manual_seed(0)
     feats = [torch.randn(2, 4, 64 // s, 96 // s) for s in (4, 8, 16, 32)]
     boxes = [torch.tensor([[5.0, 5, 30, 40], [10, 10, 90, 60]]), torch.tensor([[0.0, 0, 96, 64], [40, 20, 50, 30]])]
-    pool.eval()
-    a = pool(feats, boxes)
-    pool.train()
-    b = pool(feats, boxes)
-    assert tuple(a.shape) == (4, 4, 7, 7)
-    torch.testing.assert_close(a, b)
+    rois = torch.cat([torch.cat([torch.full((2, 1), float(i)), b], dim=1) for i, b in enumerate(boxes)])
+    levels = pool.levels(rois[:, 1:])
+    assert 0 < len(set(levels.tolist())) < 4  # some level is empty
+    every_level = torch.stack([roi_align(f, rois, 7, 1.0 / s, 2, True) for f, s in zip(feats, pool.strides)])
+    expected = every_level[levels, torch.arange(len(rois))]
+    for training in (False, True):
+        pool.train(training)
+        out = pool(feats, boxes)
+        assert tuple(out.shape) == (4, 4, 7, 7)
+        torch.testing.assert_close(out, expected, rtol=0, atol=0)
+        assert tuple(pool(feats, [torch.zeros((0, 4)), torch.zeros((0, 4))]).shape) == (0, 4, 7, 7)
 
 
 def test_keypoint_decoding_and_bins():
