@@ -86,9 +86,9 @@ class StereoRCNNConfig:
     roi_canonical_size: float = 224.0  # level k = floor(4 + log2(sqrt(wh) / canonical))
     fc_dim: int = 2048
     # the box head's dimension and viewpoint outputs also see the RoI pair's box geometry (aspect
-    # ratios, size per pixel of disparity: model.roi_heads.box_geometry_features); off in
-    # ``paper`` (as published), in ``tiny`` (the tests' reference training runs) and in models
-    # trained before it existed
+    # ratios, size per pixel of disparity: model.roi_heads.box_geometry_features); off in every
+    # preset (the shipped lite weights lack it, and 4,500 iterations with it grown in did not beat
+    # them: docs/MODEL.md); scripts/grow_checkpoint.py adds it to a checkpoint
     box_geometry_features: bool = False
     box_fg_iou: float = 0.5
     box_bg_iou_lo: float = 0.1
@@ -188,7 +188,7 @@ LITE = StereoRCNNConfig(
     rpn_post_nms_top_n_train=512, rpn_post_nms_top_n_test=100,
     rpn_batch_per_image=256, roi_canonical_size=134.4,
     fc_dim=256, box_bg_iou_lo=0.0, box_batch_per_image=128, detections_per_image=50,
-    keypoint_channels=64, keypoint_num_convs=4, box_geometry_features=True,
+    keypoint_channels=64, keypoint_num_convs=4,
     optimizer="adamw", lr=1e-3, weight_decay=1e-4, epochs=20, warmup_iters=100, min_box_height_px=10.0)
 
 TINY = StereoRCNNConfig(
