@@ -178,14 +178,22 @@ def efficiency_rows(model: Path, results: dict, peaks: dict, fp32_peak: float) -
     """Network GFLOP/s per backend against the GEMM peak of its precision."""
     from bench_efficiency import count_flops, demo_feed
 
-    gflop = count_flops(model, demo_feed(model))["gflops"]
+    return efficiency_shares(count_flops(model, demo_feed(model))["gflops"], results, peaks, fp32_peak)
+
+
+def efficiency_shares(gflop: float, results: dict, peaks: dict, fp32_peak: float) -> dict:
+    """:func:`efficiency_rows` for a graph of ``gflop`` per pair. A low-precision peak measured
+    below the fp32 one means this CPU has no native path for that GEMM (torch then emulates it,
+    e.g. ``_int_mm`` without VNNI or AMX), not a ceiling for the backend (onnxruntime's int8
+    kernels still use AVX-512BW there): its share is left out (None, ``native_peak`` False)."""
     out = {"gflop_per_pair": gflop}
     for b, r in results.items():
         precision = r["precision"] or "fp32"
         peak = fp32_peak if precision == "fp32" else peaks.get(f"torch_{PRECISION_PEAK.get(precision, 'fp32')}_gflops")
+        native = peak is not None and (precision == "fp32" or peak >= fp32_peak)
         achieved = gflop / (r["network_p50_ms"] / 1e3)
-        out[b] = {"precision": precision, "gflops": achieved, "peak_gflops": peak,
-                  "share_of_peak": achieved / peak if peak else None}
+        out[b] = {"precision": precision, "gflops": achieved, "peak_gflops": peak, "native_peak": native,
+                  "share_of_peak": achieved / peak if peak and native else None}
     return out
 
 
@@ -221,7 +229,9 @@ def markdown(res: dict) -> str:
           "|---|---|---|---|---|---|"]
     for b in r:
         e = eff[b]
-        share = f"{100 * e['share_of_peak']:.0f} %" if e["share_of_peak"] else "n/a"
+        share = (f"{100 * e['share_of_peak']:.0f} %" if e["share_of_peak"] else
+                 "n/a (below the fp32 peak: no native GEMM of this precision here)" if not e.get("native_peak", True)
+                 else "n/a")
         L.append(f"| {b} | {e['precision']} | {eff['gflop_per_pair']:.2f} | {e['gflops']:.0f} | "
                  f"{e['peak_gflops']:.0f} | {share} |")
     return "\n".join(L)

@@ -41,3 +41,21 @@ def test_matched_on_response_documents() -> None:
     assert bench_backends.matched(ref, [{"score": 0.6, "class": "Car", "box_left": [0, 0, 10, 10]}]) == (1, 1)
     assert bench_backends.matched(ref, [{"score": 0.6, "class": "Van", "box_left": [0, 0, 10, 10]}]) == (1, 0)
     assert bench_backends.matched(ref, []) == (1, 0)
+
+
+def test_efficiency_is_not_set_against_an_emulated_low_precision_peak() -> None:
+    results = {"onnxruntime": {"precision": "fp32", "network_p50_ms": 100.0},
+               "onnxruntime-int8": {"precision": "int8", "network_p50_ms": 50.0},
+               "openvino": {"precision": "bf16", "network_p50_ms": 25.0}}
+    # an AMX machine: both low-precision GEMMs beat fp32
+    amx = bench_backends.efficiency_shares(10.0, results, {"torch_int8_gflops": 1800.0, "torch_bf16_gflops": 1000.0},
+                                           300.0)
+    assert amx["onnxruntime"]["share_of_peak"] == 100.0 / 300.0
+    assert amx["onnxruntime-int8"]["share_of_peak"] == 200.0 / 1800.0
+    assert amx["openvino"]["share_of_peak"] == 400.0 / 1000.0
+    # no VNNI / bf16 hardware: torch emulates them far below fp32; no share against those
+    plain = bench_backends.efficiency_shares(10.0, results, {"torch_int8_gflops": 1.0, "torch_bf16_gflops": 35.0},
+                                             174.0)
+    assert plain["onnxruntime"]["share_of_peak"] == 100.0 / 174.0
+    for b in ("onnxruntime-int8", "openvino"):
+        assert plain[b]["share_of_peak"] is None and plain[b]["native_peak"] is False
