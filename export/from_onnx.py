@@ -6,7 +6,8 @@ classes and the training record in its metadata, and every weight, most of them 
 under their parameter names (``model.<name>``). The exporter folds each GroupNorm's affine
 parameters into the ``Mul``/``Add`` after an ``InstanceNormalization``; they are found by following
 the graph from the convolution the norm belongs to (``conv1 -> bn1``, ``downsample.0 ->
-downsample.1``, the ResNet layout of :mod:`model.backbone`).
+downsample.1``, the ResNet layout of :mod:`model.backbone`). Written for the GroupNorm presets
+(``tiny``, ``lite``); for any other graph the parity check is what decides.
 
 :func:`checkpoint_from_onnx` refuses (:class:`RebuildError`) a graph whose weights do not all come
 back, and the caller must still check that the rebuilt model reproduces the graph
@@ -56,14 +57,18 @@ def _conv_of_norm(norm_name: str) -> str:
     raise RebuildError(f"no convolution known for the norm {norm_name}")
 
 
-def _norm_affine(graph: onnx.GraphProto, values: dict[str, np.ndarray], conv_weight: str
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(gamma, beta) of the GroupNorm after the Conv whose weight is ``conv_weight``:
-    Conv -> Reshape -> InstanceNormalization -> Reshape -> Mul(gamma) -> Add(beta)."""
-    consumers: dict[str, list[onnx.NodeProto]] = {}
+def _consumers(graph: onnx.GraphProto) -> dict[str, list[onnx.NodeProto]]:
+    out: dict[str, list[onnx.NodeProto]] = {}
     for node in graph.node:
         for name in node.input:
-            consumers.setdefault(name, []).append(node)
+            out.setdefault(name, []).append(node)
+    return out
+
+
+def _norm_affine(graph: onnx.GraphProto, consumers: dict[str, list[onnx.NodeProto]],
+                 values: dict[str, np.ndarray], conv_weight: str) -> tuple[np.ndarray, np.ndarray]:
+    """(gamma, beta) of the GroupNorm after the Conv whose weight is ``conv_weight``:
+    Conv -> Reshape -> InstanceNormalization -> Reshape -> Mul(gamma) -> Add(beta)."""
     convs = [n for n in graph.node if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] == conv_weight]
     if len(convs) != 1:
         raise RebuildError(f"{len(convs)} Conv nodes use {conv_weight}")
@@ -98,17 +103,17 @@ def checkpoint_from_onnx(path: str | Path) -> dict:
     cfg = config_from_dict(json.loads(meta["stereo_rcnn.config"]))
     training = json.loads(meta.get("stereo_rcnn.training", "{}"))
     model = build_model(cfg)
-    values = _constants(proto.graph)
+    values, consumers = _constants(proto.graph), _consumers(proto.graph)
     state = {}
     for name in model.state_dict():
         if PARAM_PREFIX + name in values:
             state[name] = values[PARAM_PREFIX + name]
     for norm_name, module in model.named_modules():
         if isinstance(module, nn.GroupNorm) and module.affine:
-            gamma, beta = _norm_affine(proto.graph, values, PARAM_PREFIX + _conv_of_norm(norm_name) + ".weight")
+            gamma, beta = _norm_affine(proto.graph, consumers, values, PARAM_PREFIX + _conv_of_norm(norm_name) + ".weight")
             state[f"{norm_name}.weight"], state[f"{norm_name}.bias"] = gamma, beta
     reference = model.state_dict()
-    # buffers the config determines (e.g. the pixel mean) are not weights: the fresh model's stand
+    # buffers the config determines (e.g. the pixel mean) are not weights: the fresh model's values stay
     missing = [k for k in reference if k not in state and k in dict(model.named_parameters())]
     if missing:
         raise RebuildError(f"{path}: {len(missing)} weights not found in the graph, e.g. {missing[:3]}")
