@@ -30,7 +30,7 @@ class MultiScaleRoIAlign(nn.Module):
     Each RoI is pooled on its own level only: the RoIs are split by level (``nonzero``, which
     exports as ONNX ``NonZero`` + ``Gather``), pooled level by level and put back in their order.
     Pooling every RoI on every level and keeping one by a one-hot weight (the static-shape form)
-    gave the same numbers at four times the RoIAlign work: a fifth of the lite network's time.
+    gave the same numbers at four times the RoIAlign work (17 % of the lite graph's onnxruntime time).
     """
 
     def __init__(self, output_size: int, sampling_ratio: int, canonical_size: float,
