@@ -131,8 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     load_start = common.load_average()
     detectors = {n: Detector(path, intra_op_threads=args.threads, backend=args.backend)
                  for n, path in (("old", args.old), ("new", args.new))}
-    timing_feeds = load_inputs(detectors["old"].info.input_policy, pairs, None, 0)
     feeds = load_inputs(detectors["old"].info.input_policy, pairs, args.data, args.frames)
+    timing_feeds = feeds[:len(pairs)]  # the demo and synthetic pairs; the --data frames only join the output check
     res = {"old": args.old, "new": args.new, "backend": args.backend, "threads": args.threads,
            "outputs": compare_outputs(detectors["old"], detectors["new"], feeds),
            "timing": time_networks(detectors, timing_feeds, args.rounds), "load_start": load_start}

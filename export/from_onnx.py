@@ -26,8 +26,8 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
-from model.config import config_from_dict, config_to_dict
-from model.stereo_rcnn import build_model
+from model.config import StereoRCNNConfig, config_from_dict, config_to_dict
+from model.stereo_rcnn import StereoRCNN, build_model
 
 PARAM_PREFIX = "model."
 
@@ -89,9 +89,10 @@ def _norm_affine(graph: onnx.GraphProto, consumers: dict[str, list[onnx.NodeProt
     return affine[0], affine[1]
 
 
-def checkpoint_from_onnx(path: str | Path) -> dict:
-    """A checkpoint dict (``model``, ``config``, ``step``, ``epoch``, ``metrics``, no optimizer) with
-    the weights of the graph at ``path``; raises :class:`RebuildError` if any weight is missing or
+def checkpoint_from_onnx(path: str | Path) -> tuple[StereoRCNN, StereoRCNNConfig, dict]:
+    """(model in eval mode, its config, a checkpoint dict: ``model``, ``config``, ``step``,
+    ``epoch``, ``metrics``, no optimizer) with the weights of the graph at ``path``, in the form of
+    :func:`model.predict.load_checkpoint`; raises :class:`RebuildError` if any weight is missing or
     does not fit."""
     try:
         proto = onnx.load(str(path))
@@ -104,17 +105,18 @@ def checkpoint_from_onnx(path: str | Path) -> dict:
     training = json.loads(meta.get("stereo_rcnn.training", "{}"))
     model = build_model(cfg)
     values, consumers = _constants(proto.graph), _consumers(proto.graph)
+    reference = model.state_dict()
     state = {}
-    for name in model.state_dict():
+    for name in reference:
         if PARAM_PREFIX + name in values:
             state[name] = values[PARAM_PREFIX + name]
     for norm_name, module in model.named_modules():
         if isinstance(module, nn.GroupNorm) and module.affine:
             gamma, beta = _norm_affine(proto.graph, consumers, values, PARAM_PREFIX + _conv_of_norm(norm_name) + ".weight")
             state[f"{norm_name}.weight"], state[f"{norm_name}.bias"] = gamma, beta
-    reference = model.state_dict()
     # buffers the config determines (e.g. the pixel mean) are not weights: the fresh model's values stay
-    missing = [k for k in reference if k not in state and k in dict(model.named_parameters())]
+    parameters = dict(model.named_parameters())
+    missing = [k for k in reference if k not in state and k in parameters]
     if missing:
         raise RebuildError(f"{path}: {len(missing)} weights not found in the graph, e.g. {missing[:3]}")
     for name, value in state.items():
@@ -122,10 +124,11 @@ def checkpoint_from_onnx(path: str | Path) -> dict:
             raise RebuildError(f"{name}: graph has shape {tuple(value.shape)}, the network {tuple(reference[name].shape)}")
         reference[name] = torch.from_numpy(np.array(value, dtype=np.float32))
     model.load_state_dict(reference)
-    return {"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": None,
+    ckpt = {"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": None,
             "step": training.get("step"), "epoch": training.get("epoch"), "metrics": training.get("metrics") or {},
             "source": {"file": Path(path).name, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
                        "name": meta.get("stereo_rcnn.name"), "version": meta.get("stereo_rcnn.version")}}
+    return model.eval(), cfg, ckpt
 
 
 __all__ = ["RebuildError", "checkpoint_from_onnx"]

@@ -18,8 +18,6 @@ import torch
 
 from export.from_onnx import RebuildError, checkpoint_from_onnx
 from export.parity import check_parity, default_check_pairs
-from model.config import config_from_dict
-from model.stereo_rcnn import build_model
 
 
 def main(src: str, dst: str) -> int:
@@ -27,14 +25,11 @@ def main(src: str, dst: str) -> int:
         print(f"checkpoint_from_onnx: {src}: no such file", file=sys.stderr)
         return 2
     try:
-        ckpt = checkpoint_from_onnx(src)
+        model, cfg, ckpt = checkpoint_from_onnx(src)
     except RebuildError as exc:
         print(f"checkpoint_from_onnx: {exc}", file=sys.stderr)
         return 2
-    cfg = config_from_dict(ckpt["config"])
-    model = build_model(cfg)
-    model.load_state_dict(ckpt["model"])
-    report = check_parity(model.eval(), src, default_check_pairs(cfg))
+    report = check_parity(model, src, default_check_pairs(cfg))
     if not report.ok:
         print(f"checkpoint_from_onnx: the rebuilt model does not reproduce {src}: {report.summary()}", file=sys.stderr)
         return 2

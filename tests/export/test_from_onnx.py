@@ -22,8 +22,9 @@ SCRIPT = [sys.executable, str(ROOT / "scripts" / "checkpoint_from_onnx.py")]
 
 
 def test_the_graph_gives_back_every_weight_of_its_checkpoint(exported) -> None:
-    rebuilt = checkpoint_from_onnx(exported["fp32"])
+    rebuilt_model, rebuilt_cfg, rebuilt = checkpoint_from_onnx(exported["fp32"])
     model, cfg, ckpt = load_checkpoint(exported["checkpoint"])
+    assert rebuilt_cfg == cfg and not rebuilt_model.training
     original = model.state_dict()
     assert rebuilt["model"].keys() == original.keys()
     norms = [k for k in original if ".bn" in k or "downsample.1" in k]
