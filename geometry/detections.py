@@ -77,6 +77,13 @@ class Detections:
     def empty(cls) -> "Detections":
         return cls(**{k: np.zeros((0, *_TRAILING[k])) for k in OUTPUT_NAMES})
 
+    @classmethod
+    def concatenate(cls, parts: list["Detections"]) -> "Detections":
+        """The rows of ``parts`` in order, in one :class:`Detections` (empty for no parts)."""
+        if not parts:
+            return cls.empty()
+        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})
+
     def __len__(self) -> int:
         return int(self.scores.shape[0])
 

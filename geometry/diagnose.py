@@ -21,6 +21,14 @@ Variants (``VARIANTS``):
 
 Per variant: AP_3d at IoU 0.7 and 0.5 (R40, easy/moderate/hard) and the mean 3D IoU of the matched
 detections with their labels (an object the geometry rejects counts as IoU 0).
+
+Beside the variants, how wrong each output group of the matched detections is (:func:`output_errors`):
+per dimension the median absolute error, that of a constant (the mean of the matched labels: what a
+head that learnt nothing would reach) and the correlation with the truth; the viewpoint's median
+absolute error and its shares within 0.2 rad and off by more than pi/2 (facing the other way); the
+median absolute error of each box edge in pixels; the share of keypoints on the right corner and
+their median u error. A head whose error is no better than the constant's is where training
+should look first.
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from geometry.alignment import AlignmentOptions
+from geometry.boxes3d import wrap_angle
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.dimension_fit import DimensionFitOptions
@@ -102,6 +111,7 @@ class DiagnoseAccumulator:
     iou3d: dict[str, list[np.ndarray]] = field(default_factory=lambda: {v: [] for v in VARIANTS})
     detections: int = 0
     matched: int = 0
+    pairs: list[tuple[Detections, Detections]] = field(default_factory=list)  # (network, truth), matched rows
 
     def add_frame(self, dets: Detections, labels: list[KittiObject], stereo: RectifiedStereo,
                   left_rgb: np.ndarray, right_rgb: np.ndarray) -> None:
@@ -125,6 +135,9 @@ class DiagnoseAccumulator:
         self.gt_frames.append(list(labels))
         self.detections += len(dets)
         self.matched += int(np.sum(match >= 0))
+        if truth is not None and np.any(match >= 0):
+            rows = np.flatnonzero(match >= 0)
+            self.pairs.append((dets[rows], truth[match[rows]]))
         for variant, names in VARIANTS.items():
             d = substitute(dets, truth, match, names) if truth is not None else dets
             # substituted dimensions are the truth: the width/length refit (stage 3b) would only
@@ -154,7 +167,52 @@ class DiagnoseAccumulator:
             out["variants"][variant] = {
                 "ap3d_0.7_r40": res["3d@0.7"], "ap3d_0.5_r40": res["3d@0.5"], "ap_bev_0.5_r40": res["bev@0.5"],
                 "mean_iou3d_matched": float(ious.mean()) if ious.size else None}
+        out["outputs"] = output_errors(*(Detections.concatenate([p[i] for p in self.pairs]) for i in (0, 1)))
         return out
+
+
+def _median(x: np.ndarray) -> float | None:
+    return float(np.median(x)) if x.size else None
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    if a.size < 3 or np.std(a) == 0 or np.std(b) == 0:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+BOX_EDGES = (("left x1", "boxes_left", 0), ("left y1", "boxes_left", 1), ("left x2", "boxes_left", 2),
+             ("left y2", "boxes_left", 3), ("right x1", "boxes_right", 0), ("right x2", "boxes_right", 2))
+
+
+def output_errors(net: Detections, truth: Detections) -> dict:
+    """How far the network's outputs ``net`` are from ``truth`` (the same rows: matched detections).
+
+    Returns ``{"matched": n, "dimensions": {"h"|"w"|"l": {"median_abs_error_m", "constant_median_abs_error_m",
+    "correlation"}}, "viewpoint": {"median_abs_error_rad", "within_0.2_rad", "flipped"},
+    "box_edges_median_abs_error_px": {edge: px}, "keypoints": {"labelled", "corner_right",
+    "median_abs_u_error_px"}}``; a statistic without enough rows is None.
+    """
+    n = len(net)
+    dims = {}
+    for j, name in enumerate("hwl"):
+        p, t = np.asarray(net.dimensions[:, j], np.float64), np.asarray(truth.dimensions[:, j], np.float64)
+        dims[name] = {"median_abs_error_m": _median(np.abs(p - t)),
+                      "constant_median_abs_error_m": _median(np.abs(t - t.mean())) if n else None,
+                      "correlation": _correlation(p, t)}
+    alpha_err = np.abs(wrap_angle(np.asarray(net.alpha, np.float64) - truth.alpha))
+    viewpoint = {"median_abs_error_rad": _median(alpha_err),
+                 "within_0.2_rad": float(np.mean(alpha_err < 0.2)) if n else None,
+                 "flipped": float(np.mean(alpha_err > np.pi / 2)) if n else None}
+    edges = {name: _median(np.abs(getattr(net, field)[:, k] - getattr(truth, field)[:, k]))
+             for name, field, k in BOX_EDGES}
+    labelled = (truth.keypoint_corner >= 0) & (truth.keypoint_corner <= 3)
+    right = labelled & (net.keypoint_corner == truth.keypoint_corner)
+    keypoints = {"labelled": int(labelled.sum()),
+                 "corner_right": float(right.sum() / labelled.sum()) if labelled.any() else None,
+                 "median_abs_u_error_px": _median(np.abs(net.keypoint_u[right] - truth.keypoint_u[right]))}
+    return {"matched": n, "dimensions": dims, "viewpoint": viewpoint, "box_edges_median_abs_error_px": edges,
+            "keypoints": keypoints}
 
 
 def format_summary(summary: dict) -> str:
@@ -172,4 +230,27 @@ def format_summary(summary: dict) -> str:
         iou = "-" if row["mean_iou3d_matched"] is None else f"{row['mean_iou3d_matched']:.3f}"
         lines.append(f"| {label} | {trio(row['ap3d_0.7_r40'])} | {trio(row['ap3d_0.5_r40'])} | "
                      f"{trio(row['ap_bev_0.5_r40'])} | {iou} |")
+    if "outputs" in summary:
+        lines += ["", *format_output_errors(summary["outputs"])]
     return "\n".join(lines) + "\n"
+
+
+def format_output_errors(errors: dict) -> list[str]:
+    """Markdown lines: the :func:`output_errors` of the matched detections."""
+    def num(x, fmt):
+        return "-" if x is None else format(x, fmt)
+
+    lines = [f"Network outputs of the {errors['matched']} matched detections against the truth:", "",
+             "| output | median abs error | constant (label mean) | correlation with truth |", "|---|---|---|---|"]
+    for name, row in errors["dimensions"].items():
+        lines.append(f"| dimension {name} | {num(row['median_abs_error_m'], '.3f')} m | "
+                     f"{num(row['constant_median_abs_error_m'], '.3f')} m | {num(row['correlation'], '.2f')} |")
+    vp = errors["viewpoint"]
+    lines.append(f"| viewpoint alpha | {num(vp['median_abs_error_rad'], '.3f')} rad | - | "
+                 f"within 0.2 rad {num(vp['within_0.2_rad'], '.0%')}, facing the other way {num(vp['flipped'], '.0%')} |")
+    for name, px in errors["box_edges_median_abs_error_px"].items():
+        lines.append(f"| box edge {name} | {num(px, '.2f')} px | - | - |")
+    kp = errors["keypoints"]
+    lines.append(f"| keypoint u (right corner: {num(kp['corner_right'], '.0%')} of {kp['labelled']}) | "
+                 f"{num(kp['median_abs_u_error_px'], '.2f')} px | - | - |")
+    return lines

@@ -121,17 +121,18 @@ def release_roi_align(feat: Tensor, boxes: Tensor, pooled: int, scale) -> Tensor
 
 
 def pyramid_roi_align(feats: list[Tensor], boxes: Tensor, image_height, pooled: int) -> Tensor:
-    """Pool (K, 4) boxes of image 0 on P2..P5 at their :func:`roi_levels` level: every level is
-    pooled and the right one picked by a one-hot weight (exact; no data-dependent shapes, so the
-    graph exports). Returns (K, C, P, P)."""
+    """Pool (K, 4) boxes of image 0 on P2..P5, each box on its own :func:`roi_levels` level only:
+    the boxes are split by level (``nonzero``: ONNX ``NonZero`` + ``Gather``; a level may have
+    none), pooled level by level and put back in their order. The same numbers as pooling every
+    box on every level and keeping one by a one-hot weight, at a quarter of the work.
+    Returns (K, C, P, P)."""
     levels = roi_levels(boxes)
-    out = None
+    chunks, order = [], []
     for lvl, feat in enumerate(feats):
-        scale = feat.shape[2] / image_height
-        pooled_l = release_roi_align(feat[0], boxes, pooled, scale)
-        weight = (levels == lvl).to(pooled_l.dtype).reshape(-1, 1, 1, 1)
-        out = pooled_l * weight if out is None else out + pooled_l * weight
-    return out
+        idx = torch.nonzero(levels == lvl).flatten()
+        chunks.append(release_roi_align(feat[0], boxes[idx], pooled, feat.shape[2] / image_height))
+        order.append(idx)
+    return torch.cat(chunks)[torch.argsort(torch.cat(order))]
 
 
 __all__ = ["level_anchors", "decode_boxes", "decode_stereo", "clip_inclusive", "inclusive_to_continuous",

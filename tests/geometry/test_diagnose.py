@@ -9,7 +9,8 @@ import pytest
 
 from geometry.dataset import KittiFolder
 from geometry.detections import Detections
-from geometry.diagnose import VARIANTS, DiagnoseAccumulator, format_summary, match_to_labels, substitute
+from geometry.diagnose import (VARIANTS, DiagnoseAccumulator, format_output_errors, format_summary, match_to_labels,
+                               output_errors, substitute)
 from geometry.kitti_eval import evaluate
 from geometry.kitti_labels import labels_to_arrays
 from geometry.oracle import truth_measurements
@@ -91,8 +92,15 @@ def test_wrong_dimensions_are_blamed_on_the_dimension_head(dataset):
     for other in ("boxes", "keypoints", "viewpoint"):
         assert v[other]["mean_iou3d_matched"] < v["dimensions"]["mean_iou3d_matched"] - 0.2
     assert v["all"]["mean_iou3d_matched"] >= v["dimensions"]["mean_iou3d_matched"] - 0.02
-    table = format_summary(acc.summary())
-    assert table.count("\n| ") == 1 + len(VARIANTS)  # header + one row per variant
+    summary = acc.summary()
+    table = format_summary(summary).split("Network outputs")
+    assert table[0].count("\n| ") == 1 + len(VARIANTS)  # header + one row per variant
+    # the output errors name the dimensions too: 35 % of each, every other head exact
+    err = summary["outputs"]
+    assert err["matched"] == summary["matched"] > 0
+    assert err["dimensions"]["l"]["median_abs_error_m"] > 0.3 * 3.0
+    assert all(px == 0 for px in err["box_edges_median_abs_error_px"].values())
+    assert err["viewpoint"]["median_abs_error_rad"] < 1e-6 and err["keypoints"]["corner_right"] == 1.0
 
 
 def test_false_positives_stay_in_every_variant(dataset):
@@ -110,3 +118,37 @@ def test_false_positives_stay_in_every_variant(dataset):
     for variant in VARIANTS:
         boxes = [o.bbox for o in acc.pred_frames[variant][0]]
         assert len(boxes) == len(dets) and any(abs(b[0] - x1) < 1e-3 for b in boxes), variant
+
+
+def test_output_errors_measure_each_head_against_the_truth_and_a_constant():
+    n = 4
+    truth = Detections(scores=np.ones(n), labels=np.ones(n, dtype=np.int64),
+                       boxes_left=np.tile([100.0, 50, 200, 120], (n, 1)), boxes_right=np.tile([90.0, 50, 190, 120], (n, 1)),
+                       dimensions=np.array([[1.4, 1.5, 3.5], [1.5, 1.6, 3.9], [1.6, 1.7, 4.3], [1.7, 1.8, 4.7]]),
+                       alpha=np.array([0.0, 1.0, -1.0, 3.0]), keypoint_u=np.array([150.0, 160, 170, np.nan]),
+                       keypoint_corner=np.array([0, 1, 2, -1]), boundary_u=np.zeros((n, 2)))
+    # h exact, w a constant (what a head that learnt nothing gives), l anti-correlated
+    dims = truth.dimensions.copy()
+    dims[:, 1] = 1.65
+    dims[:, 2] = dims[::-1, 2]
+    net = replace(truth, dimensions=dims, alpha=truth.alpha + np.array([0.1, -0.3, np.pi, 0.05]),
+                  boxes_left=truth.boxes_left + [1.0, 0, -2, 0], keypoint_u=truth.keypoint_u + 2.0,
+                  keypoint_corner=np.array([0, 3, 2, 1]))
+    err = output_errors(net, truth)
+    assert err["matched"] == n
+    h, w, l = (err["dimensions"][k] for k in "hwl")
+    assert h["median_abs_error_m"] < 1e-6 and h["correlation"] > 0.999
+    assert w["correlation"] is None  # a constant output has no correlation
+    assert w["median_abs_error_m"] == pytest.approx(w["constant_median_abs_error_m"], abs=1e-6)
+    assert l["correlation"] < -0.999 and l["median_abs_error_m"] > l["constant_median_abs_error_m"]
+    vp = err["viewpoint"]
+    assert vp["within_0.2_rad"] == 0.5 and vp["flipped"] == 0.25
+    edges = err["box_edges_median_abs_error_px"]
+    assert edges["left x1"] == pytest.approx(1.0) and edges["left x2"] == pytest.approx(2.0) and edges["right x1"] == 0
+    kp = err["keypoints"]
+    assert kp["labelled"] == 3 and kp["corner_right"] == pytest.approx(2 / 3) and kp["median_abs_u_error_px"] == pytest.approx(2.0)
+    table = "\n".join(format_output_errors(err))
+    assert "| dimension w |" in table and "| keypoint u (right corner: 67% of 3) | 2.00 px |" in table
+    empty = output_errors(Detections.empty(), Detections.empty())
+    assert empty["matched"] == 0 and empty["dimensions"]["l"]["median_abs_error_m"] is None
+    assert "| dimension l | - m | - m | - |" in "\n".join(format_output_errors(empty))

@@ -273,3 +273,23 @@ def test_paper_preset_normalises_like_torchvision():
     torch.testing.assert_close(paper(img), (img / 255 - mean) / std, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(transform(img), img.flip(1) - MEANS_BGR)
     assert set(paper.state_dict()) == {"pixel_mean_bgr"}  # old checkpoints load unchanged
+
+
+def test_each_roi_is_pooled_on_its_own_release_level():
+    """The per-level pyramid pooling equals pooling every box on every level and keeping its own
+    level's result (the static-shape form exported before), with a level that gets no box and with
+    no box at all."""
+    from model.official.ops import pyramid_roi_align, release_roi_align, roi_levels
+
+    torch.manual_seed(0)
+    image_h = 600
+    feats = [torch.randn(1, 3, image_h // s, 800 // s) for s in (4, 8, 16, 32)]
+    boxes = torch.tensor([[5.0, 5, 60, 50], [10, 10, 300, 250], [20, 20, 80, 70], [40, 20, 50, 30]])
+    levels = roi_levels(boxes)
+    assert 1 < len(set(levels.tolist())) < 4  # more than one level, and some level is empty
+    every_level = torch.stack([release_roi_align(f[0], boxes, 7, f.shape[2] / image_h) for f in feats])
+    expected = every_level[levels, torch.arange(len(boxes))]
+    out = pyramid_roi_align(feats, boxes, image_h, 7)
+    assert tuple(out.shape) == (4, 3, 7, 7)
+    torch.testing.assert_close(out, expected, rtol=0, atol=0)
+    assert tuple(pyramid_roi_align(feats, torch.zeros((0, 4)), image_h, 7).shape) == (0, 3, 7, 7)

@@ -34,8 +34,12 @@ def test_diagnose_writes_every_variant(dataset, tmp_path, capsys):
     # perfect measurements of the matched cars cannot make their boxes worse on average
     v = summary["variants"]
     assert v["all"]["mean_iou3d_matched"] >= v["network"]["mean_iou3d_matched"] - 0.05
-    table = capsys.readouterr().out
-    assert table.count("\n| ") == 1 + len(VARIANTS)
+    table = capsys.readouterr().out.split("Network outputs")
+    assert table[0].count("\n| ") == 1 + len(VARIANTS)
+    # and how wrong each head of the matched detections is
+    assert summary["outputs"]["matched"] == summary["matched"]
+    assert set(summary["outputs"]["dimensions"]) == {"h", "w", "l"}
+    assert "| dimension l |" in table[1] and "| box edge left x1 |" in table[1]
 
 
 def test_diagnose_bad_input_exits_2(dataset, tmp_path, capsys):
