@@ -71,6 +71,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="bf16: autocast forward with float32 master weights (default fp32; on --resume "
                         "the checkpoint's)")
     p.add_argument("--checkpoint-every", type=int, default=200, help="write last.pt every N iterations")
+    p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                   help="stop after the iteration that ends this many minutes after the start, writing "
+                        "last.pt (continue with --resume): for sessions and machines lent for a fixed time")
     p.add_argument("--log-every", type=int, default=10, help="log.jsonl line every N iterations")
 
 
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                     train_split=args.train_split, val_split=args.val_split, val_limit=args.val_limit,
                     lr=args.lr, batch_size=args.batch_size, optimizer=args.optimizer, flip=not args.no_flip,
                     num_workers=args.workers, seed=args.seed, checkpoint_every=args.checkpoint_every,
-                    log_every=args.log_every, precision=args.precision)
+                    log_every=args.log_every, precision=args.precision, time_limit_min=args.time_limit)
     if summary.get("rank", 0) == 0:
         print(f"train: {summary['step']} iterations, last loss {summary['loss']:.4f} -> {summary['checkpoint']}")
     import torch.distributed as dist
@@ -306,7 +309,8 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
           val_limit: int | None = None, val_align: bool = False, lr: float | None = None,
           batch_size: int | None = None, optimizer: str | None = None, flip: bool = True,
           num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200, log_every: int = 10,
-          progress: bool = True, cache_images: bool = False, precision: str | None = None) -> dict:
+          progress: bool = True, cache_images: bool = False, precision: str | None = None,
+          time_limit_min: float | None = None) -> dict:
     """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
     "it_per_s"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
     ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint.
@@ -314,9 +318,13 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     ``precision``: ``fp32`` or ``bf16`` (see :mod:`model.precision`; default fp32, on resume the
     checkpoint's). On ``resume`` see :func:`resume_settings` for which options may change;
     ``iters``/``epochs`` set the schedule's new length (an extended cosine), never below the
-    checkpoint's step."""
+    checkpoint's step. ``time_limit_min``: stop after the iteration that ends that many minutes
+    after the start (validation included), with ``last.pt`` written there; the summary's
+    ``stopped`` then says so (else None)."""
     if precision is not None:
         check_precision(precision)
+    if time_limit_min is not None and not (math.isfinite(time_limit_min) and time_limit_min > 0):
+        raise TrainError(f"--time-limit must be a positive number of minutes, got {time_limit_min}")
     rank, world, local_rank = _distributed()
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -429,6 +437,7 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     last_total = float("nan")
     t_start, step_start = time.perf_counter(), step
     it_per_s = 0.0
+    stopped = None
     try:
         while step < total_steps:
             dataset.set_epoch(epoch)
@@ -472,6 +481,10 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
                         save_checkpoint(last_path, model, cfg, opt, uncertainty, epoch, step, metrics, run_info)
                 if do_val and world > 1:
                     dist.barrier()  # the other ranks wait for rank 0's validation instead of racing ahead
+                if time_limit_min is not None and step < total_steps and _out_of_time(
+                        time.perf_counter() - t_start >= 60.0 * time_limit_min, world, dev):
+                    stopped = f"time limit of {time_limit_min:g} min reached at step {step} of {total_steps}"
+                    break
             else:
                 epoch += 1
                 continue
@@ -485,5 +498,19 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
         bar.close()
         if log is not None:
             log.close()
+    if stopped is not None and rank == 0:
+        print(f"train: {stopped}; continue with --resume", file=sys.stderr)
     return {"step": step, "epoch": epoch, "loss": last_total, "losses": last_losses, "metrics": metrics,
-            "checkpoint": str(last_path), "rank": rank, "it_per_s": it_per_s}
+            "checkpoint": str(last_path), "rank": rank, "it_per_s": it_per_s, "stopped": stopped}
+
+
+def _out_of_time(local: bool, world: int, dev: torch.device) -> bool:
+    """Whether to stop now: rank 0's clock decides for every rank, so that all stop at one step
+    (a rank that left alone would hang the others in the next all-reduce)."""
+    if world == 1:
+        return local
+    import torch.distributed as dist
+
+    flag = torch.tensor([float(local)], device=dev)
+    dist.broadcast(flag, src=0)
+    return bool(flag.item())

@@ -59,6 +59,7 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path: Path) -> None:
     (("--count", "1", "--val-fraction", "2"), "--val-fraction"),
     (("--count", "1", "--seed", "-1"), "--seed"),
     (("--count", "1", "--image-scale", "0"), "image_scale"),
+    (("--count", "1", "--workers", "0"), "--workers"),
 ])
 def test_synth_bad_values_exit_2_with_one_line(tmp_path: Path, args: tuple, word: str) -> None:
     line = _one_line_error(_cli("synth", "--out", str(tmp_path / "d"), *args, hide_torch=True))
@@ -68,8 +69,9 @@ def test_synth_bad_values_exit_2_with_one_line(tmp_path: Path, args: tuple, word
 
 def test_synth_runs_without_torch(tmp_path: Path) -> None:
     out = tmp_path / "d"
+    # in worker processes too
     res = _cli("synth", "--out", str(out), "--count", "3", "--seed", "7", "--image-scale", "0.25",
-               "--no-progress", hide_torch=True)
+               "--no-progress", "--workers", "2", hide_torch=True)
     assert res.returncode == 0, res.stderr
     for sub, ext in (("image_2", "png"), ("image_3", "png"), ("label_2", "txt"), ("calib", "txt")):
         assert sorted(p.name for p in (out / "training" / sub).iterdir()) == [f"00000{i}.{ext}" for i in range(3)]

@@ -59,7 +59,10 @@ Labelling rules (documented choices):
 from __future__ import annotations
 
 import json
+import multiprocessing
 import shutil
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -922,13 +925,24 @@ def write_frame(root: str | Path, frame_id: str, frame: Frame, png_compression: 
     (t / "calib" / f"{frame_id}.txt").write_text(frame.calib.to_text())
 
 
+def _render_and_write(out: Path, seed: int, index: int, settings: SynthSettings
+                      ) -> tuple[list[KittiObject], int, bool]:
+    """Frame ``index`` of the dataset ``seed``, rendered from its own generator and written:
+    (its labels, its number of objects, whether the right image's brightness differs)."""
+    frame = render_frame(np.random.default_rng([seed, index]), settings)
+    write_frame(out, f"{index:06d}", frame, settings.png_compression)
+    return frame.labels, frame.scene.num_objects, bool(frame.scene.right_gain != 1.0)
+
+
 def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: float = 0.5,
                      progress: bool = True, settings: SynthSettings | None = None,
-                     overwrite: bool = False) -> dict:
+                     overwrite: bool = False, workers: int = 1) -> dict:
     """Render ``count`` frames into ``out`` (KITTI layout) and return the ``synth.json`` record.
 
-    Raises :class:`SynthError` for a bad count/fraction or a non-empty folder (unless ``overwrite``
-    and it is a synth dataset).
+    ``workers`` > 1 renders in that many processes: frame i depends on (seed, i) alone, so the
+    files are the same bytes whatever the number of workers.
+    Raises :class:`SynthError` for a bad count/fraction/workers or a non-empty folder (unless
+    ``overwrite`` and it is a synth dataset).
     """
     from tqdm import tqdm
 
@@ -939,6 +953,8 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
         raise SynthError(f"val_fraction must be in [0, 1], got {val_fraction}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SynthError(f"seed must be a non-negative integer, got {seed!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise SynthError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)
     _prepare_out(out, overwrite)
     train, val = split_ids(int(count), int(seed), float(val_fraction))
@@ -950,16 +966,25 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
     (out / "synth.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
     stats = {"Car": 0, "Van": 0, "DontCare": 0, "objects": 0, "frames_with_brightness_diff": 0,
              "truncated_labels": 0, "occluded_labels": 0}
-    for i in tqdm(range(int(count)), desc="synth", unit="frame", disable=not progress):
-        frame = render_frame(np.random.default_rng([int(seed), i]), settings)
-        write_frame(out, f"{i:06d}", frame, settings.png_compression)
-        stats["objects"] += frame.scene.num_objects
-        stats["frames_with_brightness_diff"] += int(frame.scene.right_gain != 1.0)
-        for lab in frame.labels:
-            stats[lab.type] += 1
-            if lab.type != "DontCare":
-                stats["truncated_labels"] += int(lab.truncated > 0)
-                stats["occluded_labels"] += int(lab.occluded > 0)
+    indices = range(int(count))
+    args = ([out] * len(indices), [int(seed)] * len(indices), indices, [settings] * len(indices))
+    with ExitStack() as stack:
+        if workers > 1:
+            # spawn, not fork: the caller may hold threads (torch, OpenCV) that a fork would copy
+            pool = stack.enter_context(ProcessPoolExecutor(min(int(workers), len(indices)),
+                                                           mp_context=multiprocessing.get_context("spawn")))
+            results = pool.map(_render_and_write, *args, chunksize=4)
+        else:
+            results = map(_render_and_write, *args)
+        for labels, num_objects, brightness_diff in tqdm(results, total=len(indices), desc="synth", unit="frame",
+                                                        disable=not progress):
+            stats["objects"] += num_objects
+            stats["frames_with_brightness_diff"] += int(brightness_diff)
+            for lab in labels:
+                stats[lab.type] += 1
+                if lab.type != "DontCare":
+                    stats["truncated_labels"] += int(lab.truncated > 0)
+                    stats["occluded_labels"] += int(lab.occluded > 0)
     (out / "ImageSets" / "train.txt").write_text("".join(f + "\n" for f in train))
     (out / "ImageSets" / "val.txt").write_text("".join(f + "\n" for f in val))
     record.update(complete=True, stats=stats)

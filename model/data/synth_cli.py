@@ -24,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-objects", type=int, default=10, help="at most this many objects per frame (default 10)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing synth dataset in --out (only one with a synth.json)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="render in this many processes (default 1); the files are the same for any number")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -32,12 +34,15 @@ def run(args: argparse.Namespace) -> int:
         raise SynthError(f"--count must be >= 1, got {args.count}")
     if args.seed < 0:
         raise SynthError(f"--seed must be >= 0, got {args.seed}")
+    if args.workers < 1:
+        raise SynthError(f"--workers must be >= 1, got {args.workers}")
     if not 0.0 <= args.val_fraction <= 1.0:
         raise SynthError(f"--val-fraction must be in [0, 1], got {args.val_fraction}")
     settings = SynthSettings(image_scale=args.image_scale, max_objects=args.max_objects)
     start = time.perf_counter()
     record = generate_dataset(args.out, args.count, args.seed, args.val_fraction,
-                              progress=not args.no_progress, settings=settings, overwrite=args.overwrite)
+                              progress=not args.no_progress, settings=settings, overwrite=args.overwrite,
+                              workers=args.workers)
     seconds = time.perf_counter() - start
     stats = record["stats"]
     print(f"wrote {args.count} frames ({record['train']} train, {record['val']} val) to {args.out} in "

@@ -127,12 +127,13 @@ def pyramid_roi_align(feats: list[Tensor], boxes: Tensor, image_height, pooled: 
     box on every level and keeping one by a one-hot weight, at a quarter of the work.
     Returns (K, C, P, P)."""
     levels = roi_levels(boxes)
-    chunks, order = [], []
+    out = feats[0].new_zeros((boxes.shape[0], feats[0].shape[1], pooled, pooled))
     for lvl, feat in enumerate(feats):
         idx = torch.nonzero(levels == lvl).flatten()
-        chunks.append(release_roi_align(feat[0], boxes[idx], pooled, feat.shape[2] / image_height))
-        order.append(idx)
-    return torch.cat(chunks)[torch.argsort(torch.cat(order))]
+        # written in place (ONNX ScatterND), not concatenated: torch.export bounds a sum of
+        # data-dependent sizes by 2**65, which ONNX's int64 cannot hold
+        out = out.index_put((idx,), release_roi_align(feat[0], boxes[idx], pooled, feat.shape[2] / image_height))
+    return out
 
 
 __all__ = ["level_anchors", "decode_boxes", "decode_stereo", "clip_inclusive", "inclusive_to_continuous",

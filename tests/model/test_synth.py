@@ -362,6 +362,19 @@ def test_same_seed_gives_identical_bytes(tmp_path: Path) -> None:
     assert e["training/image_3/000001.png"] == a["training/image_3/000001.png"]
 
 
+def test_worker_processes_write_the_same_bytes(tmp_path: Path) -> None:
+    """Frame i is drawn from (seed, i) alone, so frames rendered by worker processes are the
+    single-process files byte for byte, record included."""
+    s = SynthSettings(image_scale=0.25)
+    one = generate_dataset(tmp_path / "one", 5, seed=4, progress=False, settings=s)
+    two = generate_dataset(tmp_path / "two", 5, seed=4, progress=False, settings=s, workers=2)
+    a, b = _digest(tmp_path / "one"), _digest(tmp_path / "two")
+    assert len(a) == 5 * 4 + 3 and a == b  # synth.json too: how it was rendered is not part of the data
+    assert one == two
+    with pytest.raises(SynthError, match="workers"):
+        generate_dataset(tmp_path / "x", 2, progress=False, settings=s, workers=0)
+
+
 def test_generate_dataset_refuses_bad_input(tmp_path: Path) -> None:
     with pytest.raises(SynthError, match="count"):
         generate_dataset(tmp_path / "x", 0, progress=False)

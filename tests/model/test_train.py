@@ -237,3 +237,47 @@ def test_a_weights_only_checkpoint_resumes(trained_run, small_synth, tmp_path):
     ckpt, weights = _weights(run)
     assert ckpt["step"] == 3 and ckpt["optimizer"] is not None
     assert all(torch.isfinite(v).all() for v in weights.values() if v.is_floating_point())
+
+
+def test_time_limit_stops_with_a_resumable_checkpoint(small_synth, tmp_path, capsys):
+    """--time-limit stops after the step that crosses it, writes last.pt there (and says so), and
+    --resume continues the same schedule to its end."""
+    run = tmp_path / "timed"
+    assert _train(small_synth, run, "--iters", "3", "--time-limit", "1e-9", "--optimizer", "sgd") == 0
+    ckpt, _ = _weights(run)
+    assert ckpt["step"] == 1 and ckpt["run"]["total_steps"] == 3
+    assert (run / "step_0000001.pt").is_file()
+    assert "time limit" in capsys.readouterr().err
+    assert _train(small_synth, run, "--iters", "3", "--resume") == 0
+    assert _weights(run)[0]["step"] == 3
+    for bad in ("0", "-1", "nan"):
+        assert _train(small_synth, tmp_path / f"bad{bad}", "--iters", "2", "--time-limit", bad) == 2
+    assert "--time-limit" in capsys.readouterr().err
+
+
+def test_timeboxed_script_renders_resumes_stops_and_slims(trained_run, tmp_path):
+    """scripts/timeboxed_train.sh: renders the scenes once (in 2 processes), seeds the run from
+    START, stops at its time limit and leaves a float16 copy that continues; bad usage exits 2."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "scripts" / "timeboxed_train.sh"
+    env = {**os.environ, "PRESET": "tiny", "START": str(trained_run / "last.pt"), "COUNT": "2", "SEED": "3",
+           "WORKERS": "2", "ITERS": "8", "DATA": str(tmp_path / "data"), "RUN": str(tmp_path / "run"),
+           "PYTHON": sys.executable}
+    for expected_step in (3, 4):  # the start is at step 2; each call makes one step within 1e-9 min
+        proc = subprocess.run(["bash", str(script), str(tmp_path / "out"), "1e-9", "--device", "cpu", "--threads", "1"],
+                              env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert "time limit" in proc.stderr
+        slim = torch.load(tmp_path / "out" / "last.fp16.pt", map_location="cpu", weights_only=False)
+        assert slim["step"] == expected_step and slim["optimizer"] is None
+        assert slim["run"]["total_steps"] == 8
+        if expected_step == 3:
+            rendered = (tmp_path / "data" / "synth.json").stat().st_mtime_ns
+    assert (tmp_path / "data" / "synth.json").stat().st_mtime_ns == rendered  # not rendered again
+    assert sorted(p.name for p in (tmp_path / "data" / "training" / "image_2").iterdir()) == ["000000.png", "000001.png"]
+    bad = subprocess.run(["bash", str(script), str(tmp_path / "out")], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.strip().startswith("usage:")

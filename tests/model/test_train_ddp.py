@@ -31,10 +31,11 @@ T.TrainingObjective.__init__ = record
 
 data, out, mode = sys.argv[1], sys.argv[2], sys.argv[3]
 torch.set_num_threads(1)
-if mode == "cli":
+if mode in ("cli", "timed"):
     from stereo_rcnn.cli import main
+    timed = ["--time-limit", "1e-9"] if mode == "timed" else []
     assert main(["train", "--data", data, "--preset", "tiny", "--out", out, "--iters", "3", "--train-split", "all",
-                 "--log-every", "1", "--threads", "1", "--device", "cpu"]) == 0
+                 "--log-every", "1", "--threads", "1", "--device", "cpu", *timed]) == 0
 else:  # the same global batch of 2 pairs: 2 ranks x 1 or 1 process x 2
     from model.config import get_preset, replace
     # every anchor and RoI sampled (no random subset) and SGD: the update is the batch's gradient
@@ -102,3 +103,15 @@ def test_two_ranks_make_the_update_of_one_process_with_both_pairs(tmp_path):
     # the same update up to float summation order (a summed instead of averaged gradient: 100 %)
     rel = float((update_two - update_one).norm() / update_one.norm())
     assert rel < 1e-3, rel
+
+
+def test_a_time_limit_stops_every_rank_at_the_same_step(tmp_path):
+    """Rank 0's clock decides for all: both ranks leave after step 1 (none waits for the other in
+    an all-reduce), with the same weights, and rank 0 writes a resumable last.pt."""
+    data = _dataset(tmp_path / "synth", 4)
+    out = tmp_path / "run"
+    _run(tmp_path, [str(data), str(out), "timed"], ranks=2)
+    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    assert ckpt["step"] == 1 and ckpt["run"]["total_steps"] == 3
+    r0, r1 = (torch.load(out / f"rank{r}.pt")["end"] for r in (0, 1))
+    assert all(torch.equal(r0[k], r1[k]) for k in r0)
