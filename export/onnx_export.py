@@ -31,7 +31,8 @@ from model.predict import load_checkpoint
 from model.stereo_rcnn import StereoRCNN
 
 # bump when the graph layout or the metadata written here changes
-EXPORTER_VERSION = "3"  # 2: the keypoint_score output; 3: each RoI pooled on its own level only
+EXPORTER_VERSION = "4"  # 2: the keypoint_score output; 3: each RoI pooled on its own level only;
+# 4: the official architecture's RoIs too (its graph was the only one still pooling on every level)
 INPUT_NAMES = ("left", "right")
 METADATA_PREFIX = "stereo_rcnn."
 # the example pair traced by torch.export: any size works (H, W are dynamic); KITTI at 0.5
