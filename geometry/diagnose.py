@@ -247,7 +247,8 @@ def format_output_errors(errors: dict) -> list[str]:
                      f"{num(row['constant_median_abs_error_m'], '.3f')} m | {num(row['correlation'], '.2f')} |")
     vp = errors["viewpoint"]
     lines.append(f"| viewpoint alpha | {num(vp['median_abs_error_rad'], '.3f')} rad | - | "
-                 f"within 0.2 rad {num(vp['within_0.2_rad'], '.0%')}, facing the other way {num(vp['flipped'], '.0%')} |")
+                 f"within 0.2 rad {num(vp['within_0.2_rad'], '.0%')}, "
+                 f"facing the other way {num(vp['flipped'], '.0%')} |")
     for name, px in errors["box_edges_median_abs_error_px"].items():
         lines.append(f"| box edge {name} | {num(px, '.2f')} px | - | - |")
     kp = errors["keypoints"]

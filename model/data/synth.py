@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
@@ -939,8 +940,8 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
                      overwrite: bool = False, workers: int = 1) -> dict:
     """Render ``count`` frames into ``out`` (KITTI layout) and return the ``synth.json`` record.
 
-    ``workers`` > 1 renders in that many processes: frame i depends on (seed, i) alone, so the
-    files are the same bytes whatever the number of workers.
+    ``workers`` > 1 renders in that many processes (at most one per usable CPU and frame): frame i
+    depends on (seed, i) alone, so the files are the same bytes whatever the number of workers.
     Raises :class:`SynthError` for a bad count/fraction/workers or a non-empty folder (unless
     ``overwrite`` and it is a synth dataset).
     """
@@ -971,8 +972,9 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
     with ExitStack() as stack:
         if workers > 1:
             # spawn, not fork: the caller may hold threads (torch, OpenCV) that a fork would copy
-            pool = stack.enter_context(ProcessPoolExecutor(min(int(workers), len(indices)),
-                                                           mp_context=multiprocessing.get_context("spawn")))
+            # no more processes than frames or usable CPUs (each holds a renderer's buffers)
+            processes = min(int(workers), len(indices), len(os.sched_getaffinity(0)))
+            pool = stack.enter_context(ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")))
             results = pool.map(_render_and_write, *args, chunksize=4)
         else:
             results = map(_render_and_write, *args)

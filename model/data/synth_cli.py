@@ -25,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing synth dataset in --out (only one with a synth.json)")
     p.add_argument("--workers", type=int, default=1,
-                   help="render in this many processes (default 1); the files are the same for any number")
+                   help="render in this many processes (default 1; at most one per CPU); "
+                        "the files are the same for any number")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -123,7 +123,8 @@ def test_false_positives_stay_in_every_variant(dataset):
 def test_output_errors_measure_each_head_against_the_truth_and_a_constant():
     n = 4
     truth = Detections(scores=np.ones(n), labels=np.ones(n, dtype=np.int64),
-                       boxes_left=np.tile([100.0, 50, 200, 120], (n, 1)), boxes_right=np.tile([90.0, 50, 190, 120], (n, 1)),
+                       boxes_left=np.tile([100.0, 50, 200, 120], (n, 1)),
+                       boxes_right=np.tile([90.0, 50, 190, 120], (n, 1)),
                        dimensions=np.array([[1.4, 1.5, 3.5], [1.5, 1.6, 3.9], [1.6, 1.7, 4.3], [1.7, 1.8, 4.7]]),
                        alpha=np.array([0.0, 1.0, -1.0, 3.0]), keypoint_u=np.array([150.0, 160, 170, np.nan]),
                        keypoint_corner=np.array([0, 1, 2, -1]), boundary_u=np.zeros((n, 2)))
@@ -146,7 +147,8 @@ def test_output_errors_measure_each_head_against_the_truth_and_a_constant():
     edges = err["box_edges_median_abs_error_px"]
     assert edges["left x1"] == pytest.approx(1.0) and edges["left x2"] == pytest.approx(2.0) and edges["right x1"] == 0
     kp = err["keypoints"]
-    assert kp["labelled"] == 3 and kp["corner_right"] == pytest.approx(2 / 3) and kp["median_abs_u_error_px"] == pytest.approx(2.0)
+    assert kp["labelled"] == 3 and kp["corner_right"] == pytest.approx(2 / 3)
+    assert kp["median_abs_u_error_px"] == pytest.approx(2.0)
     table = "\n".join(format_output_errors(err))
     assert "| dimension w |" in table and "| keypoint u (right corner: 67% of 3) | 2.00 px |" in table
     empty = output_errors(Detections.empty(), Detections.empty())

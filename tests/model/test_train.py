@@ -278,6 +278,7 @@ def test_timeboxed_script_renders_resumes_stops_and_slims(trained_run, tmp_path)
         if expected_step == 3:
             rendered = (tmp_path / "data" / "synth.json").stat().st_mtime_ns
     assert (tmp_path / "data" / "synth.json").stat().st_mtime_ns == rendered  # not rendered again
-    assert sorted(p.name for p in (tmp_path / "data" / "training" / "image_2").iterdir()) == ["000000.png", "000001.png"]
+    images = tmp_path / "data" / "training" / "image_2"
+    assert sorted(p.name for p in images.iterdir()) == ["000000.png", "000001.png"]
     bad = subprocess.run(["bash", str(script), str(tmp_path / "out")], env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.strip().startswith("usage:")
