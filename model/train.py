@@ -312,7 +312,7 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
           progress: bool = True, cache_images: bool = False, precision: str | None = None,
           time_limit_min: float | None = None) -> dict:
     """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
-    "it_per_s"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
+    "it_per_s", "stopped"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
     ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint.
     ``cache_images`` keeps the decoded training images in memory (small datasets only).
     ``precision``: ``fp32`` or ``bf16`` (see :mod:`model.precision`; default fp32, on resume the

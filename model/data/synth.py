@@ -971,10 +971,11 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
     args = ([out] * len(indices), [int(seed)] * len(indices), indices, [settings] * len(indices))
     with ExitStack() as stack:
         if workers > 1:
-            # spawn, not fork: the caller may hold threads (torch, OpenCV) that a fork would copy
-            # no more processes than frames or usable CPUs (each holds a renderer's buffers)
+            # no more processes than frames or usable CPUs (each holds a renderer's buffers); spawn,
+            # not fork: the caller may hold threads (torch, OpenCV) that a fork would copy
             processes = min(int(workers), len(indices), len(os.sched_getaffinity(0)))
-            pool = stack.enter_context(ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")))
+            spawn = multiprocessing.get_context("spawn")
+            pool = stack.enter_context(ProcessPoolExecutor(processes, mp_context=spawn))
             results = pool.map(_render_and_write, *args, chunksize=4)
         else:
             results = map(_render_and_write, *args)

@@ -123,7 +123,7 @@ def release_roi_align(feat: Tensor, boxes: Tensor, pooled: int, scale) -> Tensor
 def pyramid_roi_align(feats: list[Tensor], boxes: Tensor, image_height, pooled: int) -> Tensor:
     """Pool (K, 4) boxes of image 0 on P2..P5, each box on its own :func:`roi_levels` level only:
     the boxes are split by level (``nonzero``: ONNX ``NonZero`` + ``Gather``; a level may have
-    none), pooled level by level and put back in their order. The same numbers as pooling every
+    none), pooled level by level and written into their rows. The same numbers as pooling every
     box on every level and keeping one by a one-hot weight, at a quarter of the work.
     Returns (K, C, P, P)."""
     levels = roi_levels(boxes)
