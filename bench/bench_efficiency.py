@@ -198,20 +198,26 @@ def time_network(model_path: Path, feed: dict[str, np.ndarray], threads: int, re
     return common.percentiles(times) | {"min": float(min(times))}
 
 
-def profile_network(model_path: Path, feed: dict[str, np.ndarray], threads: int, runs: int = 3) -> dict:
-    """Node time per op type (ms per run) from onnxruntime's profiler."""
+def profile_network(model_path: Path, feed: dict[str, np.ndarray] | list[dict[str, np.ndarray]], threads: int,
+                    runs: int = 3) -> dict:
+    """Node time per op type (ms per run) from onnxruntime's profiler. ``feed``: one input, or a
+    list of inputs that a run goes through in turn (e.g. pairs of several sizes)."""
+    feeds = feed if isinstance(feed, list) else [feed]
     with tempfile.TemporaryDirectory() as tmp:
         sess = _session(model_path, threads, profile_prefix=str(Path(tmp) / "ort"))
-        sess.run(None, feed)  # warm-up run is profiled too; dropped below by run index
+        for f in feeds:  # the warm-up pass is profiled too; dropped below by run index
+            sess.run(None, f)
         for _ in range(runs):
-            sess.run(None, feed)
+            for f in feeds:
+                sess.run(None, f)
         events = json.loads(Path(sess.end_profiling()).read_text())
-    runs_seen = [e for e in events if e.get("cat") == "Session" and e.get("name") == "model_run"]
-    if len(runs_seen) > 1:
-        # keep the node events of the runs after the warm-up
-        start = runs_seen[1]["ts"]
+    model_runs = [e for e in events if e.get("cat") == "Session" and e.get("name") == "model_run"]
+    if len(model_runs) > len(feeds):
+        # keep the node events of the runs after the warm-up pass
+        start = model_runs[len(feeds)]["ts"]
         events = [e for e in events if e.get("ts", 0) >= start]
-    n_runs = max(len(runs_seen) - 1, 1)
+        model_runs = model_runs[len(feeds):]
+    n_runs = max(len(model_runs) // len(feeds), 1)
     per_op: dict[str, float] = defaultdict(float)
     count: dict[str, int] = defaultdict(int)
     for e in events:
@@ -222,7 +228,7 @@ def profile_network(model_path: Path, feed: dict[str, np.ndarray], threads: int,
         count[op] += 1
     total = sum(per_op.values())
     ranked = sorted(per_op.items(), key=lambda kv: -kv[1])
-    model_ms = [e["dur"] / 1e3 for e in runs_seen[1:]] or [e["dur"] / 1e3 for e in runs_seen]
+    model_ms = [e["dur"] / 1e3 for e in model_runs]
     return {"runs": n_runs, "model_run_ms_median": float(np.median(model_ms)) if model_ms else None,
             "node_ms_per_run": total,
             "by_op_type": [{"op": op, "ms": ms, "share": ms / total if total else 0.0,

@@ -20,9 +20,6 @@ import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 common.pin_threads(common.threads_from_argv())
 
 import argparse  # noqa: E402
-import collections  # noqa: E402
-import json  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -74,25 +71,11 @@ def time_networks(detectors: dict, feeds: list[dict], rounds: int) -> dict:
 
 
 def op_profile(model: Path, threads: int, feeds: list[dict]) -> dict[str, float]:
-    """Share of node time per operator type (onnxruntime's profiler), in percent."""
-    import onnxruntime as ort
+    """Share of node time per operator type (onnxruntime's profiler, one pass over ``feeds`` after a
+    warm-up pass), in percent."""
+    from bench_efficiency import profile_network
 
-    from service.backends.onnxruntime import session_options
-
-    so = session_options(threads, 1)
-    so.enable_profiling = True
-    with tempfile.TemporaryDirectory() as tmp:
-        so.profile_file_prefix = str(Path(tmp) / "profile")
-        session = ort.InferenceSession(str(model), so, providers=["CPUExecutionProvider"])
-        for f in feeds:
-            session.run(None, f)
-        events = json.loads(Path(session.end_profiling()).read_text())
-    per_op: collections.Counter = collections.Counter()
-    for e in events:
-        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
-            per_op[e["args"]["op_name"]] += e["dur"]
-    total = sum(per_op.values()) or 1
-    return {op: 100.0 * us / total for op, us in per_op.most_common()}
+    return {r["op"]: 100.0 * r["share"] for r in profile_network(model, feeds, threads, runs=1)["by_op_type"]}
 
 
 def markdown(res: dict) -> str:

@@ -184,3 +184,14 @@ def test_compare_networks_alternates_and_counts_every_run(tmp_path):
     res = bench_efficiency.compare_networks(path, path, feeds, threads=1, repeats=3)
     assert res["baseline_ms"]["n"] == res["other_ms"]["n"] == 6
     assert res["speedup"] == pytest.approx(res["baseline_ms"]["p50"] / res["other_ms"]["p50"])
+
+
+def test_profile_over_several_inputs_counts_passes_after_the_warm_up(tmp_path):
+    path = _flop_graph(tmp_path / "g.onnx")
+    rng = np.random.default_rng(2)
+    feeds = [{"x": rng.uniform(0, 255, (1, 3, s, s)).astype(np.float32)} for s in (32, 48)]
+    prof = bench_efficiency.profile_network(path, feeds, threads=1, runs=2)
+    assert prof["runs"] == 2
+    assert sum(r["share"] for r in prof["by_op_type"]) == pytest.approx(1.0)
+    conv = next(r for r in prof["by_op_type"] if r["op"] == "Conv")
+    assert conv["calls_per_run"] == pytest.approx(2.0)  # one Conv per input, two inputs per pass
