@@ -58,6 +58,7 @@ def _conv_of_norm(norm_name: str) -> str:
 
 
 def _consumers(graph: onnx.GraphProto) -> dict[str, list[onnx.NodeProto]]:
+    """Value name -> the nodes that read it (a Conv's weight -> that Conv, an output -> the next nodes)."""
     out: dict[str, list[onnx.NodeProto]] = {}
     for node in graph.node:
         for name in node.input:
@@ -65,11 +66,12 @@ def _consumers(graph: onnx.GraphProto) -> dict[str, list[onnx.NodeProto]]:
     return out
 
 
-def _norm_affine(graph: onnx.GraphProto, consumers: dict[str, list[onnx.NodeProto]],
-                 values: dict[str, np.ndarray], conv_weight: str) -> tuple[np.ndarray, np.ndarray]:
+def _norm_affine(consumers: dict[str, list[onnx.NodeProto]], values: dict[str, np.ndarray],
+                 conv_weight: str) -> tuple[np.ndarray, np.ndarray]:
     """(gamma, beta) of the GroupNorm after the Conv whose weight is ``conv_weight``:
     Conv -> Reshape -> InstanceNormalization -> Reshape -> Mul(gamma) -> Add(beta)."""
-    convs = [n for n in graph.node if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] == conv_weight]
+    convs = [n for n in consumers.get(conv_weight, []) if n.op_type == "Conv" and len(n.input) > 1
+             and n.input[1] == conv_weight]
     if len(convs) != 1:
         raise RebuildError(f"{len(convs)} Conv nodes use {conv_weight}")
     out, chain = convs[0].output[0], []
@@ -112,7 +114,7 @@ def checkpoint_from_onnx(path: str | Path) -> tuple[StereoRCNN, StereoRCNNConfig
             state[name] = values[PARAM_PREFIX + name]
     for norm_name, module in model.named_modules():
         if isinstance(module, nn.GroupNorm) and module.affine:
-            gamma, beta = _norm_affine(proto.graph, consumers, values, PARAM_PREFIX + _conv_of_norm(norm_name) + ".weight")
+            gamma, beta = _norm_affine(consumers, values, PARAM_PREFIX + _conv_of_norm(norm_name) + ".weight")
             state[f"{norm_name}.weight"], state[f"{norm_name}.bias"] = gamma, beta
     # buffers the config determines (e.g. the pixel mean) are not weights: the fresh model's values stay
     parameters = dict(model.named_parameters())

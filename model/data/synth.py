@@ -65,6 +65,7 @@ import shutil
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -968,7 +969,7 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
     stats = {"Car": 0, "Van": 0, "DontCare": 0, "objects": 0, "frames_with_brightness_diff": 0,
              "truncated_labels": 0, "occluded_labels": 0}
     indices = range(int(count))
-    args = ([out] * len(indices), [int(seed)] * len(indices), indices, [settings] * len(indices))
+    render = partial(_render_and_write, out, int(seed), settings=settings)
     with ExitStack() as stack:
         if workers > 1:
             # no more processes than frames or usable CPUs (each holds a renderer's buffers); spawn,
@@ -976,9 +977,9 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
             processes = min(int(workers), len(indices), len(os.sched_getaffinity(0)))
             spawn = multiprocessing.get_context("spawn")
             pool = stack.enter_context(ProcessPoolExecutor(processes, mp_context=spawn))
-            results = pool.map(_render_and_write, *args, chunksize=4)
+            results = pool.map(render, indices, chunksize=4)
         else:
-            results = map(_render_and_write, *args)
+            results = map(render, indices)
         for labels, num_objects, brightness_diff in tqdm(results, total=len(indices), desc="synth", unit="frame",
                                                         disable=not progress):
             stats["objects"] += num_objects
