@@ -64,6 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="stereo pairs per iteration and GPU")
     p.add_argument("--optimizer", choices=("sgd", "adamw"), default=None, help="default: preset's")
     p.add_argument("--no-flip", action="store_true", help="disable stereo flip augmentation")
+    p.add_argument("--input-scale", type=float, default=None, metavar="S",
+                   help="resize factor of the images (presets with an input_scale; with --resume: "
+                        "fine-tune the weights at another scale)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
@@ -84,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
                     device=args.device, backbone_weights=args.backbone_weights, val_every=args.val_every,
                     train_split=args.train_split, val_split=args.val_split, val_limit=args.val_limit,
                     lr=args.lr, batch_size=args.batch_size, optimizer=args.optimizer, flip=not args.no_flip,
-                    num_workers=args.workers, seed=args.seed, checkpoint_every=args.checkpoint_every,
+                    input_scale=args.input_scale, num_workers=args.workers, seed=args.seed,
+                    checkpoint_every=args.checkpoint_every,
                     log_every=args.log_every, precision=args.precision, time_limit_min=args.time_limit)
     if summary.get("rank", 0) == 0:
         print(f"train: {summary['step']} iterations, last loss {summary['loss']:.4f} -> {summary['checkpoint']}")
@@ -266,13 +270,22 @@ def _headline(metrics: dict) -> dict:
         return {}
 
 
+def _check_input_scale(cfg: StereoRCNNConfig, input_scale: float | None) -> None:
+    if input_scale is not None and cfg.input_scale is None:
+        raise TrainError(f"--input-scale: preset {cfg.name!r} resizes to a short side of {cfg.short_side} px, "
+                         "not by a scale")
+
+
 def resume_settings(ckpt: dict, where: Path, *, preset: str | StereoRCNNConfig, lr: float | None,
                     batch_size: int | None, optimizer: str | None, flip: bool, precision: str | None,
-                    backbone_weights: str | Path | None) -> tuple[StereoRCNNConfig, str, dict]:
+                    backbone_weights: str | Path | None, input_scale: float | None = None
+                    ) -> tuple[StereoRCNNConfig, str, dict]:
     """The config and precision a resumed run trains with, and what changed ``{name: [old, new]}``.
 
     Honoured: ``lr`` (the schedule's base), ``flip=False``, ``precision`` (master weights are
-    float32 either way). Refused (:class:`TrainError`): another preset, another batch size (the
+    float32 either way), ``input_scale`` (the same layers see the images larger or smaller: a
+    fine-tune at another resolution; the checkpoint then records the new scale). Refused
+    (:class:`TrainError`): another preset, another batch size (the
     stored step and epoch would count other iterations), another optimizer (its moments do not
     carry over), ``backbone_weights`` (they would overwrite the trained backbone)."""
     cfg = config_from_dict(ckpt["config"])
@@ -292,6 +305,9 @@ def resume_settings(ckpt: dict, where: Path, *, preset: str | StereoRCNNConfig, 
         changes["lr"] = [cfg.lr, lr]
     if not flip and cfg.flip:
         changes["flip"] = [True, False]
+    _check_input_scale(cfg, input_scale)
+    if input_scale is not None and input_scale != cfg.input_scale:
+        changes["input_scale"] = [cfg.input_scale, input_scale]
     if changes:
         cfg = replace(cfg, **{k: v[1] for k, v in changes.items()})
     # checkpoints written before --precision existed trained in float32
@@ -308,12 +324,14 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
           train_split: str | Path | None = "train", val_split: str | Path | None = "val",
           val_limit: int | None = None, val_align: bool = False, lr: float | None = None,
           batch_size: int | None = None, optimizer: str | None = None, flip: bool = True,
-          num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200, log_every: int = 10,
+          input_scale: float | None = None, num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200,
+          log_every: int = 10,
           progress: bool = True, cache_images: bool = False, precision: str | None = None,
           time_limit_min: float | None = None) -> dict:
     """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
     "it_per_s", "stopped"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
     ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint.
+    ``input_scale`` replaces the preset's (or the checkpoint's) resize factor.
     ``cache_images`` keeps the decoded training images in memory (small datasets only).
     ``precision``: ``fp32`` or ``bf16`` (see :mod:`model.precision`; default fp32, on resume the
     checkpoint's). On ``resume`` see :func:`resume_settings` for which options may change;
@@ -325,6 +343,8 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
         check_precision(precision)
     if time_limit_min is not None and not (math.isfinite(time_limit_min) and time_limit_min > 0):
         raise TrainError(f"--time-limit must be a positive number of minutes, got {time_limit_min}")
+    if input_scale is not None and not (math.isfinite(input_scale) and 0.1 <= input_scale <= 4.0):
+        raise TrainError(f"--input-scale must lie in [0.1, 4], got {input_scale}")
     rank, world, local_rank = _distributed()
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -344,13 +364,16 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
         ckpt = torch.load(last_path, map_location="cpu", weights_only=False)
         cfg, precision, resume_changes = resume_settings(
             ckpt, last_path, preset=preset, lr=lr, batch_size=batch_size, optimizer=optimizer, flip=flip,
-            precision=precision, backbone_weights=backbone_weights)
+            precision=precision, backbone_weights=backbone_weights, input_scale=input_scale)
     else:
         precision = precision or "fp32"
         cfg = get_preset(preset) if isinstance(preset, str) else preset
         changes = {k: v for k, v in (("lr", lr), ("batch_size", batch_size), ("optimizer", optimizer)) if v is not None}
         if not flip:
             changes["flip"] = False
+        _check_input_scale(cfg, input_scale)
+        if input_scale is not None:
+            changes["input_scale"] = input_scale
         if changes:
             cfg = replace(cfg, **changes)
     if cfg.batch_size < 1 or (iters is not None and iters < 1) or (epochs is not None and epochs < 1):

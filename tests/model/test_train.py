@@ -112,6 +112,31 @@ def test_resume_honours_lr_precision_and_a_longer_schedule(small_synth, tmp_path
     assert _weights(run)[0]["run"]["precision"] == "bf16"
 
 
+def test_input_scale_for_a_new_run_and_a_fine_tune_at_another_scale(small_synth, tmp_path, capsys):
+    """`--input-scale` replaces the preset's resize factor; on --resume it is honoured (a fine-tune
+    at another resolution), logged as a change and recorded in the checkpoint; a preset that
+    resizes to a short side and out-of-range values are refused in one line."""
+    run = tmp_path / "r"
+    assert _train(small_synth, run, "--iters", "1", "--input-scale", "0.4") == 0
+    assert _weights(run)[0]["config"]["input_scale"] == 0.4
+    capsys.readouterr()
+    assert _train(small_synth, run, "--iters", "2", "--resume", "--input-scale", "0.6") == 0
+    assert "input_scale 0.4 -> 0.6" in capsys.readouterr().err
+    ckpt, _ = _weights(run)
+    assert ckpt["step"] == 2 and ckpt["config"]["input_scale"] == 0.6
+    lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [x["changes"] for x in lines if x["type"] == "resume"] == [
+        {"input_scale": [0.4, 0.6], "total_steps": [1, 2]}]
+    before = (run / "last.pt").read_bytes()
+    for bad in ("0", "nan", "-1", "9"):
+        assert _train(small_synth, run, "--iters", "3", "--resume", "--input-scale", bad) == 2
+    assert main(["train", "--data", str(small_synth), "--preset", "paper", "--out", str(tmp_path / "p"),
+                 "--iters", "1", "--input-scale", "0.5", "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 5 and all(e.startswith("stereo-rcnn train: error: --input-scale") for e in err), err
+    assert (run / "last.pt").read_bytes() == before
+
+
 def test_resume_refuses_what_it_cannot_honour(small_synth, tmp_path, capsys):
     run = tmp_path / "r"
     assert _train(small_synth, run, "--iters", "2") == 0
