@@ -13,7 +13,12 @@ variant, so the AP differences isolate what each group costs on the cars that we
 Variants (``VARIANTS``):
 
 - ``network``: the network alone (no substitution);
-- ``boxes``: left and right 2D boxes;
+- ``boxes``: left and right 2D boxes, the projected 3D boxes (mapped to label-box form by the
+  model's silhouette): what the geometry models, so this row is the geometry's ceiling for boxes;
+- ``label_boxes``: left and right 2D boxes as the network is trained to output them (the label
+  box, and :func:`geometry.silhouette.label_right_box`): what a perfect box head would give. The
+  gap between the two rows is the box model's error (a car's label box is not its projected box
+  shrunk by the mean silhouette), which no box head trained on label boxes can close;
 - ``keypoints``: the perspective keypoint (u and corner) and the two boundary keypoints;
 - ``dimensions``: h w l;
 - ``viewpoint``: alpha;
@@ -38,7 +43,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from geometry.alignment import AlignmentOptions
-from geometry.boxes3d import wrap_angle
+from geometry.boxes3d import corners_from_boxes, wrap_angle
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.dimension_fit import DimensionFitOptions
@@ -48,18 +53,21 @@ from geometry.kitti_labels import KittiObject, labels_to_arrays
 from geometry.oracle import truth_measurements
 from geometry.pipeline import estimate_objects
 from geometry.records import kitti_objects
-from geometry.silhouette import to_label_boxes
+from geometry.silhouette import label_right_box, to_label_boxes
 
 MATCH_IOU = 0.5
-# variant -> Detections fields taken from the ground truth
+# variant -> Detections fields taken from the ground truth ("label_boxes": from the labels' own
+# boxes, the training targets, instead of the projected 3D boxes)
+_BOXES = ("boxes_left", "boxes_right")
 VARIANTS: dict[str, tuple[str, ...]] = {
     "network": (),
-    "boxes": ("boxes_left", "boxes_right"),
+    "boxes": _BOXES,
+    "label_boxes": _BOXES,
     "keypoints": ("keypoint_u", "keypoint_corner", "boundary_u"),
     "dimensions": ("dimensions",),
     "viewpoint": ("alpha",),
 }
-VARIANTS["all"] = tuple(f for fields in VARIANTS.values() for f in fields)
+VARIANTS["all"] = tuple(dict.fromkeys(f for fields in VARIANTS.values() for f in fields))
 
 
 def match_to_labels(boxes: np.ndarray, scores: np.ndarray, gt_boxes: np.ndarray,
@@ -98,6 +106,16 @@ def substitute(dets: Detections, truth: Detections, match: np.ndarray, names: tu
     return replace(dets, **changes)
 
 
+def label_box_truth(arr: dict[str, np.ndarray], cars: np.ndarray, stereo: RectifiedStereo,
+                    image_size: tuple[int, int], truth: Detections) -> Detections:
+    """``truth`` with the boxes the network is trained on: each Car's label box, and its right
+    box by :func:`label_right_box` (the edges moved by the extreme corners' disparities)."""
+    bbox = arr["bbox"][cars].astype(np.float64)
+    corners = corners_from_boxes(arr["location"][cars], arr["dimensions"][cars], arr["rotation_y"][cars])
+    u_left, u_right = stereo.project_left(corners)[..., 0], stereo.project_right(corners)[..., 0]
+    return replace(truth, boxes_left=bbox, boxes_right=label_right_box(bbox, u_left, u_right, image_size[0]))
+
+
 @dataclass
 class DiagnoseAccumulator:
     """Collects per-frame results of every variant; :meth:`summary` scores them."""
@@ -130,6 +148,7 @@ class DiagnoseAccumulator:
             # so the substituted boxes give the geometry exactly the projected 3D boxes
             truth = replace(truth, boxes_left=to_label_boxes(truth.boxes_left, truth.labels, self.silhouette),
                             boxes_right=to_label_boxes(truth.boxes_right, truth.labels, self.silhouette))
+        label_truth = label_box_truth(arr, cars, stereo, image_size, truth) if truth is not None else None
         gt_box7 = (np.concatenate([arr["location"], arr["dimensions"], arr["rotation_y"][:, None]], axis=1)[cars]
                    if cars.size else np.zeros((0, 7)))
         self.gt_frames.append(list(labels))
@@ -139,7 +158,8 @@ class DiagnoseAccumulator:
             rows = np.flatnonzero(match >= 0)
             self.pairs.append((dets[rows], truth[match[rows]]))
         for variant, names in VARIANTS.items():
-            d = substitute(dets, truth, match, names) if truth is not None else dets
+            source = label_truth if variant == "label_boxes" else truth
+            d = substitute(dets, source, match, names) if truth is not None else dets
             # substituted dimensions are the truth: the width/length refit (stage 3b) would only
             # pull them towards what the network's boxes say
             fit = DimensionFitOptions(enabled="dimensions" not in names)
@@ -226,7 +246,8 @@ def format_summary(summary: dict) -> str:
         return " / ".join("-" if x is None else f"{x:.1f}" for x in v)
 
     for name, row in summary["variants"].items():
-        label = {"network": "nothing (network alone)", "all": "all groups"}.get(name, name)
+        label = {"network": "nothing (network alone)", "all": "all groups", "boxes": "boxes (projected 3D boxes)",
+                 "label_boxes": "boxes (the training targets)"}.get(name, name)
         iou = "-" if row["mean_iou3d_matched"] is None else f"{row['mean_iou3d_matched']:.3f}"
         lines.append(f"| {label} | {trio(row['ap3d_0.7_r40'])} | {trio(row['ap3d_0.5_r40'])} | "
                      f"{trio(row['ap_bev_0.5_r40'])} | {iou} |")

@@ -7,13 +7,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from geometry.boxes3d import corners_from_boxes
 from geometry.dataset import KittiFolder
 from geometry.detections import Detections
-from geometry.diagnose import (VARIANTS, DiagnoseAccumulator, format_output_errors, format_summary, match_to_labels,
-                               output_errors, substitute)
+from geometry.diagnose import (VARIANTS, DiagnoseAccumulator, format_output_errors, format_summary, label_box_truth,
+                               match_to_labels, output_errors, substitute)
 from geometry.kitti_eval import evaluate
 from geometry.kitti_labels import labels_to_arrays
 from geometry.oracle import truth_measurements
+from geometry.silhouette import label_right_box
 from model.data.synth import generate_dataset
 
 
@@ -154,3 +156,41 @@ def test_output_errors_measure_each_head_against_the_truth_and_a_constant():
     empty = output_errors(Detections.empty(), Detections.empty())
     assert empty["matched"] == 0 and empty["dimensions"]["l"]["median_abs_error_m"] is None
     assert "| dimension l | - m | - m | - |" in "\n".join(format_output_errors(empty))
+
+
+def test_label_boxes_variant_substitutes_the_training_targets(dataset):
+    """``label_boxes`` gives the matched detections the labels' own boxes (what the box head is
+    trained on: the label box and its right box moved by the extreme corners' disparities), while
+    ``boxes`` gives them the projected 3D boxes; both leave the unmatched ones alone."""
+    acc = DiagnoseAccumulator(("Car",), align=False)
+    frames = list(_frames(dataset))
+    for labels, stereo, left, right, truth in frames:
+        acc.add_frame(truth, labels, stereo, left, right)
+
+    def on_a_label_box(variant: str) -> tuple[int, int]:
+        """(result objects whose 2D box is some Car label's box, result objects)"""
+        hits = total = 0
+        for k, (labels, *_rest) in enumerate(frames):
+            arr = labels_to_arrays(labels)
+            cars = arr["bbox"][arr["type"] == "Car"]
+            boxes = np.array([o.bbox for o in acc.pred_frames[variant][k]]).reshape(-1, 4)
+            hits += int(np.sum(np.any(np.all(np.abs(boxes[:, None] - cars[None]) < 1e-3, axis=2), axis=1)))
+            total += len(boxes)
+        return hits, total
+
+    hits, total = on_a_label_box("label_boxes")
+    assert total > 5 and hits >= total - 2  # a truncated car's projected box may miss its label
+    # the projected boxes are larger than the synthetic bodies' label boxes
+    assert on_a_label_box("boxes")[0] < hits // 2
+    # the right target of one car, by its definition
+    labels, stereo, left, right, truth = frames[0]
+    arr = labels_to_arrays(labels)
+    cars = np.flatnonzero(arr["type"] == "Car")
+    size = (left.shape[1], left.shape[0])
+    lt = label_box_truth(arr, cars, stereo, size, truth_measurements(arr, cars, stereo, size))
+    c = corners_from_boxes(arr["location"][cars], arr["dimensions"][cars], arr["rotation_y"][cars])
+    want = label_right_box(arr["bbox"][cars], stereo.project_left(c)[..., 0], stereo.project_right(c)[..., 0],
+                           left.shape[1])
+    np.testing.assert_allclose(lt.boxes_right, want)
+    assert 0 < float(np.median(lt.boxes_left[:, 0] - lt.boxes_right[:, 0]))  # a positive disparity
+
