@@ -7,7 +7,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geometry.boxes3d import corners_from_boxes
 from geometry.dataset import KittiFolder
 from geometry.detections import Detections
 from geometry.diagnose import (VARIANTS, DiagnoseAccumulator, format_output_errors, format_summary, label_box_truth,
@@ -15,7 +14,6 @@ from geometry.diagnose import (VARIANTS, DiagnoseAccumulator, format_output_erro
 from geometry.kitti_eval import evaluate
 from geometry.kitti_labels import labels_to_arrays
 from geometry.oracle import truth_measurements
-from geometry.silhouette import label_right_box
 from model.data.synth import generate_dataset
 
 
@@ -182,15 +180,20 @@ def test_label_boxes_variant_substitutes_the_training_targets(dataset):
     assert total > 5 and hits >= total - 2  # a truncated car's projected box may miss its label
     # the projected boxes are larger than the synthetic bodies' label boxes
     assert on_a_label_box("boxes")[0] < hits // 2
-    # the right target of one car, by its definition
-    labels, stereo, left, right, truth = frames[0]
-    arr = labels_to_arrays(labels)
-    cars = np.flatnonzero(arr["type"] == "Car")
-    size = (left.shape[1], left.shape[0])
-    lt = label_box_truth(arr, cars, stereo, size, truth_measurements(arr, cars, stereo, size))
-    c = corners_from_boxes(arr["location"][cars], arr["dimensions"][cars], arr["rotation_y"][cars])
-    want = label_right_box(arr["bbox"][cars], stereo.project_left(c)[..., 0], stereo.project_right(c)[..., 0],
-                           left.shape[1])
-    np.testing.assert_allclose(lt.boxes_right, want)
-    assert 0 < float(np.median(lt.boxes_left[:, 0] - lt.boxes_right[:, 0]))  # a positive disparity
+    # the substituted boxes are the training targets themselves (model.targets, what train uses)
+    from model.targets import frame_targets
+
+    compared = 0
+    for labels, stereo, left, right, truth in frames:
+        arr = labels_to_arrays(labels)
+        cars = np.flatnonzero(arr["type"] == "Car")
+        size = (left.shape[1], left.shape[0])
+        lt = label_box_truth(arr, cars, stereo, size, truth_measurements(arr, cars, stereo, size))
+        targets = frame_targets(labels, stereo, size)
+        for i in range(len(cars)):
+            same = np.flatnonzero(np.all(np.abs(targets["boxes_left"] - lt.boxes_left[i]) < 1e-3, axis=1))
+            if same.size:
+                np.testing.assert_allclose(lt.boxes_right[i], targets["boxes_right"][same[0]], atol=1e-3)
+                compared += 1
+    assert compared >= 5
 
