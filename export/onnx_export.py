@@ -189,6 +189,10 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | No
     if silhouette_data is not None:
         silhouette, counts = fit_box_silhouette_folder(silhouette_data, silhouette_split, cfg.classes)
         cfg = config_replace(cfg, box_silhouette=tuple(tuple(float(v) for v in row) for row in silhouette))
+        if model.roi_heads.maps_to_label_boxes:
+            # a projected-box model narrows its outputs by the silhouette inside the graph: the
+            # graph and the metadata must hold the same one for the geometry to invert it exactly
+            model.roi_heads.label_silhouette.copy_(torch.as_tensor(silhouette, dtype=torch.float32))
         fitted = {c: {"fractions": [float(v) for v in row], "labels": int(n)}
                   for c, row, n in zip(cfg.classes, silhouette, counts)}
     training = {"epoch": ckpt.get("epoch"), "step": ckpt.get("step"), "metrics": ckpt.get("metrics") or {}}

@@ -15,10 +15,12 @@ Variants (``VARIANTS``):
 - ``network``: the network alone (no substitution);
 - ``boxes``: left and right 2D boxes, the projected 3D boxes (mapped to label-box form by the
   model's silhouette): what the geometry models, so this row is the geometry's ceiling for boxes;
-- ``label_boxes``: left and right 2D boxes as the network is trained to output them (the label
-  box, and :func:`geometry.silhouette.label_right_box`): what a perfect box head would give. The
-  gap between the two rows is the box model's error (a car's label box is not its projected box
-  shrunk by the mean silhouette), which no box head trained on label boxes can close;
+- ``label_boxes``: left and right 2D boxes as the annotation gives them (the label box, and
+  :func:`geometry.silhouette.label_right_box`): what a perfect box head trained on label boxes
+  (config ``box_target="label"``) would give. The gap between the two rows is the box model's
+  error (a car's label box is not its projected box shrunk by the mean silhouette), which no box
+  head trained on label boxes can close; a head trained on projected boxes
+  (``box_target="projected"``) has the ``boxes`` row as its ceiling;
 - ``keypoints``: the perspective keypoint (u and corner) and the two boundary keypoints;
 - ``dimensions``: h w l;
 - ``viewpoint``: alpha;
@@ -57,7 +59,7 @@ from geometry.silhouette import label_right_box, to_label_boxes
 
 MATCH_IOU = 0.5
 # variant -> Detections fields taken from the ground truth ("label_boxes": from the labels' own
-# boxes, the training targets, instead of the projected 3D boxes)
+# boxes, the targets of a label-box head, instead of the projected 3D boxes)
 _BOXES = ("boxes_left", "boxes_right")
 VARIANTS: dict[str, tuple[str, ...]] = {
     "network": (),
@@ -247,7 +249,7 @@ def format_summary(summary: dict) -> str:
 
     for name, row in summary["variants"].items():
         label = {"network": "nothing (network alone)", "all": "all groups", "boxes": "boxes (projected 3D boxes)",
-                 "label_boxes": "boxes (the training targets)"}.get(name, name)
+                 "label_boxes": "boxes (label boxes)"}.get(name, name)
         iou = "-" if row["mean_iou3d_matched"] is None else f"{row['mean_iou3d_matched']:.3f}"
         lines.append(f"| {label} | {trio(row['ap3d_0.7_r40'])} | {trio(row['ap3d_0.5_r40'])} | "
                      f"{trio(row['ap_bev_0.5_r40'])} | {iou} |")

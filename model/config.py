@@ -21,6 +21,9 @@ import numpy as np
 from geometry.input_policy import resize_factor
 
 
+BOX_TARGETS = ("label", "projected")
+
+
 @dataclass(frozen=True)
 class StereoRCNNConfig:
     # --- identity -------------------------------------------------------------------------------
@@ -33,6 +36,13 @@ class StereoRCNNConfig:
     # by which a label box lies inside it (geometry/silhouette.py). ``train`` measures it on the
     # training labels; None (a config that was never trained here) leaves boxes as they are.
     box_silhouette: tuple[tuple[float, float, float, float], ...] | None = None
+    # what the box head regresses (model/targets.py): "label" (the annotated 2D boxes, i.e. the
+    # visible silhouette) or "projected" (the 3D box's projection, clipped to the image: the box the
+    # 3D estimator models, so the network learns the silhouette per car instead of the geometry
+    # assuming the class's median). Either way the model *outputs* label-style boxes: a
+    # "projected" model maps its boxes with ``box_silhouette`` at the end of its postprocess, and the
+    # geometry maps them back exactly, so the output contract does not depend on this field.
+    box_target: str = "label"
 
     # "stereo-rcnn" (this project's network, model/stereo_rcnn.py) or "official" (the released
     # network, model/official/; inference only)
@@ -153,6 +163,8 @@ class StereoRCNNConfig:
                 raise ValueError("box_silhouette needs one (left, top, right, bottom) per class")
             if not all(0.0 <= v <= 0.3 for s in self.box_silhouette for v in s):
                 raise ValueError(f"box_silhouette fractions must lie in [0, 0.3], got {self.box_silhouette}")
+        if self.box_target not in BOX_TARGETS:
+            raise ValueError(f"box_target must be one of {', '.join(BOX_TARGETS)}, got {self.box_target!r}")
         if self.architecture not in ("stereo-rcnn", "official"):
             raise ValueError(f"architecture must be stereo-rcnn or official, got {self.architecture!r}")
         if self.normalization not in ("caffe_bgr", "imagenet_rgb"):
@@ -254,4 +266,4 @@ def _tupleize(value):
     return value
 
 
-__all__ = ["StereoRCNNConfig", "PRESETS", "get_preset", "config_to_dict", "config_from_dict", "replace"]
+__all__ = ["BOX_TARGETS", "StereoRCNNConfig", "PRESETS", "get_preset", "config_to_dict", "config_from_dict", "replace"]

@@ -190,13 +190,18 @@ class StereoRoIHeads(nn.Module):
         batch_size_per_image, positive_fraction: RoI sampling.
         score_thresh, nms_iou, detections_per_image: eval postprocessing (NMS on left boxes).
         ignore_ioa: background RoIs inside ignored regions by more than this are not sampled.
+        label_silhouette: (C, 4) for a box head trained on projected 3D boxes (config
+            ``box_target="projected"``): the postprocess maps its final boxes to label-style boxes
+            with these fractions (:func:`geometry.silhouette.to_label_boxes`), the form every model
+            outputs. None: the boxes are label-style already.
     """
 
     def __init__(self, box_roi_pool: MultiScaleRoIAlign, box_head: StereoBoxHead,
                  keypoint_roi_pool: MultiScaleRoIAlign, keypoint_head: KeypointHead,
                  box_coder: StereoBoxCoder, *, dimension_priors: Tensor, fg_iou: float, bg_iou_lo: float,
                  batch_size_per_image: int, positive_fraction: float, score_thresh: float, nms_iou: float,
-                 detections_per_image: int, ignore_ioa: float, keypoint_bins: int) -> None:
+                 detections_per_image: int, ignore_ioa: float, keypoint_bins: int,
+                 label_silhouette: Tensor | None = None) -> None:
         super().__init__()
         self.box_roi_pool = box_roi_pool
         self.box_head = box_head
@@ -210,6 +215,11 @@ class StereoRoIHeads(nn.Module):
         self.detections_per_image = detections_per_image
         self.ignore_ioa = ignore_ioa
         self.num_bins = keypoint_bins
+        self.maps_to_label_boxes = label_silhouette is not None
+        # not persistent: it comes from the config, and state dicts stay those of label-box models
+        self.register_buffer("label_silhouette", torch.zeros(len(dimension_priors), 4) if label_silhouette is None
+                             else torch.as_tensor(label_silhouette, dtype=torch.float32).reshape(-1, 4),
+                             persistent=False)
 
     @property
     def num_classes(self) -> int:
@@ -370,7 +380,22 @@ class StereoRoIHeads(nn.Module):
             ku, kc, bu, ks = decode_keypoints(kp_logits[start:start + n], det["boxes_left"])
             start += n
             det["keypoint_u"], det["keypoint_corner"], det["boundary_u"], det["keypoint_score"] = ku, kc, bu, ks
+            if self.maps_to_label_boxes:
+                # keypoints were read on the projected boxes the head was trained on; the outputs
+                # are label-style like every model's
+                sil = self.label_silhouette[det["labels"] - 1]
+                det["boxes_left"] = to_label_boxes(det["boxes_left"], sil)
+                det["boxes_right"] = to_label_boxes(det["boxes_right"], sil)
         return results
+
+
+def to_label_boxes(boxes: Tensor, silhouette: Tensor) -> Tensor:
+    """(K, 4) projected boxes and (K, 4) per-row fractions (left, top, right, bottom) -> label-style
+    boxes (torch twin of :func:`geometry.silhouette.to_label_boxes`; tests compare the two)."""
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    return torch.stack([boxes[:, 0] + silhouette[:, 0] * w, boxes[:, 1] + silhouette[:, 1] * h,
+                        boxes[:, 2] - silhouette[:, 2] * w, boxes[:, 3] - silhouette[:, 3] * h], dim=1)
 
 
 def dimension_prior_tensor(priors: tuple[tuple[float, float, float], ...]) -> Tensor:

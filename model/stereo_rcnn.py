@@ -94,6 +94,8 @@ def build_model(cfg: StereoRCNNConfig) -> nn.Module:
         fg_iou=cfg.box_fg_iou, bg_iou_lo=cfg.box_bg_iou_lo, batch_size_per_image=cfg.box_batch_per_image,
         positive_fraction=cfg.box_positive_fraction, score_thresh=cfg.box_score_thresh,
         nms_iou=cfg.box_nms_iou, detections_per_image=cfg.detections_per_image, ignore_ioa=cfg.ignore_ioa,
-        keypoint_bins=2 * cfg.keypoint_roi_size)
+        keypoint_bins=2 * cfg.keypoint_roi_size,
+        label_silhouette=(torch.tensor(cfg.silhouette_array(), dtype=torch.float32)
+                          if cfg.box_target == "projected" else None))
     transform = StereoTransform(cfg.pixel_mean_bgr, cfg.normalization, cfg.pixel_mean_rgb, cfg.pixel_std_rgb)
     return StereoRCNN(transform, backbone, rpn, heads)

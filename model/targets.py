@@ -15,6 +15,10 @@ Rules (documented choices):
   truncated one, whose label box covers only the visible part, the right box covers the same part
   (a full projection would be wider than the left box and give a negative disparity). v is taken
   from the left box (rectified images share rows; the head shares v/h).
+- ``box_target="projected"`` (config ``box_target``) replaces both boxes by the 3D box's projection
+  in each view (the 8 corners' u/v extent, v from the left view), clipped to the image: the box the
+  3D estimator models. Amodal: an occluded car's box covers its hidden part. Only the box targets
+  change; keypoints, boundaries and the ``usable`` rules stay those of the label boxes.
 - Viewpoint per view: ``alpha = ry - arctan2(x_c, z_c)`` with ``(x_c, z_c)`` the location in that
   camera's own frame (its centre from P's last column), so that mirroring the pair maps the
   right view's alpha to ``pi - alpha`` of the new left view exactly.
@@ -49,6 +53,21 @@ def camera_offset(P: np.ndarray) -> np.ndarray:
     fx, cx, fy, cy = P[0, 0], P[0, 2], P[1, 1], P[1, 2]
     tz = P[2, 3]
     return np.array([(P[0, 3] - cx * tz) / fx, (P[1, 3] - cy * tz) / fy, tz])
+
+
+def projected_boxes(uv_left: np.ndarray, uv_right: np.ndarray, width: int, height: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 8, 2) corner projections in the left and right image -> the (N, 4) left and right
+    projected boxes clipped to the image; both take the left view's rows (a rectified pair)."""
+    v1 = np.clip(uv_left[..., 1].min(axis=1), 0, height - 1)
+    v2 = np.clip(uv_left[..., 1].max(axis=1), 0, height - 1)
+
+    def box(uv: np.ndarray) -> np.ndarray:
+        u1 = np.clip(uv[..., 0].min(axis=1), 0, width - 1)
+        u2 = np.clip(uv[..., 0].max(axis=1), 0, width - 1)
+        return np.stack([u1, v1, u2, v2], axis=1)
+
+    return box(uv_left), box(uv_right)
 
 
 def empty_targets() -> dict[str, np.ndarray]:
@@ -97,8 +116,10 @@ def _boundary_keypoints(boxes: np.ndarray, dist: np.ndarray, occ_boxes: np.ndarr
 
 
 def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStereo, image_size: tuple[int, int], *,
-                  classes: tuple[str, ...] = ("Car",), min_height_px: float = 0.0) -> dict[str, np.ndarray]:
+                  classes: tuple[str, ...] = ("Car",), min_height_px: float = 0.0,
+                  box_target: str = "label") -> dict[str, np.ndarray]:
     """Targets of one frame. ``image_size`` = (width, height) pixels of the left (and right) image.
+    ``box_target``: "label" or "projected" (the rules above).
 
     Returns the dict of :mod:`model.structures` for both views (float32 / int64 arrays, original
     pixels); G = 0 when the frame has no usable object (callers skip such frames in training).
@@ -138,8 +159,14 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
     occluder = np.isin(types, OCCLUDER_TYPES) & views["left"]["depth_ok"] & views["right"]["depth_ok"]
     keep = np.flatnonzero(usable)
     cls_index = {c: i + 1 for i, c in enumerate(classes)}
-    out["boxes_left"] = bbox[keep].astype(np.float32)
-    out["boxes_right"] = right[keep].astype(np.float32)
+    if box_target == "projected":
+        box_left, box_right = projected_boxes(views["left"]["uv"][keep], views["right"]["uv"][keep], width, height)
+    elif box_target == "label":
+        box_left, box_right = bbox[keep], right[keep]
+    else:
+        raise ValueError(f"box_target must be 'label' or 'projected', got {box_target!r}")
+    out["boxes_left"] = box_left.astype(np.float32)
+    out["boxes_right"] = box_right.astype(np.float32)
     out["labels"] = np.array([cls_index[t] for t in types[keep]], np.int64)
     out["dimensions"] = hwl[keep].astype(np.float32)
     for name, suffix in (("left", ""), ("right", "_right")):

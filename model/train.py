@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from geometry.silhouette import fit_box_silhouette_folder
 from model.backbone import load_backbone_weights
-from model.config import StereoRCNNConfig, config_from_dict, config_to_dict, get_preset, replace
+from model.config import BOX_TARGETS, StereoRCNNConfig, config_from_dict, config_to_dict, get_preset, replace
 from model.data.kitti import Collate, StereoKittiDataset
 from model.losses import LOSS_NAMES, UncertaintyWeighting
 from model.precision import PRECISIONS, autocast, check_precision, fp32_head_outputs, fp32_losses
@@ -67,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-scale", type=float, default=None, metavar="S",
                    help="resize factor of the images (presets with an input_scale; with --resume: "
                         "fine-tune the weights at another scale)")
+    p.add_argument("--box-target", choices=BOX_TARGETS, default=None,
+                   help="what the box head regresses: label (annotated 2D boxes) or projected (the 3D "
+                        "box's projection); default: preset's; with --resume: fine-tune to the other")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
@@ -87,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
                     device=args.device, backbone_weights=args.backbone_weights, val_every=args.val_every,
                     train_split=args.train_split, val_split=args.val_split, val_limit=args.val_limit,
                     lr=args.lr, batch_size=args.batch_size, optimizer=args.optimizer, flip=not args.no_flip,
-                    input_scale=args.input_scale, num_workers=args.workers, seed=args.seed,
+                    input_scale=args.input_scale, box_target=args.box_target, num_workers=args.workers, seed=args.seed,
                     checkpoint_every=args.checkpoint_every,
                     log_every=args.log_every, precision=args.precision, time_limit_min=args.time_limit)
     if summary.get("rank", 0) == 0:
@@ -278,13 +281,14 @@ def _check_input_scale(cfg: StereoRCNNConfig, input_scale: float | None) -> None
 
 def resume_settings(ckpt: dict, where: Path, *, preset: str | StereoRCNNConfig, lr: float | None,
                     batch_size: int | None, optimizer: str | None, flip: bool, precision: str | None,
-                    backbone_weights: str | Path | None, input_scale: float | None = None
-                    ) -> tuple[StereoRCNNConfig, str, dict]:
+                    backbone_weights: str | Path | None, input_scale: float | None = None,
+                    box_target: str | None = None) -> tuple[StereoRCNNConfig, str, dict]:
     """The config and precision a resumed run trains with, and what changed ``{name: [old, new]}``.
 
     Honoured: ``lr`` (the schedule's base), ``flip=False``, ``precision`` (master weights are
     float32 either way), ``input_scale`` (the same layers see the images larger or smaller: a
-    fine-tune at another resolution; the checkpoint then records the new scale). Refused
+    fine-tune at another resolution; the checkpoint then records the new scale), ``box_target``
+    (the box head's last layer moves to the other targets; the postprocess follows). Refused
     (:class:`TrainError`): another preset, another batch size (the
     stored step and epoch would count other iterations), another optimizer (its moments do not
     carry over), ``backbone_weights`` (they would overwrite the trained backbone)."""
@@ -308,6 +312,8 @@ def resume_settings(ckpt: dict, where: Path, *, preset: str | StereoRCNNConfig, 
     _check_input_scale(cfg, input_scale)
     if input_scale is not None and input_scale != cfg.input_scale:
         changes["input_scale"] = [cfg.input_scale, input_scale]
+    if box_target is not None and box_target != cfg.box_target:
+        changes["box_target"] = [cfg.box_target, box_target]
     if changes:
         cfg = replace(cfg, **{k: v[1] for k, v in changes.items()})
     # checkpoints written before --precision existed trained in float32
@@ -324,14 +330,15 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
           train_split: str | Path | None = "train", val_split: str | Path | None = "val",
           val_limit: int | None = None, val_align: bool = False, lr: float | None = None,
           batch_size: int | None = None, optimizer: str | None = None, flip: bool = True,
-          input_scale: float | None = None, num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200,
+          input_scale: float | None = None, box_target: str | None = None, num_workers: int = 0, seed: int = 0, checkpoint_every: int = 200,
           log_every: int = 10,
           progress: bool = True, cache_images: bool = False, precision: str | None = None,
           time_limit_min: float | None = None) -> dict:
     """Train and return ``{"step", "epoch", "loss", "losses", "metrics", "checkpoint", "rank",
     "it_per_s", "stopped"}``. ``preset`` is a preset name or a config; CLI-style overrides (``lr``,
     ``batch_size``, ``optimizer``, ``flip``) are applied on top and saved in the checkpoint.
-    ``input_scale`` replaces the preset's (or the checkpoint's) resize factor.
+    ``input_scale`` replaces the preset's (or the checkpoint's) resize factor, ``box_target`` its
+    box targets (model/targets.py).
     ``cache_images`` keeps the decoded training images in memory (small datasets only).
     ``precision``: ``fp32`` or ``bf16`` (see :mod:`model.precision`; default fp32, on resume the
     checkpoint's). On ``resume`` see :func:`resume_settings` for which options may change;
@@ -364,11 +371,13 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
         ckpt = torch.load(last_path, map_location="cpu", weights_only=False)
         cfg, precision, resume_changes = resume_settings(
             ckpt, last_path, preset=preset, lr=lr, batch_size=batch_size, optimizer=optimizer, flip=flip,
-            precision=precision, backbone_weights=backbone_weights, input_scale=input_scale)
+            precision=precision, backbone_weights=backbone_weights, input_scale=input_scale,
+            box_target=box_target)
     else:
         precision = precision or "fp32"
         cfg = get_preset(preset) if isinstance(preset, str) else preset
-        changes = {k: v for k, v in (("lr", lr), ("batch_size", batch_size), ("optimizer", optimizer)) if v is not None}
+        changes = {k: v for k, v in (("lr", lr), ("batch_size", batch_size), ("optimizer", optimizer),
+                                     ("box_target", box_target)) if v is not None}
         if not flip:
             changes["flip"] = False
         _check_input_scale(cfg, input_scale)

@@ -104,7 +104,8 @@ class StereoKittiDataset(torch.utils.data.Dataset):
     def _targets(self, frame_id: str) -> dict[str, np.ndarray]:
         size = png_size(self.folder.left_path(frame_id))
         return frame_targets(self.folder.labels(frame_id), self.folder.calib(frame_id), size,
-                             classes=self.cfg.classes, min_height_px=self.cfg.min_box_height_px)
+                             classes=self.cfg.classes, min_height_px=self.cfg.min_box_height_px,
+                             box_target=self.cfg.box_target)
 
     def raw_sample(self, index: int) -> dict:
         """The sample at original resolution with numpy images and targets (no flip, no resize)."""
@@ -120,7 +121,8 @@ class StereoKittiDataset(torch.utils.data.Dataset):
         if self.train:
             h, w = sample["left"].shape[:2]
             sample["targets"] = frame_targets(self.folder.labels(fid), calib, (w, h), classes=self.cfg.classes,
-                                              min_height_px=self.cfg.min_box_height_px)
+                                              min_height_px=self.cfg.min_box_height_px,
+                                              box_target=self.cfg.box_target)
         return sample
 
     def __getitem__(self, index: int) -> dict:

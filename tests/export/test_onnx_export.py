@@ -175,3 +175,37 @@ def test_silhouette_data_replaces_the_checkpoints_silhouette(exported, tmp_path)
     np.testing.assert_allclose(meta["Car"], want[0])
     assert json.loads(record.read_text())["box_silhouette"]["Car"]["labels"] == counts[0]
     assert config_from_dict(json.loads(read_metadata(out)["stereo_rcnn.config"])).box_silhouette is not None
+
+
+def test_a_projected_box_model_narrows_its_boxes_inside_the_graph(exported, tmp_path) -> None:
+    """A checkpoint with ``box_target="projected"`` exports (with --check: torch and graph agree) to
+    a graph whose boxes are the label-box model's boxes narrowed by the silhouette in its metadata,
+    also when `--silhouette-data` replaces the checkpoint's silhouette."""
+    from export.parity import make_session, run_onnx
+    from geometry.silhouette import fit_box_silhouette_folder, to_label_boxes
+    from model.data.synth import generate_dataset
+    from stereo_rcnn.cli import main
+
+    ckpt = torch.load(exported["checkpoint"], map_location="cpu", weights_only=False)
+    own = [[0.07, 0.013, 0.075, 0.04]]
+    ckpt["config"] = {**ckpt["config"], "box_target": "projected", "box_silhouette": own}
+    projected_ckpt = tmp_path / "projected.pt"
+    torch.save(ckpt, projected_ckpt)
+    cars = tmp_path / "cars"
+    generate_dataset(cars, 14, seed=41, val_fraction=0.0, progress=False)
+    fitted, _ = fit_box_silhouette_folder(cars, "train", ("Car",), progress=False)
+    _, cfg, _ = load_checkpoint(exported["checkpoint"])
+    left, right = default_check_pairs(cfg)[0][1:]
+    plain = run_onnx(make_session(str(exported["fp32"])), left, right)
+    assert len(plain) > 0
+    for extra, silhouette in (([], np.array(own)), (["--silhouette-data", str(cars)], fitted)):
+        out = tmp_path / f"projected{len(extra)}.onnx"
+        assert main(["export", "--checkpoint", str(projected_ckpt), "--out", str(out), "--check", *extra]) == 0
+        meta = read_metadata(out)
+        assert config_from_dict(json.loads(meta["stereo_rcnn.config"])).box_target == "projected"
+        np.testing.assert_allclose(json.loads(meta["stereo_rcnn.box_silhouette"])["Car"], silhouette[0], rtol=1e-6)
+        dets = run_onnx(make_session(str(out)), left, right)
+        for side in ("boxes_left", "boxes_right"):
+            np.testing.assert_allclose(getattr(dets, side), to_label_boxes(getattr(plain, side), plain.labels, silhouette),
+                                       rtol=1e-4, atol=1e-2)
+        np.testing.assert_allclose(dets.keypoint_u, plain.keypoint_u, atol=1e-2)

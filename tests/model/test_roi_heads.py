@@ -117,3 +117,33 @@ def test_box_and_keypoint_losses_train_only_on_foreground():
     _, losses = heads(feats, feats, [props], (96, 160), [empty], torch.Generator().manual_seed(0))
     assert float(losses["dimensions"].detach()) == 0.0 and float(losses["viewpoint"].detach()) == 0.0
     assert float(losses["keypoints"].detach()) == 0.0 and float(losses["rcnn_cls"].detach()) > 0
+
+
+def test_a_projected_box_model_outputs_label_boxes_and_reads_keypoints_on_its_own_boxes():
+    """box_target="projected": the postprocess maps the final boxes with the config's silhouette
+    (the numpy inverse used by the geometry gives the head's boxes back), and the keypoints are
+    those of the unmapped boxes."""
+    import numpy as np
+
+    from geometry.silhouette import to_projected_boxes
+    from model.config import replace
+
+    cfg = replace(get_preset("tiny"), box_target="projected", box_silhouette=((0.07, 0.01, 0.08, 0.04),))
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    assert model.roi_heads.maps_to_label_boxes
+    assert "roi_heads.label_silhouette" not in model.state_dict()   # state dicts stay interchangeable
+    g = torch.Generator().manual_seed(1)
+    left, right = torch.rand(1, 3, 96, 160, generator=g) * 255, torch.rand(1, 3, 96, 160, generator=g) * 255
+    with torch.no_grad():
+        mapped = model(left, right)[0][0]
+        model.roi_heads.maps_to_label_boxes = False
+        raw = model(left, right)[0][0]
+    assert raw["boxes_left"].shape[0] > 0
+    labels = raw["labels"].numpy()
+    for side in ("boxes_left", "boxes_right"):
+        assert (mapped[side][:, 2] - mapped[side][:, 0] < raw[side][:, 2] - raw[side][:, 0]).all()
+        back = to_projected_boxes(mapped[side].numpy(), labels, np.array(cfg.box_silhouette))
+        np.testing.assert_allclose(back, raw[side].numpy(), rtol=1e-4, atol=1e-3)
+    for k in ("keypoint_u", "boundary_u", "scores"):
+        torch.testing.assert_close(mapped[k], raw[k])

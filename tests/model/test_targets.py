@@ -57,6 +57,33 @@ def test_right_box_of_a_partly_visible_car_covers_the_same_part():
     assert (bl[0] + bl[2]) / 2 > (br[0] + br[2]) / 2   # positive disparity
 
 
+def test_projected_box_targets_are_the_clipped_3d_box_projections_in_each_view():
+    """box_target="projected": both boxes are the 3D box's own projections (clipped to the image),
+    whatever part the annotator saw; every other target is the label mode's."""
+    full = _car(2.0, 20.0, 0.3)
+    x1, y1, x2, y2 = full.bbox
+    cut = KittiObject("Car", 0.0, 1, 0.0, (x1 + 5, y1 + 2, x1 + 0.6 * (x2 - x1), y2 - 3), full.dimensions,
+                      full.location, full.rotation_y)
+    edge = _car(-9.0, 12.0, 1.0)   # leaves the image on the left
+    labels = [cut, edge]
+    t = frame_targets(labels, STEREO, (W, H), box_target="projected")
+    base = frame_targets(labels, STEREO, (W, H))
+    for k in base:
+        if k not in ("boxes_left", "boxes_right"):
+            np.testing.assert_array_equal(t[k], base[k], err_msg=k)
+    for i, obj in enumerate(labels):
+        corners = corners_from_boxes(np.array([obj.location]), np.array([obj.dimensions]), np.array([obj.rotation_y]))[0]
+        uv, ur = _uv(corners), _uv(corners, right=True)[:, 0]
+        v1, v2 = max(uv[:, 1].min(), 0), min(uv[:, 1].max(), H - 1)
+        np.testing.assert_allclose(t["boxes_left"][i], [max(uv[:, 0].min(), 0), v1, min(uv[:, 0].max(), W - 1), v2],
+                                   rtol=1e-5)
+        np.testing.assert_allclose(t["boxes_right"][i], [max(ur.min(), 0), v1, min(ur.max(), W - 1), v2], rtol=1e-5)
+    assert t["boxes_left"][1, 0] == 0 and t["boxes_right"][1, 0] == 0   # truncated: clipped, not mirrored
+    assert not np.allclose(t["boxes_left"][0], base["boxes_left"][0])
+    with pytest.raises(ValueError, match="box_target"):
+        frame_targets(labels, STEREO, (W, H), box_target="amodal")
+
+
 def test_perspective_keypoint_is_the_nearest_corner_inside_the_box():
     car = _car(3.0, 15.0, np.pi / 4)
     t = frame_targets([car], STEREO, (W, H))

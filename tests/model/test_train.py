@@ -137,6 +137,33 @@ def test_input_scale_for_a_new_run_and_a_fine_tune_at_another_scale(small_synth,
     assert (run / "last.pt").read_bytes() == before
 
 
+def test_box_target_for_a_new_run_and_a_fine_tune_to_projected_boxes(small_synth, tmp_path, capsys):
+    """`--box-target` sets what the box head regresses; on --resume it is honoured (logged as a
+    change, recorded in the checkpoint, and the rebuilt model maps its boxes to label form)."""
+    from model.config import config_from_dict
+    from model.stereo_rcnn import build_model
+
+    run = tmp_path / "r"
+    assert _train(small_synth, run, "--iters", "1") == 0
+    assert _weights(run)[0]["config"]["box_target"] == "label"
+    capsys.readouterr()
+    assert _train(small_synth, run, "--iters", "2", "--resume", "--box-target", "projected") == 0
+    assert "box_target label -> projected" in capsys.readouterr().err
+    ckpt, _ = _weights(run)
+    assert ckpt["step"] == 2 and ckpt["config"]["box_target"] == "projected"
+    lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [x["changes"] for x in lines if x["type"] == "resume"] == [
+        {"box_target": ["label", "projected"], "total_steps": [1, 2]}]
+    cfg = config_from_dict(ckpt["config"])
+    assert build_model(cfg).roi_heads.maps_to_label_boxes
+    assert cfg.box_silhouette is not None   # what the mapping uses, fitted at the run's start
+    assert _train(small_synth, tmp_path / "n", "--iters", "1", "--box-target", "projected") == 0
+    assert _weights(tmp_path / "n")[0]["config"]["box_target"] == "projected"
+    with pytest.raises(SystemExit) as exit_info:   # argparse's own one-line error
+        _train(small_synth, run, "--iters", "3", "--resume", "--box-target", "amodal")
+    assert exit_info.value.code == 2
+
+
 def test_resume_refuses_what_it_cannot_honour(small_synth, tmp_path, capsys):
     run = tmp_path / "r"
     assert _train(small_synth, run, "--iters", "2") == 0
