@@ -40,6 +40,7 @@ from geometry.boxes3d import corners_from_boxes, wrap_angle
 from geometry.calib import KittiCalib, RectifiedStereo
 from geometry.kitti_labels import KittiObject
 from geometry.silhouette import label_right_box
+from model.config import BOX_TARGETS
 
 OCCLUDER_TYPES = ("Car", "Van", "Truck", "Misc")
 IGNORE_TYPES = ("Van", "DontCare")
@@ -164,7 +165,7 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
     elif box_target == "label":
         box_left, box_right = bbox[keep], right[keep]
     else:
-        raise ValueError(f"box_target must be 'label' or 'projected', got {box_target!r}")
+        raise ValueError(f"box_target must be one of {', '.join(BOX_TARGETS)}, got {box_target!r}")
     out["boxes_left"] = box_left.astype(np.float32)
     out["boxes_right"] = box_right.astype(np.float32)
     out["labels"] = np.array([cls_index[t] for t in types[keep]], np.int64)
