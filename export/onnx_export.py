@@ -17,6 +17,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import onnx
 import torch
 from torch import Tensor, nn
@@ -176,6 +177,16 @@ def _rename_dynamic_dims(model_path: Path) -> None:
     onnx.save(proto, str(model_path))
 
 
+def replace_silhouette(model: StereoRCNN, cfg: StereoRCNNConfig, silhouette: np.ndarray) -> StereoRCNNConfig:
+    """``cfg`` with the (C, 4) box silhouette replaced; a projected-box model (config
+    ``box_target="projected"``) narrows its outputs by the silhouette inside the graph, so its copy
+    in ``model`` is replaced too: graph and metadata must hold the same one for the geometry to
+    invert it exactly."""
+    if model.roi_heads.maps_to_label_boxes:
+        model.roi_heads.label_silhouette.copy_(torch.as_tensor(silhouette, dtype=torch.float32))
+    return config_replace(cfg, box_silhouette=tuple(tuple(float(v) for v in row) for row in silhouette))
+
+
 def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | None = None,
                       version: str | None = None, silhouette_data: str | Path | None = None,
                       silhouette_split: str = "train") -> tuple[dict, StereoRCNN, StereoRCNNConfig]:
@@ -188,11 +199,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | No
     fitted = None
     if silhouette_data is not None:
         silhouette, counts = fit_box_silhouette_folder(silhouette_data, silhouette_split, cfg.classes)
-        cfg = config_replace(cfg, box_silhouette=tuple(tuple(float(v) for v in row) for row in silhouette))
-        if model.roi_heads.maps_to_label_boxes:
-            # a projected-box model narrows its outputs by the silhouette inside the graph: the
-            # graph and the metadata must hold the same one for the geometry to invert it exactly
-            model.roi_heads.label_silhouette.copy_(torch.as_tensor(silhouette, dtype=torch.float32))
+        cfg = replace_silhouette(model, cfg, silhouette)
         fitted = {c: {"fractions": [float(v) for v in row], "labels": int(n)}
                   for c, row, n in zip(cfg.classes, silhouette, counts)}
     training = {"epoch": ckpt.get("epoch"), "step": ckpt.get("step"), "metrics": ckpt.get("metrics") or {}}
@@ -206,4 +213,5 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | No
 
 
 __all__ = ["DetectionGraph", "ExportError", "EXPORTER_VERSION", "INPUT_NAMES", "build_metadata",
-           "read_metadata", "set_metadata", "export_model", "export_checkpoint", "exporter_version"]
+           "read_metadata", "set_metadata", "export_model", "export_checkpoint", "exporter_version",
+           "replace_silhouette"]

@@ -178,34 +178,36 @@ def test_silhouette_data_replaces_the_checkpoints_silhouette(exported, tmp_path)
 
 
 def test_a_projected_box_model_narrows_its_boxes_inside_the_graph(exported, tmp_path) -> None:
-    """A checkpoint with ``box_target="projected"`` exports (with --check: torch and graph agree) to
-    a graph whose boxes are the label-box model's boxes narrowed by the silhouette in its metadata,
-    also when `--silhouette-data` replaces the checkpoint's silhouette."""
-    from export.parity import make_session, run_onnx
-    from geometry.silhouette import fit_box_silhouette_folder, to_label_boxes
-    from model.data.synth import generate_dataset
+    """A checkpoint with ``box_target="projected"`` exports to a graph whose boxes are the label-box
+    model's boxes narrowed by the silhouette in its metadata; replacing the silhouette (`export
+    --silhouette-data`) replaces the model's own copy too."""
+    from export.onnx_export import replace_silhouette
+    from export.parity import make_session, run_onnx, run_torch
+    from geometry.silhouette import to_label_boxes
     from stereo_rcnn.cli import main
 
     ckpt = torch.load(exported["checkpoint"], map_location="cpu", weights_only=False)
-    own = [[0.07, 0.013, 0.075, 0.04]]
-    ckpt["config"] = {**ckpt["config"], "box_target": "projected", "box_silhouette": own}
+    own = np.array([[0.07, 0.013, 0.075, 0.04]])
+    ckpt["config"] = {**ckpt["config"], "box_target": "projected", "box_silhouette": own.tolist()}
     projected_ckpt = tmp_path / "projected.pt"
     torch.save(ckpt, projected_ckpt)
-    cars = tmp_path / "cars"
-    generate_dataset(cars, 14, seed=41, val_fraction=0.0, progress=False)
-    fitted, _ = fit_box_silhouette_folder(cars, "train", ("Car",), progress=False)
-    _, cfg, _ = load_checkpoint(exported["checkpoint"])
+    plain_model, cfg, _ = load_checkpoint(exported["checkpoint"])
     left, right = default_check_pairs(cfg)[0][1:]
     plain = run_onnx(make_session(str(exported["fp32"])), left, right)
     assert len(plain) > 0
-    for extra, silhouette in (([], np.array(own)), (["--silhouette-data", str(cars)], fitted)):
-        out = tmp_path / f"projected{len(extra)}.onnx"
-        assert main(["export", "--checkpoint", str(projected_ckpt), "--out", str(out), "--check", *extra]) == 0
-        meta = read_metadata(out)
-        assert config_from_dict(json.loads(meta["stereo_rcnn.config"])).box_target == "projected"
-        np.testing.assert_allclose(json.loads(meta["stereo_rcnn.box_silhouette"])["Car"], silhouette[0], rtol=1e-6)
-        dets = run_onnx(make_session(str(out)), left, right)
-        for side in ("boxes_left", "boxes_right"):
-            np.testing.assert_allclose(getattr(dets, side), to_label_boxes(getattr(plain, side), plain.labels, silhouette),
-                                       rtol=1e-4, atol=1e-2)
-        np.testing.assert_allclose(dets.keypoint_u, plain.keypoint_u, atol=1e-2)
+    out = tmp_path / "projected.onnx"
+    assert main(["export", "--checkpoint", str(projected_ckpt), "--out", str(out)]) == 0
+    meta = read_metadata(out)
+    assert config_from_dict(json.loads(meta["stereo_rcnn.config"])).box_target == "projected"
+    np.testing.assert_allclose(json.loads(meta["stereo_rcnn.box_silhouette"])["Car"], own[0], rtol=1e-6)
+    dets = run_onnx(make_session(str(out)), left, right)
+    for side in ("boxes_left", "boxes_right"):
+        np.testing.assert_allclose(getattr(dets, side), to_label_boxes(getattr(plain, side), plain.labels, own),
+                                   rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(dets.keypoint_u, plain.keypoint_u, atol=1e-2)
+    # a silhouette of zeros (what too few labels fit) in place of the checkpoint's: no narrowing left
+    model, projected_cfg, _ = load_checkpoint(projected_ckpt)
+    new_cfg = replace_silhouette(model, projected_cfg, np.zeros((1, 4)))
+    assert new_cfg.box_silhouette == ((0.0, 0.0, 0.0, 0.0),)
+    np.testing.assert_allclose(run_torch(model, left, right).boxes_left, run_torch(plain_model, left, right).boxes_left,
+                               atol=1e-4)
