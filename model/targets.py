@@ -39,6 +39,7 @@ import numpy as np
 from geometry.boxes3d import corners_from_boxes, wrap_angle
 from geometry.calib import KittiCalib, RectifiedStereo
 from geometry.kitti_labels import KittiObject
+from geometry.oracle import project_boxes
 from geometry.silhouette import label_right_box
 from model.config import BOX_TARGETS
 
@@ -54,21 +55,6 @@ def camera_offset(P: np.ndarray) -> np.ndarray:
     fx, cx, fy, cy = P[0, 0], P[0, 2], P[1, 1], P[1, 2]
     tz = P[2, 3]
     return np.array([(P[0, 3] - cx * tz) / fx, (P[1, 3] - cy * tz) / fy, tz])
-
-
-def projected_boxes(uv_left: np.ndarray, uv_right: np.ndarray, width: int, height: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 8, 2) corner projections in the left and right image -> the (N, 4) left and right
-    projected boxes clipped to the image; both take the left view's rows (a rectified pair)."""
-    v1 = np.clip(uv_left[..., 1].min(axis=1), 0, height - 1)
-    v2 = np.clip(uv_left[..., 1].max(axis=1), 0, height - 1)
-
-    def box(uv: np.ndarray) -> np.ndarray:
-        u1 = np.clip(uv[..., 0].min(axis=1), 0, width - 1)
-        u2 = np.clip(uv[..., 0].max(axis=1), 0, width - 1)
-        return np.stack([u1, v1, u2, v2], axis=1)
-
-    return box(uv_left), box(uv_right)
 
 
 def empty_targets() -> dict[str, np.ndarray]:
@@ -161,7 +147,8 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
     keep = np.flatnonzero(usable)
     cls_index = {c: i + 1 for i, c in enumerate(classes)}
     if box_target == "projected":
-        box_left, box_right = projected_boxes(views["left"]["uv"][keep], views["right"]["uv"][keep], width, height)
+        # the same projections as diagnose's projected-box truth
+        box_left, box_right = project_boxes(stereo, corners[keep], (width, height))
     elif box_target == "label":
         box_left, box_right = bbox[keep], right[keep]
     else:
