@@ -77,6 +77,14 @@ class ParityReport:
                                "alpha_rad": ALPHA_TOL_RAD}}
 
 
+def _optional_diff(a: np.ndarray, b: np.ndarray) -> float:
+    """Max |a - b| of an optional output: NaN on both sides where the model does not give it;
+    NaN on one side only is a mismatch (inf)."""
+    if not np.array_equal(np.isnan(a), np.isnan(b)):
+        return float("inf")
+    return float(np.nan_to_num(np.abs(a - b), nan=0.0).max())
+
+
 def compare_detections(name: str, dets_torch: Detections, dets_onnx: Detections, height: int,
                        width: int) -> PairResult:
     """Match the two detection sets one to one and record every disagreement."""
@@ -101,17 +109,17 @@ def compare_detections(name: str, dets_torch: Detections, dets_onnx: Detections,
     diffs = {
         "boxes_px": float(matched_dist.max()),
         "scores": float(np.abs(dets_torch.scores - o.scores).max()),
-        # NaN on both sides where the architecture gives no score; NaN on one side is a mismatch
-        "keypoint_score": float(np.nan_to_num(np.abs(dets_torch.keypoint_score - o.keypoint_score), nan=0.0).max()
-                                if np.array_equal(np.isnan(dets_torch.keypoint_score), np.isnan(o.keypoint_score))
-                                else np.inf),
+        "keypoint_score": _optional_diff(dets_torch.keypoint_score, o.keypoint_score),
+        "projected_boxes_px": max(_optional_diff(dets_torch.projected_boxes_left, o.projected_boxes_left),
+                                  _optional_diff(dets_torch.projected_boxes_right, o.projected_boxes_right)),
         "keypoint_u_px": float(np.abs(dets_torch.keypoint_u - o.keypoint_u).max()),
         "boundary_u_px": float(np.abs(dets_torch.boundary_u - o.boundary_u).max()),
         "dimensions_m": float(np.abs(dets_torch.dimensions - o.dimensions).max()),
         "alpha_rad": float(np.abs(np.angle(np.exp(1j * (dets_torch.alpha - o.alpha)))).max()),
     }
     result.max_diff = diffs
-    limits = {"boxes_px": BOX_TOL_PX, "scores": SCORE_TOL, "keypoint_score": SCORE_TOL, "keypoint_u_px": BOX_TOL_PX,
+    limits = {"boxes_px": BOX_TOL_PX, "projected_boxes_px": BOX_TOL_PX, "scores": SCORE_TOL,
+              "keypoint_score": SCORE_TOL, "keypoint_u_px": BOX_TOL_PX,
               "boundary_u_px": BOX_TOL_PX, "dimensions_m": DIM_TOL_M, "alpha_rad": ALPHA_TOL_RAD}
     for key, limit in limits.items():
         if diffs[key] > limit:

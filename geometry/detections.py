@@ -15,6 +15,9 @@ fields refer to (network input pixels straight out of the graph, submitted-image
 - ``boundary_u``      (N, 2) float32, u of the left and right boundary keypoints, left image
 - ``keypoint_score``  (N,)   float32, softmax probability of the perspective keypoint's (corner, bin),
   NaN where the model does not export it (graphs before this output: no keypoint gating then)
+- ``projected_boxes_left`` / ``projected_boxes_right`` (N, 4) float32, the projected 3D boxes of a
+  model with a second box regressor (config ``box_target="both"``), what the 3D estimator models;
+  NaN for other models (the geometry then widens the label-style boxes by the box silhouette)
 
 :meth:`Detections.clipped` clips the pixel fields to a submitted image; both the torch and the
 onnxruntime path call it after :meth:`Detections.rescaled`, so that they report the same boxes.
@@ -29,13 +32,16 @@ import numpy as np
 from geometry.errors import ShapeError
 
 OUTPUT_NAMES = ("scores", "labels", "boxes_left", "boxes_right", "dimensions", "alpha",
-                "keypoint_u", "keypoint_corner", "boundary_u", "keypoint_score")
-# Outputs a graph may lack (exported before they existed); they read as NaN.
-OPTIONAL_OUTPUT_NAMES = ("keypoint_score",)
+                "keypoint_u", "keypoint_corner", "boundary_u", "keypoint_score", "projected_boxes_left",
+                "projected_boxes_right")
+# Outputs a graph may lack (exported before they existed, or a model without that head); they read as NaN.
+OPTIONAL_OUTPUT_NAMES = ("keypoint_score", "projected_boxes_left", "projected_boxes_right")
 REQUIRED_OUTPUT_NAMES = tuple(n for n in OUTPUT_NAMES if n not in OPTIONAL_OUTPUT_NAMES)
 _TRAILING = {"scores": (), "labels": (), "boxes_left": (4,), "boxes_right": (4,), "dimensions": (3,),
-             "alpha": (), "keypoint_u": (), "keypoint_corner": (), "boundary_u": (2,), "keypoint_score": ()}
+             "alpha": (), "keypoint_u": (), "keypoint_corner": (), "boundary_u": (2,), "keypoint_score": (),
+             "projected_boxes_left": (4,), "projected_boxes_right": (4,)}
 _DTYPES = {"labels": np.int64, "keypoint_corner": np.int64}
+BOX_FIELDS = ("boxes_left", "boxes_right", "projected_boxes_left", "projected_boxes_right")
 
 
 @dataclass(frozen=True)
@@ -50,10 +56,13 @@ class Detections:
     keypoint_corner: np.ndarray
     boundary_u: np.ndarray
     keypoint_score: np.ndarray | None = None  # None: unknown (NaN per row)
+    projected_boxes_left: np.ndarray | None = None  # None: the model has no projected-box regressor (NaN)
+    projected_boxes_right: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        if self.keypoint_score is None:
-            object.__setattr__(self, "keypoint_score", np.full(np.shape(self.scores)[:1], np.nan))
+        for name in OPTIONAL_OUTPUT_NAMES:
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full(np.shape(self.scores)[:1] + _TRAILING[name], np.nan))
         n = None
         for f in fields(self):
             arr = np.asarray(getattr(self, f.name), dtype=_DTYPES.get(f.name, np.float32))
@@ -91,12 +100,17 @@ class Detections:
         """Index every field at once (a boolean mask, an index array or a slice)."""
         return Detections(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
+    @property
+    def has_projected_boxes(self) -> bool:
+        """Whether every row has its projected 3D boxes (a model with the second box regressor)."""
+        return bool(np.all(np.isfinite(self.projected_boxes_left)) and np.all(np.isfinite(self.projected_boxes_right)))
+
     def rescaled(self, scale_x: float, scale_y: float) -> "Detections":
         """Map pixel fields to another image size: u' = u * scale_x, v' = v * scale_y."""
         box_scale = np.array([scale_x, scale_y, scale_x, scale_y], dtype=np.float32)
         return Detections(
             scores=self.scores, labels=self.labels,
-            boxes_left=self.boxes_left * box_scale, boxes_right=self.boxes_right * box_scale,
+            **{k: getattr(self, k) * box_scale for k in BOX_FIELDS},
             dimensions=self.dimensions, alpha=self.alpha,
             keypoint_u=self.keypoint_u * np.float32(scale_x), keypoint_corner=self.keypoint_corner,
             boundary_u=self.boundary_u * np.float32(scale_x), keypoint_score=self.keypoint_score)
@@ -110,8 +124,7 @@ class Detections:
         u_max, v_max = np.float32(width - 1), np.float32(height - 1)
         lim = np.array([u_max, v_max, u_max, v_max], dtype=np.float32)
         return Detections(
-            scores=self.scores, labels=self.labels,
-            boxes_left=np.clip(self.boxes_left, 0, lim), boxes_right=np.clip(self.boxes_right, 0, lim),
+            scores=self.scores, labels=self.labels, **{k: np.clip(getattr(self, k), 0, lim) for k in BOX_FIELDS},
             dimensions=self.dimensions, alpha=self.alpha, keypoint_u=np.clip(self.keypoint_u, 0, u_max),
             keypoint_corner=self.keypoint_corner, boundary_u=np.clip(self.boundary_u, 0, u_max),
             keypoint_score=self.keypoint_score)

@@ -14,13 +14,14 @@ Variants (``VARIANTS``):
 
 - ``network``: the network alone (no substitution);
 - ``boxes``: left and right 2D boxes, the projected 3D boxes (mapped to label-box form by the
-  model's silhouette): what the geometry models, so this row is the geometry's ceiling for boxes;
+  model's silhouette; a ``box_target="both"`` model's ``projected_boxes_*`` outputs are replaced by
+  them unmapped): what the geometry models, so this row is the geometry's ceiling for boxes;
 - ``label_boxes``: left and right 2D boxes as the annotation gives them (the label box, and
   :func:`geometry.silhouette.label_right_box`): what a perfect box head trained on label boxes
   (config ``box_target="label"``) would give. The gap between the two rows is the box model's
   error (a car's label box is not its projected box shrunk by the mean silhouette), which no box
   head trained on label boxes can close; a head trained on projected boxes
-  (``box_target="projected"``) has the ``boxes`` row as its ceiling;
+  (``box_target="projected"`` or ``"both"``) has the ``boxes`` row as its ceiling;
 - ``keypoints``: the perspective keypoint (u and corner) and the two boundary keypoints;
 - ``dimensions``: h w l;
 - ``viewpoint``: alpha;
@@ -59,8 +60,9 @@ from geometry.silhouette import label_right_box, to_label_boxes
 
 MATCH_IOU = 0.5
 # variant -> Detections fields taken from the ground truth ("label_boxes": from the labels' own
-# boxes, the targets of a label-box head, instead of the projected 3D boxes)
-_BOXES = ("boxes_left", "boxes_right")
+# boxes, the targets of a label-box head, instead of the projected 3D boxes; their projected boxes
+# are NaN, so the geometry widens them by the silhouette as it would a label-box head's)
+_BOXES = ("boxes_left", "boxes_right", "projected_boxes_left", "projected_boxes_right")
 VARIANTS: dict[str, tuple[str, ...]] = {
     "network": (),
     "boxes": _BOXES,
@@ -115,7 +117,9 @@ def label_box_truth(arr: dict[str, np.ndarray], cars: np.ndarray, stereo: Rectif
     bbox = arr["bbox"][cars].astype(np.float64)
     corners = corners_from_boxes(arr["location"][cars], arr["dimensions"][cars], arr["rotation_y"][cars])
     u_left, u_right = stereo.project_left(corners)[..., 0], stereo.project_right(corners)[..., 0]
-    return replace(truth, boxes_left=bbox, boxes_right=label_right_box(bbox, u_left, u_right, image_size[0]))
+    nan = np.full_like(bbox, np.nan)
+    return replace(truth, boxes_left=bbox, boxes_right=label_right_box(bbox, u_left, u_right, image_size[0]),
+                   projected_boxes_left=nan, projected_boxes_right=nan)
 
 
 @dataclass
@@ -145,6 +149,9 @@ class DiagnoseAccumulator:
             sub = match_to_labels(dets.boxes_left[is_car], dets.scores[is_car], arr["bbox"][cars])
             match[np.flatnonzero(is_car)] = sub
         truth = truth_measurements(arr, cars, stereo, image_size) if cars.size else None
+        if truth is not None:
+            # what a second box regressor (box_target="both") would give: the projections themselves
+            truth = replace(truth, projected_boxes_left=truth.boxes_left, projected_boxes_right=truth.boxes_right)
         if truth is not None and self.silhouette is not None:
             # the network's boxes are label-style: the pipeline maps them back with the silhouette,
             # so the substituted boxes give the geometry exactly the projected 3D boxes

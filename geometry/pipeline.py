@@ -117,6 +117,19 @@ def scale_along_ray(location: np.ndarray, z_new: np.ndarray, stereo: RectifiedSt
     return out
 
 
+def geometry_boxes(dets: Detections, silhouette: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4) left and right projected 3D boxes, the boxes the estimator models: a row's own
+    ``projected_boxes_*`` where the model gives them (finite), else its label-style boxes widened
+    by the class's ``silhouette`` (C, 4) (unchanged for None or zeros)."""
+    left, right = dets.boxes_left, dets.boxes_right
+    if silhouette is not None and np.any(np.asarray(silhouette) != 0):
+        left = to_projected_boxes(left, dets.labels, silhouette)
+        right = to_projected_boxes(right, dets.labels, silhouette)
+    own = (np.all(np.isfinite(dets.projected_boxes_left), axis=1)
+           & np.all(np.isfinite(dets.projected_boxes_right), axis=1))[:, None]
+    return np.where(own, dets.projected_boxes_left, left), np.where(own, dets.projected_boxes_right, right)
+
+
 def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray | None,
                      right_rgb: np.ndarray | None, *, align: bool = True,
                      image_size: tuple[int, int] | None = None,
@@ -136,7 +149,8 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     z_init_m: (N,) optional initial depth of the estimator; z_start_m: (N,) optional start depth of
     the alignment (default: the coarse depth). Both exist for the oracle check.
     silhouette: (C, 4) the model's box silhouette (:mod:`geometry.silhouette`): the detections'
-    label-style boxes are first mapped to the projected 3D boxes the estimator models. None (or
+    label-style boxes are first mapped to the projected 3D boxes the estimator models, except
+    where the detections carry their own ``projected_boxes_*`` (:func:`geometry_boxes`). None (or
     zeros): the boxes are taken as projected boxes (e.g. ground-truth projections).
     dimension_fit: the width/length refinement of stage 3b (``enabled=False`` keeps the
     detections' dimensions, e.g. ground-truth ones).
@@ -150,9 +164,8 @@ def estimate_objects(dets: Detections, stereo: RectifiedStereo, left_rgb: np.nda
     if left_rgb is not None and right_rgb is not None and left_rgb.shape != right_rgb.shape:
         raise ShapeError(f"left and right images differ in shape: {left_rgb.shape} vs {right_rgb.shape}")
     n = len(dets)
-    if silhouette is not None and n and np.any(np.asarray(silhouette) != 0):
-        dets = replace(dets, boxes_left=to_projected_boxes(dets.boxes_left, dets.labels, silhouette),
-                       boxes_right=to_projected_boxes(dets.boxes_right, dets.labels, silhouette))
+    if n:
+        dets = replace(dets, **dict(zip(("boxes_left", "boxes_right"), geometry_boxes(dets, silhouette))))
     kw = dict(align=align, image_size=image_size, estimator_options=estimator_options,
               alignment_options=alignment_options, dimension_priors=dimension_priors, bounds=bounds)
     objs = _estimate_and_align(dets, dets.dimensions.astype(np.float64), stereo, left_rgb, right_rgb,

@@ -21,7 +21,7 @@ import numpy as np
 from geometry.input_policy import resize_factor
 
 
-BOX_TARGETS = ("label", "projected")
+BOX_TARGETS = ("label", "projected", "both")
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,9 @@ class StereoRCNNConfig:
     # assuming the class's median). Either way the model *outputs* label-style boxes: a
     # "projected" model maps its boxes with ``box_silhouette`` at the end of its postprocess, and the
     # geometry maps them back exactly, so the output contract does not depend on this field.
+    # "both": a second regressor learns the projected boxes beside the label ones; the label boxes
+    # stay the 2D result and the projected ones (the optional ``projected_boxes_*`` outputs) go to
+    # the geometry instead of the label boxes widened by the class's median silhouette.
     box_target: str = "label"
 
     # "stereo-rcnn" (this project's network, model/stereo_rcnn.py) or "official" (the released

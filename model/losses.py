@@ -10,7 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-LOSS_NAMES = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "viewpoint", "dimensions", "keypoints")
+LOSS_NAMES = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "viewpoint", "dimensions", "keypoints",
+              "rcnn_box_projected")
 
 
 class UncertaintyWeighting(nn.Module):

@@ -4,7 +4,9 @@ viewpoint) and the keypoint head, with their targets, losses and the eval postpr
 Tensors per head (K RoIs, C foreground classes, B keypoint bins):
 
 - box head: ``class_logits`` (K, C+1), ``box_deltas`` (K, 6C), ``dim_deltas`` (K, 3C) as
-  log(d / prior) for h w l, ``viewpoint`` (K, 2C) as (sin alpha, cos alpha) (not normalised).
+  log(d / prior) for h w l, ``viewpoint`` (K, 2C) as (sin alpha, cos alpha) (not normalised);
+  with ``projected_boxes`` also ``projected_deltas`` (K, 6C): the same six stereo deltas towards
+  the projected 3D boxes (config ``box_target="both"``).
 - keypoint head: ``keypoint_logits`` (K, 6, B) after summing the (K, 6, B, B) map over its height:
   channels 0-3 the perspective keypoint (one softmax over the 4B values: which bottom corner and
   at which u bin), channels 4, 5 the left and right boundary keypoints (a softmax over B each).
@@ -91,10 +93,14 @@ class StereoBoxHead(nn.Module):
     :func:`box_geometry_features` and adds to the dimension and viewpoint outputs: a crop resized
     to ``roi_size`` shows a car's proportions but not its size, which the box sizes per pixel of
     disparity measure. Its output layers start at zero, so a network trained without the branch
-    starts from the same outputs."""
+    starts from the same outputs.
+
+    With ``projected_boxes`` a second box regressor (``projected_pred``) learns the projected 3D
+    boxes beside the label boxes (:meth:`init_projected_from_label_boxes` starts it as a copy of
+    the label regressor when it joins a trained network)."""
 
     def __init__(self, in_channels: int, roi_size: int, fc_dim: int, num_classes: int,
-                 geometry_features: bool = False) -> None:
+                 geometry_features: bool = False, projected_boxes: bool = False) -> None:
         super().__init__()
         self.fc6 = nn.Linear(2 * in_channels * roi_size * roi_size, fc_dim)
         self.fc7 = nn.Linear(fc_dim, fc_dim)
@@ -106,6 +112,10 @@ class StereoBoxHead(nn.Module):
                            (self.viewpoint_pred, 0.001)):
             nn.init.normal_(layer.weight, std=std)
             nn.init.zeros_(layer.bias)
+        self.projected_pred: nn.Linear | None = None
+        if projected_boxes:
+            self.projected_pred = nn.Linear(fc_dim, 6 * num_classes)
+            self.init_projected_from_label_boxes()
         self.geometry: nn.Module | None = None
         if geometry_features:
             self.geometry = nn.Sequential(nn.Linear(fc_dim + NUM_BOX_GEOMETRY, fc_dim // 2), nn.ReLU())
@@ -127,8 +137,20 @@ class StereoBoxHead(nn.Module):
             t = self.geometry(torch.cat([x, g], dim=1))
             dims = dims + self.geometry_dim(t)
             viewpoint = viewpoint + self.geometry_viewpoint(t)
-        return {"class_logits": self.cls_score(x), "box_deltas": self.bbox_pred(x),
-                "dim_deltas": dims, "viewpoint": viewpoint}
+        out = {"class_logits": self.cls_score(x), "box_deltas": self.bbox_pred(x),
+               "dim_deltas": dims, "viewpoint": viewpoint}
+        if self.projected_pred is not None:
+            out["projected_deltas"] = self.projected_pred(x)
+        return out
+
+    @torch.no_grad()
+    def init_projected_from_label_boxes(self) -> None:
+        """Copy the label-box regressor into the projected-box one: both boxes start equal and
+        the projected one learns the widening (the two targets differ by a few pixels)."""
+        if self.projected_pred is None:
+            raise ValueError("this box head has no projected-box regressor")
+        self.projected_pred.weight.copy_(self.bbox_pred.weight)
+        self.projected_pred.bias.copy_(self.bbox_pred.bias)
 
 
 class KeypointHead(nn.Module):
@@ -298,18 +320,25 @@ class StereoRoIHeads(nn.Module):
         cls_idx = lab[fg] - 1
         zero = preds["class_logits"].sum() * 0.0
         if fg.numel() == 0:
-            return {"rcnn_cls": cls_loss, "rcnn_box": zero, "dimensions": zero, "viewpoint": zero}
+            return {"rcnn_cls": cls_loss, "rcnn_box": zero, "dimensions": zero, "viewpoint": zero,
+                    **({"rcnn_box_projected": zero} if "projected_deltas" in preds else {})}
         gt_l, gt_r, gt_dim, gt_alpha = (gt_field(k) for k in ("boxes_left", "boxes_right", "dimensions", "alpha"))
         deltas = preds["box_deltas"].reshape(-1, self.num_classes, 6)[fg, cls_idx]
         reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_l, gt_r)
         box_loss = F.smooth_l1_loss(deltas, reg, beta=1.0, reduction="sum") / num
+        extra = {}
+        if "projected_deltas" in preds:
+            p_deltas = preds["projected_deltas"].reshape(-1, self.num_classes, 6)[fg, cls_idx]
+            p_reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_field("projected_left"),
+                                          gt_field("projected_right"))
+            extra["rcnn_box_projected"] = F.smooth_l1_loss(p_deltas, p_reg, beta=1.0, reduction="sum") / num
         dims = preds["dim_deltas"].reshape(-1, self.num_classes, 3)[fg, cls_idx]
         dim_target = torch.log(gt_dim.clamp(min=1e-3) / self.dimension_priors[cls_idx])
         dim_loss = F.smooth_l1_loss(dims, dim_target, beta=1.0 / 9, reduction="mean")
         vp = preds["viewpoint"].reshape(-1, self.num_classes, 2)[fg, cls_idx]
         vp_target = torch.stack([torch.sin(gt_alpha), torch.cos(gt_alpha)], dim=1)
         vp_loss = F.smooth_l1_loss(vp, vp_target, beta=1.0 / 9, reduction="mean")
-        return {"rcnn_cls": cls_loss, "rcnn_box": box_loss, "dimensions": dim_loss, "viewpoint": vp_loss}
+        return {"rcnn_cls": cls_loss, "rcnn_box": box_loss, "dimensions": dim_loss, "viewpoint": vp_loss, **extra}
 
     def keypoint_loss(self, feats_left: list[Tensor], rois: list[StereoBoxes], labels: list[Tensor],
                       matched: list[Tensor], targets: list[dict[str, Tensor]]) -> Tensor:
@@ -351,6 +380,8 @@ class StereoRoIHeads(nn.Module):
         box_deltas = preds["box_deltas"].reshape(-1, C, 6)
         dims_all = preds["dim_deltas"].reshape(-1, C, 3)
         vp_all = preds["viewpoint"].reshape(-1, C, 2)
+        projected = preds.get("projected_deltas")
+        projected_all = projected.reshape(-1, C, 6) if projected is not None else None
         results = []
         start = 0
         for props, n in zip(proposals, counts):
@@ -364,10 +395,16 @@ class StereoRoIHeads(nn.Module):
                 keep = nms(left, scores, self.nms_iou, self.score_thresh, self.detections_per_image)
                 dims = self.dimension_priors[c] * torch.exp(dims_all[sl, c][keep])
                 vp = vp_all[sl, c][keep]
-                per_class.append({
-                    "scores": scores[keep], "labels": torch.full_like(keep, c + 1),
-                    "boxes_left": left[keep], "boxes_right": right[keep], "dimensions": dims,
-                    "alpha": torch.atan2(vp[:, 0], vp[:, 1])})
+                det_c = {"scores": scores[keep], "labels": torch.full_like(keep, c + 1),
+                         "boxes_left": left[keep], "boxes_right": right[keep], "dimensions": dims,
+                         "alpha": torch.atan2(vp[:, 0], vp[:, 1])}
+                if projected_all is not None:
+                    # the same kept RoIs, decoded with the projected-box regressor
+                    p_left, p_right = self.box_coder.decode(props.left[keep], props.right[keep],
+                                                            projected_all[sl, c][keep])
+                    det_c["projected_boxes_left"] = clip_boxes(p_left, image_size)
+                    det_c["projected_boxes_right"] = clip_boxes(p_right, image_size)
+                per_class.append(det_c)
             det = {k: torch.cat([p[k] for p in per_class]) for k in per_class[0]}
             if C > 1:
                 order = det["scores"].argsort(descending=True)[: self.detections_per_image]
@@ -380,6 +417,9 @@ class StereoRoIHeads(nn.Module):
             ku, kc, bu, ks = decode_keypoints(kp_logits[start:start + n], det["boxes_left"])
             start += n
             det["keypoint_u"], det["keypoint_corner"], det["boundary_u"], det["keypoint_score"] = ku, kc, bu, ks
+            for key in ("projected_boxes_left", "projected_boxes_right"):
+                if key in det:
+                    det[key] = det.pop(key)  # after the keypoints: the order of OUTPUT_NAMES
             if self.maps_to_label_boxes:
                 # keypoints were read on the projected boxes the head was trained on; the outputs
                 # are label-style like every model's

@@ -86,7 +86,7 @@ def build_model(cfg: StereoRCNNConfig) -> nn.Module:
     heads = StereoRoIHeads(
         MultiScaleRoIAlign(cfg.box_roi_size, cfg.roi_sampling_ratio, cfg.roi_canonical_size),
         StereoBoxHead(cfg.fpn_channels, cfg.box_roi_size, cfg.fc_dim, cfg.num_classes,
-                      cfg.box_geometry_features),
+                      cfg.box_geometry_features, projected_boxes=cfg.box_target == "both"),
         MultiScaleRoIAlign(cfg.keypoint_roi_size, cfg.roi_sampling_ratio, cfg.roi_canonical_size),
         KeypointHead(cfg.fpn_channels, cfg.keypoint_channels, cfg.keypoint_num_convs),
         StereoBoxCoder(cfg.box_coder_weights),

@@ -12,6 +12,8 @@ regions; all pixels are network-input pixels; G or I may be 0):
 - ``keypoint_u``         (G,)   float32, left-image u of that corner (0 where the corner is -1)
 - ``boundary_u``         (G, 2) float32, left-image u of the left and right boundary keypoints
 - ``ignore_left``        (I, 4) float32, left-image regions that give neither positives nor negatives
+- ``projected_left``     (G, 4) float32, the 3D box's projection into the left image, clipped to it
+- ``projected_right``    (G, 4) float32, the same in the right image (targets of ``box_target="both"``)
 
 The data pipeline carries the same fields for the right camera (``alpha_right``,
 ``keypoint_corner_right``, ``keypoint_u_right``, ``boundary_u_right``, ``ignore_right``) so that
@@ -21,7 +23,9 @@ Per-image **outputs** in eval (``list[dict[str, Tensor]]``, N detections, N may 
 dtypes as ``geometry.detections.OUTPUT_NAMES`` (network-input pixels):
 ``scores`` (N,) f32, ``labels`` (N,) i64, ``boxes_left``/``boxes_right`` (N, 4) f32,
 ``dimensions`` (N, 3) f32 h w l, ``alpha`` (N,) f32, ``keypoint_u`` (N,) f32,
-``keypoint_corner`` (N,) i64, ``boundary_u`` (N, 2) f32, ``keypoint_score`` (N,) f32.
+``keypoint_corner`` (N,) i64, ``boundary_u`` (N, 2) f32, ``keypoint_score`` (N,) f32, and for a
+``box_target="both"`` model ``projected_boxes_left``/``projected_boxes_right`` (N, 4) f32 (the
+projected 3D boxes its second regressor gives, same rows as the label-style boxes).
 """
 
 from __future__ import annotations
@@ -32,11 +36,11 @@ import torch
 from torch import Tensor
 
 TARGET_KEYS = ("boxes_left", "boxes_right", "labels", "dimensions", "alpha", "keypoint_corner",
-               "keypoint_u", "boundary_u", "ignore_left")
+               "keypoint_u", "boundary_u", "ignore_left", "projected_left", "projected_right")
 RIGHT_VIEW_KEYS = ("alpha_right", "keypoint_corner_right", "keypoint_u_right", "boundary_u_right",
                    "ignore_right")
 OUTPUT_KEYS = ("scores", "labels", "boxes_left", "boxes_right", "dimensions", "alpha", "keypoint_u",
-               "keypoint_corner", "boundary_u", "keypoint_score")
+               "keypoint_corner", "boundary_u", "keypoint_score", "projected_boxes_left", "projected_boxes_right")
 
 
 @dataclass(frozen=True)

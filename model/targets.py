@@ -19,6 +19,8 @@ Rules (documented choices):
   in each view (the 8 corners' u/v extent, v from the left view), clipped to the image: the box the
   3D estimator models. Amodal: an occluded car's box covers its hidden part. Only the box targets
   change; keypoints, boundaries and the ``usable`` rules stay those of the label boxes.
+- ``projected_left`` / ``projected_right`` are those projections whatever ``box_target`` is (the
+  targets of the second regressor of a ``box_target="both"`` model).
 - Viewpoint per view: ``alpha = ry - arctan2(x_c, z_c)`` with ``(x_c, z_c)`` the location in that
   camera's own frame (its centre from P's last column), so that mirroring the pair maps the
   right view's alpha to ``pi - alpha`` of the new left view exactly.
@@ -65,7 +67,8 @@ def empty_targets() -> dict[str, np.ndarray]:
             "keypoint_u": np.zeros(0, f), "keypoint_corner_right": np.zeros(0, np.int64),
             "keypoint_u_right": np.zeros(0, f), "boundary_u": np.zeros((0, 2), f),
             "boundary_u_right": np.zeros((0, 2), f), "ignore_left": np.zeros((0, 4), f),
-            "ignore_right": np.zeros((0, 4), f)}
+            "ignore_right": np.zeros((0, 4), f), "projected_left": np.zeros((0, 4), f),
+            "projected_right": np.zeros((0, 4), f)}
 
 
 def _perspective_keypoint(uv_bottom: np.ndarray, dist: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -146,13 +149,13 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
     occluder = np.isin(types, OCCLUDER_TYPES) & views["left"]["depth_ok"] & views["right"]["depth_ok"]
     keep = np.flatnonzero(usable)
     cls_index = {c: i + 1 for i, c in enumerate(classes)}
-    if box_target == "projected":
-        # the same projections as diagnose's projected-box truth
-        box_left, box_right = project_boxes(stereo, corners[keep], (width, height))
-    elif box_target == "label":
-        box_left, box_right = bbox[keep], right[keep]
-    else:
+    if box_target not in BOX_TARGETS:
         raise ValueError(f"box_target must be one of {', '.join(BOX_TARGETS)}, got {box_target!r}")
+    # the same projections as diagnose's projected-box truth
+    proj_left, proj_right = project_boxes(stereo, corners[keep], (width, height))
+    out["projected_left"] = proj_left.astype(np.float32)
+    out["projected_right"] = proj_right.astype(np.float32)
+    box_left, box_right = (proj_left, proj_right) if box_target == "projected" else (bbox[keep], right[keep])
     out["boxes_left"] = box_left.astype(np.float32)
     out["boxes_right"] = box_right.astype(np.float32)
     out["labels"] = np.array([cls_index[t] for t in types[keep]], np.int64)
@@ -176,7 +179,7 @@ def scale_targets(targets: dict[str, np.ndarray], scale_x: float, scale_y: float
     """Map the pixel fields to a resized image (u * scale_x, v * scale_y)."""
     box = np.array([scale_x, scale_y, scale_x, scale_y], np.float32)
     out = dict(targets)
-    for k in ("boxes_left", "boxes_right", "ignore_left", "ignore_right"):
+    for k in ("boxes_left", "boxes_right", "ignore_left", "ignore_right", "projected_left", "projected_right"):
         out[k] = (targets[k] * box).astype(np.float32)
     for k in ("keypoint_u", "keypoint_u_right", "boundary_u", "boundary_u_right"):
         out[k] = (targets[k] * np.float32(scale_x)).astype(np.float32)

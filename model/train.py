@@ -68,8 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="resize factor of the images (presets with an input_scale; with --resume: "
                         "fine-tune the weights at another scale)")
     p.add_argument("--box-target", choices=BOX_TARGETS, default=None,
-                   help="what the box head regresses: label (annotated 2D boxes) or projected (the 3D "
-                        "box's projection); default: preset's; with --resume: fine-tune to the other")
+                   help="what the box head regresses: label (annotated 2D boxes), projected (the 3D "
+                        "box's projection) or both (two regressors); default: preset's; with --resume: "
+                        "fine-tune to another")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
@@ -147,6 +148,27 @@ def load_optimizer_state(opt: torch.optim.Optimizer, state: dict) -> None:
             for key, value in opt.state.get(p, {}).items():
                 if torch.is_tensor(value) and value.shape == p.shape and value.stride() != p.stride():
                     opt.state[p][key] = torch.empty_like(p, dtype=value.dtype).copy_(value)
+
+
+# a loss that a resumed run may add, and the existing loss whose learned weight it starts from
+MIRRORED_LOSS = {"rcnn_box_projected": "rcnn_box"}
+PROJECTED_REGRESSOR = "roi_heads.box_head.projected_pred."
+
+
+def load_weights(model: torch.nn.Module, state: dict) -> bool:
+    """``model.load_state_dict(state)``, where the box head's projected-box regressor may be new
+    (``box_target`` changed to "both": it starts as a copy of the label regressor) or dropped
+    (changed from "both"). Returns whether the regressor was added or dropped (the optimizer's
+    state then no longer fits). Any other mismatch raises."""
+    result = model.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith(PROJECTED_REGRESSOR)]
+    unexpected = [k for k in result.unexpected_keys if not k.startswith(PROJECTED_REGRESSOR)]
+    if missing or unexpected:
+        raise TrainError(f"the checkpoint's weights do not fit this network: missing {missing[:4]}, "
+                         f"unexpected {unexpected[:4]}")
+    if result.missing_keys:
+        model.roi_heads.box_head.init_projected_from_label_boxes()
+    return bool(result.missing_keys or result.unexpected_keys)
 
 
 def lr_at(cfg: StereoRCNNConfig, step: int, total_steps: int, iters_per_epoch: int) -> float:
@@ -288,7 +310,8 @@ def resume_settings(ckpt: dict, where: Path, *, preset: str | StereoRCNNConfig, 
     Honoured: ``lr`` (the schedule's base), ``flip=False``, ``precision`` (master weights are
     float32 either way), ``input_scale`` (the same layers see the images larger or smaller: a
     fine-tune at another resolution; the checkpoint then records the new scale), ``box_target``
-    (the box head's last layer moves to the other targets; the postprocess follows). Refused
+    (the box head's last layer moves to the other targets; the postprocess follows; to or from
+    "both" the projected-box regressor is added as a copy of the label one, or dropped). Refused
     (:class:`TrainError`): another preset, another batch size (the
     stored step and epoch would count other iterations), another optimizer (its moments do not
     carry over), ``backbone_weights`` (they would overwrite the trained backbone)."""
@@ -429,8 +452,9 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     if backbone_weights is not None and ckpt is None:
         load_backbone_weights(model.backbone, backbone_weights)
     uncertainty = UncertaintyWeighting(LOSS_NAMES)
+    head_changed = False
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
+        head_changed = load_weights(model, ckpt["model"])
     # NHWC: the layout oneDNN's convolutions work in (NCHW activations are reordered per call)
     model.to(dev, memory_format=torch.channels_last).train()
     uncertainty.to(dev)
@@ -440,13 +464,18 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     opt = make_optimizer(cfg, model, uncertainty)
     step, epoch, metrics = 0, 0, {}
     if ckpt is not None:
-        if ckpt.get("optimizer") is not None:
+        if ckpt.get("optimizer") is not None and not head_changed:
             load_optimizer_state(opt, ckpt["optimizer"])
+        elif head_changed and rank == 0:
+            print("train: the box head's projected-box regressor was added (a copy of the label one) or "
+                  "dropped; the optimizer starts afresh", file=sys.stderr)
         elif rank == 0:  # a weights-only checkpoint (scripts/slim_checkpoint.py): moments start at zero
             print(f"train: {last_path} has no optimizer state; the optimizer starts afresh", file=sys.stderr)
         with torch.no_grad():
             for i, name in enumerate(uncertainty.names):
-                uncertainty.log_vars[i] = float(ckpt["uncertainty"].get(name, 0.0))
+                # a new loss starts with the weight of the loss it mirrors
+                fallback = ckpt["uncertainty"].get(MIRRORED_LOSS.get(name, name), 0.0)
+                uncertainty.log_vars[i] = float(ckpt["uncertainty"].get(name, fallback))
         step, epoch, metrics = int(ckpt["step"]), int(ckpt["epoch"]), dict(ckpt.get("metrics") or {})
     net: torch.nn.Module = objective
     if world > 1:

@@ -14,7 +14,9 @@ whole /detect pipeline after decoding:
    bounds with the model's ``dimension_priors``).
 
 A graph without the optional ``keypoint_score`` output (exported before it existed) is served
-without keypoint gating; ``/v1/model`` says which (``keypoint_gating``).
+without keypoint gating; ``/v1/model`` says which (``keypoint_gating``). A graph with the optional
+``projected_boxes_*`` outputs (``box_target="both"``) hands those to the geometry; ``/v1/model``
+lists a graph's ``outputs``.
 """
 
 from __future__ import annotations

@@ -56,6 +56,8 @@ def flip_targets(targets: dict[str, np.ndarray], width: int) -> dict[str, np.nda
     out["boxes_right"] = mirror_boxes(t["boxes_left"], width)
     out["ignore_left"] = mirror_boxes(t["ignore_right"], width)
     out["ignore_right"] = mirror_boxes(t["ignore_left"], width)
+    out["projected_left"] = mirror_boxes(t["projected_right"], width)
+    out["projected_right"] = mirror_boxes(t["projected_left"], width)
     out["alpha"] = wrap_angle(np.pi - t["alpha_right"]).astype(np.float32)
     out["alpha_right"] = wrap_angle(np.pi - t["alpha"]).astype(np.float32)
     for dst, src in (("", "_right"), ("_right", "")):

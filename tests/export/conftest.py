@@ -1,6 +1,8 @@
 """One trained tiny model, exported once through the CLI (with --check and int8), shared by the
 export tests: training a few dozen iterations makes the network emit real detections, and the
-single export (the slow part, ~1 min) serves every test that needs a graph.
+single export (the slow part, ~1 min) serves every test that needs a graph. The model has both
+box regressors (``--box-target both``), so the graph has every output of ``OUTPUT_NAMES``; the
+packaged label-box model covers graphs without the optional ones.
 
 Under pytest-xdist the workers share one build (a file lock in the run's common temp folder), so
 the suite does not train and export once per worker.
@@ -30,7 +32,7 @@ def _build(root: Path) -> dict:
     generate_dataset(data, 4, seed=11, val_fraction=0.25, progress=False, overwrite=True,
                      settings=SynthSettings(image_scale=0.5, max_objects=4, z_range_m=(6.0, 30.0)))
     rc = main(["train", "--data", str(data), "--preset", "tiny", "--out", str(run), "--iters", str(TRAIN_ITERS),
-               "--train-split", "all", "--device", "cpu", "--log-every", "10"])
+               "--train-split", "all", "--device", "cpu", "--log-every", "10", "--box-target", "both"])
     assert rc == 0
     out.mkdir(parents=True, exist_ok=True)
     record_path = out / "record.json"

@@ -23,7 +23,8 @@ from model.data.synth import SynthSettings, render_frame
 from model.predict import load_checkpoint
 
 INT64_OUTPUTS = {"labels", "keypoint_corner"}
-TRAILING = {"boxes_left": [4], "boxes_right": [4], "dimensions": [3], "boundary_u": [2]}
+TRAILING = {"boxes_left": [4], "boxes_right": [4], "dimensions": [3], "boundary_u": [2],
+            "projected_boxes_left": [4], "projected_boxes_right": [4]}
 
 
 def test_cli_export_with_check_succeeds(exported) -> None:
@@ -189,6 +190,7 @@ def test_a_projected_box_model_narrows_its_boxes_inside_the_graph(exported, tmp_
     ckpt = torch.load(exported["checkpoint"], map_location="cpu", weights_only=False)
     own = np.array([[0.07, 0.013, 0.075, 0.04]])
     ckpt["config"] = {**ckpt["config"], "box_target": "projected", "box_silhouette": own.tolist()}
+    ckpt["model"] = {k: v for k, v in ckpt["model"].items() if ".projected_pred." not in k}  # one regressor
     projected_ckpt = tmp_path / "projected.pt"
     torch.save(ckpt, projected_ckpt)
     plain_model, cfg, _ = load_checkpoint(exported["checkpoint"])

@@ -141,3 +141,50 @@ def test_diagnose_gives_the_geometry_exact_boxes_through_the_silhouette(worlds):
     v = acc.summary()["variants"]
     assert v["boxes"]["mean_iou3d_matched"] > 0.9
     assert v["boxes"]["mean_iou3d_matched"] > v["network"]["mean_iou3d_matched"] + 0.1
+
+
+def test_a_models_own_projected_boxes_replace_the_widened_label_boxes_row_by_row(worlds):
+    """Detections with ``projected_boxes_*`` (a box_target="both" model) give the geometry those
+    boxes; rows without them (NaN) get their label-style boxes widened by the silhouette. Rescaling
+    and clipping carry them; diagnose's ``boxes`` row replaces them by the truth."""
+    from geometry.pipeline import geometry_boxes
+
+    folder = KittiFolder(worlds["car"])
+    fid = folder.split_ids(None)[0]
+    labels = folder.labels(fid)
+    arr = labels_to_arrays(labels)
+    cars = np.flatnonzero(arr["type"] == "Car")
+    assert cars.size >= 2
+    stereo = folder.calib(fid).stereo
+    left, right = folder.read_left(fid), folder.read_right(fid)
+    size = (left.shape[1], left.shape[0])
+    truth = truth_measurements(arr, cars, stereo, size)
+    sil = np.array([[0.08, 0.01, 0.07, 0.04]])
+    own = np.arange(len(truth)) % 2 == 0
+    nan = np.full_like(truth.boxes_left, np.nan)
+    # the label-style boxes are off by 3 %; the rows' own projected boxes are exact
+    dets = replace(truth, boxes_left=to_label_boxes(truth.boxes_left * np.float32(1.03), truth.labels, sil),
+                   boxes_right=to_label_boxes(truth.boxes_right * np.float32(1.03), truth.labels, sil),
+                   projected_boxes_left=np.where(own[:, None], truth.boxes_left, nan),
+                   projected_boxes_right=np.where(own[:, None], truth.boxes_right, nan))
+    assert not dets.has_projected_boxes and replace(dets, projected_boxes_left=truth.boxes_left,
+                                                    projected_boxes_right=truth.boxes_right).has_projected_boxes
+    geo_left, geo_right = geometry_boxes(dets, sil)
+    np.testing.assert_allclose(geo_left[own], truth.boxes_left[own], atol=1e-4)
+    np.testing.assert_allclose(geo_right[~own], truth.boxes_right[~own] * 1.03, rtol=1e-4, atol=1e-2)
+    objs = estimate_objects(dets, stereo, None, None, align=False, image_size=size, silhouette=sil)
+    z_err = np.abs(objs.location[:, 2] - arr["location"][cars, 2])
+    assert np.all(z_err[own] < 0.2) and np.median(z_err[~own]) > 3 * np.max(z_err[own])
+    # the pixel transforms keep NaN rows NaN and scale and clip the others
+    moved = dets.rescaled(2.0, 2.0).clipped(size[0], size[1])
+    assert np.isnan(moved.projected_boxes_left[~own]).all()
+    np.testing.assert_allclose(moved.projected_boxes_left[own],
+                               np.clip(truth.boxes_left[own] * 2, 0, [size[0] - 1, size[1] - 1] * 2), rtol=1e-6)
+    # diagnose: the network's (here 3 % too wide) projected boxes are replaced by the truth
+    wrong = replace(dets, scores=np.linspace(0.99, 0.6, len(dets)), projected_boxes_left=truth.boxes_left * np.float32(1.03),
+                    projected_boxes_right=truth.boxes_right * np.float32(1.03))
+    acc = DiagnoseAccumulator(("Car",), align=False, silhouette=sil)
+    acc.add_frame(wrong, labels, stereo, left, right)
+    v = acc.summary()["variants"]
+    assert v["boxes"]["mean_iou3d_matched"] > 0.9
+    assert v["boxes"]["mean_iou3d_matched"] > v["network"]["mean_iou3d_matched"] + 0.1

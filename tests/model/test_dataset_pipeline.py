@@ -49,17 +49,21 @@ def test_flip_happens_at_the_original_size_then_resize_then_target_scaling(synth
         rt, t = raw["targets"], out["targets"]
         if out["flipped"]:
             # the new left view is the mirrored old right one, mirrored about the ORIGINAL width
-            b = rt["boxes_right"]
+            b, pb = rt["boxes_right"], rt["projected_right"]
             expected = np.stack([(width - 1 - b[:, 2]) * sx, b[:, 1] * sy, (width - 1 - b[:, 0]) * sx, b[:, 3] * sy], 1)
+            expected_projected = np.stack([(width - 1 - pb[:, 2]) * sx, pb[:, 1] * sy, (width - 1 - pb[:, 0]) * sx,
+                                           pb[:, 3] * sy], 1)
             image = _resized(raw["right"][:, ::-1], (new_w, new_h))
             expected_u = ((width - 1) - rt["keypoint_u_right"]) * sx
             valid = rt["keypoint_corner_right"] >= 0
         else:
             expected = rt["boxes_left"] * np.array([sx, sy, sx, sy])
+            expected_projected = rt["projected_left"] * np.array([sx, sy, sx, sy])
             image = _resized(raw["left"], (new_w, new_h))
             expected_u = rt["keypoint_u"] * sx
             valid = rt["keypoint_corner"] >= 0
         np.testing.assert_allclose(t["boxes_left"].numpy(), expected, rtol=0, atol=1e-3)
+        np.testing.assert_allclose(t["projected_left"].numpy(), expected_projected, rtol=0, atol=1e-3)
         np.testing.assert_allclose(t["keypoint_u"].numpy()[valid], expected_u[valid], rtol=0, atol=1e-3)
         torch.testing.assert_close(out["left"], image, rtol=0, atol=0)
         # the metric targets are not pixel quantities: untouched by the resize

@@ -71,11 +71,13 @@ def test_flipped_targets_equal_targets_of_the_mirrored_world():
     mirrored_cars = [(-x, z, float(wrap_angle(np.pi - ry))) for x, z, ry in CARS]
     expected = frame_targets(_labels(P2f, mirrored_cars), RectifiedStereo(P2f, P3f), (W, H))
     got = flip_targets(t, W)
-    for k in ("boxes_left", "boxes_right"):
+    for k, rows in (("boxes_left", "boxes_left"), ("boxes_right", "boxes_left"),
+                    ("projected_left", "projected_right"), ("projected_right", "projected_left")):
         np.testing.assert_allclose(got[k][:, 0::2], expected[k][:, 0::2], atol=2e-3, err_msg=k)
-        # rows: both views keep the original left box's rows (the head shares v/h); KITTI's P3 rows
-        # differ from P2's by about 0.2 px, so the mirrored world's own left rows are not compared
-        np.testing.assert_allclose(got[k][:, 1::2], t["boxes_left"][:, 1::2], atol=1e-4, err_msg=k)
+        # rows: both views keep the original left box's rows (the head shares v/h; a projected box
+        # keeps its own view's rows); KITTI's P3 rows differ from P2's by about 0.2 px, so the
+        # mirrored world's own rows are not compared
+        np.testing.assert_allclose(got[k][:, 1::2], t[rows][:, 1::2], atol=1e-4, err_msg=k)
     for k in ("keypoint_u", "keypoint_u_right", "boundary_u", "boundary_u_right"):
         np.testing.assert_allclose(got[k], expected[k], atol=2e-3, err_msg=k)
     for k in ("keypoint_corner", "keypoint_corner_right", "labels"):

@@ -147,3 +147,50 @@ def test_a_projected_box_model_outputs_label_boxes_and_reads_keypoints_on_its_ow
         np.testing.assert_allclose(back, raw[side].numpy(), rtol=1e-4, atol=1e-3)
     for k in ("keypoint_u", "boundary_u", "scores"):
         torch.testing.assert_close(mapped[k], raw[k])
+
+
+def test_a_both_box_model_regresses_its_projected_boxes_beside_the_label_boxes():
+    """box_target="both": the second regressor has its own loss towards ``projected_left/right``
+    (0 where the RoI is that box, > 0 towards a wider one) and its own outputs, decoded from the
+    same kept RoIs; it starts as a copy of the label regressor, and moving its weights moves only
+    the projected boxes."""
+    from model.config import replace
+
+    torch.manual_seed(0)
+    model = build_model(replace(get_preset("tiny"), box_target="both"))
+    heads = model.roi_heads.train()
+    feats = [torch.randn(1, 32, 96 // s, 160 // s) for s in (4, 8, 16, 32)]
+    label_l, label_r = torch.tensor([[40.0, 20, 100, 70]]), torch.tensor([[30.0, 20, 90, 70]])
+    target = {"boxes_left": label_l, "boxes_right": label_r, "labels": torch.tensor([1]),
+              "dimensions": torch.tensor([[1.5, 1.6, 3.9]]), "alpha": torch.tensor([0.5]),
+              "keypoint_corner": torch.tensor([1]), "keypoint_u": torch.tensor([70.0]),
+              "boundary_u": torch.tensor([[40.0, 100.0]]), "ignore_left": torch.zeros(0, 4),
+              "projected_left": label_l.clone(), "projected_right": label_r.clone()}
+    props = StereoBoxes(torch.tensor([[120.0, 10, 150, 40]]), torch.tensor([[110.0, 10, 140, 40]]))
+    _, same = heads(feats, feats, [props], (96, 160), [target], torch.Generator().manual_seed(0))
+    assert set(same) == {"rcnn_cls", "rcnn_box", "rcnn_box_projected", "dimensions", "viewpoint", "keypoints"}
+    torch.testing.assert_close(same["rcnn_box_projected"], same["rcnn_box"])   # same targets, same weights
+    wider = {**target, "projected_left": torch.tensor([[34.0, 16, 106, 74]]),
+             "projected_right": torch.tensor([[24.0, 16, 96, 74]])}
+    _, apart = heads(feats, feats, [props], (96, 160), [wider], torch.Generator().manual_seed(0))
+    assert float(apart["rcnn_box_projected"].detach()) > 10 * float(apart["rcnn_box"].detach()) + 1e-3
+    apart["rcnn_box_projected"].backward()
+    box_head = heads.box_head
+    assert box_head.projected_pred.weight.grad.abs().sum() > 0 and box_head.bbox_pred.weight.grad is None
+
+    model.eval()
+    g = torch.Generator().manual_seed(1)
+    left, right = torch.rand(1, 3, 96, 160, generator=g) * 255, torch.rand(1, 3, 96, 160, generator=g) * 255
+    with torch.no_grad():
+        start = model(left, right)[0][0]
+        box_head.projected_pred.bias.view(-1, 6)[:, 1] += 0.5   # the left box's log-width delta: 10 % wider
+        moved = model(left, right)[0][0]
+    assert start["boxes_left"].shape[0] > 0
+    for side in ("left", "right"):
+        torch.testing.assert_close(start[f"projected_boxes_{side}"], start[f"boxes_{side}"])
+        torch.testing.assert_close(moved[f"boxes_{side}"], start[f"boxes_{side}"])
+    width = lambda b: b[:, 2] - b[:, 0]   # noqa: E731
+    grown = width(moved["projected_boxes_left"]) - width(start["boxes_left"])
+    assert (grown > -1e-4).all() and (grown > 1e-2).any()   # (boxes at the image border are clipped)
+    for k in ("scores", "keypoint_u", "dimensions"):
+        torch.testing.assert_close(moved[k], start[k])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from geometry.detections import OUTPUT_NAMES
@@ -16,12 +17,15 @@ def _target():
             "labels": torch.tensor([1, 1]), "dimensions": torch.tensor([[1.5, 1.6, 3.9], [1.4, 1.7, 4.2]]),
             "alpha": torch.tensor([0.3, -2.0]), "keypoint_corner": torch.tensor([2, -1]),
             "keypoint_u": torch.tensor([60.0, 0.0]), "boundary_u": torch.tensor([[40.0, 100.0], [132, 150]]),
-            "ignore_left": torch.tensor([[160.0, 10, 180, 20]])}
+            "ignore_left": torch.tensor([[160.0, 10, 180, 20]]),
+            "projected_left": torch.tensor([[37.0, 28, 103, 72], [128, 34, 152, 51]]),
+            "projected_right": torch.tensor([[27.0, 28, 93, 72], [124, 34, 148, 51]])}
 
 
 def test_training_forward_returns_all_losses_and_gradients():
+    """(a model with both box regressors: every loss of LOSS_NAMES)"""
     torch.manual_seed(0)
-    model = build_model(get_preset("tiny")).train()
+    model = build_model(replace(get_preset("tiny"), box_target="both")).train()
     left, right = torch.rand(2, 3, 96, 192) * 255, torch.rand(2, 3, 96, 192) * 255
     outputs, losses = model(left, right, [_target(), _target()], torch.Generator().manual_seed(0))
     assert outputs == []
@@ -33,19 +37,23 @@ def test_training_forward_returns_all_losses_and_gradients():
     assert float(model.backbone.body.conv1.weight.grad.abs().sum()) > 0
 
 
-def test_eval_outputs_match_the_onnx_output_contract():
+@pytest.mark.parametrize("box_target", ["label", "both"])
+def test_eval_outputs_match_the_onnx_output_contract(box_target):
     torch.manual_seed(0)
-    cfg = replace(get_preset("tiny"), box_score_thresh=0.0)
+    cfg = replace(get_preset("tiny"), box_score_thresh=0.0, box_target=box_target)
     model = build_model(cfg).eval()
     with torch.no_grad():
         outputs, losses = model(torch.rand(1, 3, 96, 192) * 255, torch.rand(1, 3, 96, 192) * 255)
     assert losses == {} and len(outputs) == 1
     det = outputs[0]
-    assert tuple(det) == tuple(OUTPUT_NAMES)
+    # every output in the contract's order; the projected boxes only with the second regressor
+    assert tuple(det) == tuple(n for n in OUTPUT_NAMES if box_target == "both" or not n.startswith("projected_"))
     n = det["scores"].shape[0]
     assert 0 < n <= cfg.detections_per_image
     shapes = {"scores": (n,), "labels": (n,), "boxes_left": (n, 4), "boxes_right": (n, 4), "dimensions": (n, 3),
               "alpha": (n,), "keypoint_u": (n,), "keypoint_corner": (n,), "boundary_u": (n, 2), "keypoint_score": (n,)}
+    if box_target == "both":
+        shapes.update(projected_boxes_left=(n, 4), projected_boxes_right=(n, 4))
     assert {k: tuple(v.shape) for k, v in det.items()} == shapes
     ints = {"labels", "keypoint_corner"}
     assert all(v.dtype == (torch.int64 if k in ints else torch.float32) for k, v in det.items())

@@ -59,7 +59,8 @@ def test_right_box_of_a_partly_visible_car_covers_the_same_part():
 
 def test_projected_box_targets_are_the_clipped_3d_box_projections_in_each_view():
     """box_target="projected": both boxes are the 3D box's own projections (clipped to the image),
-    whatever part the annotator saw; every other target is the label mode's."""
+    whatever part the annotator saw; every other target is the label mode's. Every mode has those
+    projections as ``projected_left/right``."""
     full = _car(2.0, 20.0, 0.3)
     x1, y1, x2, y2 = full.bbox
     cut = KittiObject("Car", 0.0, 1, 0.0, (x1 + 5, y1 + 2, x1 + 0.6 * (x2 - x1), y2 - 3), full.dimensions,
@@ -80,6 +81,13 @@ def test_projected_box_targets_are_the_clipped_3d_box_projections_in_each_view()
         np.testing.assert_allclose(t["boxes_right"][i], [max(ur.min(), 0), v1, min(ur.max(), W - 1), v2], rtol=1e-5)
     assert t["boxes_left"][1, 0] == 0 and t["boxes_right"][1, 0] == 0   # truncated: clipped, not mirrored
     assert not np.allclose(t["boxes_left"][0], base["boxes_left"][0])
+    # the projections are also their own targets, in every mode (box_target="both" regresses them
+    # beside the label boxes and is otherwise the label mode)
+    both = frame_targets(labels, STEREO, (W, H), box_target="both")
+    for side in ("left", "right"):
+        np.testing.assert_array_equal(base[f"projected_{side}"], t[f"boxes_{side}"])
+    for k in base:
+        np.testing.assert_array_equal(both[k], base[k], err_msg=k)
     with pytest.raises(ValueError, match="box_target"):
         frame_targets(labels, STEREO, (W, H), box_target="amodal")
 

@@ -164,6 +164,46 @@ def test_box_target_for_a_new_run_and_a_fine_tune_to_projected_boxes(small_synth
     assert exit_info.value.code == 2
 
 
+def test_a_label_run_gains_a_projected_box_regressor_on_resume_and_can_drop_it(small_synth, tmp_path, capsys):
+    """`--resume --box-target both` on a label-box checkpoint: the new regressor starts as a copy
+    of the label one, its loss as the box loss's weight, and it trains (moves off the copy); back
+    to label drops it. A checkpoint from another network still refuses to load."""
+    import torch
+
+    from model.train import TrainError, load_weights
+    from model.stereo_rcnn import build_model
+    from model.config import config_from_dict, replace
+
+    run = tmp_path / "r"
+    assert _train(small_synth, run, "--iters", "1") == 0
+    label_ckpt, _ = _weights(run)
+    capsys.readouterr()
+    assert _train(small_synth, run, "--iters", "3", "--resume", "--box-target", "both") == 0
+    err = capsys.readouterr().err
+    assert "box_target label -> both" in err and "projected-box regressor" in err
+    ckpt, _ = _weights(run)
+    assert ckpt["config"]["box_target"] == "both"
+    w_label = ckpt["model"]["roi_heads.box_head.bbox_pred.weight"]
+    w_proj = ckpt["model"]["roi_heads.box_head.projected_pred.weight"]
+    assert w_proj.shape == w_label.shape and not torch.equal(w_proj, w_label)   # trained apart
+    assert ckpt["uncertainty"]["rcnn_box_projected"] != 0.0
+    lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if '"train"' in x]
+    assert all("rcnn_box_projected" in x for x in lines[1:]) and "rcnn_box_projected" not in lines[0]
+
+    # a fresh network with the regressor, loaded from the label checkpoint: a copy of bbox_pred
+    model = build_model(replace(config_from_dict(label_ckpt["config"]), box_target="both"))
+    assert load_weights(model, label_ckpt["model"]) is True
+    head = model.roi_heads.box_head
+    assert torch.equal(head.projected_pred.weight, head.bbox_pred.weight)
+    assert load_weights(build_model(config_from_dict(label_ckpt["config"])), ckpt["model"]) is True  # dropped
+    assert load_weights(build_model(config_from_dict(ckpt["config"])), ckpt["model"]) is False
+    with pytest.raises(TrainError, match="do not fit"):
+        load_weights(model, {k: v for k, v in ckpt["model"].items() if "cls_score" not in k})
+
+    assert _train(small_synth, run, "--iters", "4", "--resume", "--box-target", "label") == 0
+    assert "roi_heads.box_head.projected_pred.weight" not in _weights(run)[0]["model"]
+
+
 def test_resume_refuses_what_it_cannot_honour(small_synth, tmp_path, capsys):
     run = tmp_path / "r"
     assert _train(small_synth, run, "--iters", "2") == 0
