@@ -100,11 +100,6 @@ class Detections:
         """Index every field at once (a boolean mask, an index array or a slice)."""
         return Detections(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
-    @property
-    def has_projected_boxes(self) -> bool:
-        """Whether every row has its projected 3D boxes (a model with the second box regressor)."""
-        return bool(np.all(np.isfinite(self.projected_boxes_left)) and np.all(np.isfinite(self.projected_boxes_right)))
-
     def rescaled(self, scale_x: float, scale_y: float) -> "Detections":
         """Map pixel fields to another image size: u' = u * scale_x, v' = v * scale_y."""
         box_scale = np.array([scale_x, scale_y, scale_x, scale_y], dtype=np.float32)

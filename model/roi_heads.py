@@ -322,16 +322,15 @@ class StereoRoIHeads(nn.Module):
         if fg.numel() == 0:
             return {"rcnn_cls": cls_loss, "rcnn_box": zero, "dimensions": zero, "viewpoint": zero,
                     **({"rcnn_box_projected": zero} if "projected_deltas" in preds else {})}
-        gt_l, gt_r, gt_dim, gt_alpha = (gt_field(k) for k in ("boxes_left", "boxes_right", "dimensions", "alpha"))
-        deltas = preds["box_deltas"].reshape(-1, self.num_classes, 6)[fg, cls_idx]
-        reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_l, gt_r)
-        box_loss = F.smooth_l1_loss(deltas, reg, beta=1.0, reduction="sum") / num
-        extra = {}
-        if "projected_deltas" in preds:
-            p_deltas = preds["projected_deltas"].reshape(-1, self.num_classes, 6)[fg, cls_idx]
-            p_reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_field("projected_left"),
-                                          gt_field("projected_right"))
-            extra["rcnn_box_projected"] = F.smooth_l1_loss(p_deltas, p_reg, beta=1.0, reduction="sum") / num
+        def regression_loss(pred_key: str, gt_left: str, gt_right: str) -> Tensor:
+            deltas = preds[pred_key].reshape(-1, self.num_classes, 6)[fg, cls_idx]
+            reg = self.box_coder.encode(all_rois.left[fg], all_rois.right[fg], gt_field(gt_left), gt_field(gt_right))
+            return F.smooth_l1_loss(deltas, reg, beta=1.0, reduction="sum") / num
+
+        box_loss = regression_loss("box_deltas", "boxes_left", "boxes_right")
+        extra = ({"rcnn_box_projected": regression_loss("projected_deltas", "projected_left", "projected_right")}
+                 if "projected_deltas" in preds else {})
+        gt_dim, gt_alpha = gt_field("dimensions"), gt_field("alpha")
         dims = preds["dim_deltas"].reshape(-1, self.num_classes, 3)[fg, cls_idx]
         dim_target = torch.log(gt_dim.clamp(min=1e-3) / self.dimension_priors[cls_idx])
         dim_loss = F.smooth_l1_loss(dims, dim_target, beta=1.0 / 9, reduction="mean")

@@ -101,9 +101,10 @@ class StereoKittiDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    def _targets(self, frame_id: str) -> dict[str, np.ndarray]:
-        size = png_size(self.folder.left_path(frame_id))
-        return frame_targets(self.folder.labels(frame_id), self.folder.calib(frame_id), size,
+    def _targets(self, frame_id: str, calib=None, size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+        """The frame's targets; ``calib`` and the image ``size`` (W, H) are read when not given."""
+        return frame_targets(self.folder.labels(frame_id), calib if calib is not None else self.folder.calib(frame_id),
+                             size if size is not None else png_size(self.folder.left_path(frame_id)),
                              classes=self.cfg.classes, min_height_px=self.cfg.min_box_height_px,
                              box_target=self.cfg.box_target)
 
@@ -120,9 +121,7 @@ class StereoKittiDataset(torch.utils.data.Dataset):
         sample = {"frame_id": fid, "left": left, "right": right, "P2": calib.P2, "P3": calib.P3, "flipped": False}
         if self.train:
             h, w = sample["left"].shape[:2]
-            sample["targets"] = frame_targets(self.folder.labels(fid), calib, (w, h), classes=self.cfg.classes,
-                                              min_height_px=self.cfg.min_box_height_px,
-                                              box_target=self.cfg.box_target)
+            sample["targets"] = self._targets(fid, calib, (w, h))
         return sample
 
     def __getitem__(self, index: int) -> dict:

@@ -167,8 +167,6 @@ def test_a_models_own_projected_boxes_replace_the_widened_label_boxes_row_by_row
                    boxes_right=to_label_boxes(truth.boxes_right * np.float32(1.03), truth.labels, sil),
                    projected_boxes_left=np.where(own[:, None], truth.boxes_left, nan),
                    projected_boxes_right=np.where(own[:, None], truth.boxes_right, nan))
-    assert not dets.has_projected_boxes and replace(dets, projected_boxes_left=truth.boxes_left,
-                                                    projected_boxes_right=truth.boxes_right).has_projected_boxes
     geo_left, geo_right = geometry_boxes(dets, sil)
     np.testing.assert_allclose(geo_left[own], truth.boxes_left[own], atol=1e-4)
     np.testing.assert_allclose(geo_right[~own], truth.boxes_right[~own] * 1.03, rtol=1e-4, atol=1e-2)
