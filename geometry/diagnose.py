@@ -34,7 +34,8 @@ Beside the variants, how wrong each output group of the matched detections is (:
 per dimension the median absolute error, that of a constant (the mean of the matched labels: what a
 head that learnt nothing would reach) and the correlation with the truth; the viewpoint's median
 absolute error and its shares within 0.2 rad and off by more than pi/2 (facing the other way); the
-median absolute error of each box edge in pixels; the share of keypoints on the right corner and
+median absolute error of each edge of the boxes the geometry gets (the network's projected boxes, or
+its boxes widened by the silhouette) against the projected 3D boxes, in pixels; the share of keypoints on the right corner and
 their median u error. A head whose error is no better than the constant's is where training
 should look first.
 """
@@ -54,7 +55,7 @@ from geometry.iou3d import iou2d_matrix, iou3d_pairs
 from geometry.kitti_eval import evaluate
 from geometry.kitti_labels import KittiObject, labels_to_arrays
 from geometry.oracle import truth_measurements
-from geometry.pipeline import estimate_objects
+from geometry.pipeline import estimate_objects, geometry_boxes
 from geometry.records import kitti_objects
 from geometry.silhouette import label_right_box, to_label_boxes
 
@@ -196,7 +197,8 @@ class DiagnoseAccumulator:
             out["variants"][variant] = {
                 "ap3d_0.7_r40": res["3d@0.7"], "ap3d_0.5_r40": res["3d@0.5"], "ap_bev_0.5_r40": res["bev@0.5"],
                 "mean_iou3d_matched": float(ious.mean()) if ious.size else None}
-        out["outputs"] = output_errors(*(Detections.concatenate([p[i] for p in self.pairs]) for i in (0, 1)))
+        out["outputs"] = output_errors(*(Detections.concatenate([p[i] for p in self.pairs]) for i in (0, 1)),
+                                       silhouette=self.silhouette)
         return out
 
 
@@ -214,8 +216,11 @@ BOX_EDGES = (("left x1", "boxes_left", 0), ("left y1", "boxes_left", 1), ("left 
              ("left y2", "boxes_left", 3), ("right x1", "boxes_right", 0), ("right x2", "boxes_right", 2))
 
 
-def output_errors(net: Detections, truth: Detections) -> dict:
+def output_errors(net: Detections, truth: Detections, silhouette: np.ndarray | None = None) -> dict:
     """How far the network's outputs ``net`` are from ``truth`` (the same rows: matched detections).
+    Box edges compare the boxes the geometry gets (:func:`geometry.pipeline.geometry_boxes`: a
+    model's own projected boxes, else its boxes widened by ``silhouette``) with the truth's
+    projected boxes.
 
     Returns ``{"matched": n, "dimensions": {"h"|"w"|"l": {"median_abs_error_m", "constant_median_abs_error_m",
     "correlation"}}, "viewpoint": {"median_abs_error_rad", "within_0.2_rad", "flipped"},
@@ -233,8 +238,9 @@ def output_errors(net: Detections, truth: Detections) -> dict:
     viewpoint = {"median_abs_error_rad": _median(alpha_err),
                  "within_0.2_rad": float(np.mean(alpha_err < 0.2)) if n else None,
                  "flipped": float(np.mean(alpha_err > np.pi / 2)) if n else None}
-    edges = {name: _median(np.abs(getattr(net, field)[:, k] - getattr(truth, field)[:, k]))
-             for name, field, k in BOX_EDGES}
+    net_boxes = dict(zip(("boxes_left", "boxes_right"), geometry_boxes(net, silhouette)))
+    truth_boxes = dict(zip(("boxes_left", "boxes_right"), geometry_boxes(truth, None)))
+    edges = {name: _median(np.abs(net_boxes[field][:, k] - truth_boxes[field][:, k])) for name, field, k in BOX_EDGES}
     labelled = (truth.keypoint_corner >= 0) & (truth.keypoint_corner <= 3)
     right = labelled & (net.keypoint_corner == truth.keypoint_corner)
     keypoints = {"labelled": int(labelled.sum()),

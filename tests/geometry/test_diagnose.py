@@ -146,6 +146,13 @@ def test_output_errors_measure_each_head_against_the_truth_and_a_constant():
     assert vp["within_0.2_rad"] == 0.5 and vp["flipped"] == 0.25
     edges = err["box_edges_median_abs_error_px"]
     assert edges["left x1"] == pytest.approx(1.0) and edges["left x2"] == pytest.approx(2.0) and edges["right x1"] == 0
+    # the boxes the geometry gets: a model's own projected boxes, else the boxes widened by the silhouette
+    sil = np.array([[0.1, 0.0, 0.1, 0.0]])
+    widened = output_errors(replace(net, boxes_left=truth.boxes_left), truth, silhouette=sil)
+    assert widened["box_edges_median_abs_error_px"]["left x1"] == pytest.approx(12.5)   # 100 px -> 125 px wide
+    own = replace(net, projected_boxes_left=truth.boxes_left + [0.5, 0, 0, 0], projected_boxes_right=truth.boxes_right)
+    own_edges = output_errors(own, truth, silhouette=sil)["box_edges_median_abs_error_px"]
+    assert own_edges["left x1"] == pytest.approx(0.5) and own_edges["left x2"] == 0
     kp = err["keypoints"]
     assert kp["labelled"] == 3 and kp["corner_right"] == pytest.approx(2 / 3)
     assert kp["median_abs_u_error_px"] == pytest.approx(2.0)
