@@ -36,8 +36,10 @@ def test_checkpoint_holds_the_design_dict(trained_run):
     ckpt = torch.load(trained_run / "last.pt", map_location="cpu", weights_only=False)
     assert set(ckpt) == CHECKPOINT_KEYS
     assert ckpt["step"] == 2 and ckpt["config"]["preset"] == "tiny"
+    # every registered loss (a label-box run never trains rcnn_box_projected: it stays at 0)
     assert set(ckpt["uncertainty"]) == {"rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "viewpoint", "dimensions",
-                                        "keypoints"}
+                                        "keypoints", "rcnn_box_projected"}
+    assert ckpt["uncertainty"]["rcnn_box_projected"] == 0.0 and ckpt["uncertainty"]["rcnn_box"] != 0.0
     assert "Car" in ckpt["metrics"]                     # validation ran through geometry.kitti_eval
     assert (trained_run / "step_0000002.pt").is_file()
     assert not list(trained_run.glob("*.tmp"))
