@@ -155,6 +155,14 @@ MIRRORED_LOSS = {"rcnn_box_projected": "rcnn_box"}
 PROJECTED_REGRESSOR = "roi_heads.box_head.projected_pred."
 
 
+def resumed_log_vars(names: tuple[str, ...], stored: dict[str, float], regressor_added: bool) -> list[float]:
+    """The uncertainty log-variances a resumed run starts from: the checkpoint's, except that a
+    loss whose head was just added (``regressor_added``) takes the value of the loss it mirrors
+    (``MIRRORED_LOSS``) even where the checkpoint stores one (an untrained 0 from a run without
+    that head); a name the checkpoint lacks starts at 0."""
+    return [float(stored.get(MIRRORED_LOSS.get(n, n) if regressor_added else n, 0.0)) for n in names]
+
+
 def load_weights(model: torch.nn.Module, state: dict) -> bool:
     """``model.load_state_dict(state)``, where the box head's projected-box regressor may be new
     (``box_target`` changed to "both": it starts as a copy of the label regressor) or dropped
@@ -472,10 +480,10 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
         elif rank == 0:  # a weights-only checkpoint (scripts/slim_checkpoint.py): moments start at zero
             print(f"train: {last_path} has no optimizer state; the optimizer starts afresh", file=sys.stderr)
         with torch.no_grad():
-            for i, name in enumerate(uncertainty.names):
-                # a new loss starts with the weight of the loss it mirrors
-                fallback = ckpt["uncertainty"].get(MIRRORED_LOSS.get(name, name), 0.0)
-                uncertainty.log_vars[i] = float(ckpt["uncertainty"].get(name, fallback))
+            regressor_added = any(k.startswith(PROJECTED_REGRESSOR) for k in model.state_dict()) and not any(
+                k.startswith(PROJECTED_REGRESSOR) for k in ckpt["model"])
+            uncertainty.log_vars.copy_(torch.tensor(
+                resumed_log_vars(uncertainty.names, ckpt["uncertainty"], regressor_added)))
         step, epoch, metrics = int(ckpt["step"]), int(ckpt["epoch"]), dict(ckpt.get("metrics") or {})
     net: torch.nn.Module = objective
     if world > 1:

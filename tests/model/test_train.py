@@ -202,6 +202,15 @@ def test_a_label_run_gains_a_projected_box_regressor_on_resume_and_can_drop_it(s
     with pytest.raises(TrainError, match="do not fit"):
         load_weights(model, {k: v for k, v in ckpt["model"].items() if "cls_score" not in k})
 
+    # the new loss's weight starts as the box loss's, also where a label run stored an untrained 0
+    from model.train import resumed_log_vars
+    names = ("rcnn_box", "rcnn_box_projected", "keypoints")
+    stored = {"rcnn_box": -2.0, "rcnn_box_projected": 0.0, "keypoints": 0.5}
+    assert resumed_log_vars(names, stored, True) == [-2.0, -2.0, 0.5]
+    assert resumed_log_vars(names, stored, False) == [-2.0, 0.0, 0.5]
+    assert resumed_log_vars(names, {"rcnn_box": -2.0}, False) == [-2.0, 0.0, 0.0]
+    assert label_ckpt["uncertainty"]["rcnn_box_projected"] == 0.0 != label_ckpt["uncertainty"]["rcnn_box"]
+
     assert _train(small_synth, run, "--iters", "4", "--resume", "--box-target", "label") == 0
     assert "roi_heads.box_head.projected_pred.weight" not in _weights(run)[0]["model"]
 
