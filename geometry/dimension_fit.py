@@ -45,6 +45,9 @@ class DimensionFitOptions:
     prior_px: the pixels of edge residual that one ``relative_std`` of dimension change costs.
     relative_std_wl: relative spread of width and length of a class around its mean (KITTI Car
         labels: 0.10 / 1.63 m and 0.43 / 3.88 m).
+    edge_noise_reference_px: box height (pixels) above which the edge residuals count less, as
+        ``sqrt(reference / height)``: a box's edge error grows with its size (the prior's
+        ``prior_px`` then stands for a larger edge error); None: every box alike.
     max_sigma: the refined value stays within this many relative spreads of the network's.
     max_iterations: Levenberg-Marquardt iterations.
     keypoint_conflict_px: the estimator's keypoint conflict threshold in the second solve with the
@@ -55,6 +58,7 @@ class DimensionFitOptions:
     enabled: bool = True
     prior_px: float = 8.0
     relative_std_wl: tuple[float, float] = (0.06, 0.11)
+    edge_noise_reference_px: float | None = 40.0
     max_sigma: float = 3.0
     max_iterations: int = 20
     keypoint_conflict_px: float = 4.0
@@ -130,7 +134,10 @@ def fit_dimensions(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: 
     offsets = np.stack([left.offset, right.offset])
     fx, cx = np.array([left.fx, right.fx]), np.array([left.cx, right.cx])
     prior = np.log(hwl[rows, 1:])
-    prior_scale = options.prior_px / np.asarray(options.relative_std_wl, dtype=np.float64)
+    prior_scale = options.prior_px / np.asarray(options.relative_std_wl, dtype=np.float64)[None, :]
+    if options.edge_noise_reference_px is not None:
+        height = bl[rows, 3] - bl[rows, 1]
+        prior_scale = prior_scale * np.sqrt(np.maximum(height / options.edge_noise_reference_px, 1.0))[:, None]
     meas = np.stack([bl[rows, 0], bl[rows, 2], br[rows, 0], br[rows, 2], ku[rows]], axis=1)
     mask = np.concatenate([used[rows][:, [0, 2, 4, 5]], np.ones((rows.size, 1), dtype=bool)], axis=1)
     args = (prior, meas, mask.astype(np.float64), k[rows], xz[rows, 1], offsets, fx, cx, prior_scale)

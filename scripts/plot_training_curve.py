@@ -26,7 +26,9 @@ def read_log(path: Path) -> tuple[dict[int, dict], dict[int, dict]]:
         if not line.strip():
             continue
         row = json.loads(line)
-        (train if row.get("type") == "train" else val)[int(row["step"])] = row
+        kind = row.get("type")
+        if kind in ("train", "val"):  # a "resume" line records changed settings, not a result
+            (train if kind == "train" else val)[int(row["step"])] = row
     return train, val
 
 

@@ -8,7 +8,7 @@
 #   scripts/timeboxed_train.sh OUT_DIR MINUTES [train flags...]
 #
 # Environment (defaults in brackets): ITERS, the schedule's length [40000]; PRESET [lite];
-# START, the checkpoint a new RUN begins from [checkpoints/lite-synthetic-23000.fp16.pt];
+# START, the checkpoint a new RUN begins from [checkpoints/lite-synthetic-both-30327.fp16.pt];
 # DATA [/tmp/stereo_rcnn_train]; COUNT and SEED of its scenes [1200, 1: the shipped model's training
 # set]; RUN [/tmp/stereo_rcnn_run]; WORKERS [all cores]; PYTHON [python3].
 # Example on a GPU machine with a 10-minute command limit:
@@ -31,7 +31,7 @@ if ! grep -qs '"complete": true' "$data/synth.json"; then
         --workers "${WORKERS:-$(nproc)}" --overwrite --no-progress
 fi
 mkdir -p "$run" "$out"
-[ -f "$run/last.pt" ] || cp "${START:-checkpoints/lite-synthetic-23000.fp16.pt}" "$run/last.pt"
+[ -f "$run/last.pt" ] || cp "${START:-checkpoints/lite-synthetic-both-30327.fp16.pt}" "$run/last.pt"
 "$python" -m stereo_rcnn train --data "$data" --preset "${PRESET:-lite}" --out "$run" --resume \
     --iters "${ITERS:-40000}" --time-limit "$minutes" --train-split train --val-every 0 "$@"
 "$python" scripts/slim_checkpoint.py "$run/last.pt" "$out/last.fp16.pt"

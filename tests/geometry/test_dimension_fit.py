@@ -20,6 +20,8 @@ from model.data import synth
 
 STEREO = RectifiedStereo(KITTI_P2, KITTI_P3)
 MEAN_HWL = np.array([1.53, 1.63, 3.88])  # KITTI's mean car: what a network that learnt no size says
+# the oracle's edges carry 0.5 px of noise at every box size: no discount for large boxes
+EXACT_EDGES = DimensionFitOptions(edge_noise_reference_px=None)
 
 
 def _measurements(loc, hwl, ry):
@@ -45,10 +47,32 @@ def test_exact_extents_give_the_true_width_and_length() -> None:
     np.testing.assert_allclose(fit.dimensions[:, 1:], hwl[:, 1:], atol=0.01)
     np.testing.assert_array_equal(fit.dimensions[:, 0], start[:, 0])  # height is not the fit's
     # the default prior (tuned for a network's noisy edges) moves part of the way: more where the
-    # faces are large in the image (measured: 54 %, 36 %, 7 % of the length error at 10, 18, 28 m)
+    # faces are large in the image (measured: 27 %, 24 %, 6 % of the length error at 10, 18, 28 m;
+    # 54 %, 36 %, 7 % without the edge-noise reference that discounts the edges of large boxes)
     fit = fit_dimensions(bl, br, ku, k, used, xz, ry, start, STEREO)
     moved = 1.0 - np.abs(fit.dimensions[:, 2] - hwl[:, 2]) / np.abs(start[:, 2] - hwl[:, 2])
-    assert np.all(moved > 0.03) and moved[0] > 0.4 and moved[0] > moved[1] > moved[2], moved
+    assert np.all(moved > 0.03) and moved[0] > 0.2 and moved[0] > moved[1] > moved[2], moved
+
+
+def test_large_boxes_lean_more_on_the_prior_and_small_ones_are_unchanged() -> None:
+    """edge_noise_reference_px: the edges of a box taller than the reference count
+    sqrt(reference / height) as much (a box's edge error grows with its size); smaller boxes fit
+    exactly as without it."""
+    loc = np.array([[-3.0, 1.6, 7.0], [2.0, 1.6, 12.0], [1.0, 1.6, 30.0]])
+    hwl = np.array([[1.5, 1.75, 4.6], [1.45, 1.52, 3.3], [1.55, 1.70, 4.3]])
+    ry = np.array([0.6, -2.2, 1.1])
+    bl, br, ku, k, xz = _measurements(loc, hwl, ry)
+    height = bl[:, 3] - bl[:, 1]
+    assert height[0] > 120 and height[2] < 60, height
+    start = np.tile(MEAN_HWL, (3, 1))
+    used = np.ones((3, 6), dtype=bool)
+    plain = fit_dimensions(bl, br, ku, k, used, xz, ry, start, STEREO, EXACT_EDGES)
+    scaled = fit_dimensions(bl, br, ku, k, used, xz, ry, start, STEREO,
+                            DimensionFitOptions(edge_noise_reference_px=60.0))
+    moved = {name: np.abs(fit.dimensions[:, 2] - start[:, 2]) for name, fit in (("plain", plain), ("scaled", scaled))}
+    assert moved["scaled"][0] < 0.9 * moved["plain"][0], moved  # the near car keeps more of the prior
+    assert moved["scaled"][1] < moved["plain"][1], moved
+    np.testing.assert_allclose(scaled.dimensions[2], plain.dimensions[2], atol=1e-9)  # under the reference
 
 
 def test_rows_without_a_keypoint_or_with_unmeasured_faces_keep_their_dimensions() -> None:
@@ -96,7 +120,8 @@ def test_pipeline_recovers_length_from_the_images(car_frame) -> None:
     dets = replace(dets, dimensions=np.tile(MEAN_HWL, (len(dets), 1)).astype(np.float32))
     true_box = np.concatenate([truth["location"], truth["dimensions"], truth["rotation_y"][:, None]], 1)
     out = {}
-    for name, opts in (("fit", DimensionFitOptions()), ("off", DimensionFitOptions(enabled=False))):
+    # near-exact edges (0.5 px): weighed alike at every box size, as their noise is
+    for name, opts in (("fit", EXACT_EDGES), ("off", DimensionFitOptions(enabled=False))):
         objs = estimate_objects(dets, car_frame.stereo, car_frame.left, car_frame.right, dimension_fit=opts)
         assert objs.valid.all()
         assert objs.dimensions_fitted.any() == (name == "fit")
@@ -124,7 +149,7 @@ def test_a_keypoint_that_contradicted_wrong_dimensions_is_used_after_the_refit(c
                              dimension_fit=DimensionFitOptions(enabled=False))
     conflict = first.reason == KEYPOINT_CONFLICT
     assert conflict.any() and not first.keypoint_used[conflict].any()
-    objs = estimate_objects(dets, car_frame.stereo, car_frame.left, car_frame.right)
+    objs = estimate_objects(dets, car_frame.stereo, car_frame.left, car_frame.right, dimension_fit=EXACT_EDGES)
     assert objs.dimensions_fitted[conflict].all() and objs.keypoint_used[conflict].all()
     iou = {name: iou3d_pairs(np.concatenate([o.location, o.dimensions, o.rotation_y[:, None]], 1), true_box)
            for name, o in (("first", first), ("refit", objs))}

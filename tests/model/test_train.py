@@ -255,7 +255,7 @@ def test_predict_writes_kitti_files_and_records(tmp_path):
     synthetic frames, predict writes 16-field lines, one JSON record per line."""
     data = tmp_path / "frames"
     generate_dataset(data, 2, seed=31, val_fraction=1.0, progress=False)
-    ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "lite-synthetic-23000.fp16.pt"
+    ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "lite-synthetic-both-30327.fp16.pt"
     out = tmp_path / "pred"
     rc = main(["predict", "--checkpoint", str(ckpt), "--data", str(data), "--split", "val", "--out", str(out)])
     assert rc == 0
