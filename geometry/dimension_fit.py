@@ -45,9 +45,9 @@ class DimensionFitOptions:
     prior_px: the pixels of edge residual that one ``relative_std`` of dimension change costs.
     relative_std_wl: relative spread of width and length of a class around its mean (KITTI Car
         labels: 0.10 / 1.63 m and 0.43 / 3.88 m).
-    edge_noise_reference_px: box height (pixels) above which the edge residuals count less, as
-        ``sqrt(reference / height)``: a box's edge error grows with its size (the prior's
-        ``prior_px`` then stands for a larger edge error); None: every box alike.
+    edge_noise_reference_px: box height (pixels) above which the edge and keypoint residuals
+        count less against the prior, as ``sqrt(reference / height)``: a network's box edge error
+        grows with the box (docs/GEOMETRY.md 1c); None: every box alike (exact edges).
     max_sigma: the refined value stays within this many relative spreads of the network's.
     max_iterations: Levenberg-Marquardt iterations.
     keypoint_conflict_px: the estimator's keypoint conflict threshold in the second solve with the
