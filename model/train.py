@@ -163,11 +163,11 @@ def resumed_log_vars(names: tuple[str, ...], stored: dict[str, float], regressor
     return [float(stored.get(MIRRORED_LOSS.get(n, n) if regressor_added else n, 0.0)) for n in names]
 
 
-def load_weights(model: torch.nn.Module, state: dict) -> bool:
+def load_weights(model: torch.nn.Module, state: dict) -> str | None:
     """``model.load_state_dict(state)``, where the box head's projected-box regressor may be new
     (``box_target`` changed to "both": it starts as a copy of the label regressor) or dropped
-    (changed from "both"). Returns whether the regressor was added or dropped (the optimizer's
-    state then no longer fits). Any other mismatch raises."""
+    (changed from "both"). Returns "added" or "dropped" where it was (the optimizer's state then no
+    longer fits), else None. Any other mismatch raises."""
     result = model.load_state_dict(state, strict=False)
     missing = [k for k in result.missing_keys if not k.startswith(PROJECTED_REGRESSOR)]
     unexpected = [k for k in result.unexpected_keys if not k.startswith(PROJECTED_REGRESSOR)]
@@ -176,7 +176,8 @@ def load_weights(model: torch.nn.Module, state: dict) -> bool:
                          f"unexpected {unexpected[:4]}")
     if result.missing_keys:
         model.roi_heads.box_head.init_projected_from_label_boxes()
-    return bool(result.missing_keys or result.unexpected_keys)
+        return "added"
+    return "dropped" if result.unexpected_keys else None
 
 
 def lr_at(cfg: StereoRCNNConfig, step: int, total_steps: int, iters_per_epoch: int) -> float:
@@ -460,9 +461,9 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     if backbone_weights is not None and ckpt is None:
         load_backbone_weights(model.backbone, backbone_weights)
     uncertainty = UncertaintyWeighting(LOSS_NAMES)
-    head_changed = False
+    head_change = None
     if ckpt is not None:
-        head_changed = load_weights(model, ckpt["model"])
+        head_change = load_weights(model, ckpt["model"])
     # NHWC: the layout oneDNN's convolutions work in (NCHW activations are reordered per call)
     model.to(dev, memory_format=torch.channels_last).train()
     uncertainty.to(dev)
@@ -472,18 +473,16 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     opt = make_optimizer(cfg, model, uncertainty)
     step, epoch, metrics = 0, 0, {}
     if ckpt is not None:
-        if ckpt.get("optimizer") is not None and not head_changed:
+        if ckpt.get("optimizer") is not None and head_change is None:
             load_optimizer_state(opt, ckpt["optimizer"])
-        elif head_changed and rank == 0:
+        elif head_change is not None and rank == 0:
             print("train: the box head's projected-box regressor was added (a copy of the label one) or "
                   "dropped; the optimizer starts afresh", file=sys.stderr)
         elif rank == 0:  # a weights-only checkpoint (scripts/slim_checkpoint.py): moments start at zero
             print(f"train: {last_path} has no optimizer state; the optimizer starts afresh", file=sys.stderr)
         with torch.no_grad():
-            regressor_added = any(k.startswith(PROJECTED_REGRESSOR) for k in model.state_dict()) and not any(
-                k.startswith(PROJECTED_REGRESSOR) for k in ckpt["model"])
             uncertainty.log_vars.copy_(torch.tensor(
-                resumed_log_vars(uncertainty.names, ckpt["uncertainty"], regressor_added)))
+                resumed_log_vars(uncertainty.names, ckpt["uncertainty"], head_change == "added")))
         step, epoch, metrics = int(ckpt["step"]), int(ckpt["epoch"]), dict(ckpt.get("metrics") or {})
     net: torch.nn.Module = objective
     if world > 1:

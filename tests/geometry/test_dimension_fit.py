@@ -47,11 +47,11 @@ def test_exact_extents_give_the_true_width_and_length() -> None:
     np.testing.assert_allclose(fit.dimensions[:, 1:], hwl[:, 1:], atol=0.01)
     np.testing.assert_array_equal(fit.dimensions[:, 0], start[:, 0])  # height is not the fit's
     # the default prior (tuned for a network's noisy edges) moves part of the way: more where the
-    # faces are large in the image (measured: 27 %, 24 %, 6 % of the length error at 10, 18, 28 m;
-    # 54 %, 36 %, 7 % without the edge-noise reference that discounts the edges of large boxes)
-    fit = fit_dimensions(bl, br, ku, k, used, xz, ry, start, STEREO)
+    # faces are large in the image (measured: 54 %, 36 %, 7 % of the length error at 10, 18, 28 m,
+    # with every box's edges weighed alike; the default's discount of large boxes: the next test)
+    fit = fit_dimensions(bl, br, ku, k, used, xz, ry, start, STEREO, EXACT_EDGES)
     moved = 1.0 - np.abs(fit.dimensions[:, 2] - hwl[:, 2]) / np.abs(start[:, 2] - hwl[:, 2])
-    assert np.all(moved > 0.03) and moved[0] > 0.2 and moved[0] > moved[1] > moved[2], moved
+    assert np.all(moved > 0.03) and moved[0] > 0.4 and moved[0] > moved[1] > moved[2], moved
 
 
 def test_large_boxes_lean_more_on_the_prior_and_small_ones_are_unchanged() -> None:

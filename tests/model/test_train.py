@@ -194,11 +194,11 @@ def test_a_label_run_gains_a_projected_box_regressor_on_resume_and_can_drop_it(s
 
     # a fresh network with the regressor, loaded from the label checkpoint: a copy of bbox_pred
     model = build_model(replace(config_from_dict(label_ckpt["config"]), box_target="both"))
-    assert load_weights(model, label_ckpt["model"]) is True
+    assert load_weights(model, label_ckpt["model"]) == "added"
     head = model.roi_heads.box_head
     assert torch.equal(head.projected_pred.weight, head.bbox_pred.weight)
-    assert load_weights(build_model(config_from_dict(label_ckpt["config"])), ckpt["model"]) is True  # dropped
-    assert load_weights(build_model(config_from_dict(ckpt["config"])), ckpt["model"]) is False
+    assert load_weights(build_model(config_from_dict(label_ckpt["config"])), ckpt["model"]) == "dropped"
+    assert load_weights(build_model(config_from_dict(ckpt["config"])), ckpt["model"]) is None
     with pytest.raises(TrainError, match="do not fit"):
         load_weights(model, {k: v for k, v in ckpt["model"].items() if "cls_score" not in k})
 
