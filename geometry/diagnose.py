@@ -25,7 +25,10 @@ Variants (``VARIANTS``):
 - ``keypoints``: the perspective keypoint (u and corner) and the two boundary keypoints;
 - ``dimensions``: h w l;
 - ``viewpoint``: alpha;
-- ``all``: every group above (what the geometry does with perfect measurements).
+- ``all``: every group above (what the geometry does with perfect measurements);
+- ``width``, ``length``: the one dimension alone (which of the two a network that has learnt
+  neither loses more by; the other dimension and h stay the network's, and the width/length refit
+  is off as in ``dimensions``).
 
 Per variant: AP_3d at IoU 0.7 and 0.5 (R40, easy/moderate/hard) and the mean 3D IoU of the matched
 detections with their labels (an object the geometry rejects counts as IoU 0).
@@ -73,6 +76,10 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "viewpoint": ("alpha",),
 }
 VARIANTS["all"] = tuple(dict.fromkeys(f for fields in VARIANTS.values() for f in fields))
+# one column of ``dimensions`` (h w l): a pseudo-field that :func:`substitute` understands
+DIMENSION_COLUMNS = {"dimension_w": 1, "dimension_l": 2}
+VARIANTS["width"] = ("dimension_w",)
+VARIANTS["length"] = ("dimension_l",)
 
 
 def match_to_labels(boxes: np.ndarray, scores: np.ndarray, gt_boxes: np.ndarray,
@@ -99,16 +106,27 @@ def match_to_labels(boxes: np.ndarray, scores: np.ndarray, gt_boxes: np.ndarray,
 
 def substitute(dets: Detections, truth: Detections, match: np.ndarray, names: tuple[str, ...]) -> Detections:
     """``dets`` with the fields ``names`` of each matched row (``match >= 0``) taken from ``truth``
-    (``truth`` row ``match[i]``)."""
+    (``truth`` row ``match[i]``); a name of :data:`DIMENSION_COLUMNS` takes that column of
+    ``dimensions`` only."""
     if not names or not np.any(match >= 0):
         return dets
     rows = np.flatnonzero(match >= 0)
     changes = {}
     for name in names:
-        values = np.array(getattr(dets, name), copy=True)
-        values[rows] = getattr(truth, name)[match[rows]]
-        changes[name] = values
+        if name in DIMENSION_COLUMNS:
+            values = changes.get("dimensions", np.array(dets.dimensions, copy=True))
+            column = DIMENSION_COLUMNS[name]
+            values[rows, column] = truth.dimensions[match[rows], column]
+            changes["dimensions"] = values
+        else:
+            values = np.array(getattr(dets, name), copy=True)
+            values[rows] = getattr(truth, name)[match[rows]]
+            changes[name] = values
     return replace(dets, **changes)
+
+
+def _substitutes_dimensions(names: tuple[str, ...]) -> bool:
+    return any(n == "dimensions" or n in DIMENSION_COLUMNS for n in names)
 
 
 def label_box_truth(arr: dict[str, np.ndarray], cars: np.ndarray, stereo: RectifiedStereo,
@@ -172,7 +190,7 @@ class DiagnoseAccumulator:
             d = substitute(dets, source, match, names) if truth is not None else dets
             # substituted dimensions are the truth: the width/length refit (stage 3b) would only
             # pull them towards what the network's boxes say
-            fit = DimensionFitOptions(enabled="dimensions" not in names)
+            fit = DimensionFitOptions(enabled=not _substitutes_dimensions(names))
             objs = estimate_objects(d, stereo, left_rgb, right_rgb, align=self.align, image_size=image_size,
                                     alignment_options=self.alignment_options, silhouette=self.silhouette,
                                     dimension_fit=fit)
@@ -262,7 +280,8 @@ def format_summary(summary: dict) -> str:
 
     for name, row in summary["variants"].items():
         label = {"network": "nothing (network alone)", "all": "all groups", "boxes": "boxes (projected 3D boxes)",
-                 "label_boxes": "boxes (label boxes)"}.get(name, name)
+                 "label_boxes": "boxes (label boxes)", "width": "width alone (refit off)",
+                 "length": "length alone (refit off)"}.get(name, name)
         iou = "-" if row["mean_iou3d_matched"] is None else f"{row['mean_iou3d_matched']:.3f}"
         lines.append(f"| {label} | {trio(row['ap3d_0.7_r40'])} | {trio(row['ap3d_0.5_r40'])} | "
                      f"{trio(row['ap_bev_0.5_r40'])} | {iou} |")

@@ -57,6 +57,12 @@ def test_substitute_changes_only_the_named_fields_of_matched_rows():
     np.testing.assert_allclose(out.dimensions, [[1.4, 1.7, 4.2], [0, 0, 0], [1.5, 1.6, 3.9]], rtol=1e-6)
     np.testing.assert_array_equal(out.alpha, dets.alpha)
     assert substitute(dets, truth, np.full(3, -1), VARIANTS["all"]) is dets
+    # one dimension alone: the other columns stay the network's
+    out = substitute(dets, truth, np.array([1, -1, 0]), VARIANTS["length"])
+    np.testing.assert_allclose(out.dimensions, [[0, 0, 4.2], [0, 0, 0], [0, 0, 3.9]], rtol=1e-6)
+    out = substitute(dets, truth, np.array([1, -1, 0]), ("dimension_w", "dimension_l"))
+    np.testing.assert_allclose(out.dimensions, [[0, 1.7, 4.2], [0, 0, 0], [0, 1.6, 3.9]], rtol=1e-6)
+    np.testing.assert_array_equal(dets.dimensions, 0)  # the input is not modified
 
 
 def test_perfect_detections_score_the_same_in_every_variant(dataset):
@@ -101,6 +107,17 @@ def test_wrong_dimensions_are_blamed_on_the_dimension_head(dataset):
     assert err["dimensions"]["l"]["median_abs_error_m"] > 0.3 * 3.0
     assert all(px == 0 for px in err["box_edges_median_abs_error_px"].values())
     assert err["viewpoint"]["median_abs_error_rad"] < 1e-6 and err["keypoints"]["corner_right"] == 1.0
+
+
+def test_a_wrong_length_is_blamed_on_the_length_not_the_width(dataset):
+    acc = DiagnoseAccumulator(("Car",), align=False)
+    for labels, stereo, left, right, truth in _frames(dataset):
+        acc.add_frame(replace(truth, dimensions=truth.dimensions * np.float32([1.0, 1.0, 1.4])), labels, stereo, left,
+                      right)
+    v = acc.summary()["variants"]
+    assert v["length"]["mean_iou3d_matched"] > v["network"]["mean_iou3d_matched"] + 0.1
+    assert v["length"]["mean_iou3d_matched"] > 0.9
+    assert v["width"]["mean_iou3d_matched"] < v["length"]["mean_iou3d_matched"] - 0.1
 
 
 def test_false_positives_stay_in_every_variant(dataset):
