@@ -39,7 +39,7 @@ def load_detector(settings: ServiceSettings) -> Detector:
     """The default factory: ``settings.model`` on ``settings.backend`` with the configured thread pools."""
     return Detector(settings.model, intra_op_threads=settings.threads, inter_op_threads=settings.inter_op_threads,
                     backend=settings.backend, max_concurrent=settings.max_concurrent, arena=settings.ort_arena,
-                    static_shapes=settings.openvino_static_shapes)
+                    static_shapes=settings.openvino_static_shapes, test_time_flip=settings.test_time_flip)
 
 
 def create_app(settings: ServiceSettings | None = None, *,

@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=_FORMATS, default="json", help="json document or KITTI result lines")
     p.add_argument("--visualize", metavar="OUT.png", help="draw the 3D boxes and a bird's-eye view")
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
+    p.add_argument("--test-time-flip", action="store_true",
+                   help="local mode: run the network on the flipped pair too and average the boxes "
+                        "(a server does what its --test-time-flip says)")
     p.add_argument("--score-threshold", type=float, default=None, help="drop objects below this score")
     p.add_argument("--backend", choices=BACKENDS, default=None,
                    help=f"inference backend in local mode (default: $STEREO_RCNN_BACKEND or {DEFAULT_BACKEND})")
@@ -56,7 +59,7 @@ def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes
     from service.results import result_document, result_kitti_text
 
     detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads,
-                        backend=args.backend or get_settings().backend)
+                        backend=args.backend or get_settings().backend, test_time_flip=args.test_time_flip)
     t0 = time.perf_counter()
     left, right = decode_pair(left_bytes, read_header(left_bytes, "left"), right_bytes,
                               read_header(right_bytes, "right"))
@@ -80,6 +83,8 @@ def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.url and args.test_time_flip:
+        raise ValueError("--test-time-flip applies to a local model; a server runs as its own --test-time-flip says")
     calib = read_calib(args.calib)
     stereo = calib.stereo
     if args.url:

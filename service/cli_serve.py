@@ -23,7 +23,7 @@ from service.settings import ServiceSettings, get_settings, oversubscription
 # CLI option dest -> settings field (None values are left to the environment / defaults)
 _OPTIONS = ("model", "backend", "host", "port", "workers", "threads", "inter_op_threads", "max_concurrent", "max_queue",
             "max_upload_bytes", "max_pixels", "max_side", "score_threshold", "log_level", "log_format",
-            "opencv_threads", "strict_threads", "min_upload_rate")
+            "opencv_threads", "strict_threads", "min_upload_rate", "test_time_flip")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--opencv-threads", type=int, help="OpenCV threads per worker (default 1)")
     p.add_argument("--strict-threads", action="store_const", const=True,
                    help="refuse to start when workers x max-concurrent x threads exceed the cores")
+    p.add_argument("--test-time-flip", action="store_const", const=True,
+                   help="run the network on the flipped pair too and average the boxes (about 2x network time)")
     p.add_argument("--min-upload-rate", type=int,
                    help="bytes/s an upload must average after 10 s, else 408 (default 65536; 0: off)")
 

@@ -36,6 +36,7 @@ from service.backends.onnxruntime import onnx_metadata, session_options
 from geometry.calib import RectifiedStereo
 from geometry.detections import OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError, ShapeError
+from geometry.flip import flipped_pair, merge_flipped
 from geometry.input_policy import resize_factor
 from geometry.pipeline import Objects3D, estimate_objects
 from geometry.plausibility import PlausibilityBounds
@@ -225,8 +226,10 @@ class Detector:
 
     def __init__(self, model_path: str | Path, *, intra_op_threads: int = 2, inter_op_threads: int = 1,
                  backend: str = DEFAULT_BACKEND, max_concurrent: int = 1, arena: bool = False,
-                 static_shapes: int = BackendOptions.static_shapes) -> None:
+                 static_shapes: int = BackendOptions.static_shapes, test_time_flip: bool = False) -> None:
         path = Path(model_path)
+        # run the network on the flipped pair too and average the boxes (geometry.flip.merge_flipped)
+        self.test_time_flip = bool(test_time_flip)
         if not path.is_file():
             raise ModelError(f"model file not found: {path}")
         data = path.read_bytes()
@@ -283,9 +286,12 @@ class Detector:
         right_in = policy.to_tensor(right_rgb)
         new_w, new_h = policy.resized_size(width, height)
         t1 = time.perf_counter()
-        dets = self.run_network(left_in, right_in)
+        dets = self.run_network(left_in, right_in).rescaled(width / new_w, height / new_h).clipped(width, height)
+        if self.test_time_flip:
+            flipped_in = [policy.to_tensor(image) for image in flipped_pair(left_rgb, right_rgb)]
+            flipped = self.run_network(*flipped_in).rescaled(width / new_w, height / new_h).clipped(width, height)
+            dets = merge_flipped(dets, flipped, width)
         t2 = time.perf_counter()
-        dets = dets.rescaled(width / new_w, height / new_h).clipped(width, height)
         if score_threshold is not None and len(dets):
             dets = dets[dets.scores >= score_threshold]
         objects, geo_timing = run_geometry(dets, stereo, left_rgb, right_rgb, align=align,

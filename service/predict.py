@@ -50,7 +50,8 @@ def write_frame(out: Path, frame_id: str, kitti_text: str, json_text: str) -> No
 def run(args: argparse.Namespace) -> int:
     folder, frame_ids = select_frames(args)
     detector = Detector(args.model, intra_op_threads=getattr(args, "threads", None) or 2,
-                        backend=getattr(args, "backend", None) or DEFAULT_BACKEND)
+                        backend=getattr(args, "backend", None) or DEFAULT_BACKEND,
+                        test_time_flip=getattr(args, "test_time_flip", False))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_objects = 0

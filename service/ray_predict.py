@@ -30,7 +30,7 @@ class FrameWorker:
     """One actor: a session on the shipped model bytes (or on ``model_path``); ``run`` is :func:`frame_outputs`."""
 
     def __init__(self, model_path: str, model_bytes: bytes | None, backend: str, threads: int, align: bool,
-                 score_threshold: float | None) -> None:
+                 score_threshold: float | None, test_time_flip: bool = False) -> None:
         from service.detector import Detector
 
         path = Path(model_path)
@@ -39,7 +39,7 @@ class FrameWorker:
             self._dir = tempfile.TemporaryDirectory(prefix="stereo-rcnn-model-")
             path = Path(self._dir.name) / "model.onnx"
             path.write_bytes(model_bytes)
-        self._detector = Detector(path, intra_op_threads=threads, backend=backend)
+        self._detector = Detector(path, intra_op_threads=threads, backend=backend, test_time_flip=test_time_flip)
         self._align = align
         self._score_threshold = score_threshold
 
@@ -80,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         # it (an int8 sibling, a compiled cache), so their actors open the same path on their node
         model_ref = ray.put(model.read_bytes()) if backend == DEFAULT_BACKEND else None
         actors = [worker_cls.remote(str(model.resolve()), model_ref, backend, threads, not args.no_align,
-                                    args.score_threshold) for _ in range(n_actors)]
+                                    args.score_threshold, getattr(args, "test_time_flip", False))
+                  for _ in range(n_actors)]
         n_objects = _drive(folder, frame_ids, actors, out)
     finally:
         ray.shutdown()  # a local cluster stops with it; a joined one is only disconnected from

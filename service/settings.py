@@ -55,6 +55,8 @@ class ServiceSettings(BaseSettings):
     score_threshold: float | None = Field(None, ge=0.0, le=1.0,
                                           description="default minimum score (the query overrides it)")
     align: bool = Field(True, description="default of the align query parameter")
+    test_time_flip: bool = Field(False, description="also run the network on the mirrored, swapped pair and "
+                                 "average the boxes: better 3D boxes for about twice the network time")
     max_jpeg_scans: int = Field(64, ge=1, description="scans per JPEG (progressive decode work; 413)")
     max_scan_pixels: int = Field(400_000_000, ge=1,
                                  description="JPEG scans x pixels per image: the decode work bound (413)")

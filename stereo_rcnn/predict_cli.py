@@ -24,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: val for --subset training, every frame for --subset testing)")
     p.add_argument("--out", required=True, help="output folder for NNNNNN.txt and NNNNNN.json")
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
+    p.add_argument("--test-time-flip", action="store_true",
+                   help="with --model: run the network on the flipped pair too and average the boxes "
+                        "(better 3D boxes, about twice the network time)")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
     p.add_argument("--backend", default=None,
                    help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-mixed, "
@@ -40,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--backend applies to --model (an ONNX graph), not to --checkpoint")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    if args.test_time_flip and not args.model:
+        raise ValueError("--test-time-flip runs an exported model: use --model MODEL.onnx")
     if args.ray and not args.model:
         raise ValueError("--ray runs an exported model: use --model MODEL.onnx (stereo-rcnn export)")
     if args.address and not args.ray:

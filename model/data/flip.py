@@ -21,15 +21,9 @@ from __future__ import annotations
 import numpy as np
 
 from geometry.boxes3d import wrap_angle
+from geometry.flip import flipped_pair, mirror_boxes
 
 CORNER_MIRROR = np.array([1, 0, 3, 2], dtype=np.int64)
-
-
-def mirror_boxes(boxes: np.ndarray, width: int) -> np.ndarray:
-    """(N, 4) x1 y1 x2 y2 -> mirrored (W - 1 - x2, y1, W - 1 - x1, y2)."""
-    b = np.asarray(boxes, np.float32)
-    m = np.float32(width - 1)
-    return np.stack([m - b[:, 2], b[:, 1], m - b[:, 0], b[:, 3]], axis=1).astype(np.float32)
 
 
 def mirror_projection(P: np.ndarray, width: int) -> np.ndarray:
@@ -76,8 +70,7 @@ def flip_sample(sample: dict) -> dict:
     "targets": {...}, ...}`` (original pixels) -> the flipped sample; other keys are copied."""
     width = sample["left"].shape[1]
     out = dict(sample)
-    out["left"] = np.ascontiguousarray(sample["right"][:, ::-1])
-    out["right"] = np.ascontiguousarray(sample["left"][:, ::-1])
+    out["left"], out["right"] = flipped_pair(sample["left"], sample["right"])
     out["P2"], out["P3"] = flip_calib(sample["P2"], sample["P3"], width)
     out["targets"] = flip_targets(sample["targets"], width)
     out["flipped"] = not sample.get("flipped", False)

@@ -114,6 +114,9 @@ def test_serve_options_become_settings_and_worker_env(monkeypatch, contract_mode
     assert kwargs["factory"] is True and kwargs["workers"] == 3 and kwargs["port"] == 9123
     assert os.environ["STEREO_RCNN_MAX_UPLOAD_BYTES"] == "1000"
     assert ServiceSettings() == settings  # what each worker process rebuilds
+    assert not settings.test_time_flip
+    flip = settings_from_args(parser.parse_args(["serve", "--model", str(contract_model), "--test-time-flip"]))
+    assert flip.test_time_flip and flip.to_env()["STEREO_RCNN_TEST_TIME_FLIP"] in ("True", "true", "1")
     bad = parser.parse_args(["serve", "--threads", "0"])
     with pytest.raises(ValueError, match="--threads"):
         settings_from_args(bad)
@@ -165,6 +168,13 @@ def test_detect_bad_input_exits_2(contract_model, pair_files, tmp_path, capsys) 
                  "--calib", str(pair_files["calib"]), "--model", str(contract_model)]) == 2
     err = capsys.readouterr().err
     assert "P2" in err and "none.png" in err
+    # test-time flip is a property of whoever runs the network: not of a request to a server
+    assert main(["detect", "--left", str(pair_files["left"]), "--right", str(pair_files["right"]),
+                 "--calib", str(pair_files["calib"]), "--url", "http://127.0.0.1:9", "--test-time-flip"]) == 2
+    assert main(["predict", "--checkpoint", str(tmp_path / "x.pt"), "--data", str(tmp_path), "--out",
+                 str(tmp_path / "p"), "--test-time-flip"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("--test-time-flip" in line for line in err), err
 
 
 def test_visualize_draws_boxes_and_birds_eye(contract_model, pair_files, scene, tmp_path) -> None:

@@ -114,3 +114,33 @@ def test_packaged_model_finds_the_demo_cars_where_they_are(packaged_client, demo
         assert iou[i, j] >= 0.5, (lab, objects[j]["box_left"])
         z_gt, z = lab.location[2], objects[j]["location"][2]
         assert abs(z - z_gt) <= 0.1 * z_gt + 0.5, (z, z_gt)
+
+
+def test_test_time_flip_measures_the_demo_cars_again_and_keeps_them() -> None:
+    """``test_time_flip``: the network also runs on the mirrored, swapped pair; the same cars come
+    out, their boxes moved by the second look (a few pixels) and their depths still right."""
+    from service.app import load_detector
+    from service.imageio import decode_pair, read_header
+
+    d = demo_dir()
+    lb, rb = (d / "left.png").read_bytes(), (d / "right.png").read_bytes()
+    left, right = decode_pair(lb, read_header(lb, "left"), rb, read_header(rb, "right"))
+    stereo = read_calib(d / "calib.txt").stereo
+    plain = Detector(default_model_path(), intra_op_threads=1).detect(left, right, stereo)
+    flipping = load_detector(ServiceSettings(model=default_model_path(), threads=1, test_time_flip=True))
+    assert flipping.test_time_flip
+    both = flipping.detect(left, right, stereo)
+    np.testing.assert_array_equal(both.detections.scores, plain.detections.scores)
+    shift = np.abs(both.detections.boxes_left - plain.detections.boxes_left).max(axis=1)
+    confident = plain.detections.scores >= 0.5
+    assert confident.sum() >= 3
+    assert np.all(shift[confident] < 8.0) and np.any(shift[confident] > 0.05), shift
+    labels = [o for o in read_labels(d / "label.txt")
+              if o.type == "Car" and o.occluded == 0 and o.truncated <= 0.15 and o.bbox[3] - o.bbox[1] >= 25]
+    boxes = both.detections.boxes_left[confident]
+    iou = _iou_2d(np.array([o.bbox for o in labels]), boxes)
+    for i, lab in enumerate(labels):
+        j = int(np.argmax(iou[i]))
+        assert iou[i, j] >= 0.5, (lab, boxes[j])
+        z_gt, z = lab.location[2], both.objects.location[np.flatnonzero(confident)[j], 2]
+        assert abs(z - z_gt) <= 0.1 * z_gt + 0.5, (z, z_gt)
