@@ -42,17 +42,19 @@ def flipped_pair(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def merge_flipped(plain: Detections, flipped: Detections, width: int,
                   min_iou: float = FLIP_MATCH_IOU) -> Detections:
-    """``plain`` (detections on the pair, in its pixels) with each box output replaced by the mean
-    of its own and the matching detection's of ``flipped`` (found on :func:`flipped_pair` of the
-    same images, rescaled to the same pixels), mirrored back.
+    """``plain`` (detections on the pair, in its pixels) with the boxes the geometry reads replaced
+    by the mean of its own and the matching detection's of ``flipped`` (found on
+    :func:`flipped_pair` of the same images, rescaled to the same pixels), mirrored back.
 
     A plain detection takes the flipped detection of the same class whose mirrored-back left box
     overlaps its own most, if that IoU is at least ``min_iou``; a flipped detection serves at most
-    one plain one (greedy in the plain scores). Only the boxes (label boxes and, where the model has
-    them, projected boxes; both images) are averaged: scores, classes, dimensions, viewpoint and
-    keypoints stay the plain pass's (in the flipped pair the keypoints are measured in the other
-    image, and averaging the other outputs did not help: docs/GEOMETRY.md 1d). Unmatched plain
-    detections are unchanged, and flipped detections without a partner are dropped.
+    one plain one (greedy in the plain scores). Averaged are the projected 3D boxes (left and right)
+    of a model that outputs them, else its label boxes, which the geometry then widens: the boxes
+    the geometry inverts. A both-box model's label boxes (the 2D result), and the scores, classes,
+    dimensions, viewpoint and keypoints of every model stay the plain pass's (in the flipped pair
+    the keypoints are measured in the other image, and averaging the other outputs did not help:
+    docs/GEOMETRY.md 1d). Unmatched plain detections are unchanged and flipped detections without
+    a partner are dropped, so the detections are the plain pass's.
     """
     if len(plain) == 0 or len(flipped) == 0:
         return plain
@@ -66,16 +68,18 @@ def merge_flipped(plain: Detections, flipped: Detections, width: int,
         j = int(np.argmax(cand))
         if cand[j] >= min_iou:
             partner[i], taken[j] = j, True
-    rows = np.flatnonzero(partner >= 0)
-    if rows.size == 0:
+    projected = np.isfinite(plain.projected_boxes_left).all(axis=1) & np.isfinite(plain.projected_boxes_right).all(axis=1)
+    projected_rows = np.flatnonzero((partner >= 0) & projected)
+    label_rows = np.flatnonzero((partner >= 0) & ~projected)
+    if projected_rows.size + label_rows.size == 0:
         return plain
     changes = {}
-    for name, measured in back.items():
-        values = np.array(getattr(plain, name), dtype=np.float32, copy=True)
-        other = measured[partner[rows]]
-        # a model without projected boxes has NaN there in both passes: the mean stays NaN
-        values[rows] = 0.5 * (values[rows] + other)
-        changes[name] = values
+    for rows, names in ((projected_rows, ("projected_boxes_left", "projected_boxes_right")),
+                        (label_rows, ("boxes_left", "boxes_right"))):
+        for name in names:
+            values = np.array(getattr(plain, name), dtype=np.float32, copy=True)
+            values[rows] = 0.5 * (values[rows] + back[name][partner[rows]])
+            changes[name] = values
     return replace(plain, **changes)
 
 

@@ -52,32 +52,44 @@ def test_a_perfect_second_look_changes_nothing():
         np.testing.assert_allclose(getattr(merged, name), getattr(PLAIN, name), atol=1e-4)
 
 
-def test_boxes_are_the_mean_of_both_looks_and_nothing_else_changes():
-    seen = _seen_flipped(PLAIN)
-    # the flipped pass sees every edge 4 px further right in its own (mirrored) images
-    shift = np.float32([4, 2, 4, 2])
-    flipped = replace(seen, boxes_left=seen.boxes_left + shift, boxes_right=seen.boxes_right + shift,
-                      projected_boxes_left=seen.projected_boxes_left + shift,
-                      projected_boxes_right=seen.projected_boxes_right + shift,
-                      dimensions=seen.dimensions * 1.2, alpha=seen.alpha + 0.5, scores=seen.scores * 0.5)
+def _shifted(d: Detections, shift) -> Detections:
+    """Every box of ``d`` moved by ``shift`` (x1 y1 x2 y2)."""
+    shift = np.float32(shift)
+    return replace(d, **{n: getattr(d, n) + shift for n in
+                         ("boxes_left", "boxes_right", "projected_boxes_left", "projected_boxes_right")})
+
+
+def test_the_projected_boxes_are_the_mean_of_both_looks_and_nothing_else_changes():
+    # the flipped pass sees every edge 4 px further right and 2 px lower in its own (mirrored) images
+    flipped = replace(_shifted(_seen_flipped(PLAIN), [4, 2, 4, 2]), dimensions=PLAIN.dimensions * 1.2,
+                      alpha=PLAIN.alpha + 0.5, scores=PLAIN.scores * 0.5)
     merged = merge_flipped(PLAIN, flipped, W)
     back = np.float32([-2, 1, -2, 1])  # half of the shift, mirrored: x moves left, y stays down
-    np.testing.assert_allclose(merged.boxes_left, PLAIN.boxes_left + back, atol=1e-4)
-    np.testing.assert_allclose(merged.boxes_right, PLAIN.boxes_right + back, atol=1e-4)
+    np.testing.assert_allclose(merged.projected_boxes_left, PLAIN.projected_boxes_left + back, atol=1e-4)
     np.testing.assert_allclose(merged.projected_boxes_right, PLAIN.projected_boxes_right + back, atol=1e-4)
-    for name in ("scores", "labels", "dimensions", "alpha", "keypoint_u", "keypoint_corner", "boundary_u"):
+    # a both-box model's label boxes are its 2D result: the plain pass's, like every other output
+    for name in ("boxes_left", "boxes_right", "scores", "labels", "dimensions", "alpha", "keypoint_u",
+                 "keypoint_corner", "boundary_u"):
         np.testing.assert_array_equal(getattr(merged, name), getattr(PLAIN, name))
+
+
+def test_a_model_without_projected_boxes_averages_its_label_boxes():
+    plain = _dets(PLAIN.boxes_left, PLAIN.boxes_right, projected=False)
+    merged = merge_flipped(plain, _shifted(_seen_flipped(plain), [4, 2, 4, 2]), W)
+    np.testing.assert_allclose(merged.boxes_left, plain.boxes_left + [-2, 1, -2, 1], atol=1e-4)
+    np.testing.assert_allclose(merged.boxes_right, plain.boxes_right + [-2, 1, -2, 1], atol=1e-4)
+    assert np.isnan(merged.projected_boxes_left).all() and np.isnan(merged.projected_boxes_right).all()
 
 
 def test_unmatched_detections_keep_their_boxes_and_extra_flipped_ones_are_dropped():
     seen = _seen_flipped(PLAIN)
     far = _seen_flipped(_dets([[900, 100, 1000, 200]], [[880, 100, 980, 200]]))
-    # the first car seen by another class, the second seen 30 px off (IoU < 0.7), plus a stray box
+    # the first car seen as another class, the second 30 px off (IoU < 0.7), plus a stray box
     flipped = Detections.concatenate([replace(seen[:1], labels=np.array([2])),
-                                      replace(seen[1:], boxes_left=seen.boxes_left[1:] + [30, 0, 30, 0]), far])
+                                      _shifted(seen[1:], [30, 0, 30, 0]), far])
     merged = merge_flipped(PLAIN, flipped, W)
     assert len(merged) == len(PLAIN)
-    np.testing.assert_array_equal(merged.boxes_left, PLAIN.boxes_left)
+    np.testing.assert_array_equal(merged.projected_boxes_left, PLAIN.projected_boxes_left)
     assert merge_flipped(PLAIN, flipped[:0], W) is PLAIN
     assert len(merge_flipped(PLAIN[:0], flipped, W)) == 0
 
@@ -85,23 +97,14 @@ def test_unmatched_detections_keep_their_boxes_and_extra_flipped_ones_are_droppe
 def test_one_flipped_detection_serves_one_plain_detection():
     # two plain duplicates of one car: the higher-scored one gets the second look
     dup = Detections.concatenate([PLAIN[:1], replace(PLAIN[:1], scores=np.array([0.95]))])
-    flipped = _seen_flipped(replace(PLAIN[:1], boxes_left=PLAIN.boxes_left[:1] + [6, 0, 6, 0]))
+    flipped = _shifted(_seen_flipped(PLAIN[:1]), [-6, 0, -6, 0])  # mirrored back: 6 px right
     merged = merge_flipped(dup, flipped, W)
-    np.testing.assert_allclose(merged.boxes_left[0], PLAIN.boxes_left[0])
-    np.testing.assert_allclose(merged.boxes_left[1], PLAIN.boxes_left[0] + [3, 0, 3, 0])
-
-
-def test_a_model_without_projected_boxes_keeps_them_unknown():
-    plain = _dets(PLAIN.boxes_left, PLAIN.boxes_right, projected=False)
-    merged = merge_flipped(plain, _seen_flipped(plain), W)
-    assert np.isnan(merged.projected_boxes_left).all() and np.isnan(merged.projected_boxes_right).all()
-    np.testing.assert_allclose(merged.boxes_left, plain.boxes_left, atol=1e-4)
+    np.testing.assert_allclose(merged.projected_boxes_left[0], PLAIN.projected_boxes_left[0])
+    np.testing.assert_allclose(merged.projected_boxes_left[1], PLAIN.projected_boxes_left[0] + [3, 0, 3, 0])
 
 
 @pytest.mark.parametrize("min_iou, moved", [(0.5, [True, True]), (0.85, [True, False]), (0.95, [False, False])])
 def test_the_match_threshold_decides_who_is_the_same_car(min_iou, moved):
-    seen = _seen_flipped(PLAIN)
-    # the flipped pair's right box is the plain left box mirrored: 8 px off, IoU 0.92 / 0.76 for the two cars
-    flipped = replace(seen, boxes_right=seen.boxes_right + [8, 0, 8, 0])
-    merged = merge_flipped(PLAIN, flipped, W, min_iou=min_iou)
-    assert (np.abs(merged.boxes_left - PLAIN.boxes_left).max(axis=1) > 0).tolist() == moved
+    # 8 px off: left-box IoU 0.92 / 0.76 for the two cars
+    merged = merge_flipped(PLAIN, _shifted(_seen_flipped(PLAIN), [8, 0, 8, 0]), W, min_iou=min_iou)
+    assert (np.abs(merged.projected_boxes_left - PLAIN.projected_boxes_left).max(axis=1) > 0).tolist() == moved

@@ -118,7 +118,7 @@ def test_packaged_model_finds_the_demo_cars_where_they_are(packaged_client, demo
 
 def test_test_time_flip_measures_the_demo_cars_again_and_keeps_them() -> None:
     """``test_time_flip``: the network also runs on the mirrored, swapped pair; the same cars come
-    out, their boxes moved by the second look (a few pixels) and their depths still right."""
+    out, their projected boxes moved by the second look (a few pixels) and their depths still right."""
     from service.app import load_detector
     from service.imageio import decode_pair, read_header
 
@@ -131,7 +131,9 @@ def test_test_time_flip_measures_the_demo_cars_again_and_keeps_them() -> None:
     assert flipping.test_time_flip
     both = flipping.detect(left, right, stereo)
     np.testing.assert_array_equal(both.detections.scores, plain.detections.scores)
-    shift = np.abs(both.detections.boxes_left - plain.detections.boxes_left).max(axis=1)
+    # the packaged model has both box regressors: its 2D boxes stay, its projected boxes move
+    np.testing.assert_array_equal(both.detections.boxes_left, plain.detections.boxes_left)
+    shift = np.abs(both.detections.projected_boxes_left - plain.detections.projected_boxes_left).max(axis=1)
     confident = plain.detections.scores >= 0.5
     assert confident.sum() >= 3
     assert np.all(shift[confident] < 8.0) and np.any(shift[confident] > 0.05), shift
