@@ -56,7 +56,7 @@ class ServiceSettings(BaseSettings):
                                           description="default minimum score (the query overrides it)")
     align: bool = Field(True, description="default of the align query parameter")
     test_time_flip: bool = Field(False, description="also run the network on the mirrored, swapped pair and "
-                                 "average the boxes: better 3D boxes for about twice the network time")
+                                 "average the boxes (docs/GEOMETRY.md 1d): a second network pass per request")
     max_jpeg_scans: int = Field(64, ge=1, description="scans per JPEG (progressive decode work; 413)")
     max_scan_pixels: int = Field(400_000_000, ge=1,
                                  description="JPEG scans x pixels per image: the decode work bound (413)")

@@ -26,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
     p.add_argument("--test-time-flip", action="store_true",
                    help="with --model: run the network on the flipped pair too and average the boxes "
-                        "(better 3D boxes, about twice the network time)")
+                        "(a second network pass per frame; docs/GEOMETRY.md 1d)")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
     p.add_argument("--backend", default=None,
                    help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-mixed, "
