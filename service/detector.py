@@ -286,12 +286,13 @@ class Detector:
         right_in = policy.to_tensor(right_rgb)
         new_w, new_h = policy.resized_size(width, height)
         t1 = time.perf_counter()
-        dets = self.run_network(left_in, right_in).rescaled(width / new_w, height / new_h).clipped(width, height)
-        if self.test_time_flip:
-            flipped_in = [policy.to_tensor(image) for image in flipped_pair(left_rgb, right_rgb)]
-            flipped = self.run_network(*flipped_in).rescaled(width / new_w, height / new_h).clipped(width, height)
-            dets = merge_flipped(dets, flipped, width)
+        dets = self.run_network(left_in, right_in)
+        flipped = (self.run_network(*(policy.to_tensor(image) for image in flipped_pair(left_rgb, right_rgb)))
+                   if self.test_time_flip else None)
         t2 = time.perf_counter()
+        dets = dets.rescaled(width / new_w, height / new_h).clipped(width, height)
+        if flipped is not None:
+            dets = merge_flipped(dets, flipped.rescaled(width / new_w, height / new_h).clipped(width, height), width)
         if score_threshold is not None and len(dets):
             dets = dets[dets.scores >= score_threshold]
         objects, geo_timing = run_geometry(dets, stereo, left_rgb, right_rgb, align=align,
