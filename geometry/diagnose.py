@@ -54,7 +54,7 @@ from geometry.boxes3d import corners_from_boxes, wrap_angle
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.dimension_fit import DimensionFitOptions
-from geometry.iou3d import iou2d_matrix, iou3d_pairs
+from geometry.iou3d import greedy_match, iou2d_matrix, iou3d_pairs
 from geometry.kitti_eval import evaluate
 from geometry.kitti_labels import KittiObject, labels_to_arrays
 from geometry.oracle import truth_measurements
@@ -89,19 +89,10 @@ def match_to_labels(boxes: np.ndarray, scores: np.ndarray, gt_boxes: np.ndarray,
     boxes: (N, 4) detections' left boxes; scores: (N,); gt_boxes: (M, 4). Greedy in descending
     score: each detection takes the free label of highest IoU if that IoU >= ``min_iou``.
     """
-    n = boxes.shape[0]
-    match = np.full(n, -1, dtype=np.int64)
-    if n == 0 or gt_boxes.shape[0] == 0:
-        return match
+    if boxes.shape[0] == 0 or gt_boxes.shape[0] == 0:
+        return np.full(boxes.shape[0], -1, dtype=np.int64)
     iou = iou2d_matrix(np.asarray(boxes, np.float64), np.asarray(gt_boxes, np.float64))
-    taken = np.zeros(gt_boxes.shape[0], dtype=bool)
-    for i in np.argsort(-scores, kind="stable"):  # greedy: each step depends on the previous ones
-        cand = np.where(taken, -1.0, iou[i])
-        j = int(np.argmax(cand))
-        if cand[j] >= min_iou:
-            match[i] = j
-            taken[j] = True
-    return match
+    return greedy_match(iou, scores, min_iou)
 
 
 def substitute(dets: Detections, truth: Detections, match: np.ndarray, names: tuple[str, ...]) -> Detections:

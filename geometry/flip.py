@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from geometry.detections import Detections
-from geometry.iou3d import iou2d_matrix
+from geometry.iou3d import greedy_match, iou2d_matrix
 
 # the box outputs of a flipped-pair detection and the original-pair box each one measures
 _BOX_PAIRS = (("boxes_left", "boxes_right"), ("boxes_right", "boxes_left"),
@@ -61,13 +61,7 @@ def merge_flipped(plain: Detections, flipped: Detections, width: int,
     back = {dst: mirror_boxes(getattr(flipped, src), width) for src, dst in _BOX_PAIRS}
     iou = iou2d_matrix(np.asarray(plain.boxes_left, np.float64), np.asarray(back["boxes_left"], np.float64))
     iou[np.asarray(plain.labels)[:, None] != np.asarray(flipped.labels)[None, :]] = 0.0
-    partner = np.full(len(plain), -1, dtype=np.int64)
-    taken = np.zeros(len(flipped), dtype=bool)
-    for i in np.argsort(-np.asarray(plain.scores), kind="stable"):  # greedy: each pick depends on the last
-        cand = np.where(taken, -1.0, iou[i])
-        j = int(np.argmax(cand))
-        if cand[j] >= min_iou:
-            partner[i], taken[j] = j, True
+    partner = greedy_match(iou, plain.scores, min_iou)
     projected = np.isfinite(plain.projected_boxes_left).all(axis=1) & np.isfinite(plain.projected_boxes_right).all(axis=1)
     projected_rows = np.flatnonzero((partner >= 0) & projected)
     label_rows = np.flatnonzero((partner >= 0) & ~projected)

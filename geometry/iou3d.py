@@ -225,3 +225,21 @@ def iou3d_matrix(boxes_a: np.ndarray, boxes_b: np.ndarray, criterion: int = -1) 
     b = np.asarray(boxes_b, dtype=np.float64).reshape(-1, 7)
     ia, ib = _all_pairs(len(a), len(b))
     return iou3d_pairs(a[ia], b[ib], criterion).reshape(len(a), len(b))
+
+
+def greedy_match(iou: np.ndarray, scores: np.ndarray, min_iou: float) -> np.ndarray:
+    """(N, M) overlaps, (N,) scores -> (N,) the column each row is matched to, -1 for none.
+
+    Greedy in descending score (stable): each row takes the free column of highest overlap if that
+    overlap is at least ``min_iou``; a column serves one row at most."""
+    match = np.full(iou.shape[0], -1, dtype=np.int64)
+    if iou.shape[0] == 0 or iou.shape[1] == 0:
+        return match
+    taken = np.zeros(iou.shape[1], dtype=bool)
+    for i in np.argsort(-np.asarray(scores), kind="stable"):  # greedy: each step depends on the previous ones
+        cand = np.where(taken, -1.0, iou[i])
+        j = int(np.argmax(cand))
+        if cand[j] >= min_iou:
+            match[i] = j
+            taken[j] = True
+    return match
