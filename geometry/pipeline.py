@@ -73,6 +73,8 @@ class Objects3D:
     "skipped"); edges_used: (N, 6) bool, the box edges (``EDGE_NAMES``) that were measurements
     (False: truncated); keypoint_used: (N,) bool; retried: (N,) bool, solved again without the
     keypoint; dimensions_fitted: (N,) bool, width and length from the image extents (stage 3b);
+    score_3d: (N,) optional confidence of the 3D box (:mod:`geometry.confidence`: set after the
+    pipeline for a model that carries a confidence model, else None);
     timing_ms: {"estimate": ms, "align": ms (alignment and rectify)}.
     """
 
@@ -90,6 +92,7 @@ class Objects3D:
     keypoint_used: np.ndarray | None = None
     retried: np.ndarray | None = None
     dimensions_fitted: np.ndarray | None = None
+    score_3d: np.ndarray | None = None
     timing_ms: dict = field(default_factory=dict)
 
     def __len__(self) -> int:

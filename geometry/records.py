@@ -52,6 +52,7 @@ def object_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]
         out.append({
             "class": _class_name(int(dets.labels[i]), class_names),
             "score": round(float(dets.scores[i]), 4),
+            "score_3d": None if objs.score_3d is None else _num(objs.score_3d[i], 4),
             "box_left": _floats(dets.boxes_left[i], 2),
             "box_right": _floats(dets.boxes_right[i], 2),
             "keypoints": {"perspective_u": _num(dets.keypoint_u[i], 2),
@@ -94,9 +95,18 @@ def dropped_records(dets: Detections, objs: Objects3D, class_names: Sequence[str
     return out
 
 
-def kitti_objects(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[KittiObject]:
-    """KITTI result objects (truncation and occlusion unknown: -1), with the detection score."""
+KITTI_SCORES = ("detection", "3d")
+
+
+def kitti_objects(dets: Detections, objs: Objects3D, class_names: Sequence[str], *,
+                  kitti_score: str = "detection") -> list[KittiObject]:
+    """KITTI result objects (truncation and occlusion unknown: -1), scored by the detection score,
+    or with ``kitti_score="3d"`` by the 3D confidence (``objs.score_3d``; the detection score
+    where there is none). KITTI ranks every metric, the 3D ones included, by this one number."""
     _check_rows(dets, objs)
+    if kitti_score not in KITTI_SCORES:
+        raise ValueError(f"kitti_score must be one of {', '.join(KITTI_SCORES)}, got {kitti_score!r}")
+    use_3d = kitti_score == "3d" and objs.score_3d is not None
     out = []
     for i in np.flatnonzero(objs.valid):
         out.append(KittiObject(
@@ -104,10 +114,11 @@ def kitti_objects(dets: Detections, objs: Objects3D, class_names: Sequence[str])
             alpha=float(objs.alpha[i]), bbox=tuple(float(v) for v in dets.boxes_left[i]),
             dimensions=tuple(float(v) for v in objs.dimensions[i]),
             location=tuple(float(v) for v in objs.location[i]), rotation_y=float(objs.rotation_y[i]),
-            score=float(dets.scores[i])))
+            score=float(objs.score_3d[i]) if use_3d and np.isfinite(objs.score_3d[i]) else float(dets.scores[i])))
     return out
 
 
-def kitti_lines(dets: Detections, objs: Objects3D, class_names: Sequence[str]) -> list[str]:
+def kitti_lines(dets: Detections, objs: Objects3D, class_names: Sequence[str], *,
+                kitti_score: str = "detection") -> list[str]:
     """KITTI result-file lines (16 fields: type trunc occ alpha bbox4 h w l x y z ry score)."""
-    return [obj.to_line() for obj in kitti_objects(dets, objs, class_names)]
+    return [obj.to_line() for obj in kitti_objects(dets, objs, class_names, kitti_score=kitti_score)]

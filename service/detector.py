@@ -34,6 +34,7 @@ import numpy as np
 from service.backends import DEFAULT_BACKEND, BackendInfo, BackendOptions, ModelError, load_backend
 from service.backends.onnxruntime import onnx_metadata, session_options
 from geometry.calib import RectifiedStereo
+from geometry.confidence import META_KEY as CONFIDENCE_META_KEY, ConfidenceModel
 from geometry.detections import OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError, ShapeError
 from geometry.flip import flipped_pair, merge_flipped
@@ -147,6 +148,8 @@ class ModelInfo:
     backend: BackendInfo | None = None
     outputs: tuple[str, ...] = REQUIRED_OUTPUT_NAMES  # the contract outputs the graph has
     box_silhouette: dict[str, list[float]] = field(default_factory=dict)
+    # the 3D confidence fitted for this model (geometry/confidence.py), None when it has none
+    confidence_3d: ConfidenceModel | None = None
 
     def silhouette_array(self) -> np.ndarray | None:
         """(C, 4) box silhouette per class in ``classes`` order (geometry/silhouette.py), or None
@@ -174,6 +177,8 @@ class ModelInfo:
                                  "pad_multiple": pol.pad_multiple, "color": pol.color,
                                  "range": list(pol.value_range)},
                 "dimension_priors": self.dimension_priors, "box_silhouette": self.box_silhouette or None,
+                "confidence_3d": None if self.confidence_3d is None else
+                {"target_iou": self.confidence_3d.target_iou, "fitted_on": self.confidence_3d.fitted_on},
                 "config": self.config, "training": self.training,
                 "exporter_version": self.exporter_version, "sha256": self.sha256,
                 "size_bytes": self.size_bytes, "file": Path(self.path).name, "outputs": list(self.outputs),
@@ -200,6 +205,12 @@ def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes,
     if not isinstance(policy, dict):
         raise ModelError(f"{path}: metadata stereo_rcnn.input_policy is missing")
     preset = str(config.get("preset") or config.get("name") or "unknown") if isinstance(config, dict) else "unknown"
+    confidence = None
+    if CONFIDENCE_META_KEY in meta:
+        try:
+            confidence = ConfidenceModel.from_json(meta[CONFIDENCE_META_KEY])
+        except ValueError as exc:
+            raise ModelError(f"{path}: metadata {CONFIDENCE_META_KEY} is unusable ({exc})") from None
     return ModelInfo(
         path=str(path), name=meta.get(META_PREFIX + "name", path.stem),
         version=meta.get(META_PREFIX + "version", "unknown"), preset=preset, classes=classes,
@@ -208,7 +219,8 @@ def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes,
         box_silhouette=_json_meta(meta, "box_silhouette", {}),
         config=config if isinstance(config, dict) else {}, training=_json_meta(meta, "training", {}),
         exporter_version=meta.get(META_PREFIX + "exporter_version", "unknown"),
-        sha256=hashlib.sha256(data).hexdigest(), size_bytes=len(data), metadata=dict(meta), backend=backend)
+        sha256=hashlib.sha256(data).hexdigest(), size_bytes=len(data), metadata=dict(meta), backend=backend,
+        confidence_3d=confidence)
 
 
 @dataclass
@@ -299,10 +311,17 @@ class Detector:
                                            image_size=(width, height),
                                            dimension_priors=self._dimension_priors, bounds=bounds,
                                            silhouette=self.silhouette)
+        t_geo = time.perf_counter()
+        confidence = self.info.confidence_3d
+        if confidence is not None and align and len(dets):
+            # fitted on aligned results: without alignment its features mean something else
+            objects = replace(objects, score_3d=confidence.predict(dets, objects, stereo, (width, height),
+                                                                   self.silhouette))
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3
         timing["network"] = (t2 - t1) * 1e3
-        timing.update(geo_timing if geo_timing else {"estimate": (t3 - t2) * 1e3, "align": 0.0})
+        timing.update(geo_timing if geo_timing else {"estimate": (t_geo - t2) * 1e3, "align": 0.0})
+        timing["estimate"] += (t3 - t_geo) * 1e3  # the 3D confidence
         return DetectResult(dets, objects, (width, height), timing)
 
 

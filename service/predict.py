@@ -35,11 +35,12 @@ def select_frames(args: argparse.Namespace) -> tuple[KittiFolder, list[str]]:
 
 
 def frame_outputs(detector: Detector, frame_id: str, left, right, stereo, *, align: bool,
-                  score_threshold: float | None) -> tuple[str, str, int]:
+                  score_threshold: float | None, kitti_score: str = "detection") -> tuple[str, str, int]:
     """(KITTI text, JSON text, number of objects) of one frame: what ``OUT/NNNNNN.{txt,json}`` hold."""
     result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
     doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms, stereo)}
-    return result_kitti_text(result, detector.info), json.dumps(doc, indent=1), int(result.objects.valid.sum())
+    return (result_kitti_text(result, detector.info, kitti_score), json.dumps(doc, indent=1),
+            int(result.objects.valid.sum()))
 
 
 def write_frame(out: Path, frame_id: str, kitti_text: str, json_text: str) -> None:
@@ -58,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     for frame_id in tqdm(frame_ids, desc="predict", unit="frame"):
         kitti_text, json_text, n = frame_outputs(
             detector, frame_id, folder.read_left(frame_id), folder.read_right(frame_id),
-            folder.calib(frame_id).stereo, align=not args.no_align, score_threshold=args.score_threshold)
+            folder.calib(frame_id).stereo, align=not args.no_align, score_threshold=args.score_threshold,
+            kitti_score=getattr(args, "kitti_score", "detection"))
         write_frame(out, frame_id, kitti_text, json_text)
         n_objects += n
     print(f"predict: {len(frame_ids)} frames, {n_objects} objects -> {out}")

@@ -30,7 +30,7 @@ class FrameWorker:
     """One actor: a session on the shipped model bytes (or on ``model_path``); ``run`` is :func:`frame_outputs`."""
 
     def __init__(self, model_path: str, model_bytes: bytes | None, backend: str, threads: int, align: bool,
-                 score_threshold: float | None, test_time_flip: bool = False) -> None:
+                 score_threshold: float | None, test_time_flip: bool = False, kitti_score: str = "detection") -> None:
         from service.detector import Detector
 
         path = Path(model_path)
@@ -42,10 +42,12 @@ class FrameWorker:
         self._detector = Detector(path, intra_op_threads=threads, backend=backend, test_time_flip=test_time_flip)
         self._align = align
         self._score_threshold = score_threshold
+        self._kitti_score = kitti_score
 
     def run(self, frame_id: str, left, right, stereo) -> tuple[str, str, str, int]:
         kitti_text, json_text, n = frame_outputs(self._detector, frame_id, left, right, stereo,
-                                                 align=self._align, score_threshold=self._score_threshold)
+                                                 align=self._align, score_threshold=self._score_threshold,
+                                                 kitti_score=self._kitti_score)
         return frame_id, kitti_text, json_text, n
 
 
@@ -80,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
         # it (an int8 sibling, a compiled cache), so their actors open the same path on their node
         model_ref = ray.put(model.read_bytes()) if backend == DEFAULT_BACKEND else None
         actors = [worker_cls.remote(str(model.resolve()), model_ref, backend, threads, not args.no_align,
-                                    args.score_threshold, getattr(args, "test_time_flip", False))
+                                    args.score_threshold, getattr(args, "test_time_flip", False),
+                                    getattr(args, "kitti_score", "detection"))
                   for _ in range(n_actors)]
         n_objects = _drive(folder, frame_ids, actors, out)
     finally:

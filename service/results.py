@@ -44,7 +44,8 @@ def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, 
     return doc
 
 
-def result_kitti_text(result: DetectResult, info: ModelInfo) -> str:
-    """KITTI result lines (16 fields, with the score), one per object; empty when nothing."""
-    lines = kitti_lines(result.detections, result.objects, info.classes)
+def result_kitti_text(result: DetectResult, info: ModelInfo, kitti_score: str = "detection") -> str:
+    """KITTI result lines (16 fields, with the score: ``geometry.records.kitti_objects``), one per
+    object; empty when nothing."""
+    lines = kitti_lines(result.detections, result.objects, info.classes, kitti_score=kitti_score)
     return "".join(line.rstrip("\n") + "\n" for line in lines)

@@ -54,7 +54,11 @@ class DetectedObject(BaseModel):
     model_config = ConfigDict(populate_by_name=True, extra="allow")
 
     class_: str = Field(alias="class", description="class name from the model's metadata")
-    score: NFloat
+    score: NFloat = Field(description="detection score: how likely a car of this class is there")
+    score_3d: Optional[NFloat] = Field(
+        None, description="3D confidence: the probability that the 3D box overlaps the car with IoU >= the "
+                          "model's target (0.7), from how the box was solved; null for a model without a "
+                          "fitted confidence or without dense alignment")
     box_left: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, left-image pixels")
     box_right: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, right-image pixels")
     keypoints: Keypoints

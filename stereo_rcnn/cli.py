@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("geometry.evaluate_cli", "KITTI metrics (AP 2D/AOS/BEV/3D, R11 and R40)"),
     "oracle": ("geometry.oracle", "geometry alone on measurements derived from ground truth"),
     "diagnose": ("service.diagnose_cli", "AP with one group of network outputs replaced by ground truth"),
+    "fit-confidence": ("service.confidence_cli", "fit a model's 3D confidence on labelled frames (into its ONNX metadata)"),
     "export": ("export.cli", "checkpoint to one ONNX graph (optionally int8)"),
     "import-official": ("model.official.import_cli", "the authors' released KITTI weights -> a checkpoint"),
     "quantize": ("export.quantize_cli", "the int8 graph of an exported ONNX model (for --backend onnxruntime-int8)"),

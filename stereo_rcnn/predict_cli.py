@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --model: run the network on the flipped pair too and average the boxes "
                         "(a second network pass per frame; docs/GEOMETRY.md 1d)")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
+    p.add_argument("--kitti-score", choices=("detection", "3d"), default="detection",
+                   help="with --model: the score of the KITTI lines, the detection score (default) or the 3D "
+                        "confidence of a model fitted with `stereo-rcnn fit-confidence` (docs/GEOMETRY.md 1e)")
     p.add_argument("--backend", default=None,
                    help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-mixed, "
                         "openvino-fp32; default onnxruntime)")
@@ -43,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--backend applies to --model (an ONNX graph), not to --checkpoint")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    if args.kitti_score != "detection" and not args.model:
+        raise ValueError("--kitti-score 3d needs the 3D confidence of an exported model: use --model MODEL.onnx")
     if args.test_time_flip and not args.model:
         raise ValueError("--test-time-flip runs an exported model: use --model MODEL.onnx")
     if args.ray and not args.model:

@@ -30,10 +30,12 @@ def _varint(buf: bytes, pos: int) -> tuple[int, int]:
         shift += 7
 
 
-def _fields(buf: bytes):
-    """(field number, wire type, value) of one message level; value is bytes for wire type 2."""
+def _spans(buf: bytes):
+    """(start, end, field number, wire type, value) of each field of one message level; value is
+    bytes for wire type 2."""
     pos, end = 0, len(buf)
     while pos < end:
+        start = pos
         tag, pos = _varint(buf, pos)
         number, wire = tag >> 3, tag & 7
         if wire == 0:
@@ -49,6 +51,12 @@ def _fields(buf: bytes):
             value, pos = buf[pos:pos + 4], pos + 4
         else:
             raise OnnxFormatError(f"unsupported protobuf wire type {wire}")
+        yield start, pos, number, wire, value
+
+
+def _fields(buf: bytes):
+    """(field number, wire type, value) of one message level; value is bytes for wire type 2."""
+    for _, _, number, wire, value in _spans(buf):
         yield number, wire, value
 
 
@@ -62,3 +70,33 @@ def read_metadata(data: bytes) -> dict[str, str]:
         entry = {n: bytes(v).decode("utf-8", "replace") for n, w, v in _fields(value) if w == 2}
         out[entry.get(1, "")] = entry.get(2, "")
     return out
+
+
+def _encode_varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _length_delimited(number: int, payload: bytes) -> bytes:
+    return _encode_varint(number << 3 | 2) + _encode_varint(len(payload)) + payload
+
+
+def with_metadata(data: bytes, updates: dict[str, str]) -> bytes:
+    """The ONNX file ``data`` with the ``metadata_props`` entries ``updates`` set (an existing
+    entry of the same key is replaced; every other field is kept byte for byte)."""
+    view = memoryview(data)
+    out = bytearray()
+    for start, end, number, wire, value in _spans(view):
+        if number == _METADATA_PROPS and wire == 2:
+            key = next((bytes(v).decode("utf-8", "replace") for n, w, v in _fields(value) if n == 1 and w == 2), "")
+            if key in updates:
+                continue
+        out += view[start:end]
+    for key, value in updates.items():
+        entry = _length_delimited(1, key.encode("utf-8")) + _length_delimited(2, value.encode("utf-8"))
+        out += _length_delimited(_METADATA_PROPS, entry)
+    return bytes(out)

@@ -1,0 +1,115 @@
+"""`stereo-rcnn fit-confidence`: fitted on labelled frames, carried in the ONNX metadata, used by
+the Detector (score_3d, the KITTI score); the metadata writer; bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+import service
+from geometry.confidence import FEATURES, META_KEY
+from geometry.dataset import KittiFolder
+from model.data.synth import generate_dataset
+from service.backends import ModelError
+from service.backends.onnx_meta import read_metadata, with_metadata
+from service.detector import Detector
+from service.results import result_kitti_text
+from stereo_rcnn.cli import main
+
+MODEL = Path(service.__file__).parent / "models" / "default.onnx"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("confidence_cli")
+    generate_dataset(out, 8, seed=44, val_fraction=0.0, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def fitted(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("confidence_model") / "m.onnx"
+    assert main(["fit-confidence", "--model", str(MODEL), "--data", str(dataset), "--out", str(out),
+                 "--target-iou", "0.5", "--threads", "1", "--no-progress"]) == 0
+    return out
+
+
+def test_fit_writes_the_model_with_its_confidence(fitted, dataset, capsys):
+    meta = read_metadata(fitted.read_bytes())
+    doc = json.loads(meta[META_KEY])
+    assert doc["features"] == list(FEATURES) and len(doc["weights"]) == len(FEATURES)
+    assert doc["target_iou"] == 0.5 and doc["fitted_on"]["frames"] == 8
+    assert doc["fitted_on"]["boxes"] > doc["fitted_on"]["positives"] >= 20
+    # everything else is the packaged model's, byte for byte in its values
+    original = read_metadata(MODEL.read_bytes())
+    assert {k: v for k, v in meta.items() if k != META_KEY} == original
+    plain, rescored = Detector(MODEL, intra_op_threads=1), Detector(fitted, intra_op_threads=1)
+    assert plain.info.confidence_3d is None and rescored.info.public()["confidence_3d"]["target_iou"] == 0.5
+    folder = KittiFolder(dataset)
+    fid = folder.split_ids("train")[0]
+    left, right, stereo = folder.read_left(fid), folder.read_right(fid), folder.calib(fid).stereo
+    a, b = plain.detect(left, right, stereo), rescored.detect(left, right, stereo)
+    assert a.objects.score_3d is None
+    valid = b.objects.valid
+    assert valid.any() and np.all((b.objects.score_3d[valid] > 0) & (b.objects.score_3d[valid] < 1))
+    # the same boxes; the KITTI lines carry the 3D confidence as their score when asked to
+    np.testing.assert_allclose(a.objects.location[valid], b.objects.location[valid])
+    def kitti_scores(kind):
+        return [float(line.split()[-1]) for line in result_kitti_text(b, rescored.info, kind).splitlines()]
+    np.testing.assert_allclose(kitti_scores("3d"), b.objects.score_3d[valid], atol=1e-4)
+    np.testing.assert_allclose(kitti_scores("detection"), b.detections.scores[valid], atol=1e-4)
+    # fitted on aligned results: without the alignment there is no 3D confidence
+    assert rescored.detect(left, right, stereo, align=False).objects.score_3d is None
+
+
+def test_predict_kitti_score_3d_writes_the_confidence(fitted, dataset, tmp_path):
+    out = tmp_path / "p"
+    assert main(["predict", "--model", str(fitted), "--data", str(dataset), "--split", "train", "--limit", "2",
+                 "--out", str(out), "--kitti-score", "3d", "--threads", "1"]) == 0
+    for txt in sorted(out.glob("*.txt")):
+        doc = json.loads(txt.with_suffix(".json").read_text())
+        scores = [float(line.split()[-1]) for line in txt.read_text().splitlines()]
+        assert scores == pytest.approx([o["score_3d"] for o in doc["objects"]], abs=1e-4)
+
+
+def test_predict_kitti_score_3d_needs_an_exported_model(dataset, tmp_path, capsys):
+    assert main(["predict", "--checkpoint", str(tmp_path / "c.pt"), "--data", str(dataset), "--out",
+                 str(tmp_path / "p"), "--kitti-score", "3d"]) == 2
+    assert "--kitti-score 3d needs" in capsys.readouterr().err
+
+
+def test_metadata_writer_replaces_one_key_and_keeps_a_loadable_graph(tmp_path):
+    data = MODEL.read_bytes()
+    once = with_metadata(data, {"stereo_rcnn.version": "9.9.9", "stereo_rcnn.extra": "x"})
+    twice = with_metadata(once, {"stereo_rcnn.extra": "y"})
+    meta = read_metadata(twice)
+    assert meta["stereo_rcnn.version"] == "9.9.9" and meta["stereo_rcnn.extra"] == "y"
+    session = ort.InferenceSession(twice, providers=["CPUExecutionProvider"])
+    props = session.get_modelmeta().custom_metadata_map
+    assert props["stereo_rcnn.extra"] == "y" and props["stereo_rcnn.name"] == read_metadata(data)["stereo_rcnn.name"]
+    assert with_metadata(data, {}) == data
+
+
+def test_an_unusable_confidence_in_the_metadata_fails_at_load(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(with_metadata(MODEL.read_bytes(), {META_KEY: json.dumps({"features": ["bias"], "weights": [1.0]})}))
+    with pytest.raises(ModelError, match="confidence_3d"):
+        Detector(bad, intra_op_threads=1)
+
+
+def test_fit_confidence_bad_input_exits_2(dataset, tmp_path, capsys):
+    out = str(tmp_path / "m.onnx")
+    base = ["fit-confidence", "--model", str(MODEL), "--data", str(dataset), "--no-progress", "--threads", "1"]
+    assert main(base + ["--out", out, "--limit", "1"]) == 2                   # too few boxes to fit
+    assert main(base + ["--out", out, "--target-iou", "1.5"]) == 2
+    assert main(base + ["--out", str(tmp_path / "none" / "m.onnx")]) == 2
+    assert main(["fit-confidence", "--model", str(MODEL), "--data", str(tmp_path), "--out", out]) == 2
+    assert main(["fit-confidence", "--model", str(tmp_path / "none.onnx"), "--data", str(dataset), "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 5 and all(line.startswith("stereo-rcnn fit-confidence: error:") for line in err)
+    assert "need at least 20 boxes" in err[0]
+    assert not Path(out).exists() and not list(tmp_path.glob("*.part"))
