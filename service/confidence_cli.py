@@ -25,6 +25,7 @@ from geometry.dataset import KittiFolder
 from service.backends.onnx_meta import with_metadata
 from service.detector import Detector
 
+VERSION_KEY = "stereo_rcnn.version"
 MIN_EXAMPLES = 20  # positives and negatives each: fewer fit noise
 
 
@@ -36,6 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="the ONNX file to write (the model with the confidence in its metadata)")
     p.add_argument("--target-iou", type=float, default=0.7,
                    help="the confidence is P(3D IoU >= this) (default 0.7, KITTI's Car threshold)")
+    p.add_argument("--model-version", default=None, help="also set the model's stereo_rcnn.version (e.g. 2.2.1)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -87,7 +89,10 @@ def run(args: argparse.Namespace) -> int:
     fitted = 0.5 * (1 + np.tanh(0.5 * (x @ weights)))
     print(f"{len(ids)} frames, {len(iou)} reported boxes, {int(positive.sum())} with 3D IoU >= {args.target_iou}")
     print(f"AUC on these frames: detection score {auc(score, positive):.3f}, 3D confidence {auc(fitted, positive):.3f}")
-    data = with_metadata(Path(args.model).read_bytes(), {META_KEY: model.to_json()})
+    updates = {META_KEY: model.to_json()}
+    if args.model_version:
+        updates[VERSION_KEY] = args.model_version
+    data = with_metadata(Path(args.model).read_bytes(), updates)
     # written next to the target and renamed: a reader never sees half a model
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".part")
     try:

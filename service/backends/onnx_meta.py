@@ -85,9 +85,10 @@ def _length_delimited(number: int, payload: bytes) -> bytes:
     return _encode_varint(number << 3 | 2) + _encode_varint(len(payload)) + payload
 
 
-def with_metadata(data: bytes, updates: dict[str, str]) -> bytes:
+def with_metadata(data: bytes, updates: dict[str, str | None]) -> bytes:
     """The ONNX file ``data`` with the ``metadata_props`` entries ``updates`` set (an existing
-    entry of the same key is replaced; every other field is kept byte for byte)."""
+    entry of the same key is replaced; a value None removes the key; every other field is kept
+    byte for byte)."""
     view = memoryview(data)
     out = bytearray()
     for start, end, number, wire, value in _spans(view):
@@ -97,6 +98,8 @@ def with_metadata(data: bytes, updates: dict[str, str]) -> bytes:
                 continue
         out += view[start:end]
     for key, value in updates.items():
+        if value is None:
+            continue
         entry = _length_delimited(1, key.encode("utf-8")) + _length_delimited(2, value.encode("utf-8"))
         out += _length_delimited(_METADATA_PROPS, entry)
     return bytes(out)

@@ -327,7 +327,7 @@
       const tr = document.createElement("tr");
       tr.className = "empty-row";
       const td = cell("No object found (try a lower score threshold).");
-      td.colSpan = 7;
+      td.colSpan = 8;
       tr.append(td);
       els.rows.append(tr);
       return;
@@ -356,7 +356,9 @@
       wrap.append(bar, fmt(obj.score, 3));
       score.append(wrap);
       const aligned = cell(obj.aligned ? "✓ yes" : "no", obj.aligned ? "yes" : "no");
-      tr.append(idx, cell(obj.class), score, cell(fmt(obj.location[2], 2), "num"),
+      // the 3D confidence of a model fitted with `stereo-rcnn fit-confidence` (null otherwise)
+      const score3d = cell(obj.score_3d == null ? "–" : fmt(obj.score_3d, 2), "num score3d");
+      tr.append(idx, cell(obj.class), score, score3d, cell(fmt(obj.location[2], 2), "num"),
                 cell(`${fmt(d.height, 2)} × ${fmt(d.width, 2)} × ${fmt(d.length, 2)}`, "num"),
                 cell(fmt(yawDeg, 1), "num"), aligned);
       tr.addEventListener("mouseenter", () => setActive(i));

@@ -20,7 +20,7 @@ from geometry.records import kitti_lines, object_records
 from geometry.surface_alignment import FrontSurfaceOptions
 from model.data import synth
 
-SECTION5_KEYS = {"class", "score", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
+SECTION5_KEYS = {"class", "score", "score_3d", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
                  "alpha", "depth_coarse", "aligned", "corners", "estimate"}
 
 

@@ -34,11 +34,11 @@ def dataset(tmp_path_factory):
 def fitted(dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("confidence_model") / "m.onnx"
     assert main(["fit-confidence", "--model", str(MODEL), "--data", str(dataset), "--out", str(out),
-                 "--target-iou", "0.5", "--threads", "1", "--no-progress"]) == 0
+                 "--target-iou", "0.5", "--threads", "1", "--no-progress", "--model-version", "7.7.7"]) == 0
     return out
 
 
-def test_fit_writes_the_model_with_its_confidence(fitted, dataset, capsys):
+def test_fit_writes_the_model_with_its_confidence(fitted, dataset, tmp_path):
     meta = read_metadata(fitted.read_bytes())
     doc = json.loads(meta[META_KEY])
     assert doc["features"] == list(FEATURES) and len(doc["weights"]) == len(FEATURES)
@@ -46,8 +46,12 @@ def test_fit_writes_the_model_with_its_confidence(fitted, dataset, capsys):
     assert doc["fitted_on"]["boxes"] > doc["fitted_on"]["positives"] >= 20
     # everything else is the packaged model's, byte for byte in its values
     original = read_metadata(MODEL.read_bytes())
-    assert {k: v for k, v in meta.items() if k != META_KEY} == original
-    plain, rescored = Detector(MODEL, intra_op_threads=1), Detector(fitted, intra_op_threads=1)
+    assert meta["stereo_rcnn.version"] == "7.7.7"
+    assert {k: v for k, v in meta.items() if k not in (META_KEY, "stereo_rcnn.version")} == {
+        k: v for k, v in original.items() if k not in (META_KEY, "stereo_rcnn.version")}
+    stripped = tmp_path / "plain.onnx"  # the packaged model without a confidence, whether it has one or not
+    stripped.write_bytes(with_metadata(MODEL.read_bytes(), {META_KEY: None}))
+    plain, rescored = Detector(stripped, intra_op_threads=1), Detector(fitted, intra_op_threads=1)
     assert plain.info.confidence_3d is None and rescored.info.public()["confidence_3d"]["target_iou"] == 0.5
     folder = KittiFolder(dataset)
     fid = folder.split_ids("train")[0]
@@ -92,6 +96,7 @@ def test_metadata_writer_replaces_one_key_and_keeps_a_loadable_graph(tmp_path):
     props = session.get_modelmeta().custom_metadata_map
     assert props["stereo_rcnn.extra"] == "y" and props["stereo_rcnn.name"] == read_metadata(data)["stereo_rcnn.name"]
     assert with_metadata(data, {}) == data
+    assert "stereo_rcnn.extra" not in read_metadata(with_metadata(twice, {"stereo_rcnn.extra": None}))
 
 
 def test_an_unusable_confidence_in_the_metadata_fails_at_load(tmp_path):

@@ -110,6 +110,9 @@ def test_upload_through_the_form(server, browser, shots) -> None:
     rows = browser.find_elements(By.CSS_SELECTOR, ROWS)
     assert len(rows) == expected
     assert [r.get_attribute("data-object-index") for r in rows] == [str(i) for i in range(expected)]
+    # the packaged model carries a 3D confidence: every row shows it
+    conf = [float(r.find_element(By.CSS_SELECTOR, "td.score3d").text) for r in rows]
+    assert all(0.0 <= c <= 1.0 for c in conf)
     assert "ms" in browser.find_element(By.ID, "timing").text
     assert "network" in browser.find_element(By.ID, "timing").text
 
