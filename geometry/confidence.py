@@ -8,9 +8,9 @@ knows which 3D boxes to trust is worth as much as better boxes.
 
 :class:`ConfidenceModel` is a logistic regression of "the 3D box overlaps its car with IoU >=
 ``target_iou``" on :data:`FEATURES`, numbers that every solved object already has (the detection
-score, depth, how far the alignment moved the coarse box, whether the keypoint and the
-width/length fit took part, how well the final box reprojects onto the boxes it was solved from,
-how much of it a nearer detection covers, ...). It is fitted per model on labelled frames
+score, depth, how far the dense alignment moved the coarse box and how well its pixels matched,
+whether the keypoint and the width/length fit took part, how well the final box reprojects onto
+the boxes it was solved from, how much of it a nearer detection covers, ...). It is fitted per model on labelled frames
 (``stereo-rcnn fit-confidence``, in :mod:`service.confidence_cli`) and travels in the model's ONNX
 metadata (``stereo_rcnn.confidence_3d``): its weights describe one network's errors, not a
 constant of the geometry.
@@ -41,6 +41,8 @@ FEATURES: tuple[str, ...] = (
     "log_depth",              # log of the final z (metres, at least 1)
     "alignment_move",         # |z - z_coarse| / z, capped at 0.5, x10
     "aligned",                # dense alignment refined the depth
+    "alignment_cost",         # log(1 + mean SSD per pixel at the aligned depth) / 5 (0 where not aligned)
+    "alignment_pixels",       # log(1 + pixels the alignment used) / 6
     "keypoint_used",
     "keypoint_score",         # the keypoint head's confidence (1 where the graph has none)
     "dimensions_fitted",      # width and length measured from the image extents
@@ -81,8 +83,11 @@ def confidence_features(dets: Detections, objs: Objects3D, stereo: RectifiedSter
     view = np.abs(wrap_angle(2.0 * (objs.alpha - dets.alpha))) / 2.0
     net_length = np.maximum(np.asarray(dets.dimensions[:, 2], np.float64), 0.1)
     length = np.abs(np.log(np.maximum(objs.dimensions[:, 2], 0.1) / net_length))
+    cost = np.full(n, np.nan) if objs.align_cost is None else np.asarray(objs.align_cost, np.float64)
+    pixels = np.zeros(n) if objs.align_pixels is None else np.asarray(objs.align_pixels, np.float64)
     columns = [np.ones(n), np.log(score / (1 - score)), np.log(np.maximum(z, 1.0)), move,
-               _flag(objs.aligned), _flag(objs.keypoint_used), kp_score, _flag(objs.dimensions_fitted),
+               _flag(objs.aligned), np.where(np.isfinite(cost), np.log1p(np.maximum(cost, 0.0)) / 5, 0.0),
+               np.log1p(np.maximum(pixels, 0.0)) / 6, _flag(objs.keypoint_used), kp_score, _flag(objs.dimensions_fitted),
                _flag(objs.retried), edges.sum(1) / 6.0, np.log(np.maximum(height, 4.0)),
                _covered_by_nearer(dets), np.nan_to_num(view, nan=0.0),
                _reprojection_rms(dets, objs, edges, stereo, image_size, silhouette), np.minimum(length, 0.5) * 5]

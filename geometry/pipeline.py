@@ -73,7 +73,8 @@ class Objects3D:
     "skipped"); edges_used: (N, 6) bool, the box edges (``EDGE_NAMES``) that were measurements
     (False: truncated); keypoint_used: (N,) bool; retried: (N,) bool, solved again without the
     keypoint; dimensions_fitted: (N,) bool, width and length from the image extents (stage 3b);
-    score_3d: (N,) optional confidence of the 3D box (:mod:`geometry.confidence`: set after the
+    align_cost: (N,) mean SSD per pixel at the aligned depth (NaN where not aligned); align_pixels:
+    (N,) int, the pixels it used; score_3d: (N,) optional confidence of the 3D box (:mod:`geometry.confidence`: set after the
     pipeline for a model that carries a confidence model, else None);
     timing_ms: {"estimate": ms, "align": ms (alignment and rectify)}.
     """
@@ -92,6 +93,8 @@ class Objects3D:
     keypoint_used: np.ndarray | None = None
     retried: np.ndarray | None = None
     dimensions_fitted: np.ndarray | None = None
+    align_cost: np.ndarray | None = None
+    align_pixels: np.ndarray | None = None
     score_3d: np.ndarray | None = None
     timing_ms: dict = field(default_factory=dict)
 
@@ -289,6 +292,8 @@ def _estimate_and_align(dets: Detections, hwl: np.ndarray, stereo: RectifiedSter
         depth_coarse[take] = again.location[good, 2]
     t1 = time.perf_counter()
     aligned = np.zeros(n, dtype=bool)
+    align_cost = np.full(n, np.nan)
+    align_pixels = np.zeros(n, dtype=np.int64)
     align_status = np.full(n, ALIGN_DISABLED if not align else ALIGN_SKIPPED, dtype=object)
     valid = status != STATUS_INVALID
     solved = status == STATUS_OK
@@ -302,6 +307,8 @@ def _estimate_and_align(dets: Detections, hwl: np.ndarray, stereo: RectifiedSter
                               dets.boxes_left[sel], dets.boundary_u[sel], z_start_m=start,
                               options=alignment_options)
         align_status[sel] = res.status
+        align_cost[sel] = np.where(res.aligned, res.cost, np.nan)
+        align_pixels[sel] = res.n_pixels
         done = sel[res.aligned]
         aligned[done] = True
         if done.size:
@@ -329,4 +336,5 @@ def _estimate_and_align(dets: Detections, hwl: np.ndarray, stereo: RectifiedSter
                      depth_coarse=depth_coarse, aligned=aligned, status=status.astype(str),
                      align_status=align_status.astype(str), reason=reason.astype(str), edges_used=edges_used,
                      keypoint_used=keypoint_used, retried=retried, dimensions_fitted=np.zeros(n, dtype=bool),
+                     align_cost=align_cost, align_pixels=align_pixels,
                      timing_ms={"estimate": 1e3 * (t1 - t0), "align": 1e3 * (t2 - t1)})

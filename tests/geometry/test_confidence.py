@@ -52,7 +52,8 @@ def test_features_are_finite_one_row_per_detection(frame):
     valid = frame["objs"].valid
     assert np.all(col["reprojection_rms"][valid] < 0.05)
     np.testing.assert_allclose(col["length_change"][valid], 0.0, atol=1e-6)
-    assert np.all(col["aligned"] == 0) and np.all(col["alignment_move"] == 0)
+    for name in ("aligned", "alignment_move", "alignment_cost", "alignment_pixels"):
+        assert np.all(col[name] == 0), name  # no alignment ran
 
 
 def test_reprojection_and_coverage_see_what_is_wrong(frame):

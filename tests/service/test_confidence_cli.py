@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 
 import service
-from geometry.confidence import FEATURES, META_KEY
+from geometry.confidence import FEATURES, META_KEY, confidence_features
 from geometry.dataset import KittiFolder
 from model.data.synth import generate_dataset
 from service.backends import ModelError
@@ -60,6 +60,12 @@ def test_fit_writes_the_model_with_its_confidence(fitted, dataset, tmp_path):
     assert a.objects.score_3d is None
     valid = b.objects.valid
     assert valid.any() and np.all((b.objects.score_3d[valid] > 0) & (b.objects.score_3d[valid] < 1))
+    # the alignment's own numbers are features of the aligned rows
+    x = confidence_features(b.detections, b.objects, stereo, b.image_size, rescored.silhouette)
+    aligned = b.objects.aligned & valid
+    assert aligned.any()
+    for name in ("alignment_cost", "alignment_pixels"):
+        assert np.all(x[aligned, FEATURES.index(name)] > 0), name
     # the same boxes; the KITTI lines carry the 3D confidence as their score when asked to
     np.testing.assert_allclose(a.objects.location[valid], b.objects.location[valid])
     def kitti_scores(kind):
