@@ -85,17 +85,31 @@ def confidence_features(dets: Detections, objs: Objects3D, stereo: RectifiedSter
     length = np.abs(np.log(np.maximum(objs.dimensions[:, 2], 0.1) / net_length))
     cost = np.full(n, np.nan) if objs.align_cost is None else np.asarray(objs.align_cost, np.float64)
     pixels = np.zeros(n) if objs.align_pixels is None else np.asarray(objs.align_pixels, np.float64)
-    columns = [np.ones(n), np.log(score / (1 - score)), np.log(np.maximum(z, 1.0)), move,
-               _flag(objs.aligned), np.where(np.isfinite(cost), np.log1p(np.maximum(cost, 0.0)) / 5, 0.0),
-               np.log1p(np.maximum(pixels, 0.0)) / 6, _flag(objs.keypoint_used), kp_score, _flag(objs.dimensions_fitted),
-               _flag(objs.retried), edges.sum(1) / 6.0, np.log(np.maximum(height, 4.0)),
-               _covered_by_nearer(dets), np.nan_to_num(view, nan=0.0),
-               _reprojection_rms(dets, objs, edges, stereo, image_size, silhouette), np.minimum(length, 0.5) * 5]
-    return np.nan_to_num(np.stack(columns, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
+    columns = {
+        "bias": np.ones(n),
+        "score_logit": np.log(score / (1 - score)),
+        "log_depth": np.log(np.maximum(z, 1.0)),
+        "alignment_move": move,
+        "aligned": _flag(objs.aligned, n),
+        "alignment_cost": np.where(np.isfinite(cost), np.log1p(np.maximum(cost, 0.0)) / 5, 0.0),
+        "alignment_pixels": np.log1p(np.maximum(pixels, 0.0)) / 6,
+        "keypoint_used": _flag(objs.keypoint_used, n),
+        "keypoint_score": kp_score,
+        "dimensions_fitted": _flag(objs.dimensions_fitted, n),
+        "retried": _flag(objs.retried, n),
+        "edges_used": edges.sum(1) / 6.0,
+        "log_box_height": np.log(np.maximum(height, 4.0)),
+        "covered_by_nearer": _covered_by_nearer(dets),
+        "viewpoint_change": np.nan_to_num(view, nan=0.0),
+        "reprojection_rms": _reprojection_rms(dets, objs, edges, stereo, image_size, silhouette),
+        "length_change": np.minimum(length, 0.5) * 5,
+    }
+    return np.nan_to_num(np.stack([columns[name] for name in FEATURES], axis=1), nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def _flag(values: np.ndarray | None) -> np.ndarray:
-    return np.zeros(0) if values is None else np.asarray(values, dtype=np.float64)
+def _flag(values: np.ndarray | None, n: int) -> np.ndarray:
+    """A per-row bool field as 0/1 (all 0 where the pipeline did not set it)."""
+    return np.zeros(n) if values is None else np.asarray(values, dtype=np.float64)
 
 
 def _covered_by_nearer(dets: Detections) -> np.ndarray:

@@ -144,6 +144,8 @@ class ModelDocument(BaseModel):
     input_policy: dict
     dimension_priors: dict
     box_silhouette: dict | None = None
+    confidence_3d: dict | None = Field(
+        None, description="the fitted 3D confidence (target_iou, fitted_on), null for a model without one")
     config: dict
     training: dict
     exporter_version: str
