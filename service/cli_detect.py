@@ -31,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--model", help="ONNX model to run locally (default: the packaged model)")
     src.add_argument("--url", help="base URL of a running `stereo-rcnn serve` (e.g. http://127.0.0.1:8000)")
     p.add_argument("--format", choices=_FORMATS, default="json", help="json document or KITTI result lines")
+    p.add_argument("--kitti-score", choices=("detection", "3d"), default="detection",
+                   help="--format kitti: score the lines by the detection score or the 3D confidence")
     p.add_argument("--visualize", metavar="OUT.png", help="draw the 3D boxes and a bird's-eye view")
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
     p.add_argument("--test-time-flip", action="store_true",
@@ -68,7 +70,8 @@ def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes
         raise ValueError(f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
     result = detector.detect(left, right, stereo, align=not args.no_align, score_threshold=args.score_threshold)
     timing = {"decode": decode_ms, **result.timing_ms, "total": (time.perf_counter() - t0) * 1e3}
-    return result_document(result, detector.info, timing, stereo), result_kitti_text(result, detector.info)
+    return (result_document(result, detector.info, timing, stereo),
+            result_kitti_text(result, detector.info, args.kitti_score))
 
 
 def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
@@ -79,7 +82,7 @@ def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
     with DetectClient(args.url, timeout=args.timeout, retries=args.retries) as client:
         if fmt == "json":
             return client.detect_document(args.left, args.right, **options)
-        return client.detect_kitti(args.left, args.right, **options)
+        return client.detect_kitti(args.left, args.right, kitti_score=args.kitti_score, **options)
 
 
 def run(args: argparse.Namespace) -> int:

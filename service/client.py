@@ -176,9 +176,11 @@ class DetectClient:
 
     def detect_kitti(self, left: ImageInput, right: ImageInput, *, calib: CalibInput | None = None,
                      intrinsics: Mapping[str, float] | None = None, align: bool | None = None,
-                     score_threshold: float | None = None) -> str:
-        """KITTI result lines (16 fields), one per object."""
-        return self._post_detect("kitti", left, right, calib, intrinsics, align, score_threshold).text
+                     score_threshold: float | None = None, kitti_score: str = "detection") -> str:
+        """KITTI result lines (16 fields), one per object; ``kitti_score="3d"`` scores them by the
+        3D confidence."""
+        return self._post_detect("kitti", left, right, calib, intrinsics, align, score_threshold,
+                                 {"kitti_score": kitti_score}).text
 
     def detect_png(self, left: ImageInput, right: ImageInput, *, calib: CalibInput | None = None,
                    intrinsics: Mapping[str, float] | None = None, align: bool | None = None,
@@ -198,7 +200,7 @@ class DetectClient:
 
     def _post_detect(self, fmt: str, left: ImageInput, right: ImageInput, calib: CalibInput | None,
                      intrinsics: Mapping[str, float] | None, align: bool | None,
-                     score_threshold: float | None) -> httpx.Response:
+                     score_threshold: float | None, extra: Mapping[str, str] | None = None) -> httpx.Response:
         files: dict[str, tuple[str, bytes, str]] = {"left": _image_part(left, "left"),
                                                     "right": _image_part(right, "right")}
         data: dict[str, str] = {}
@@ -216,6 +218,7 @@ class DetectClient:
             params["align"] = "true" if align else "false"
         if score_threshold is not None:
             params["score_threshold"] = repr(float(score_threshold))
+        params.update(extra or {})
         return self._send("POST", "/detect", params=params, files=files, data=data)
 
     def _send(self, method: str, path: str, *, retry: bool = True, **kwargs: Any) -> httpx.Response:

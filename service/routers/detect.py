@@ -137,6 +137,9 @@ async def detect(
     align: bool | None = Query(None, description="dense alignment (default true)"),
     format: Literal["json", "kitti", "png"] = Query("json", description="json document, KITTI result lines or "
                                                                        "the rendered picture"),
+    kitti_score: Literal["detection", "3d"] = Query(
+        "detection", description="format=kitti: the lines' score, the detection score or the 3D confidence "
+                                 "(score_3d; the detection score for a model without one)"),
     detector: Detector = Depends(get_detector),
     settings: ServiceSettings = Depends(get_app_settings),
     limiter: InferenceLimiter = Depends(get_limiter),
@@ -178,7 +181,7 @@ async def detect(
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))
     if format == "kitti":
-        return PlainTextResponse(result_kitti_text(result, detector.info), headers=_server_timing(timing))
+        return PlainTextResponse(result_kitti_text(result, detector.info, kitti_score), headers=_server_timing(timing))
     document = result_document(result, detector.info, timing, stereo)
     if format == "png":
         t_render = time.perf_counter()

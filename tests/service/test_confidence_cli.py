@@ -11,6 +11,7 @@ import onnxruntime as ort
 import pytest
 
 import service
+from conftest import app_client, detect_files
 from geometry.confidence import FEATURES, META_KEY, confidence_features
 from geometry.dataset import KittiFolder
 from model.data.synth import generate_dataset
@@ -124,3 +125,24 @@ def test_fit_confidence_bad_input_exits_2(dataset, tmp_path, capsys):
     assert len(err) == 5 and all(line.startswith("stereo-rcnn fit-confidence: error:") for line in err)
     assert "need at least 20 boxes" in err[0]
     assert not Path(out).exists() and not list(tmp_path.glob("*.part"))
+
+
+def test_detect_endpoint_and_cli_score_kitti_lines_by_the_3d_confidence_when_asked(tmp_path, capsys):
+    demo = MODEL.parent.parent / "demo"
+    left, right, calib = ((demo / n).read_bytes() for n in ("left.png", "right.png", "calib.txt"))
+    files = lambda: detect_files(left, right, calib.decode())  # noqa: E731
+    with app_client(MODEL) as client:
+        doc = client.post("/detect", files=files()).json()
+        assert doc["objects"] and all(0 <= o["score_3d"] < 1 for o in doc["objects"])
+        last_field = lambda text: [float(line.split()[-1]) for line in text.splitlines()]  # noqa: E731
+        plain = last_field(client.post("/detect?format=kitti", files=files()).text)
+        ranked = last_field(client.post("/detect?format=kitti&kitti_score=3d", files=files()).text)
+        assert plain == pytest.approx([o["score"] for o in doc["objects"]], abs=1e-4)
+        assert ranked == pytest.approx([o["score_3d"] for o in doc["objects"]], abs=1e-4)
+        bad = client.post("/detect?format=kitti&kitti_score=2d", files=files())
+        assert bad.status_code == 422 and "kitti_score" in bad.text
+    out = tmp_path / "k.txt"
+    assert main(["detect", "--left", str(demo / "left.png"), "--right", str(demo / "right.png"), "--calib",
+                 str(demo / "calib.txt"), "--format", "kitti", "--kitti-score", "3d", "--threads", "1",
+                 "-o", str(out)]) == 0
+    assert last_field(out.read_text()) == pytest.approx(ranked, abs=1e-4)
