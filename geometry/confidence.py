@@ -154,8 +154,11 @@ class ConfidenceModel:
     def predict(self, dets: Detections, objs: Objects3D, stereo: RectifiedStereo, image_size: tuple[int, int],
                 silhouette: np.ndarray | None = None) -> np.ndarray:
         """(N,) float64 in (0, 1): the 3D confidence of each row."""
-        x = confidence_features(dets, objs, stereo, image_size, silhouette)
-        return _sigmoid(x @ np.asarray(self.weights, np.float64))
+        return self.probability(confidence_features(dets, objs, stereo, image_size, silhouette))
+
+    def probability(self, features: np.ndarray) -> np.ndarray:
+        """(N,) the confidence of (N, len(FEATURES)) rows of :func:`confidence_features`."""
+        return _sigmoid(np.asarray(features, np.float64) @ np.asarray(self.weights, np.float64))
 
     def to_json(self) -> str:
         return json.dumps({"features": list(FEATURES), "weights": [float(w) for w in self.weights],

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     model = ConfidenceModel(tuple(float(w) for w in weights), args.target_iou,
                             {"data": Path(args.data).name, "split": str(args.split), "frames": len(ids),
                              "boxes": int(len(iou)), "positives": int(positive.sum())})
-    fitted = 0.5 * (1 + np.tanh(0.5 * (x @ weights)))
+    fitted = model.probability(x)
     print(f"{len(ids)} frames, {len(iou)} reported boxes, {int(positive.sum())} with 3D IoU >= {args.target_iou}")
     print(f"AUC on these frames: detection score {auc(score, positive):.3f}, 3D confidence {auc(fitted, positive):.3f}")
     updates = {META_KEY: model.to_json()}
