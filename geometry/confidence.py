@@ -29,7 +29,7 @@ from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.diagnose import match_to_labels
 from geometry.errors import ShapeError
-from geometry.iou3d import iou3d_pairs
+from geometry.iou3d import iou2d_matrix, iou3d_pairs
 from geometry.kitti_labels import KittiObject, labels_to_arrays
 from geometry.oracle import project_boxes
 from geometry.pipeline import Objects3D, geometry_boxes
@@ -115,12 +115,10 @@ def _flag(values: np.ndarray | None, n: int) -> np.ndarray:
 def _covered_by_nearer(dets: Detections) -> np.ndarray:
     """(N,) the largest fraction of each left box inside the left box of a nearer, confident detection."""
     b = np.asarray(dets.boxes_left, np.float64)
-    area = np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1.0)
-    ix = np.clip(np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
-    iy = np.clip(np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+    inside = iou2d_matrix(b, b, criterion=0)  # intersection over the row box's area
     disparity = 0.5 * (b[:, 0] + b[:, 2] - dets.boxes_right[:, 0] - dets.boxes_right[:, 2])
     nearer = (disparity[None, :] > _NEARER_RATIO * disparity[:, None]) & (dets.scores[None, :] > _OCCLUDER_MIN_SCORE)
-    return np.max(np.where(nearer, ix * iy / area[:, None], 0.0), axis=1)
+    return np.max(np.where(nearer, inside, 0.0), axis=1)
 
 
 def _reprojection_rms(dets: Detections, objs: Objects3D, edges: np.ndarray, stereo: RectifiedStereo,

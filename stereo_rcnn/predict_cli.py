@@ -28,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --model: run the network on the flipped pair too and average the boxes "
                         "(a second network pass per frame; docs/GEOMETRY.md 1d)")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
+    # geometry.records.KITTI_SCORES (this dispatcher package may not import geometry)
     p.add_argument("--kitti-score", choices=("detection", "3d"), default="detection",
                    help="with --model: the score of the KITTI lines, the detection score (default) or the 3D "
                         "confidence of a model fitted with `stereo-rcnn fit-confidence` (docs/GEOMETRY.md 1e)")
