@@ -33,6 +33,9 @@ from geometry.warp import compact_pixels, warp_to_right
 # Rows converted above and below the left pixels used: covers the right view's row offset.
 _ROW_MARGIN = 6
 
+# at most this many objects share one batch of cost arrays (about 60 MB each at the default grid)
+_OBJECTS_PER_BATCH = 8
+
 ALIGN_OK = "aligned"
 ALIGN_TOO_FEW_PIXELS = "too_few_pixels"
 
@@ -51,7 +54,7 @@ class AlignmentOptions:
     coarse_step_m: float = 0.5
     fine_count: int = 20
     fine_step_m: float = 0.05
-    max_pixels: int = 600
+    max_pixels: int = 5000
     min_pixels: int = 30
     min_depth_m: float = 0.5
     subpixel: str = "parabola"
@@ -379,16 +382,20 @@ def align_boxes(left_rgb: np.ndarray, right_rgb: np.ndarray, stereo: RectifiedSt
     enough = (n_pixels >= options.min_pixels) & np.isfinite(start)
     depth = start.copy()
     cost = np.full(n, np.inf)
-    if enough.any():
-        sel = np.flatnonzero(enough)
+    if front:
+        grey = (None, grey_of(right_img.pixels), right_img.row0)
+    elif options.surface != "box":
+        raise ValueError(f"unknown surface model {options.surface!r}")
+    # objects in groups: the (objects, candidates, pixels[, patch]) arrays of a frame with many
+    # large boxes would otherwise take gigabytes
+    for sel in np.array_split(np.flatnonzero(enough), max(1, -(-int(enough.sum()) // _OBJECTS_PER_BATCH))):
+        if not sel.size:
+            continue
         d, c = search_depth(None, right_img, uv[sel], dz[sel], hit[sel], start[sel], stereo, options,
                             left_values=left_values[sel])
         if front:
-            grey = (None, grey_of(right_img.pixels), right_img.row0)
             d = np.where(np.isfinite(c), front_surface_depth(left_rgb, right_rgb, uv[sel], dz[sel], hit[sel], d,
                                                              stereo, options.front, grey=grey).depth_m, d)
-        elif options.surface != "box":
-            raise ValueError(f"unknown surface model {options.surface!r}")
         depth[sel] = d
         cost[sel] = c
     aligned = enough & np.isfinite(cost)

@@ -64,16 +64,17 @@ class FrontSurfaceOptions:
     patch_radius: int = 2
     min_texture: float = 3.0
     min_ncc: float = 0.6
-    quantile_near: float = 0.10
-    quantile_far: float = 0.25
+    quantile_near: float = 0.15
+    quantile_far: float = 0.35
     quantile_ramp_m: tuple[float, float] = (15.0, 30.0)
     outlier_sigmas: float = 3.0
     outlier_floor_m: float = 0.3
     cells: tuple[int, int] = (6, 4)
-    min_pixels: int = 5
+    min_pixels: int = 20
+    fallback_min_pixels: int = 5
     min_cells: int = 3
-    max_pixels: int = 300
-    residual_recess_m: float = 0.04
+    max_pixels: int = 3000
+    residual_recess_m: float = 0.0
     residual_recess_ramp_m: tuple[float, float] = (10.0, 20.0)
 
 
@@ -285,7 +286,10 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     off = np.clip(np.where(np.isfinite(off), off, 0.0), -0.5, 0.5)
     step = disp[:, 1:2] - disp[:, 0:1]
     disp_px = np.take_along_axis(disp, best, axis=1) + off * step
-    keep = (count >= options.min_pixels) & interior & (c0 >= options.min_ncc)
+    peaked = interior & (c0 >= options.min_ncc)
+    keep = peaked & (count >= options.min_pixels)
+    few = keep.sum(axis=1) < options.min_cells
+    keep[few] = peaked[few] & (count[few] >= options.fallback_min_pixels)
     cell_depth = np.where(keep, fb / np.maximum(disp_px, 1e-6), np.nan)
     # nothing of a car lies in front of its box face: a cell far in front of the others is a
     # mismatch (or an occluder), and a low quantile of few cells would follow it

@@ -187,10 +187,11 @@ def test_front_surface_on_exact_boxes_finds_the_face_and_leaves_what_it_cannot_r
     res = front_surface_depth(frame.left, frame.right, uv, dz, hit, z0, stereo, exact)
     # on a box every pixel is on the face: the refinement goes back to it from 0.3 m off
     assert res.refined[:2].all() and np.abs(res.depth_m[:2] - LOC[:2, 2]).max() < 0.05, res.depth_m - LOC[:, 2]
-    # the default takes the calibrated residual recess of car bodies off, fading out with depth
-    default = FrontSurfaceOptions()
-    res_car = front_surface_depth(frame.left, frame.right, uv, dz, hit, z0, stereo)
-    (r_a, r_b), r_m = default.residual_recess_ramp_m, default.residual_recess_m
+    # the default takes no residual recess off; one that is set comes off, fading out with depth
+    assert FrontSurfaceOptions().residual_recess_m == 0.0
+    recessed = FrontSurfaceOptions(residual_recess_m=0.04)
+    res_car = front_surface_depth(frame.left, frame.right, uv, dz, hit, z0, stereo, recessed)
+    (r_a, r_b), r_m = recessed.residual_recess_ramp_m, recessed.residual_recess_m
     recess = r_m * np.clip((r_b - z0) / (r_b - r_a), 0.0, 1.0)
     assert recess[0] > 0.03 and np.allclose(res_car.depth_m, np.where(res.refined, res.depth_m - recess, z0))
     none = front_surface_depth(frame.left, frame.right, uv, dz, np.zeros_like(hit), z0, stereo)

@@ -32,6 +32,8 @@ from geometry.pipeline import estimate_objects
 from geometry.surface_alignment import FrontSurfaceOptions
 
 REFERENCE = Path(__file__).parent / "data" / "fast_paths_reference.npz"
+SPEED_WORK_OPTIONS = AlignmentOptions(max_pixels=600, front=FrontSurfaceOptions(
+    max_pixels=300, min_pixels=5, quantile_near=0.10, quantile_far=0.25, residual_recess_m=0.0))
 SEED, FRAMES = 41, 8
 
 
@@ -49,9 +51,10 @@ def _run(frame, i: int):
     size = (frame.left.shape[1], frame.left.shape[0])
     dets, truth = oracle_measurements(frame.labels, frame.stereo, size, rng, noise_px=0.5)
     z_start = truth["location"][:, 2] + 3.0 * rng.choice([-1.0, 1.0], len(dets))
-    # stages 1-4 only: the width/length refit (stage 3b) and the residual recess came after the speed work
+    # stages 1-4 only, with the settings of that time: the width/length refit (stage 3b) and the
+    # denser pixel grids came after the speed work
     return estimate_objects(dets, frame.stereo, frame.left, frame.right, z_start_m=z_start,
-                            alignment_options=AlignmentOptions(front=FrontSurfaceOptions(residual_recess_m=0.0)),
+                            alignment_options=SPEED_WORK_OPTIONS,
                             dimension_fit=DimensionFitOptions(enabled=False)), truth
 
 

@@ -202,12 +202,14 @@ def test_the_near_demo_car_with_a_wrong_keypoint_stays_where_it_is() -> None:
         assert abs(objs.location[0, 2] - z_true) <= 0.1 * z_true, (corner, u, objs.location[0])
         assert objs.edges_used[0, 3] == False  # noqa: E712  the bottom edge is the border's
         assert objs.keypoint_used[0] == (corner == 2 and u > 1000)
-    with pytest.raises(AssertionError):  # the check is what fixes it
-        from geometry.estimator import EstimatorOptions
-        dets = Detections(**base, keypoint_u=[1117.95], keypoint_corner=[1])
-        unchecked = EstimatorOptions(keypoint_conflict_px=np.inf)
-        objs = estimate_objects(dets, stereo, left, right, estimator_options=unchecked)
-        assert abs(objs.location[0, 2] - z_true) <= 0.1 * z_true
+    # the check is what fixes the estimator: without it the coarse box is at 12.7 m (the denser
+    # alignment grid now finds enough pixels to pull even that one back, to 6.5 m)
+    from geometry.estimator import EstimatorOptions
+    dets = Detections(**base, keypoint_u=[1117.95], keypoint_corner=[1])
+    unchecked = EstimatorOptions(keypoint_conflict_px=np.inf)
+    objs = estimate_objects(dets, stereo, left, right, estimator_options=unchecked)
+    assert abs(objs.depth_coarse[0] - z_true) > 0.5 * z_true
+    assert abs(estimate_objects(dets, stereo, left, right).depth_coarse[0] - z_true) <= 0.1 * z_true
 
 
 def test_implausible_boxes_are_dropped_with_the_reason(frame) -> None:

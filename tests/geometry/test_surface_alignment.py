@@ -25,7 +25,7 @@ SCENES = [
 def near_errors():
     settings = synth.SynthSettings()
     variants = {"box": AlignmentOptions(surface="box"), "front": AlignmentOptions(surface="front"),
-                "front_no_recess": AlignmentOptions(surface="front", front=FrontSurfaceOptions(residual_recess_m=0.0))}
+                "front_recess": AlignmentOptions(surface="front", front=FrontSurfaceOptions(residual_recess_m=0.04))}
     errors = {name: [] for name in variants}
     for k, (loc, hwl, ry) in enumerate(SCENES):
         frame = synth.render_scene(synth.Scene.from_boxes(loc, hwl, ry, seed=20 + k), settings)
@@ -48,21 +48,23 @@ def test_front_surface_puts_near_cars_on_their_box_face(near_errors) -> None:
     assert box.size >= 10  # both starts of at least five cars
     # the paper's SSD sits behind the car's front (the median recess)
     assert np.median(box) > 0.1
-    # the refinement: most cars on the face to a few centimetres (measured: median 0.051 m, 8 of
-    # 12 within 0.075 m; the previous refinement, a 25 % quantile at every depth: 0.109 m, 2 of 12)
+    # the refinement: most cars on the face to a few centimetres (measured: median 0.067 m, 6 of 12
+    # within 0.075 m; the sparser grid and lower quantile before, with the residual recess: 0.051 m,
+    # 8 of 12, at 6 points less AP_3d@0.7 on network outputs; a 25 % quantile at every depth: 0.109 m,
+    # 2 of 12)
     assert np.median(np.abs(front)) <= 0.075
-    assert (np.abs(front) <= 0.075).sum() >= 7
+    assert (np.abs(front) <= 0.075).sum() >= 6
     assert np.all(np.abs(front) <= np.abs(box) + 0.01)  # and none worse than the paper's
 
 
 def test_residual_recess_removes_the_near_cars_deep_bias(near_errors) -> None:
-    # without the calibrated residual recess the refined faces stay a few cm deep (measured here:
-    # median |dz| 0.051 m, every error >= 0, 2 of 12 within 3 cm); with it: 0.030 m, 6 of 12
-    front, plain = near_errors["front"], near_errors["front_no_recess"]
-    print("\nno recess:", plain.round(3))
+    # the default takes no residual recess off, so the refined faces stay a few cm deep; the option
+    # (4 cm up to 10 m, fading out at 20 m) brings them to the face
+    plain, recessed = near_errors["front"], near_errors["front_recess"]
+    print("\nwith recess:", recessed.round(3))
     assert np.all(plain > -0.01) and np.median(plain) > 0.03
-    assert np.median(np.abs(front)) < 0.75 * np.median(np.abs(plain))
-    assert (np.abs(front) < 0.03).sum() >= (np.abs(plain) < 0.03).sum() + 3
+    assert np.median(np.abs(recessed)) < 0.75 * np.median(np.abs(plain))
+    assert (np.abs(recessed) < 0.03).sum() >= (np.abs(plain) < 0.03).sum() + 3
 
 
 def test_low_quantile_is_numpys_nanquantile_per_row() -> None:
