@@ -33,7 +33,8 @@ from geometry.warp import compact_pixels, warp_to_right
 # Rows converted above and below the left pixels used: covers the right view's row offset.
 _ROW_MARGIN = 6
 
-# at most this many objects share one batch of cost arrays (about 60 MB each at the default grid)
+# at most this many objects share one batch of cost arrays: their size grows with the objects times
+# the pixel grid (60 copies of a validation frame's largest boxes: 74 MiB peak in groups of 8, 107 in one)
 _OBJECTS_PER_BATCH = 8
 
 ALIGN_OK = "aligned"

@@ -96,13 +96,17 @@ def dropped_records(dets: Detections, objs: Objects3D, class_names: Sequence[str
 
 
 KITTI_SCORES = ("detection", "3d")
+# the default: a KITTI line ranks every metric, the 3D ones included, by its one score, and the
+# 3D confidence ranks 3D boxes better (docs/GEOMETRY.md 1e); rows without one keep the detection score
+DEFAULT_KITTI_SCORE = "3d"
 
 
 def kitti_objects(dets: Detections, objs: Objects3D, class_names: Sequence[str], *,
-                  kitti_score: str = "detection") -> list[KittiObject]:
-    """KITTI result objects (truncation and occlusion unknown: -1), scored by the detection score,
-    or with ``kitti_score="3d"`` by the 3D confidence (``objs.score_3d``; the detection score
-    where there is none). KITTI ranks every metric, the 3D ones included, by this one number."""
+                  kitti_score: str = DEFAULT_KITTI_SCORE) -> list[KittiObject]:
+    """KITTI result objects (truncation and occlusion unknown: -1), scored by the 3D confidence
+    (``kitti_score="3d"``, the default: ``objs.score_3d``, the detection score where there is none)
+    or by the detection score (``"detection"``). KITTI ranks every metric, the 3D ones included,
+    by this one number."""
     _check_rows(dets, objs)
     if kitti_score not in KITTI_SCORES:
         raise ValueError(f"kitti_score must be one of {', '.join(KITTI_SCORES)}, got {kitti_score!r}")
@@ -119,6 +123,6 @@ def kitti_objects(dets: Detections, objs: Objects3D, class_names: Sequence[str],
 
 
 def kitti_lines(dets: Detections, objs: Objects3D, class_names: Sequence[str], *,
-                kitti_score: str = "detection") -> list[str]:
+                kitti_score: str = DEFAULT_KITTI_SCORE) -> list[str]:
     """KITTI result-file lines (16 fields: type trunc occ alpha bbox4 h w l x y z ry score)."""
     return [obj.to_line() for obj in kitti_objects(dets, objs, class_names, kitti_score=kitti_score)]

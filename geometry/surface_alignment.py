@@ -9,12 +9,12 @@ i.e. too deep by the median recess. The tight box's faces touch the car's *neare
 So, starting from the SSD depth ``z0``:
 
 1. candidate box depths evenly spaced in disparity within 1 m either side of ``z0``; every pixel
-   of the region (every 2nd of a 600-pixel grid) scores each by the zero-mean NCC of a 5 x 5 grey
+   of the region (every 2nd pixel of the region's grid, at most 3000) scores each by the zero-mean NCC of a 5 x 5 grey
    patch warped like the SSD's pixels (robust to the gain and specular differences of the views);
 2. the region is cut into 6 x 4 cells; a cell's curve is the mean NCC of its textured pixels (a
    single pixel's match is too noisy at range), and the cell's depth the parabola vertex through
    its best three candidates;
-3. a cell counts only with enough textured pixels, a clear peak (NCC >= 0.6) and that peak inside
+3. a cell counts only with enough textured pixels (20; 5 where fewer than 3 cells have 20), a clear peak (NCC >= 0.6) and that peak inside
    the searched window: cells that disagree with the box model by more than the window (an
    occluder, the background) or match nothing are dropped, and so is a cell more than 3 robust
    standard deviations (at least 0.3 m) in front of the cells' median: nothing of a car lies in
@@ -22,12 +22,13 @@ So, starting from the SSD depth ``z0``:
 4. the box depth is a low quantile of the cells' depths: the box face goes to the front part of
    the visible surface instead of its median. Not their minimum: noise spreads the cells both
    ways. How low depends on that noise, which grows with the square of the depth at a fixed
-   disparity error: 10 % up to 15 m, where the cells are precise to a few centimetres, rising
-   to 25 % at 30 m and beyond (a lower quantile there would follow the noise in front of the car);
-5. near, that quantile's cell still lies behind the face by the recess of the surface it covers (a
-   cell averages its area; a tight face touches only a bumper line): a calibrated residual recess,
-   4 cm up to 10 m fading to none at 20 m (beyond, the cells' noise already puts the quantile in
-   front of the recess), is taken off.
+   disparity error: 15 % up to 15 m, rising to 35 % at 30 m and beyond (a lower quantile there
+   would follow the noise in front of the car; with the network's boxes, dimensions and yaw the
+   cells scatter more than with exact ones, docs/GEOMETRY.md section 2b);
+5. optionally (``residual_recess_m``, off by default), a residual recess is taken off near
+   cars: the quantile's cell still lies behind the face by the recess of the surface it covers
+   (a cell averages its area; a tight face touches only a bumper line), e.g. 4 cm up to 10 m
+   fading to none at 20 m on exact synthetic boxes.
 
 Arrays: N objects, P pixels (the valid region's grid), K candidates, S patch pixels, C cells.
 """
@@ -53,10 +54,11 @@ class FrontSurfaceOptions:
     min_ncc: a cell's peak must correlate at least this well; quantile_near / quantile_far: of the
     kept cells' depths, at SSD depths up to ``quantile_ramp_m[0]`` / from ``quantile_ramp_m[1]``
     (linear between); cells: (columns, rows) of the region's grid; min_pixels: textured pixels a
-    cell needs; min_cells: fewer kept cells and the SSD depth stays; max_pixels: pixels scored per
-    object; residual_recess_m: taken off the refined depth at SSD depths up to
-    ``residual_recess_ramp_m[0]``, fading linearly to zero at ``residual_recess_ramp_m[1]``
-    (calibrated on training scenes, docs/GEOMETRY.md section 2a; 0 disables it)."""
+    cell needs, ``fallback_min_pixels`` for an object where fewer than ``min_cells`` cells have
+    ``min_pixels`` (smooth paint); min_cells: fewer kept cells and the SSD depth stays;
+    max_pixels: pixels scored per object; residual_recess_m: taken off the refined depth at SSD
+    depths up to ``residual_recess_ramp_m[0]``, fading linearly to zero at
+    ``residual_recess_ramp_m[1]`` (0, the default, disables it; docs/GEOMETRY.md sections 2a, 2b)."""
 
     max_forward_m: float = 1.0
     max_back_m: float = 1.0
@@ -193,8 +195,8 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     integer (the valid region's grid), with no band converted.
     """
     # every stride-th pixel of the region's grid: the cells average their pixels' NCC curves, so
-    # half of a 600-pixel grid gives nearly the same depths (synthetic 0-20 m: 0.059 against
-    # 0.054 m) at about half the cost
+    # half of the grid gives nearly the same depths at about half the cost (a 600-pixel grid,
+    # synthetic 0-20 m: 0.059 against 0.054 m)
     stride = max(1, -(-mask.shape[1] // max(int(options.max_pixels), 1)))
     mask, uv_px, dz_m = compact_pixels(mask[:, ::stride], uv_px[:, ::stride], dz_m[:, ::stride])
     n = mask.shape[0]

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from geometry.calib import read_calib
-from geometry.records import KITTI_SCORES
+from geometry.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
 from service.backends import BACKENDS, DEFAULT_BACKEND
 from service.imageio import decode_pair, decode_rgb8, read_header
 from service.settings import default_model_path, get_settings
@@ -32,8 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--model", help="ONNX model to run locally (default: the packaged model)")
     src.add_argument("--url", help="base URL of a running `stereo-rcnn serve` (e.g. http://127.0.0.1:8000)")
     p.add_argument("--format", choices=_FORMATS, default="json", help="json document or KITTI result lines")
-    p.add_argument("--kitti-score", choices=KITTI_SCORES, default="detection",
-                   help="--format kitti: score the lines by the detection score or the 3D confidence")
+    p.add_argument("--kitti-score", choices=KITTI_SCORES, default=DEFAULT_KITTI_SCORE,
+                   help="--format kitti: score the lines by the 3D confidence (default; the detection score "
+                        "for a model without one) or the detection score")
     p.add_argument("--visualize", metavar="OUT.png", help="draw the 3D boxes and a bird's-eye view")
     p.add_argument("--no-align", action="store_true", help="skip dense alignment")
     p.add_argument("--test-time-flip", action="store_true",

@@ -28,6 +28,7 @@ import httpx
 import numpy as np
 
 from geometry.calib import KittiCalib, RectifiedStereo
+from geometry.records import DEFAULT_KITTI_SCORE
 from service.schemas import DetectResponse, ErrorDetail, ModelDocument, Ready
 
 ImageInput = Union[str, os.PathLike, bytes, np.ndarray]
@@ -176,9 +177,10 @@ class DetectClient:
 
     def detect_kitti(self, left: ImageInput, right: ImageInput, *, calib: CalibInput | None = None,
                      intrinsics: Mapping[str, float] | None = None, align: bool | None = None,
-                     score_threshold: float | None = None, kitti_score: str = "detection") -> str:
-        """KITTI result lines (16 fields), one per object; ``kitti_score="3d"`` scores them by the
-        3D confidence."""
+                     score_threshold: float | None = None, kitti_score: str = DEFAULT_KITTI_SCORE) -> str:
+        """KITTI result lines (16 fields), one per object, scored by the 3D confidence
+        (``kitti_score="3d"``, the default; the detection score for a model without one) or by the
+        detection score (``"detection"``)."""
         return self._post_detect("kitti", left, right, calib, intrinsics, align, score_threshold,
                                  {"kitti_score": kitti_score}).text
 

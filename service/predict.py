@@ -16,6 +16,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from geometry.dataset import KittiFolder
+from geometry.records import DEFAULT_KITTI_SCORE
 from service.backends import DEFAULT_BACKEND
 from service.detector import Detector
 from service.results import result_document, result_kitti_text
@@ -35,7 +36,7 @@ def select_frames(args: argparse.Namespace) -> tuple[KittiFolder, list[str]]:
 
 
 def frame_outputs(detector: Detector, frame_id: str, left, right, stereo, *, align: bool,
-                  score_threshold: float | None, kitti_score: str = "detection") -> tuple[str, str, int]:
+                  score_threshold: float | None, kitti_score: str = DEFAULT_KITTI_SCORE) -> tuple[str, str, int]:
     """(KITTI text, JSON text, number of objects) of one frame: what ``OUT/NNNNNN.{txt,json}`` hold."""
     result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
     doc = {"frame_id": frame_id, **result_document(result, detector.info, result.timing_ms, stereo)}
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         kitti_text, json_text, n = frame_outputs(
             detector, frame_id, folder.read_left(frame_id), folder.read_right(frame_id),
             folder.calib(frame_id).stereo, align=not args.no_align, score_threshold=args.score_threshold,
-            kitti_score=getattr(args, "kitti_score", "detection"))
+            kitti_score=getattr(args, "kitti_score", None) or DEFAULT_KITTI_SCORE)
         write_frame(out, frame_id, kitti_text, json_text)
         n_objects += n
     print(f"predict: {len(frame_ids)} frames, {n_objects} objects -> {out}")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from geometry.records import DEFAULT_KITTI_SCORE
 from service.predict import frame_outputs, select_frames, write_frame
 from service.ray_serve import connect
 
@@ -30,7 +31,7 @@ class FrameWorker:
     """One actor: a session on the shipped model bytes (or on ``model_path``); ``run`` is :func:`frame_outputs`."""
 
     def __init__(self, model_path: str, model_bytes: bytes | None, backend: str, threads: int, align: bool,
-                 score_threshold: float | None, test_time_flip: bool = False, kitti_score: str = "detection") -> None:
+                 score_threshold: float | None, test_time_flip: bool = False, kitti_score: str = DEFAULT_KITTI_SCORE) -> None:
         from service.detector import Detector
 
         path = Path(model_path)
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         model_ref = ray.put(model.read_bytes()) if backend == DEFAULT_BACKEND else None
         actors = [worker_cls.remote(str(model.resolve()), model_ref, backend, threads, not args.no_align,
                                     args.score_threshold, getattr(args, "test_time_flip", False),
-                                    getattr(args, "kitti_score", "detection"))
+                                    getattr(args, "kitti_score", None) or DEFAULT_KITTI_SCORE)
                   for _ in range(n_actors)]
         n_objects = _drive(folder, frame_ids, actors, out)
     finally:

@@ -9,7 +9,7 @@ import math
 from typing import Any
 
 from geometry.calib import RectifiedStereo
-from geometry.records import dropped_records, kitti_lines, object_records
+from geometry.records import DEFAULT_KITTI_SCORE, dropped_records, kitti_lines, object_records
 from service.detector import DetectResult, ModelInfo
 from service.projection import add_image_corners
 
@@ -44,7 +44,7 @@ def result_document(result: DetectResult, info: ModelInfo, timing_ms: dict[str, 
     return doc
 
 
-def result_kitti_text(result: DetectResult, info: ModelInfo, kitti_score: str = "detection") -> str:
+def result_kitti_text(result: DetectResult, info: ModelInfo, kitti_score: str = DEFAULT_KITTI_SCORE) -> str:
     """KITTI result lines (16 fields, with the score: ``geometry.records.kitti_objects``), one per
     object; empty when nothing."""
     lines = kitti_lines(result.detections, result.objects, info.classes, kitti_score=kitti_score)

@@ -29,9 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(a second network pass per frame; docs/GEOMETRY.md 1d)")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
     # geometry.records.KITTI_SCORES (this dispatcher package may not import geometry)
-    p.add_argument("--kitti-score", choices=("detection", "3d"), default="detection",
-                   help="with --model: the score of the KITTI lines, the detection score (default) or the 3D "
-                        "confidence of a model fitted with `stereo-rcnn fit-confidence` (docs/GEOMETRY.md 1e)")
+    p.add_argument("--kitti-score", choices=("detection", "3d"), default=None,
+                   help="the score of the KITTI lines: the 3D confidence of a model fitted with `stereo-rcnn "
+                        "fit-confidence` (docs/GEOMETRY.md 1e; the default with --model, the detection score for "
+                        "a model without one) or the detection score (the default with --checkpoint)")
     p.add_argument("--backend", default=None,
                    help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-mixed, "
                         "openvino-fp32; default onnxruntime)")
@@ -47,8 +48,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--backend applies to --model (an ONNX graph), not to --checkpoint")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
-    if args.kitti_score != "detection" and not args.model:
+    if args.kitti_score == "3d" and not args.model:
         raise ValueError("--kitti-score 3d needs the 3D confidence of an exported model: use --model MODEL.onnx")
+    if args.kitti_score is None:  # geometry.records.DEFAULT_KITTI_SCORE where there is a confidence
+        args.kitti_score = "3d" if args.model else "detection"
     if args.test_time_flip and not args.model:
         raise ValueError("--test-time-flip runs an exported model: use --model MODEL.onnx")
     if args.ray and not args.model:

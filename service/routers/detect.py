@@ -138,8 +138,8 @@ async def detect(
     format: Literal["json", "kitti", "png"] = Query("json", description="json document, KITTI result lines or "
                                                                        "the rendered picture"),
     kitti_score: Literal["detection", "3d"] = Query(
-        "detection", description="format=kitti: the lines' score, the detection score or the 3D confidence "
-                                 "(score_3d; the detection score for a model without one)"),
+        "3d", description="format=kitti: the lines' score, the 3D confidence (score_3d, the default; the "
+                          "detection score for a model without one) or the detection score"),
     detector: Detector = Depends(get_detector),
     settings: ServiceSettings = Depends(get_app_settings),
     limiter: InferenceLimiter = Depends(get_limiter),

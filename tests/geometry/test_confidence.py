@@ -120,7 +120,7 @@ def test_prediction_follows_the_weights(frame):
     assert np.all(np.diff(q) > 0)  # the ranking reversed
 
 
-def test_kitti_lines_rank_by_the_3d_confidence_when_asked_and_records_carry_it(frame):
+def test_kitti_lines_rank_by_the_3d_confidence_by_default_and_records_carry_it(frame):
     dets, objs = frame["dets"], frame["objs"]
     det_scores = pytest.approx(list(dets.scores[objs.valid]))
     assert [o.score for o in kitti_objects(dets, objs, ("Car",))] == det_scores
@@ -129,9 +129,10 @@ def test_kitti_lines_rank_by_the_3d_confidence_when_asked_and_records_carry_it(f
     conf = np.linspace(0.1, 0.8, len(dets))
     conf[0] = np.nan  # a row without one falls back to its detection score
     scored = replace(objs, score_3d=conf)
-    assert [o.score for o in kitti_objects(dets, scored, ("Car",))] == det_scores  # the default is unchanged
+    assert [o.score for o in kitti_objects(dets, scored, ("Car",), kitti_score="detection")] == det_scores
     got = [o.score for o in kitti_objects(dets, scored, ("Car",), kitti_score="3d")]
     assert got == pytest.approx(list(np.where(np.isfinite(conf), conf, dets.scores)[objs.valid]))
+    assert [o.score for o in kitti_objects(dets, scored, ("Car",))] == got  # the default
     records = object_records(dets, scored, ("Car",))
     assert [r["score"] for r in records] == pytest.approx(list(np.round(dets.scores[objs.valid], 4)), abs=1e-4)
     assert records[-1]["score_3d"] == pytest.approx(round(conf[-1], 4))

@@ -77,14 +77,19 @@ def test_fit_writes_the_model_with_its_confidence(fitted, dataset, tmp_path):
     assert rescored.detect(left, right, stereo, align=False).objects.score_3d is None
 
 
-def test_predict_kitti_score_3d_writes_the_confidence(fitted, dataset, tmp_path):
+@pytest.mark.parametrize("choice, field", [([], "score_3d"), (["--kitti-score", "3d"], "score_3d"),
+                                           (["--kitti-score", "detection"], "score")])
+def test_predict_writes_the_3d_confidence_by_default(fitted, dataset, tmp_path, choice, field):
     out = tmp_path / "p"
     assert main(["predict", "--model", str(fitted), "--data", str(dataset), "--split", "train", "--limit", "2",
-                 "--out", str(out), "--kitti-score", "3d", "--threads", "1"]) == 0
+                 "--out", str(out), "--threads", "1", *choice]) == 0
+    n = 0
     for txt in sorted(out.glob("*.txt")):
         doc = json.loads(txt.with_suffix(".json").read_text())
         scores = [float(line.split()[-1]) for line in txt.read_text().splitlines()]
-        assert scores == pytest.approx([o["score_3d"] for o in doc["objects"]], abs=1e-4)
+        assert scores == pytest.approx([o[field] for o in doc["objects"]], abs=1e-4)
+        n += len(scores)
+    assert n > 0
 
 
 def test_predict_kitti_score_3d_needs_an_exported_model(dataset, tmp_path, capsys):
@@ -127,7 +132,7 @@ def test_fit_confidence_bad_input_exits_2(dataset, tmp_path, capsys):
     assert not Path(out).exists() and not list(tmp_path.glob("*.part"))
 
 
-def test_detect_endpoint_and_cli_score_kitti_lines_by_the_3d_confidence_when_asked(tmp_path, capsys):
+def test_detect_endpoint_and_cli_score_kitti_lines_by_the_3d_confidence_by_default(tmp_path, capsys):
     demo = MODEL.parent.parent / "demo"
     left, right, calib = ((demo / n).read_bytes() for n in ("left.png", "right.png", "calib.txt"))
     files = lambda: detect_files(left, right, calib.decode())  # noqa: E731
@@ -135,14 +140,19 @@ def test_detect_endpoint_and_cli_score_kitti_lines_by_the_3d_confidence_when_ask
         doc = client.post("/detect", files=files()).json()
         assert doc["objects"] and all(0 <= o["score_3d"] < 1 for o in doc["objects"])
         last_field = lambda text: [float(line.split()[-1]) for line in text.splitlines()]  # noqa: E731
-        plain = last_field(client.post("/detect?format=kitti", files=files()).text)
+        plain = last_field(client.post("/detect?format=kitti&kitti_score=detection", files=files()).text)
         ranked = last_field(client.post("/detect?format=kitti&kitti_score=3d", files=files()).text)
         assert plain == pytest.approx([o["score"] for o in doc["objects"]], abs=1e-4)
         assert ranked == pytest.approx([o["score_3d"] for o in doc["objects"]], abs=1e-4)
+        assert plain != ranked
+        assert last_field(client.post("/detect?format=kitti", files=files()).text) == ranked  # the default
         bad = client.post("/detect?format=kitti&kitti_score=2d", files=files())
         assert bad.status_code == 422 and "kitti_score" in bad.text
     out = tmp_path / "k.txt"
     assert main(["detect", "--left", str(demo / "left.png"), "--right", str(demo / "right.png"), "--calib",
-                 str(demo / "calib.txt"), "--format", "kitti", "--kitti-score", "3d", "--threads", "1",
+                 str(demo / "calib.txt"), "--format", "kitti", "--threads", "1", "-o", str(out)]) == 0
+    assert last_field(out.read_text()) == pytest.approx(ranked, abs=1e-4)  # the default
+    assert main(["detect", "--left", str(demo / "left.png"), "--right", str(demo / "right.png"), "--calib",
+                 str(demo / "calib.txt"), "--format", "kitti", "--kitti-score", "detection", "--threads", "1",
                  "-o", str(out)]) == 0
-    assert last_field(out.read_text()) == pytest.approx(ranked, abs=1e-4)
+    assert last_field(out.read_text()) == pytest.approx(plain, abs=1e-4)
