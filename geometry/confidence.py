@@ -58,6 +58,29 @@ FEATURES: tuple[str, ...] = (
 _NEARER_RATIO = 1.05
 _OCCLUDER_MIN_SCORE = 0.3
 META_KEY = "stereo_rcnn.confidence_3d"
+# the regularisers of the fit: the 17 linear weights barely need one (it keeps separable data
+# finite); the 153 of a model with interactions are chosen among 0.01 / 1 / 10 (docs/GEOMETRY.md 1e)
+LINEAR_L2 = 1e-2
+INTERACTIONS_L2 = 1.0
+
+
+def design_matrix(features: np.ndarray, interactions: bool) -> np.ndarray:
+    """The regression's columns for (N, len(FEATURES)) rows of :func:`confidence_features`: the
+    features, and with ``interactions`` also the product of every pair of non-bias features (each
+    with itself too): (N, 17) or (N, 17 + 136)."""
+    x = np.asarray(features, np.float64)
+    if x.ndim != 2 or x.shape[1] != len(FEATURES):
+        raise ShapeError(f"confidence features must be (N, {len(FEATURES)}), got {x.shape}")
+    if not interactions:
+        return x
+    i, j = np.triu_indices(len(FEATURES) - 1)
+    rest = x[:, 1:]
+    return np.concatenate([x, rest[:, i] * rest[:, j]], axis=1)
+
+
+def n_weights(interactions: bool) -> int:
+    k = len(FEATURES) - 1
+    return len(FEATURES) + (k * (k + 1) // 2 if interactions else 0)
 
 
 def confidence_features(dets: Detections, objs: Objects3D, stereo: RectifiedStereo,
@@ -134,7 +157,8 @@ def _reprojection_rms(dets: Detections, objs: Objects3D, edges: np.ndarray, ster
 
 @dataclass(frozen=True)
 class ConfidenceModel:
-    """Logistic weights over :data:`FEATURES`; ``predict`` gives P(3D IoU >= ``target_iou``).
+    """Logistic weights over :func:`design_matrix` of :data:`FEATURES` (with ``interactions``, the
+    pairwise products too); ``predict`` gives P(3D IoU >= ``target_iou``).
 
     ``fitted_on``: what it was fitted on (frames, detections, positives, data), for the record.
     """
@@ -142,10 +166,13 @@ class ConfidenceModel:
     weights: tuple[float, ...]
     target_iou: float = 0.7
     fitted_on: dict = field(default_factory=dict)
+    interactions: bool = False
 
     def __post_init__(self) -> None:
-        if len(self.weights) != len(FEATURES) or not all(math.isfinite(w) for w in self.weights):
-            raise ValueError(f"a confidence model needs {len(FEATURES)} finite weights, got {self.weights!r}")
+        need = n_weights(self.interactions)
+        if len(self.weights) != need or not all(math.isfinite(w) for w in self.weights):
+            raise ValueError(f"a confidence model {'with' if self.interactions else 'without'} interactions needs "
+                             f"{need} finite weights, got {len(self.weights)}")
         if not 0.0 < self.target_iou < 1.0:
             raise ValueError(f"target_iou must lie in (0, 1), got {self.target_iou}")
 
@@ -156,10 +183,11 @@ class ConfidenceModel:
 
     def probability(self, features: np.ndarray) -> np.ndarray:
         """(N,) the confidence of (N, len(FEATURES)) rows of :func:`confidence_features`."""
-        return _sigmoid(np.asarray(features, np.float64) @ np.asarray(self.weights, np.float64))
+        return _sigmoid(design_matrix(features, self.interactions) @ np.asarray(self.weights, np.float64))
 
     def to_json(self) -> str:
-        return json.dumps({"features": list(FEATURES), "weights": [float(w) for w in self.weights],
+        return json.dumps({"features": list(FEATURES), "interactions": self.interactions,
+                           "weights": [float(w) for w in self.weights],
                            "target_iou": self.target_iou, "fitted_on": self.fitted_on})
 
     @classmethod
@@ -181,14 +209,18 @@ class ConfidenceModel:
         if not isinstance(target, (int, float)) or isinstance(target, bool):
             raise ValueError("confidence model target_iou must be a number")
         fitted_on = doc.get("fitted_on", {})
-        return cls(tuple(float(w) for w in weights), float(target), fitted_on if isinstance(fitted_on, dict) else {})
+        interactions = doc.get("interactions", False)
+        if not isinstance(interactions, bool):
+            raise ValueError("confidence model interactions must be true or false")
+        return cls(tuple(float(w) for w in weights), float(target), fitted_on if isinstance(fitted_on, dict) else {},
+                   interactions)
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))  # overflow-free logistic
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, max_iterations: int = 100) -> np.ndarray:
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = LINEAR_L2, max_iterations: int = 100) -> np.ndarray:
     """Weights of an L2-regularised logistic regression of ``y`` (N,) in [0, 1] on ``x`` (N, F) by
     Newton's method (the regulariser keeps separable data finite; the bias column is penalised
     like the rest, which at this size changes nothing)."""

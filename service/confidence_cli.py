@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from geometry.confidence import META_KEY, ConfidenceModel, confidence_features, fit_logistic, matched_iou3d
+from geometry.confidence import (INTERACTIONS_L2, LINEAR_L2, META_KEY, ConfidenceModel, confidence_features,
+                                 design_matrix, fit_logistic, matched_iou3d)
 from geometry.dataset import KittiFolder
 from service.backends.onnx_meta import with_metadata
 from service.detector import Detector
@@ -37,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="the ONNX file to write (the model with the confidence in its metadata)")
     p.add_argument("--target-iou", type=float, default=0.7,
                    help="the confidence is P(3D IoU >= this) (default 0.7, KITTI's Car threshold)")
+    p.add_argument("--interactions", action="store_true",
+                   help="also the pairwise products of the features (153 weights instead of 17; docs/GEOMETRY.md 1e)")
     p.add_argument("--model-version", default=None, help="also set the model's stereo_rcnn.version (e.g. 2.2.1)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -82,10 +85,12 @@ def run(args: argparse.Namespace) -> int:
     if positive.sum() < MIN_EXAMPLES or (~positive).sum() < MIN_EXAMPLES:
         raise ValueError(f"{len(iou)} reported boxes in {len(ids)} frames, {int(positive.sum())} with 3D IoU >= "
                          f"{args.target_iou}: need at least {MIN_EXAMPLES} boxes on each side (more frames)")
-    weights = fit_logistic(x, positive.astype(np.float64))
+    interactions = args.interactions
+    weights = fit_logistic(design_matrix(x, interactions), positive.astype(np.float64),
+                           l2=INTERACTIONS_L2 if interactions else LINEAR_L2)
     model = ConfidenceModel(tuple(float(w) for w in weights), args.target_iou,
                             {"data": Path(args.data).name, "split": str(args.split), "frames": len(ids),
-                             "boxes": int(len(iou)), "positives": int(positive.sum())})
+                             "boxes": int(len(iou)), "positives": int(positive.sum())}, interactions)
     fitted = model.probability(x)
     print(f"{len(ids)} frames, {len(iou)} reported boxes, {int(positive.sum())} with 3D IoU >= {args.target_iou}")
     print(f"AUC on these frames: detection score {auc(score, positive):.3f}, 3D confidence {auc(fitted, positive):.3f}")

@@ -9,7 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geometry.confidence import (FEATURES, ConfidenceModel, confidence_features, fit_logistic, matched_iou3d)
+from geometry.confidence import (FEATURES, ConfidenceModel, confidence_features, design_matrix, fit_logistic,
+                                 matched_iou3d, n_weights)
 from geometry.dataset import KittiFolder
 from geometry.kitti_labels import labels_to_arrays
 from geometry.oracle import truth_measurements
@@ -109,6 +110,31 @@ def test_model_json_round_trip_and_refusals():
         ConfidenceModel.from_json("{not json")
     with pytest.raises(ValueError):
         ConfidenceModel(weights[:-1] + (float("nan"),))
+    # with interactions: 153 weights, the flag travels, a linear weight list is refused for it
+    paired = ConfidenceModel(tuple(np.linspace(-1, 1, n_weights(True))), 0.7, {}, interactions=True)
+    assert n_weights(True) == len(FEATURES) + 136 and ConfidenceModel.from_json(paired.to_json()) == paired
+    for bad in ({**doc, "interactions": True}, {**doc, "interactions": "yes"}):
+        with pytest.raises(ValueError):
+            ConfidenceModel.from_json(json.dumps(bad))
+
+
+def test_interactions_capture_what_depends_on_two_features_together():
+    rng = np.random.default_rng(1)
+    n = 20000
+    x = np.c_[np.ones(n), rng.normal(size=(n, len(FEATURES) - 1))]
+    # a box is right when two features agree in sign: no linear score can tell that
+    y = (rng.random(n) < 1 / (1 + np.exp(-3.0 * x[:, 1] * x[:, 2]))).astype(float)
+    d = design_matrix(x, True)
+    assert d.shape == (n, n_weights(True))
+    np.testing.assert_array_equal(d[:, :len(FEATURES)], x)
+    assert np.allclose(d[:, len(FEATURES) + 1], x[:, 1] * x[:, 2])  # (1, 2) follows (1, 1)
+    linear = ConfidenceModel(tuple(fit_logistic(x, y)), interactions=False)
+    paired = ConfidenceModel(tuple(fit_logistic(d, y, l2=1.0)), interactions=True)
+    def accuracy(model):
+        return float(np.mean((model.probability(x) > 0.5) == (y > 0.5)))
+    assert accuracy(paired) > accuracy(linear) + 0.2
+    with pytest.raises(ValueError):
+        design_matrix(x[:, :-1], True)
 
 
 def test_prediction_follows_the_weights(frame):

@@ -12,7 +12,7 @@ import pytest
 
 import service
 from conftest import app_client, detect_files
-from geometry.confidence import FEATURES, META_KEY, confidence_features
+from geometry.confidence import FEATURES, META_KEY, confidence_features, n_weights
 from geometry.dataset import KittiFolder
 from model.data.synth import generate_dataset
 from service.backends import ModelError
@@ -75,6 +75,20 @@ def test_fit_writes_the_model_with_its_confidence(fitted, dataset, tmp_path):
     np.testing.assert_allclose(kitti_scores("detection"), b.detections.scores[valid], atol=1e-4)
     # fitted on aligned results: without the alignment there is no 3D confidence
     assert rescored.detect(left, right, stereo, align=False).objects.score_3d is None
+
+
+def test_fit_with_interactions_writes_153_weights_that_the_detector_uses(dataset, tmp_path):
+    out = tmp_path / "i.onnx"
+    assert main(["fit-confidence", "--model", str(MODEL), "--data", str(dataset), "--out", str(out), "--interactions",
+                 "--target-iou", "0.5", "--threads", "1", "--no-progress"]) == 0
+    doc = json.loads(read_metadata(out.read_bytes())[META_KEY])
+    assert doc["interactions"] is True and len(doc["weights"]) == n_weights(True) > len(FEATURES)
+    folder = KittiFolder(dataset)
+    fid = folder.split_ids("train")[0]
+    result = Detector(out, intra_op_threads=1).detect(folder.read_left(fid), folder.read_right(fid),
+                                                     folder.calib(fid).stereo)
+    valid = result.objects.valid
+    assert valid.any() and np.all((result.objects.score_3d[valid] > 0) & (result.objects.score_3d[valid] < 1))
 
 
 @pytest.mark.parametrize("choice, field", [([], "score_3d"), (["--kitti-score", "3d"], "score_3d"),
