@@ -9,13 +9,14 @@ i.e. too deep by the median recess. The tight box's faces touch the car's *neare
 So, starting from the SSD depth ``z0``:
 
 1. candidate box depths evenly spaced in disparity within 1 m either side of ``z0``; every pixel
-   of the region (every 2nd pixel of the region's grid, at most 3000) scores each by the zero-mean NCC of a 5 x 5 grey
-   patch warped like the SSD's pixels (robust to the gain and specular differences of the views);
+   of the region (every 2nd pixel of the region's grid, at most 3000) scores each by the
+   zero-mean NCC of a 5 x 5 grey patch warped like the SSD's pixels (robust to the gain and
+   specular differences of the views);
 2. the region is cut into 6 x 4 cells; a cell's curve is the mean NCC of its textured pixels (a
    single pixel's match is too noisy at range), and the cell's depth the parabola vertex through
    its best three candidates;
-3. a cell counts only with enough textured pixels (20; 5 where fewer than 3 cells have 20), a clear peak (NCC >= 0.6) and that peak inside
-   the searched window: cells that disagree with the box model by more than the window (an
+3. a cell counts only with enough textured pixels (20; 5 where fewer than 3 cells have 20), a
+   clear peak (NCC >= 0.6) and that peak inside the searched window: cells that disagree with the box model by more than the window (an
    occluder, the background) or match nothing are dropped, and so is a cell more than 3 robust
    standard deviations (at least 0.3 m) in front of the cells' median: nothing of a car lies in
    front of its box face, so that is a mismatch, and a low quantile of few cells would follow it;
