@@ -85,12 +85,11 @@ def run(args: argparse.Namespace) -> int:
     if positive.sum() < MIN_EXAMPLES or (~positive).sum() < MIN_EXAMPLES:
         raise ValueError(f"{len(iou)} reported boxes in {len(ids)} frames, {int(positive.sum())} with 3D IoU >= "
                          f"{args.target_iou}: need at least {MIN_EXAMPLES} boxes on each side (more frames)")
-    interactions = args.interactions
-    weights = fit_logistic(design_matrix(x, interactions), positive.astype(np.float64),
-                           l2=INTERACTIONS_L2 if interactions else LINEAR_L2)
+    weights = fit_logistic(design_matrix(x, args.interactions), positive.astype(np.float64),
+                           l2=INTERACTIONS_L2 if args.interactions else LINEAR_L2)
     model = ConfidenceModel(tuple(float(w) for w in weights), args.target_iou,
                             {"data": Path(args.data).name, "split": str(args.split), "frames": len(ids),
-                             "boxes": int(len(iou)), "positives": int(positive.sum())}, interactions)
+                             "boxes": int(len(iou)), "positives": int(positive.sum())}, args.interactions)
     fitted = model.probability(x)
     print(f"{len(ids)} frames, {len(iou)} reported boxes, {int(positive.sum())} with 3D IoU >= {args.target_iou}")
     print(f"AUC on these frames: detection score {auc(score, positive):.3f}, 3D confidence {auc(fitted, positive):.3f}")
