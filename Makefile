@@ -46,7 +46,7 @@ test-docker: $(VENV)/.dev-installed
 
 # The web page in Debian's chromium (apt packages chromium and chromium-driver; .ci/run installs them).
 test-browser: $(VENV)/.dev-installed
-	$(PY) -m pytest -q -m browser -p no:xdist --durations=10 tests/service/test_service_browser.py
+	$(PY) -m pytest -q -m browser -p no:xdist --durations=10 tests/service/routers/test_browser.py
 
 # Ray Serve and predict --ray on a real local Ray cluster (the `ray` extra; about 2 minutes).
 test-ray: $(VENV)/.ray-installed

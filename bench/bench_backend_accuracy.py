@@ -2,7 +2,7 @@
 
 Every backend runs the same float32 model file (``onnxruntime-int8`` its ``<stem>.int8.onnx``,
 made with ``stereo-rcnn quantize`` when missing) through the whole /detect pipeline
-(:class:`service.detector.Detector`, alignment on) over a synthetic validation set with labels; the
+(:class:`service.inference.detector.Detector`, alignment on) over a synthetic validation set with labels; the
 frames alternate between backends. ``stereo-rcnn evaluate``'s code scores each one (Car, R40).
 
 Gate for a non-fp32 backend to become the default: AP_2d@0.7 within 0.5 points and AP_3d@0.5
@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from geometry.dataset import KittiFolder
-from geometry.kitti_eval import evaluate_folders
-from service.backends.onnxruntime import int8_sibling
-from service.detector import Detector
-from service.results import result_document, result_kitti_text
+from geometry.kitti.dataset import KittiFolder
+from geometry.eval.kitti_eval import evaluate_folders
+from service.inference.backends.onnxruntime import int8_sibling
+from service.inference.detector import Detector
+from service.inference.results import result_document, result_kitti_text
 
 REFERENCE = "onnxruntime"
 GATE = {"2d@0.7": 0.5, "3d@0.5": 1.0}  # allowed drop in points, moderate, R40

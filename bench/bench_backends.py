@@ -146,9 +146,9 @@ def network_alone(model: Path, backends: list[str], pairs: list[common.Pair], th
     """The network alone in this process, backends alternating on the same inputs: p50 wall ms and
     p50 process CPU ms (all threads; CPU time grows far less than wall time when other jobs share
     the cores, so its ratios are the steadier speed measure on a loaded machine)."""
-    from geometry.dataset import read_rgb
-    from service.backends import BackendOptions
-    from service.detector import Detector
+    from geometry.kitti.dataset import read_rgb
+    from service.inference.backends import BackendOptions
+    from service.inference.detector import Detector
 
     # "NAME@dynamic": an OpenVINO backend without its fixed-shape compiles (static_shapes=0)
     dets = {b: Detector(model, intra_op_threads=threads, backend=b.split("@")[0],

@@ -96,7 +96,7 @@ def run(models: dict[str, Path], pairs: list[common.Pair], demo: common.Pair, *,
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", action="append", required=True, help="ONNX model (repeat for several)")
-    p.add_argument("--synthetic", type=int, default=20, help="synthetic pairs (model.data.synth)")
+    p.add_argument("--synthetic", type=int, default=20, help="synthetic pairs (geometry.synth.scenes)")
     p.add_argument("--demo-repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads of the server")
     p.add_argument("--json", type=Path)

@@ -178,7 +178,7 @@ def count_flops(model_path: Path, feed: dict[str, np.ndarray]) -> dict:
 def _session(model_path: Path, threads: int, profile_prefix: str | None = None):
     import onnxruntime as ort
 
-    from service.detector import session_options
+    from service.inference.detector import session_options
 
     so = session_options(threads, 1)
     if profile_prefix:
@@ -238,8 +238,8 @@ def profile_network(model_path: Path, feed: dict[str, np.ndarray] | list[dict[st
 
 def demo_feed(model_path: Path) -> dict[str, np.ndarray]:
     """The demo pair as network inputs per the model's input policy (the service's preprocessing)."""
-    from geometry.dataset import read_rgb
-    from service.detector import Detector
+    from geometry.kitti.dataset import read_rgb
+    from service.inference.detector import Detector
 
     det = Detector(model_path, intra_op_threads=1)
     pair = common.demo_pair()
@@ -268,8 +268,8 @@ def efficiency(model_path: Path, threads: int, repeats: int, peak: dict, profile
 
 def pair_feeds(model_path: Path, pairs: list[common.Pair]) -> list[dict[str, np.ndarray]]:
     """Network inputs of ``pairs`` per the model's input policy (the service's preprocessing)."""
-    from geometry.dataset import read_rgb
-    from service.detector import Detector
+    from geometry.kitti.dataset import read_rgb
+    from service.inference.detector import Detector
 
     policy = Detector(model_path, intra_op_threads=1).info.input_policy
     return [{"left": policy.to_tensor(read_rgb(p.left_path)), "right": policy.to_tensor(read_rgb(p.right_path))}

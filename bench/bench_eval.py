@@ -1,7 +1,7 @@
 """Benchmark of ``stereo-rcnn evaluate``: a KITTI-val-sized set (3769 frames, ~10 detections each).
 
 Generates the set in a temporary KITTI-layout folder (labels, calibs, right-image PNG headers,
-prediction .txt and .json with right boxes), then times :func:`geometry.kitti_eval.evaluate_folders`
+prediction .txt and .json with right boxes), then times :func:`geometry.eval.kitti_eval.evaluate_folders`
 on one core (set OMP_NUM_THREADS=1; numpy here is single-threaded for these operations anyway).
 
     python bench/bench_eval.py [--frames 3769] [--dets 10] [--seed 0] [--json OUT] [--in-memory]
@@ -23,8 +23,8 @@ import numpy as np
 
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
-from geometry.kitti_eval import evaluate, evaluate_folders
-from geometry.kitti_labels import KittiObject, format_labels
+from geometry.eval.kitti_eval import evaluate, evaluate_folders
+from geometry.kitti.labels import KittiObject, format_labels
 
 IMAGE_SIZE = (1242, 375)
 

@@ -55,7 +55,7 @@ def _alternate(fns: dict, repeats: int) -> dict[str, list[float]]:
 
 def _ap_split(data: Path, split: str, frames: int | None, work: Path) -> Path:
     """A list file of the evaluated frames: the split's ids (or every labelled frame), the first N."""
-    from geometry.dataset import KittiFolder
+    from geometry.kitti.dataset import KittiFolder
 
     folder = KittiFolder(data)
     try:
@@ -102,7 +102,7 @@ def bench_preset(preset: str, checkpoint: Path, args, work: Path) -> dict:
 
     from export.onnx_export import export_checkpoint
     from export.parity import make_session, network_inputs, run_onnx, run_torch
-    from geometry.dataset import read_rgb
+    from geometry.kitti.dataset import read_rgb
 
     torch.set_num_threads(args.threads)
     out = work / f"{preset}.onnx"

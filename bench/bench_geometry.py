@@ -6,7 +6,7 @@ Usage::
 
 Measurements come from the ground truth as in ``stereo-rcnn oracle`` (0.5 px noise, alignment
 started 3 m off). With ``--data`` the frames are read from a KITTI-layout folder with labels;
-without, frames are rendered by the synthetic generator (model/data/synth.py, numpy only). Image
+without, frames are rendered by the synthetic generator (geometry/synth/scenes.py, numpy only). Image
 decoding is not timed. Prints per-stage milliseconds per frame and per object, wall-clock and
 process CPU time (the CPU figure is the one that survives a machine shared with other jobs); the
 target is <= 3 ms per object for all three stages together.
@@ -28,22 +28,22 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from geometry.dimension_fit import DimensionFitOptions  # noqa: E402
-from geometry.oracle import oracle_measurements  # noqa: E402
-from geometry.pipeline import estimate_objects  # noqa: E402
+from geometry.pipeline.dimension_fit import DimensionFitOptions  # noqa: E402
+from geometry.eval.oracle import oracle_measurements  # noqa: E402
+from geometry.pipeline.objects3d import estimate_objects  # noqa: E402
 
 
 def _frames(data: str | None, count: int, seed: int):
     """Yield (left, right, stereo, labels)."""
     if data:
-        from geometry.dataset import KittiFolder
+        from geometry.kitti.dataset import KittiFolder
 
         folder = KittiFolder(data)
         for frame_id in folder.split_ids(None)[:count]:
             yield folder.read_left(frame_id), folder.read_right(frame_id), folder.calib(frame_id).stereo, \
                 folder.labels(frame_id)
     else:
-        from model.data.synth import SynthSettings, render_frame
+        from geometry.synth.scenes import SynthSettings, render_frame
 
         settings = SynthSettings()
         for i in range(count):

@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 
 def load_inputs(policy, pairs: list[common.Pair], data: str | None, frames: int) -> list[dict]:
-    from geometry.dataset import KittiFolder, read_rgb
+    from geometry.kitti.dataset import KittiFolder, read_rgb
 
     feeds = [{"left": policy.to_tensor(read_rgb(p.left_path)), "right": policy.to_tensor(read_rgb(p.right_path))}
              for p in pairs]
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    from service.detector import Detector
+    from service.inference.detector import Detector
 
     pairs = [common.demo_pair()] + (common.synthetic_pairs(args.synthetic, args.seed) if args.synthetic else [])
     load_start = common.load_average()

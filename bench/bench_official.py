@@ -44,7 +44,7 @@ DEMO = common.REPO / "tests" / "data" / "kitti_demo"
 
 def demo_pair():
     """(frame id, left RGB, right RGB, RectifiedStereo) of the real KITTI frame in tests/data."""
-    from geometry.dataset import KittiFolder
+    from geometry.kitti.dataset import KittiFolder
 
     folder = KittiFolder(DEMO.parent, subset=DEMO.name)  # image_2/, image_3/, calib/ at its root
     fid = folder.split_ids("all")[0]
@@ -194,7 +194,7 @@ def main() -> int:
     p.add_argument("--json", default=None)
     args = p.parse_args()
 
-    from service.detector import Detector
+    from service.inference.detector import Detector
 
     record: dict = {"machine": common.machine_record(THREADS), "roi_align_vs_onnx": roi_align_gap(), "rss_mb": {}}
     path = Path(args.onnx)

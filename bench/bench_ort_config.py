@@ -1,6 +1,6 @@
 """onnxruntime session configurations for the default backend: speed of the network and equality of its outputs.
 
-The served configuration (:func:`service.backends.onnxruntime.session_options`: graph
+The served configuration (:func:`service.inference.backends.onnxruntime.session_options`: graph
 optimisation ALL, no memory arena, sleeping thread pools, sequential execution, pre-packed
 weights) against one change at a time, all sessions on the same fp32 model and the same network
 inputs (the demo pair + synthetic pairs, resized and padded by the model's input policy), the
@@ -31,7 +31,7 @@ def configurations(threads: int) -> dict:
     """name -> a function returning the SessionOptions of that configuration."""
     import onnxruntime as ort
 
-    from service.backends.onnxruntime import session_options
+    from service.inference.backends.onnxruntime import session_options
 
     def served():
         return session_options(threads, 1)
@@ -64,8 +64,8 @@ def configurations(threads: int) -> dict:
 def run(model: Path, threads: int, pairs: list[common.Pair], rounds: int) -> dict:
     import onnxruntime as ort
 
-    from geometry.dataset import read_rgb
-    from service.detector import Detector
+    from geometry.kitti.dataset import read_rgb
+    from service.inference.detector import Detector
 
     policy = Detector(model, intra_op_threads=threads).info.input_policy
     feeds = [{"left": policy.to_tensor(read_rgb(p.left_path)), "right": policy.to_tensor(read_rgb(p.right_path))}

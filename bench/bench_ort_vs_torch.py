@@ -4,7 +4,7 @@ For each preset: the checkpoint (``--checkpoint PRESET=CKPT``, default a cached 
 see bench/common.py) is loaded with :func:`model.predict.load_checkpoint` (eval mode,
 ``torch.no_grad``, ``torch.set_num_threads(T)``), and its ONNX export (``--onnx PRESET=MODEL``,
 default exported from that checkpoint) runs in an onnxruntime session with the service's own
-options (:func:`service.detector.session_options`, ``intra_op_num_threads=T``). Inputs are network
+options (:func:`service.inference.detector.session_options`, ``intra_op_num_threads=T``). Inputs are network
 inputs (resized and padded per the preset) of the demo pair and synthetic pairs. The two runtimes
 alternate pair by pair, so machine load (shared machine) hits both alike. Reports median and p95
 per runtime and the ratio ``torch / onnxruntime`` of the medians (> 1: onnxruntime is faster).
@@ -30,7 +30,7 @@ from tqdm import tqdm  # noqa: E402
 
 def _inputs(cfg, pairs: list[common.Pair]) -> list[tuple[str, np.ndarray, np.ndarray]]:
     from export.parity import network_inputs
-    from geometry.dataset import read_rgb
+    from geometry.kitti.dataset import read_rgb
 
     out = []
     for pair in pairs:
@@ -60,7 +60,7 @@ def compare_preset(checkpoint: Path, onnx_path: Path, pairs: list[common.Pair], 
 
     from export.parity import run_onnx, run_torch
     from model.predict import load_checkpoint
-    from service.detector import session_options
+    from service.inference.detector import session_options
 
     torch.set_num_threads(threads)
     model, cfg, _ = load_checkpoint(checkpoint)

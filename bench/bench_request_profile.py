@@ -13,12 +13,12 @@ decode               ``decode_pair`` (both images at once, the right one on the 
 preprocess           ``InputPolicy.to_tensor`` of both images (resize, pad, float32 NCHW)
 network              ``Detector.run_network`` on the chosen backend
 rescale              detections back to the submitted pixels, clipped, score threshold
-estimate / align     ``geometry.pipeline.estimate_objects`` without alignment, then with it:
+estimate / align     ``geometry.pipeline.objects3d.estimate_objects`` without alignment, then with it:
                      align is the difference (both timed with this file's clocks)
-document             ``service.results.result_document`` (records, corners)
+document             ``service.inference.results.result_document`` (records, corners)
 response             what FastAPI does with it: validate against ``DetectResponse``, dump to
                      JSON types, ``json.dumps`` (``--orjson``: orjson's time beside it)
-trim                 ``service.memory.release_memory`` (glibc ``malloc_trim``) after the pair:
+trim                 ``service.request.memory.release_memory`` (glibc ``malloc_trim``) after the pair:
                      now run by a background thread, so not summed into the request
 ===================  =======================================================================
 
@@ -63,14 +63,14 @@ def before_decode(data: bytes) -> np.ndarray:
     """The decode this replaced: OpenCV's BGR(A) result, then to_rgb8 (flip copy)."""
     import cv2
 
-    from geometry.dataset import to_rgb8
+    from geometry.kitti.dataset import to_rgb8
 
     return to_rgb8(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED))
 
 
 def before_decode_pair(left: bytes, right: bytes) -> tuple[np.ndarray, np.ndarray]:
     """Both images the old way, at once as decode_pair does (the right one on its pool)."""
-    from service.imageio import _DECODE_POOL
+    from service.request.images import _DECODE_POOL
 
     future = _DECODE_POOL.submit(before_decode, right)
     return before_decode(left), future.result()
@@ -155,11 +155,11 @@ def profile(model: Path, backend: str, threads: int, pairs: list[common.Pair], r
     import httpx
     from pydantic import TypeAdapter
 
-    from service.calibcheck import read_calib_bytes, stereo_from_text
-    from service.detector import DetectResult, Detector, run_geometry
-    from service.imageio import check_limits, decode_pair, read_header
-    from service.memory import release_memory
-    from service.results import result_document
+    from service.request.calibration import read_calib_bytes, stereo_from_text
+    from service.inference.detector import DetectResult, Detector, run_geometry
+    from service.request.images import check_limits, decode_pair, read_header
+    from service.request.memory import release_memory
+    from service.inference.results import result_document
     from service.schemas import DetectResponse
     from service.settings import ServiceSettings
 

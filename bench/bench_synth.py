@@ -32,7 +32,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from model.data.synth import SynthSettings, generate_dataset, render_frame  # noqa: E402
+from geometry.synth.scenes import SynthSettings, generate_dataset, render_frame  # noqa: E402
 
 
 def run(frames: int, image_scale: float, seed: int) -> dict:

@@ -23,9 +23,9 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from geometry.calib import read_calib  # noqa: E402
-from service.backends import DEFAULT_BACKEND  # noqa: E402
-from service.detector import Detector  # noqa: E402
-from service.imageio import decode_pair, read_header  # noqa: E402
+from service.inference.backends import DEFAULT_BACKEND  # noqa: E402
+from service.inference.detector import Detector  # noqa: E402
+from service.request.images import decode_pair, read_header  # noqa: E402
 
 
 def _decoded(pair: common.Pair):

@@ -3,7 +3,7 @@
 The setting of tests/model/test_convergence.py (12 synthetic frames at half KITTI resolution, up to
 24 near cars, the tiny preset at its own input scale, no flip, one torch thread), trained
 ``--iters`` iterations once per precision from the same initial weights and seed, validated every
-``--val-every`` iterations on the training frames (``geometry.kitti_eval``, AP R40). The validation
+``--val-every`` iterations on the training frames (``geometry.eval.kitti_eval``, AP R40). The validation
 loss is the uncertainty-weighted total and the plain sum of the seven losses of every frame,
 forward only in training mode, float32, with a fixed sampling generator, from each validation's
 checkpoint: the same number for both runs' weights, whatever precision trained them.
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from model.config import get_preset, replace
-    from model.data.synth import SynthSettings, generate_dataset
+    from geometry.synth.scenes import SynthSettings, generate_dataset
     from model.train import train
 
     torch.set_num_threads(args.threads)

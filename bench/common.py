@@ -133,8 +133,8 @@ def demo_pair() -> Pair:
 
 
 def synthetic_dataset(count: int, seed: int = 0) -> Path:
-    """A KITTI-layout synthetic set of ``count`` frames (cached; ``model.data.synth``, no torch)."""
-    from model.data.synth import generate_dataset
+    """A KITTI-layout synthetic set of ``count`` frames (cached; ``geometry.synth.scenes``, no torch)."""
+    from geometry.synth.scenes import generate_dataset
 
     root = CACHE / "data" / f"synth_{count}_s{seed}"
     marker = root / "synth.json"

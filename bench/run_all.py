@@ -81,8 +81,8 @@ def _subprocess_json(args: list[str], env_threads: int, timeout_s: float) -> dic
 
 def int8_accuracy(e2e: dict, fp32_label: str, int8_label: str, gt_root: Path) -> dict:
     """AP of the synthetic pairs' /detect responses (fp32 and int8) against their labels."""
-    from geometry.kitti_eval import evaluate_folders
-    from geometry.kitti_labels import KittiObject, format_labels
+    from geometry.eval.kitti_eval import evaluate_folders
+    from geometry.kitti.labels import KittiObject, format_labels
 
     out = {}
     for label in (fp32_label, int8_label):
@@ -248,7 +248,7 @@ def render_report(results: dict) -> str:
     d = results.get("data", {})
     img = _get(results, "e2e", "lite_fp32", "image") or {}
     L.append(f"- Pairs: the demo pair (`{d.get('demo_left')}`, {img.get('width', '?')}x{img.get('height', '?')}) and "
-             f"{d.get('synthetic_pairs')} synthetic 1242x375 pairs (`model.data.synth.generate_dataset`, seed 0).")
+             f"{d.get('synthetic_pairs')} synthetic 1242x375 pairs (`geometry.synth.scenes.generate_dataset`, seed 0).")
     randoms = [label for label, mm in models.items() if mm.get("random_weights")]
     if randoms:
         L += ["", f"> **Random weights: {', '.join(randoms)}.** Random-weight exports (no trained model of that "
@@ -404,7 +404,7 @@ def render_report(results: dict) -> str:
     acc = results.get("int8_accuracy")
     L += ["", "## int8 accuracy", "",
           "The synthetic pairs' /detect responses of section 1 (lite fp32 and lite int8, alignment on) scored "
-          "against their labels with `geometry.kitti_eval.evaluate_folders` (Car, R40, easy / moderate / hard).", ""]
+          "against their labels with `geometry.eval.kitti_eval.evaluate_folders` (Car, R40, easy / moderate / hard).", ""]
     if acc:
         L += ["| model | frames | 2d@0.7 | bev@0.7 | 3d@0.7 | 3d@0.5 |", "|---|---|---|---|---|---|"]
         for label in ("lite_fp32", "lite_int8"):

@@ -21,7 +21,7 @@ RUN python3 -m venv /opt/venv
 WORKDIR /src
 # Dependencies first, in their own layer: it is rebuilt only when pyproject.toml changes.
 COPY pyproject.toml README.md ./
-RUN mkdir -p stereo_rcnn geometry model/data model/official export service/routers service/backends \
+RUN mkdir -p stereo_rcnn geometry model export service \
     && /opt/venv/bin/pip install --no-cache-dir ".[serve]"
 # Then the project itself (with the packaged model and demo pair as package data).
 COPY stereo_rcnn/ stereo_rcnn/

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from export.onnx_ops import CUSTOM_TRANSLATION_TABLE, ONNX_OPSET
 from geometry.detections import OUTPUT_NAMES
 from geometry.errors import GeometryError
-from geometry.silhouette import fit_box_silhouette_folder
+from geometry.pipeline.silhouette import fit_box_silhouette_folder
 from model.config import StereoRCNNConfig, config_to_dict
 from model.config import replace as config_replace
 from model.predict import load_checkpoint

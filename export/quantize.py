@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from export.onnx_export import ExportError, read_metadata, set_metadata
-from geometry.dataset import KittiFolder
+from geometry.kitti.dataset import KittiFolder
 from model.config import StereoRCNNConfig
 
 
@@ -62,11 +62,11 @@ def calibration_pairs(data: str | Path, cfg: StereoRCNNConfig, count: int, split
 
 def synthetic_calibration_pairs(cfg: StereoRCNNConfig, count: int, seed: int = 1000,
                                 progress: bool = False) -> list[dict[str, np.ndarray]]:
-    """``count`` synthetic KITTI-sized scenes (:mod:`model.data.synth`, frame i of ``seed``) as graph
+    """``count`` synthetic KITTI-sized scenes (:mod:`geometry.synth.scenes`, frame i of ``seed``) as graph
     inputs, like :func:`calibration_pairs`. The default seed is kept apart from the seeds the
     project's validation sets use, so calibration never sees a frame it is then scored on."""
     from export.parity import network_inputs
-    from model.data.synth import SynthSettings, render_frame
+    from geometry.synth.scenes import SynthSettings, render_frame
 
     if count < 1:
         raise CalibrationError(f"--calibration-count must be >= 1, got {count}")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.input_policy import resize_factor
+from geometry.pipeline.input_policy import resize_factor
 
 
 BOX_TARGETS = ("label", "projected", "both")
@@ -33,7 +33,7 @@ class StereoRCNNConfig:
     # log(d / prior).
     dimension_priors: tuple[tuple[float, float, float], ...] = ((1.5, 1.6, 3.9),)
     # (left, top, right, bottom) per class: the fractions of the projected 3D box's width / height
-    # by which a label box lies inside it (geometry/silhouette.py). ``train`` measures it on the
+    # by which a label box lies inside it (geometry/pipeline/silhouette.py). ``train`` measures it on the
     # training labels; None (a config that was never trained here) leaves boxes as they are.
     box_silhouette: tuple[tuple[float, float, float, float], ...] | None = None
     # what the box head regresses (model/targets.py): "label" (the annotated 2D boxes, i.e. the

@@ -1,10 +1,10 @@
 """``stereo-rcnn predict --checkpoint CKPT``: the whole pipeline in torch.
 
 Network (``model.stereo_rcnn``) -> ``Detections`` in the submitted images' pixels ->
-``geometry.pipeline.estimate_objects`` (estimator, dense alignment, rectify) -> per frame a KITTI
+``geometry.pipeline.objects3d.estimate_objects`` (estimator, dense alignment, rectify) -> per frame a KITTI
 result file ``NNNNNN.txt`` (16 fields; an empty file when nothing is found) and ``NNNNNN.json``
 ``{"frame_id", "image": {"width", "height"}, "objects": [/detect object records, docs/SERVICE.md]}``.
-Arguments are defined in ``stereo_rcnn.predict_cli``.
+Arguments are defined in ``stereo_rcnn.commands.predict``.
 """
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ import torch
 from tqdm import tqdm
 
 from geometry.calib import RectifiedStereo
-from geometry.dataset import KittiFolder
+from geometry.kitti.dataset import KittiFolder
 from geometry.detections import OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
-from geometry.pipeline import estimate_objects
-from geometry.records import dropped_records, kitti_lines, object_records
+from geometry.pipeline.objects3d import estimate_objects
+from geometry.kitti.records import dropped_records, kitti_lines, object_records
 from model.config import StereoRCNNConfig, config_from_dict
 from model.data.kitti import pad_batch, resize_pair, to_tensor
 from model.stereo_rcnn import StereoRCNN, build_model

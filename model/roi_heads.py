@@ -214,7 +214,7 @@ class StereoRoIHeads(nn.Module):
         ignore_ioa: background RoIs inside ignored regions by more than this are not sampled.
         label_silhouette: (C, 4) for a box head trained on projected 3D boxes (config
             ``box_target="projected"``): the postprocess maps its final boxes to label-style boxes
-            with these fractions (:func:`geometry.silhouette.to_label_boxes`), the form every model
+            with these fractions (:func:`geometry.pipeline.silhouette.to_label_boxes`), the form every model
             outputs. None: the boxes are label-style already.
     """
 
@@ -430,7 +430,7 @@ class StereoRoIHeads(nn.Module):
 
 def to_label_boxes(boxes: Tensor, silhouette: Tensor) -> Tensor:
     """(K, 4) projected boxes and (K, 4) per-row fractions (left, top, right, bottom) -> label-style
-    boxes (torch twin of :func:`geometry.silhouette.to_label_boxes`; tests compare the two)."""
+    boxes (torch twin of :func:`geometry.pipeline.silhouette.to_label_boxes`; tests compare the two)."""
     w = boxes[:, 2] - boxes[:, 0]
     h = boxes[:, 3] - boxes[:, 1]
     return torch.stack([boxes[:, 0] + silhouette[:, 0] * w, boxes[:, 1] + silhouette[:, 1] * h,

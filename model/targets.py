@@ -40,9 +40,9 @@ import numpy as np
 
 from geometry.boxes3d import corners_from_boxes, wrap_angle
 from geometry.calib import KittiCalib, RectifiedStereo
-from geometry.kitti_labels import KittiObject
-from geometry.oracle import project_boxes
-from geometry.silhouette import label_right_box
+from geometry.kitti.labels import KittiObject
+from geometry.eval.oracle import project_boxes
+from geometry.pipeline.silhouette import label_right_box
 from model.config import BOX_TARGETS
 
 OCCLUDER_TYPES = ("Car", "Van", "Truck", "Misc")

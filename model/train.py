@@ -8,7 +8,7 @@ Python API: :func:`train` (the CLI is a thin wrapper). Output folder ``RUN``:
   (``{loss name: log-variance}``), ``metrics`` (the last validation result), ``run``
   (``precision``, ``total_steps``, ``seed``), as in docs/CONTRACTS.md ("Checkpoint");
 - ``log.jsonl``: ``{"type": "train", "step", "epoch", "lr", "loss", <each loss>, "it_per_s"}``
-  lines, ``{"type": "val", "step", "epoch", "metrics": <geometry.kitti_eval JSON>}`` lines and,
+  lines, ``{"type": "val", "step", "epoch", "metrics": <geometry.eval.kitti_eval JSON>}`` lines and,
   when a resume changes a setting, ``{"type": "resume", "step", "changes": {name: [old, new]}}``.
 
 Multi-GPU: run under ``torchrun`` (``WORLD_SIZE > 1``): the process group is initialised from the
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from geometry.silhouette import fit_box_silhouette_folder
+from geometry.pipeline.silhouette import fit_box_silhouette_folder
 from model.backbone import load_backbone_weights
 from model.config import BOX_TARGETS, StereoRCNNConfig, config_from_dict, config_to_dict, get_preset, replace
 from model.data.kitti import Collate, StereoKittiDataset
@@ -276,12 +276,12 @@ def train_step(objective: torch.nn.Module, opt: torch.optim.Optimizer, left: tor
 
 def validate(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, split: str | Path, out_dir: Path, *,
              limit: int | None = None, device: str = "cpu", align: bool = False, progress: bool = False) -> dict:
-    """Predict a split into ``out_dir`` and evaluate it with ``geometry.kitti_eval`` (its JSON layout).
+    """Predict a split into ``out_dir`` and evaluate it with ``geometry.eval.kitti_eval`` (its JSON layout).
 
     With ``limit`` the first frames are predicted and evaluated through a list file in ``out_dir``.
     """
-    from geometry.dataset import KittiFolder
-    from geometry.kitti_eval import evaluate_folders
+    from geometry.kitti.dataset import KittiFolder
+    from geometry.eval.kitti_eval import evaluate_folders
     from model.predict import predict_folder
 
     ids = KittiFolder(data).split_ids(split)
@@ -423,7 +423,7 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path, *, 
     if val_every is not None and val_every <= 0:
         val_every = None
     if val_every is not None and val_split is not None:
-        from geometry.dataset import KittiFolder
+        from geometry.kitti.dataset import KittiFolder
 
         # fail before training, not after it: an empty validation split would only be found at the end
         if not KittiFolder(data).split_ids(val_split):

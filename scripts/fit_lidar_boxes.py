@@ -3,7 +3,7 @@
     python scripts/fit_lidar_boxes.py [--out tests/data/kitti_demo/label_2/srcnn_demo.txt]
 
 Writes KITTI label_2 lines (the boxes a LiDAR annotator would draw), used by the real-frame check
-of the dense alignment (tests/geometry/test_real_frame_alignment.py). Per car (a hand-drawn seed
+of the dense alignment (tests/geometry/pipeline/test_real_frame_alignment.py). Per car (a hand-drawn seed
 box in the left image, below):
 
 1. the road: a plane ``y = a x + b z + c`` fitted (least squares, two rounds with a 0.1 m outlier
@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle  # noqa: E402
 from geometry.calib import read_calib  # noqa: E402
-from geometry.kitti_labels import KittiObject, write_labels  # noqa: E402
+from geometry.kitti.labels import KittiObject, write_labels  # noqa: E402
 
 DEMO = Path(__file__).resolve().parents[1] / "tests" / "data" / "kitti_demo"
 SEED_BOXES_PX = {"dark car, left kerb": (470, 180, 542, 235), "red car": (686, 180, 770, 255),

@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geometry.calib import read_calib  # noqa: E402
-from geometry.dataset import read_rgb  # noqa: E402
+from geometry.kitti.dataset import read_rgb  # noqa: E402
 
 DEMO = Path(__file__).resolve().parents[1] / "tests" / "data" / "kitti_demo"
 CAR_BOXES_PX = {"dark car, left kerb": (470, 180, 542, 235), "red car": (686, 180, 770, 255),

@@ -19,12 +19,12 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geometry.dataset import KittiFolder  # noqa: E402
-from geometry.kitti_eval import evaluate  # noqa: E402
-from geometry.pipeline import estimate_objects  # noqa: E402
-from geometry.records import kitti_objects  # noqa: E402
-from geometry.silhouette import fit_box_silhouette_folder  # noqa: E402
-from service.detector import Detector  # noqa: E402
+from geometry.kitti.dataset import KittiFolder  # noqa: E402
+from geometry.eval.kitti_eval import evaluate  # noqa: E402
+from geometry.pipeline.objects3d import estimate_objects  # noqa: E402
+from geometry.kitti.records import kitti_objects  # noqa: E402
+from geometry.pipeline.silhouette import fit_box_silhouette_folder  # noqa: E402
+from service.inference.detector import Detector  # noqa: E402
 
 ROWS = ("2d@0.7", "aos", "bev@0.5", "3d@0.5", "bev@0.7", "3d@0.7")
 

@@ -20,9 +20,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geometry.alignment import AlignmentOptions, align_boxes, ray_box_depth, valid_region_pixels  # noqa: E402
-from geometry.oracle import BUCKETS_M, oracle_measurements  # noqa: E402
-from model.data.synth import SynthSettings, render_frame  # noqa: E402
+from geometry.pipeline.alignment import AlignmentOptions, align_boxes, ray_box_depth, valid_region_pixels  # noqa: E402
+from geometry.eval.oracle import BUCKETS_M, oracle_measurements  # noqa: E402
+from geometry.synth.scenes import SynthSettings, render_frame  # noqa: E402
 
 
 def main() -> None:

@@ -1,7 +1,7 @@
 """The FastAPI application factory.
 
 ``create_app(settings)`` wires the routers, the error handlers and the middleware, and gives the app
-a lifespan that loads one onnxruntime session (a :class:`service.detector.Detector`) onto
+a lifespan that loads one onnxruntime session (a :class:`service.inference.detector.Detector`) onto
 ``app.state.detector`` in a worker thread: /healthz answers at once, /readyz says 503 until the
 session is loaded. ``create_app_from_env`` is the zero-argument factory that uvicorn's worker
 processes call (``uvicorn service.app:create_app_from_env --factory``).
@@ -19,12 +19,12 @@ import anyio.to_thread
 import cv2
 from fastapi import FastAPI
 
-from service import decoder_env
-from service.detector import Detector
+from service.request import decoder_env
+from service.inference.detector import Detector
 from service.errors import install_error_handlers
-from service.limits import InferenceLimiter
+from service.request.limits import InferenceLimiter
 from service.logconfig import configure_logging
-from service.middleware import (AdmissionMiddleware, BodyLimitMiddleware, CatchAllMiddleware, MetricsMiddleware,
+from service.request.middleware import (AdmissionMiddleware, BodyLimitMiddleware, CatchAllMiddleware, MetricsMiddleware,
                                 RequestIdMiddleware)
 from service.routers import detect, docs, health, metrics, ui
 from service.settings import ServiceSettings, get_settings

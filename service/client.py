@@ -28,7 +28,7 @@ import httpx
 import numpy as np
 
 from geometry.calib import KittiCalib, RectifiedStereo
-from geometry.records import DEFAULT_KITTI_SCORE
+from geometry.kitti.records import DEFAULT_KITTI_SCORE
 from service.schemas import DetectResponse, ErrorDetail, ModelDocument, Ready
 
 ImageInput = Union[str, os.PathLike, bytes, np.ndarray]

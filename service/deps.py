@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from service.detector import Detector
+from service.inference.detector import Detector
 from service.errors import ServiceError
-from service.limits import InferenceLimiter
+from service.request.limits import InferenceLimiter
 from service.settings import ServiceSettings
 from service.telemetry import ServiceMetrics
 

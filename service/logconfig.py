@@ -5,7 +5,7 @@ loaded, 408s, access lines) were dropped. :func:`configure_logging` gives ``serv
 children such as ``service.access``) one stderr handler; ``json`` format writes one JSON object a
 line (``time``, ``level``, ``logger``, ``message``, ``request_id``, plus ``http`` on access lines).
 The request id of the request being served lives in :data:`request_id_var` (set by
-:class:`service.middleware.RequestIdMiddleware`; a context variable, so it follows the request into
+:class:`service.request.middleware.RequestIdMiddleware`; a context variable, so it follows the request into
 worker threads started with ``anyio.to_thread``).
 """
 

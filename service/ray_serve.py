@@ -7,7 +7,7 @@ inside functions: the rest of ``service`` (and its import test) works without th
 
 Backpressure has two layers, both 503 with ``Retry-After``:
 
-- the app's own :class:`service.limits.InferenceLimiter` in each replica (``max_concurrent`` running,
+- the app's own :class:`service.request.limits.InferenceLimiter` in each replica (``max_concurrent`` running,
   ``max_queue`` waiting; the JSON error body of the single-process server);
 - Ray's router, which lets at most ``max_ongoing_requests`` requests into one replica (the app's
   capacity plus room for probes and scrapes, so the app's limiter is the one that normally answers)
@@ -62,7 +62,7 @@ class RayServeOptions:
 
 
 def decoder_env_vars(settings: ServiceSettings) -> dict[str, str]:
-    """OpenCV's decoder limits (:mod:`service.decoder_env`) for the replica processes, which may run
+    """OpenCV's decoder limits (:mod:`service.request.decoder_env`) for the replica processes, which may run
     on other nodes: OpenCV reads them from the environment once, at import."""
     side = str(settings.max_side)
     return {"OPENCV_IO_MAX_IMAGE_PIXELS": str(settings.max_pixels), "OPENCV_IO_MAX_IMAGE_WIDTH": side,

@@ -7,7 +7,7 @@ from typing import Optional
 from pydantic import BaseModel, ConfigDict, Field
 
 # A result value that is not a finite number (a failed estimate) is written as null
-# (service.results): every float of an object is nullable in the schema too.
+# (service.inference.results): every float of an object is nullable in the schema too.
 NFloat = Optional[float]
 
 

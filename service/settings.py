@@ -1,6 +1,6 @@
 """Service settings: one pydantic-settings class read from ``STEREO_RCNN_*`` environment variables.
 
-Nothing else in ``service/`` reads ``os.environ`` (except :mod:`service.decoder_env`, which exports
+Nothing else in ``service/`` reads ``os.environ`` (except :mod:`service.request.decoder_env`, which exports
 OpenCV's decoder limits before ``cv2`` is imported). ``stereo-rcnn serve`` builds a
 :class:`ServiceSettings` from its command line; with ``--workers N`` it exports the same values as
 environment variables (:meth:`ServiceSettings.to_env`) so that each uvicorn worker process rebuilds
@@ -17,7 +17,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.backends import BACKENDS, DEFAULT_BACKEND
+from service.inference.backends import BACKENDS, DEFAULT_BACKEND
 
 ENV_PREFIX = "STEREO_RCNN_"
 

@@ -17,19 +17,19 @@ import sys
 
 # subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("model.data.synth_cli", "render a synthetic stereo dataset in KITTI layout"),
+    "synth": ("stereo_rcnn.commands.synth", "render a synthetic stereo dataset in KITTI layout"),
     "train": ("model.train", "train a Stereo R-CNN preset"),
-    "predict": ("stereo_rcnn.predict_cli", "run the whole pipeline over a KITTI-layout folder"),
-    "evaluate": ("geometry.evaluate_cli", "KITTI metrics (AP 2D/AOS/BEV/3D, R11 and R40)"),
-    "oracle": ("geometry.oracle", "geometry alone on measurements derived from ground truth"),
-    "diagnose": ("service.diagnose_cli", "AP with one group of network outputs replaced by ground truth"),
-    "fit-confidence": ("service.confidence_cli", "fit a model's 3D confidence on labelled frames (into its ONNX metadata)"),
-    "export": ("export.cli", "checkpoint to one ONNX graph (optionally int8)"),
-    "import-official": ("model.official.import_cli", "the authors' released KITTI weights -> a checkpoint"),
-    "quantize": ("export.quantize_cli", "the int8 graph of an exported ONNX model (for --backend onnxruntime-int8)"),
-    "serve": ("service.cli_serve", "serve the REST API"),
-    "ray-serve": ("service.ray_serve_cli", "serve the REST API with N replicas on a Ray cluster (extra: ray)"),
-    "detect": ("service.cli_detect", "detect 3D boxes in one stereo pair (local or via --url)"),
+    "predict": ("stereo_rcnn.commands.predict", "run the whole pipeline over a KITTI-layout folder"),
+    "evaluate": ("stereo_rcnn.commands.evaluate", "KITTI metrics (AP 2D/AOS/BEV/3D, R11 and R40)"),
+    "oracle": ("geometry.eval.oracle", "geometry alone on measurements derived from ground truth"),
+    "diagnose": ("stereo_rcnn.commands.diagnose", "AP with one group of network outputs replaced by ground truth"),
+    "fit-confidence": ("stereo_rcnn.commands.fit_confidence", "fit a model's 3D confidence on labelled frames (into its ONNX metadata)"),
+    "export": ("stereo_rcnn.commands.export", "checkpoint to one ONNX graph (optionally int8)"),
+    "import-official": ("stereo_rcnn.commands.import_official", "the authors' released KITTI weights -> a checkpoint"),
+    "quantize": ("stereo_rcnn.commands.quantize", "the int8 graph of an exported ONNX model (for --backend onnxruntime-int8)"),
+    "serve": ("stereo_rcnn.commands.serve", "serve the REST API"),
+    "ray-serve": ("stereo_rcnn.commands.ray_serve", "serve the REST API with N replicas on a Ray cluster (extra: ray)"),
+    "detect": ("stereo_rcnn.commands.detect", "detect 3D boxes in one stereo pair (local or via --url)"),
 }
 
 

@@ -21,12 +21,11 @@ PACKAGES = ("geometry", "model", "export", "service", "stereo_rcnn")
 # package -> project packages it may import
 ALLOWED = {
     "geometry": set(),
-    # stereo_rcnn.cli (UsageError) imports only the standard library at import time
-    "service": {"geometry", "stereo_rcnn"},
-    "model": {"geometry", "stereo_rcnn"},
-    "export": {"model", "geometry", "stereo_rcnn"},
-    # the dispatcher imports subcommands lazily, by name, only when they run
-    "stereo_rcnn": set(),
+    "service": {"geometry"},
+    "model": {"geometry"},
+    "export": {"model", "geometry"},
+    # the console script sits on top: its commands call the four library packages
+    "stereo_rcnn": {"geometry", "model", "export", "service"},
 }
 NO_TORCH = ("geometry", "service")
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from geometry.boxes3d import wrap_angle
-from geometry.flip import flipped_pair, mirror_boxes
+from geometry.pipeline.flip import flipped_pair, mirror_boxes
 
 CORNER_MIRROR = np.array([1, 0, 3, 2], dtype=np.int64)
 

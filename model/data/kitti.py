@@ -1,4 +1,4 @@
-"""Torch dataset over a KITTI-layout folder (``geometry.dataset.KittiFolder``): real KITTI and the
+"""Torch dataset over a KITTI-layout folder (``geometry.kitti.dataset.KittiFolder``): real KITTI and the
 synthetic scenes alike.
 
 A sample (``__getitem__``) is a dict:
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from geometry.dataset import DatasetError, KittiFolder
+from geometry.kitti.dataset import DatasetError, KittiFolder
 from model.config import StereoRCNNConfig
 from model.data.flip import flip_sample
 from model.structures import TARGET_KEYS

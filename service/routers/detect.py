@@ -1,13 +1,13 @@
 """POST /detect: a stereo pair and its calibration in, 3D objects out (docs/SERVICE.md).
 
 Checks run cheapest first, and all of them before any pixel is decoded: content type (415), the
-body limit and read deadline (413, 408, in :class:`service.middleware.BodyLimitMiddleware`), missing
+body limit and read deadline (413, 408, in :class:`service.request.middleware.BodyLimitMiddleware`), missing
 or mistyped fields (422), the parts' content types (415), the calibration's caps and format (413,
 422, parsed in a worker thread), the images' structure walk (400; scans 413), sizes against the
 limits (413), left/right size mismatch and a size too small for the network (422), the camera rules
-of :mod:`service.calibcheck` (422) and the memory budget of :mod:`service.memory` (413). The place
+of :mod:`service.request.calibration` (422) and the memory budget of :mod:`service.request.memory` (413). The place
 in the bounded inference queue (503 when full) is taken before all of that, before the body is even
-read (:class:`service.middleware.AdmissionMiddleware`); here the request waits for a slot (and skips
+read (:class:`service.request.middleware.AdmissionMiddleware`); here the request waits for a slot (and skips
 the work if its client left meanwhile), then decode + network + geometry run in a worker thread.
 """
 
@@ -23,19 +23,19 @@ from fastapi.responses import PlainTextResponse, Response
 
 from geometry.calib import RectifiedStereo
 from geometry.errors import CalibrationError
-from service.calibcheck import check_camera, read_calib_bytes, stereo_from_text
+from service.request.calibration import check_camera, read_calib_bytes, stereo_from_text
 from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
-from service.detector import Detector, InputSizeError
+from service.inference.detector import Detector, InputSizeError
 from service.errors import ServiceError, calibration_error
-from service.imageio import ImageHeader, check_limits, decode_pair, read_header
-from service.limits import InferenceLimiter
-from service.memory import check_budget, release_memory_soon, request_bytes
-from service.middleware import ARRIVAL_KEY
-from service.results import result_document, result_kitti_text
+from service.request.images import ImageHeader, check_limits, decode_pair, read_header
+from service.request.limits import InferenceLimiter
+from service.request.memory import check_budget, release_memory_soon, request_bytes
+from service.request.middleware import ARRIVAL_KEY
+from service.inference.results import result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
 from service.telemetry import ServiceMetrics
-from service.visualize import render_png
+from service.inference.visualize import render_png
 
 router = APIRouter(tags=["detect"])
 

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
 
 from service.deps import get_detector
-from service.detector import Detector
+from service.inference.detector import Detector
 from service.errors import error_response
 from service.schemas import ErrorResponse, Health, ModelDocument, Ready
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from filelock import FileLock
 
-from model.data.synth import SynthSettings, generate_dataset
+from geometry.synth.scenes import SynthSettings, generate_dataset
 from stereo_rcnn.cli import main
 
 TRAIN_ITERS = 30

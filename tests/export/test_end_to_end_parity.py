@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.synth import Scene, SynthSettings, render_scene, write_frame
+from geometry.synth.scenes import Scene, SynthSettings, render_scene, write_frame
 from model.predict import load_checkpoint
-from service.detector import Detector
+from service.inference.detector import Detector
 from stereo_rcnn.cli import main
 
 SETTINGS = SynthSettings(image_scale=0.5)  # 621x188
@@ -117,9 +117,9 @@ def test_the_3d_boxes_agree_with_the_bounds_open(both_paths, exported) -> None:
     """The geometry of every detection, reported or not: both paths with the plausibility bounds
     opened (a barely trained model's boxes are mostly implausible) give the same 3D boxes, and the
     torch path's detections are the service's after its rescale and clip."""
-    from geometry.dataset import KittiFolder
-    from geometry.pipeline import estimate_objects
-    from geometry.plausibility import PlausibilityBounds
+    from geometry.kitti.dataset import KittiFolder
+    from geometry.pipeline.objects3d import estimate_objects
+    from geometry.pipeline.plausibility import PlausibilityBounds
     from model.predict import detect
 
     wide = PlausibilityBounds(max_depth_m=1e5, lateral_margin_m=1e5, ground_y_m=None, dimension_ratio=(0.0, np.inf))

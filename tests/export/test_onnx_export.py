@@ -19,7 +19,7 @@ from export.onnx_export import read_metadata
 from export.parity import check_parity, default_check_pairs, network_inputs
 from geometry.detections import OUTPUT_NAMES
 from model.config import config_from_dict
-from model.data.synth import SynthSettings, render_frame
+from geometry.synth.scenes import SynthSettings, render_frame
 from model.predict import load_checkpoint
 
 INT64_OUTPUTS = {"labels", "keypoint_corner"}
@@ -69,7 +69,7 @@ def test_metadata(exported) -> None:
     assert policy == {"scale": 0.5, "short_side": None, "max_side": None, "pad_multiple": 32,
                       "color": "RGB", "range": [0, 255]}
     assert json.loads(meta["stereo_rcnn.dimension_priors"]) == {"Car": list(cfg.dimension_priors[0])}
-    # train measured the box silhouette on its labels; export carries it (service/detector.py reads it)
+    # train measured the box silhouette on its labels; export carries it (service/inference/detector.py reads it)
     silhouette = json.loads(meta["stereo_rcnn.box_silhouette"])
     assert cfg.box_silhouette is not None and silhouette == {"Car": list(cfg.box_silhouette[0])}
     training = json.loads(meta["stereo_rcnn.training"])
@@ -159,8 +159,8 @@ def test_calibration_data_errors(bad, tmp_path, exported) -> None:
 def test_silhouette_data_replaces_the_checkpoints_silhouette(exported, tmp_path) -> None:
     """`export --silhouette-data DIR` measures the silhouette on DIR's labels (car bodies: each
     side several % inside the projection) and writes it to the metadata and the record."""
-    from geometry.silhouette import fit_box_silhouette_folder
-    from model.data.synth import generate_dataset
+    from geometry.pipeline.silhouette import fit_box_silhouette_folder
+    from geometry.synth.scenes import generate_dataset
     from stereo_rcnn.cli import main
 
     _, cfg, _ = load_checkpoint(exported["checkpoint"])
@@ -184,7 +184,7 @@ def test_a_projected_box_model_narrows_its_boxes_inside_the_graph(exported, tmp_
     --silhouette-data`) replaces the model's own copy too."""
     from export.onnx_export import replace_silhouette
     from export.parity import make_session, run_onnx, run_torch
-    from geometry.silhouette import to_label_boxes
+    from geometry.pipeline.silhouette import to_label_boxes
     from stereo_rcnn.cli import main
 
     ckpt = torch.load(exported["checkpoint"], map_location="cpu", weights_only=False)

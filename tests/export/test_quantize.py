@@ -79,7 +79,7 @@ def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def test_quantize_cli_writes_the_sibling_the_int8_backend_serves(quantized_lite) -> None:
-    from service.detector import Detector
+    from service.inference.detector import Detector
 
     assert quantized_lite["rc"] == 0 and quantized_lite["int8"].is_file()
     q = json.loads(read_metadata(quantized_lite["int8"])["stereo_rcnn.quantization"])
@@ -99,7 +99,7 @@ def test_int8_keeps_the_fp32_objects_on_the_check_pairs(quantized_lite) -> None:
     """The gate in the tests: on the export check's synthetic pairs and the demo pair, int8 returns
     at least 80 % of the fp32 objects with score >= 0.5, same label, left box at IoU >= 0.8."""
     from export.parity import default_check_pairs, make_session, network_inputs, run_onnx
-    from geometry.dataset import read_rgb
+    from geometry.kitti.dataset import read_rgb
     from model.config import config_from_dict
     from service.settings import demo_dir
 

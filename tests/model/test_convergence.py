@@ -1,5 +1,5 @@
 """An honest convergence test: the tiny preset overfits a handful of synthetic frames on the CPU, and
-predict -> geometry.kitti_eval on the same frames gives AP_2d@0.7 (moderate, R40) >= 90.
+predict -> geometry.eval.kitti_eval on the same frames gives AP_2d@0.7 (moderate, R40) >= 90.
 
 The 3D heads must learn as well: the dimension and viewpoint losses (from which the 3D boxes are
 built) must fall to under half of where they start (mean of the last tenth of the logged steps
@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 import torch
 
-from geometry.dataset import KittiFolder
-from geometry.kitti_eval import evaluate_folders
+from geometry.kitti.dataset import KittiFolder
+from geometry.eval.kitti_eval import evaluate_folders
 from model.config import get_preset, replace
-from model.data.synth import SynthSettings, generate_dataset
+from geometry.synth.scenes import SynthSettings, generate_dataset
 from model.predict import load_checkpoint, predict_folder
 from model.train import train
 

@@ -1,5 +1,5 @@
 """The ``official`` architecture against an independent re-implementation of the release
-(tests/model/official_reference.py), through ``import-official`` and ``load_checkpoint``: the same
+(tests/support/official_reference.py), through ``import-official`` and ``load_checkpoint``: the same
 random release-layout weights must give the same numbers stage by stage."""
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from official_reference import ReleaseStereoRCNN, randomize, release_test_forward  # noqa: E402
+from tests.support.official_reference import ReleaseStereoRCNN, randomize, release_test_forward  # noqa: E402
 
 from geometry.boxes3d import corners_from_boxes  # noqa: E402
 from model.config import get_preset  # noqa: E402

@@ -125,7 +125,7 @@ def test_a_projected_box_model_outputs_label_boxes_and_reads_keypoints_on_its_ow
     those of the unmapped boxes."""
     import numpy as np
 
-    from geometry.silhouette import to_projected_boxes
+    from geometry.pipeline.silhouette import to_projected_boxes
     from model.config import replace
 
     cfg = replace(get_preset("tiny"), box_target="projected", box_silhouette=((0.07, 0.01, 0.08, 0.04),))

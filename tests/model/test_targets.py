@@ -7,7 +7,7 @@ import pytest
 
 from geometry.boxes3d import corners_from_boxes
 from geometry.calib import RectifiedStereo
-from geometry.kitti_labels import KittiObject
+from geometry.kitti.labels import KittiObject
 from model.targets import frame_targets, scale_targets
 
 FX, CX, CY, B = 700.0, 600.0, 180.0, 0.5

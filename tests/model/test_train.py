@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from model.data.synth import SynthSettings, generate_dataset
+from geometry.synth.scenes import SynthSettings, generate_dataset
 from stereo_rcnn.cli import main
 
 CHECKPOINT_KEYS = {"model", "config", "optimizer", "epoch", "step", "uncertainty", "metrics", "run"}
@@ -40,7 +40,7 @@ def test_checkpoint_holds_the_design_dict(trained_run):
     assert set(ckpt["uncertainty"]) == {"rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "viewpoint", "dimensions",
                                         "keypoints", "rcnn_box_projected"}
     assert ckpt["uncertainty"]["rcnn_box_projected"] == 0.0 and ckpt["uncertainty"]["rcnn_box"] != 0.0
-    assert "Car" in ckpt["metrics"]                     # validation ran through geometry.kitti_eval
+    assert "Car" in ckpt["metrics"]                     # validation ran through geometry.eval.kitti_eval
     assert (trained_run / "step_0000002.pt").is_file()
     assert not list(trained_run.glob("*.tmp"))
     lines = [json.loads(x) for x in (trained_run / "log.jsonl").read_text().splitlines()]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from model.data.synth import SynthSettings, generate_dataset
+from geometry.synth.scenes import SynthSettings, generate_dataset
 
 # Run by torchrun (and once by plain python): train, then every rank saves what it ended with, so
 # that the test can compare ranks (rank 0's checkpoint alone would hide a rank that drifted).

@@ -1,0 +1,1 @@
+"""The synthetic stereo world: numpy-only scenes rendered in KITTI layout (``stereo-rcnn synth``)."""

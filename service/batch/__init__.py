@@ -1,0 +1,1 @@
+"""Batch prediction over KITTI-layout folders, locally or on a Ray cluster."""

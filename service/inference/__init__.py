@@ -1,0 +1,1 @@
+"""The inference core: detector, input policy, model metadata, backends, result documents."""

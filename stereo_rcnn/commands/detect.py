@@ -1,0 +1,111 @@
+"""``stereo-rcnn detect``: 3D boxes in one stereo pair, locally or through a running server.
+
+Local mode loads the model (``--model``, default the packaged one) and runs the same code path as
+POST /detect: header check, OpenCV decode, :class:`service.inference.detector.Detector`, the same result
+document. ``--url`` posts the files to a server with :class:`service.client.DetectClient` instead
+(retries on 503, the API's error as a one-line message). Both print the same objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from geometry.calib import read_calib
+from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
+from service.inference.backends import BACKENDS, DEFAULT_BACKEND
+from service.request.images import decode_pair, decode_rgb8, read_header
+from service.settings import default_model_path, get_settings
+
+_FORMATS = ("json", "kitti")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--left", required=True, help="left image (PNG or JPEG)")
+    p.add_argument("--right", required=True, help="right image, same size")
+    p.add_argument("--calib", required=True, help="KITTI calib file with P2 and P3")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--model", help="ONNX model to run locally (default: the packaged model)")
+    src.add_argument("--url", help="base URL of a running `stereo-rcnn serve` (e.g. http://127.0.0.1:8000)")
+    p.add_argument("--format", choices=_FORMATS, default="json", help="json document or KITTI result lines")
+    p.add_argument("--kitti-score", choices=KITTI_SCORES, default=DEFAULT_KITTI_SCORE,
+                   help="--format kitti: score the lines by the 3D confidence (default; the detection score "
+                        "for a model without one) or the detection score")
+    p.add_argument("--visualize", metavar="OUT.png", help="draw the 3D boxes and a bird's-eye view")
+    p.add_argument("--no-align", action="store_true", help="skip dense alignment")
+    p.add_argument("--test-time-flip", action="store_true",
+                   help="local mode: run the network on the flipped pair too and average the boxes "
+                        "(a server does what its --test-time-flip says)")
+    p.add_argument("--score-threshold", type=float, default=None, help="drop objects below this score")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help=f"inference backend in local mode (default: $STEREO_RCNN_BACKEND or {DEFAULT_BACKEND})")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (local mode)")
+    p.add_argument("--timeout", type=float, default=60.0, help="HTTP timeout in seconds (--url)")
+    p.add_argument("--retries", type=int, default=3,
+                   help="retries of a 503 or a refused connection, after the server's Retry-After (--url)")
+    p.add_argument("--output", "-o", help="write the result here instead of stdout")
+
+
+def _read(path: str) -> bytes:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no such file: {p}")
+    return p.read_bytes()
+
+
+def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes, stereo) -> tuple[dict, str]:
+    """(JSON document, KITTI text) from running the model in this process."""
+    from service.inference.detector import Detector
+    from service.inference.results import result_document, result_kitti_text
+
+    detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads,
+                        backend=args.backend or get_settings().backend, test_time_flip=args.test_time_flip)
+    t0 = time.perf_counter()
+    left, right = decode_pair(left_bytes, read_header(left_bytes, "left"), right_bytes,
+                              read_header(right_bytes, "right"))
+    decode_ms = (time.perf_counter() - t0) * 1e3
+    if left.shape != right.shape:
+        raise ValueError(f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
+    result = detector.detect(left, right, stereo, align=not args.no_align, score_threshold=args.score_threshold)
+    timing = {"decode": decode_ms, **result.timing_ms, "total": (time.perf_counter() - t0) * 1e3}
+    return (result_document(result, detector.info, timing, stereo),
+            result_kitti_text(result, detector.info, args.kitti_score))
+
+
+def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
+    """POST the files to ``--url`` with :class:`service.client.DetectClient`: the JSON document, or the KITTI text."""
+    from service.client import DetectClient
+
+    options = {"calib": args.calib, "align": not args.no_align, "score_threshold": args.score_threshold}
+    with DetectClient(args.url, timeout=args.timeout, retries=args.retries) as client:
+        if fmt == "json":
+            return client.detect_document(args.left, args.right, **options)
+        return client.detect_kitti(args.left, args.right, kitti_score=args.kitti_score, **options)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.url and args.test_time_flip:
+        raise ValueError("--test-time-flip applies to a local model; a server runs as its own --test-time-flip says")
+    calib = read_calib(args.calib)
+    stereo = calib.stereo
+    if args.url:
+        doc = detect_remote(args, "json") if (args.format == "json" or args.visualize) else None
+        text = json.dumps(doc, indent=2) if args.format == "json" else detect_remote(args, "kitti")
+    else:
+        doc, kitti = detect_local(args, _read(args.left), _read(args.right), stereo)
+        text = json.dumps(doc, indent=2) if args.format == "json" else kitti
+    if args.visualize:
+        from service.inference.visualize import write_visualization
+
+        left_bytes = _read(args.left)
+        left = decode_rgb8(left_bytes, read_header(left_bytes, "left"), "left")
+        write_visualization(args.visualize, left, doc, stereo)
+    if args.output:
+        Path(args.output).write_text(text if text.endswith("\n") or not text else text + "\n")
+    else:
+        sys.stdout.write(text if text.endswith("\n") or not text else text + "\n")
+    return 0

@@ -1,0 +1,212 @@
+"""The geometry's fast paths (docs/GEOMETRY.md section 5) compute what the plain code computed.
+
+* the whole pipeline (``estimate_objects``: estimator, alignment, front surface, rectify) on
+  rendered synthetic frames against the outputs of the implementation before the speed work
+  (commit 8102355), stored in ``data/fast_paths_reference.npz``;
+* the pieces, each against its plain formulation: the keypoint conflict check solved in one
+  batch against the separate solves it replaced, one object at a time against the batch, the
+  shifted-band patches against one remap at the offset positions, the packed pixels, the warp
+  against float64 projection.
+
+The reference file is written by running this module as a script with the old tree first on the
+path (``PYTHONPATH=OLD_TREE python tests/geometry/pipeline/test_fast_paths.py --write``); the rendered
+frames' checksums are stored with it, so a changed renderer is told apart from a changed geometry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from geometry.pipeline.alignment import AlignmentOptions
+from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
+from geometry.pipeline.dimension_fit import DimensionFitOptions
+from geometry.pipeline.estimator import EstimatorOptions, camera_offsets, estimate_boxes
+from geometry.eval.oracle import oracle_measurements
+from geometry.pipeline.objects3d import estimate_objects
+from geometry.pipeline.surface_alignment import FrontSurfaceOptions
+from tests.support import TEST_DATA
+
+REFERENCE = TEST_DATA / "geometry" / "fast_paths_reference.npz"
+SPEED_WORK_OPTIONS = AlignmentOptions(max_pixels=600, front=FrontSurfaceOptions(
+    max_pixels=300, min_pixels=5, quantile_near=0.10, quantile_far=0.25, residual_recess_m=0.0))
+SEED, FRAMES = 41, 8
+
+
+def _frames():
+    from geometry.synth.scenes import SynthSettings, render_frame
+
+    settings = SynthSettings()
+    for i in range(FRAMES):
+        yield render_frame(np.random.default_rng([SEED, i]), settings)
+
+
+def _run(frame, i: int):
+    """Oracle measurements with 0.5 px noise, alignment started 3 m off (as bench_geometry.py)."""
+    rng = np.random.default_rng([SEED, i, 1])
+    size = (frame.left.shape[1], frame.left.shape[0])
+    dets, truth = oracle_measurements(frame.labels, frame.stereo, size, rng, noise_px=0.5)
+    z_start = truth["location"][:, 2] + 3.0 * rng.choice([-1.0, 1.0], len(dets))
+    # stages 1-4 only, with the settings of that time: the width/length refit (stage 3b) and the
+    # denser pixel grids came after the speed work
+    return estimate_objects(dets, frame.stereo, frame.left, frame.right, z_start_m=z_start,
+                            alignment_options=SPEED_WORK_OPTIONS,
+                            dimension_fit=DimensionFitOptions(enabled=False)), truth
+
+
+def _checksum(frame) -> str:
+    return hashlib.sha256(frame.left.tobytes() + frame.right.tobytes()).hexdigest()[:16]
+
+
+def write_reference(path: Path = REFERENCE) -> None:
+    out: dict[str, list] = {"frame": [], "location": [], "rotation_y": [], "status": [], "align_status": []}
+    sums = []
+    for i, frame in enumerate(_frames()):
+        sums.append(_checksum(frame))
+        objs, _ = _run(frame, i)
+        out["frame"].append(np.full(len(objs), i))
+        out["location"].append(objs.location)
+        out["rotation_y"].append(objs.rotation_y)
+        out["status"].append(objs.status)
+        out["align_status"].append(objs.align_status)
+    np.savez_compressed(path, checksums=np.array(sums), **{k: np.concatenate(v) for k, v in out.items()})
+
+
+def test_pipeline_matches_the_implementation_before_the_speed_work() -> None:
+    ref = np.load(REFERENCE)
+    loc, ry, status, align_status = [], [], [], []
+    for i, frame in enumerate(_frames()):
+        assert _checksum(frame) == ref["checksums"][i], \
+            "the synthetic renderer changed: the reference frames are gone (rewrite it with the old tree)"
+        objs, _ = _run(frame, i)
+        loc.append(objs.location)
+        ry.append(objs.rotation_y)
+        status.append(objs.status)
+        align_status.append(objs.align_status)
+    loc, ry = np.concatenate(loc), np.concatenate(ry)
+    assert len(loc) == len(ref["location"]) >= 20
+    np.testing.assert_array_equal(np.concatenate(status), ref["status"])
+    np.testing.assert_array_equal(np.concatenate(align_status), ref["align_status"])
+    assert (ref["align_status"] == "aligned").sum() >= 20  # the alignment and the refinement ran
+    ok = np.isfinite(ref["location"][:, 2])
+    dz = np.abs(loc[ok, 2] - ref["location"][ok, 2])
+    # measured: all within 2 mm (the warp's float32 rounding moves remap's 1/32 px bins)
+    assert np.quantile(dz, 0.95) < 0.005 and dz.max() < 0.01, np.sort(dz)[-5:]
+    assert np.abs(loc[ok] - ref["location"][ok]).max() < 0.01
+    assert np.abs(ry[ok] - ref["rotation_y"][ok]).max() < 1e-3
+
+
+W, H = 1242, 375
+STEREO = RectifiedStereo(KITTI_P2, KITTI_P3)
+
+
+def _measurements(rng: np.random.Generator, n: int):
+    """Noisy boxes of random cars, with keypoints (some wrong: the conflict check must fire) and
+    without (the tie retries must run)."""
+    from geometry.boxes3d import alpha_from_ry, corners_from_boxes
+
+    z = rng.uniform(5, 45, n)
+    loc = np.stack([rng.uniform(-0.4, 0.4, n) * z, rng.uniform(1.5, 1.8, n), z], 1)
+    hwl = np.stack([rng.uniform(1.4, 1.7, n), rng.uniform(1.5, 1.9, n), rng.uniform(3.5, 4.6, n)], 1)
+    ry = rng.uniform(-np.pi, np.pi, n)
+    c = corners_from_boxes(loc, hwl, ry)
+    hi = np.array([W - 1, H - 1] * 2, dtype=float)
+    uvl, uvr = STEREO.project_left(c), STEREO.project_right(c)
+    bl = np.clip(np.concatenate([uvl.min(1), uvl.max(1)], 1) + rng.normal(0, 0.7, (n, 4)), 0, hi)
+    br = np.clip(np.concatenate([uvr.min(1), uvr.max(1)], 1) + rng.normal(0, 0.7, (n, 4)), 0, hi)
+    kc = rng.integers(-1, 4, n)
+    ku = np.where(kc >= 0, rng.uniform(bl[:, 0], bl[:, 2]), np.nan)
+    alpha = alpha_from_ry(ry, loc[:, 0], loc[:, 2]) + rng.normal(0, 0.05, n)
+    return bl, br, ku, kc, hwl, alpha
+
+
+def test_conflict_check_in_one_batch_equals_the_separate_solves() -> None:
+    bl, br, ku, kc, hwl, alpha = _measurements(np.random.default_rng(3), 60)
+    est = estimate_boxes(bl, br, ku, kc, hwl, alpha, STEREO, (W, H))
+    # what the check did before: the keypoint solve and the keypoint-free solve as separate calls
+    with_kp = estimate_boxes(bl, br, ku, kc, hwl, alpha, STEREO, (W, H),
+                             options=EstimatorOptions(keypoint_conflict_px=np.inf))
+    free = estimate_boxes(bl, br, ku, np.full(len(kc), -1), hwl, alpha, STEREO, (W, H))
+    worse = (with_kp.has_keypoint & (free.status == "ok")
+             & ~(with_kp.box_rms_px <= free.box_rms_px + EstimatorOptions().keypoint_conflict_px))
+    assert 0 < worse.sum() < with_kp.has_keypoint.sum()
+    np.testing.assert_array_equal(est.keypoint_conflict, worse)
+    expect = np.where(worse[:, None], free.location, with_kp.location)
+    np.testing.assert_array_equal(est.location, expect)
+    np.testing.assert_array_equal(est.status, np.where(worse, free.status, with_kp.status))
+
+
+def test_one_object_at_a_time_equals_the_batch() -> None:
+    """Rows are independent: the batch (with the conflict solves and the tie retries folded in)
+    gives each object what it gets alone, the rectify form (fixed depth, given state) too."""
+    bl, br, ku, kc, hwl, alpha = _measurements(np.random.default_rng(4), 24)
+    for kw in ({}, {"z_fixed": np.linspace(6, 40, 24)}):
+        batch = estimate_boxes(bl, br, ku, kc, hwl, alpha, STEREO, (W, H), **kw)
+        assert (batch.reason == "").sum() >= 5  # some solved with their keypoint
+        for i in range(len(bl)):
+            s = slice(i, i + 1)
+            one = estimate_boxes(bl[s], br[s], ku[s], kc[s], hwl[s], alpha[s], STEREO, (W, H),
+                                 **{k: v[s] for k, v in kw.items()})
+            np.testing.assert_allclose(one.location, batch.location[s], rtol=0, atol=1e-9)
+            assert one.status[0] == batch.status[i] and one.reason[0] == batch.reason[i]
+
+
+def test_shifted_band_patches_equal_one_remap_at_the_offset_positions() -> None:
+    from geometry.pipeline.surface_alignment import _sample, shifted_patches
+
+    rng = np.random.default_rng(5)
+    grey = cv2.GaussianBlur((rng.random((60, 300)) * 255).astype(np.float32), (0, 0), 1.5)
+    r = 2
+    u = rng.uniform(r, 300 - 1 - r, (3, 4, 50)).astype(np.float32)
+    v = rng.uniform(0, 59, (3, 4, 50)).astype(np.float32)  # down to the band's first and last rows
+    u[0, 0, :5] = [r, 299 - r, 10.0, 11.5, 200.25]
+    du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)))
+    plain = _sample(grey, 0, u[..., None] + du, v[..., None] + dv)             # (..., S)
+    fast = np.moveaxis(shifted_patches(grey, u, v, r), 0, -1)
+    # the same bilinear samples; float32 rounding of u + du may move remap's 1/32 px bin
+    assert np.abs(fast - plain).max() < 0.5
+    assert np.mean(np.abs(fast - plain) < 1e-3) > 0.95
+
+
+def test_packed_pixels_keep_each_objects_pixels_in_order() -> None:
+    from geometry.pipeline.warp import compact_pixels
+
+    mask = np.array([[True, False, True, False], [False, False, False, True], [False] * 4])
+    vals = np.arange(12).reshape(3, 4)
+    pairs = np.stack([vals, -vals], -1)
+    m, a, b = compact_pixels(mask, vals, pairs)
+    assert m.shape == (3, 2)
+    np.testing.assert_array_equal(m, [[True, True], [True, False], [False, False]])
+    np.testing.assert_array_equal(a[m], vals[mask])
+    np.testing.assert_array_equal(b[m], pairs[mask])
+
+
+def test_warp_matches_the_float64_projection() -> None:
+    from geometry.pipeline.warp import warp_to_right
+
+    rng = np.random.default_rng(6)
+    uv = np.stack([rng.uniform(0, W, (4, 200)), rng.uniform(150, H, (4, 200))], -1)
+    dz = rng.uniform(-1.5, 1.5, (4, 200))
+    mask = rng.random((4, 200)) > 0.2
+    z = rng.uniform(2, 80, (4, 30))
+    u_r, v_r = warp_to_right(uv, dz, mask, z, STEREO)
+    left, right = camera_offsets(STEREO)
+    zp = z[:, :, None] + np.where(mask, dz, 0)[:, None, :]
+    un, vn = ((uv[..., 0] - left.cx) / left.fx)[:, None], ((uv[..., 1] - left.cy) / left.fy)[:, None]
+    zl, zr = zp + left.offset[2], zp + right.offset[2]
+    u_true = (un * zl + right.offset[0] - left.offset[0]) / zr * right.fx + right.cx
+    v_true = (vn * zl + right.offset[1] - left.offset[1]) / zr * right.fy + right.cy
+    assert u_r.dtype == np.float32
+    assert np.abs(u_r - u_true).max() < 3e-4 and np.abs(v_r - v_true).max() < 1e-4
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--write"]:
+        raise SystemExit("usage: PYTHONPATH=OLD_TREE python tests/geometry/pipeline/test_fast_paths.py --write")
+    write_reference()
+    print(f"wrote {REFERENCE}")

@@ -1,0 +1,226 @@
+"""The streaming body limit (413) and bounded concurrency (503 + Retry-After, never a 5xx otherwise)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+from tests.support.service import app_client, detect_files, live_server, wait_ready
+
+from service.app import create_app, load_detector
+from service.request.middleware import BodyLimitMiddleware
+from service.settings import ServiceSettings
+
+
+def _multipart(scene) -> tuple[bytes, str]:
+    req = httpx.Request("POST", "http://127.0.0.1/detect",
+                        files=detect_files(scene["left_png"], scene["right_png"], scene["calib"]))
+    return req.read(), req.headers["content-type"]
+
+
+def test_streamed_body_over_the_limit_is_cut_off(contract_model, scene) -> None:
+    """A chunked upload without Content-Length: reading stops just past the limit, then 413."""
+    limit = 20_000
+    app = create_app(ServiceSettings(model=contract_model, max_upload_bytes=limit))
+    body, content_type = _multipart(scene)
+    chunk = 1000
+    consumed = []
+
+    async def stream():
+        for i in range(0, len(body), chunk):
+            consumed.append(i)
+            yield body[i:i + chunk]
+
+    async def go():
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as client:
+                request = client.build_request("POST", "/detect", content=stream(),
+                                               headers={"content-type": content_type})
+                assert "content-length" not in request.headers  # chunked: only counting can stop it
+                resp = await client.send(request)
+                ok = await client.get("/healthz")
+                return resp, ok
+
+    resp, ok = asyncio.run(go())
+    assert resp.status_code == 413, resp.text
+    assert resp.json()["error"]["code"] == "payload_too_large"
+    assert len(body) > 5 * limit
+    assert len(consumed) * chunk <= limit + 2 * chunk  # stopped reading right after the limit
+    assert ok.status_code == 200
+
+
+def test_content_length_over_the_limit_is_refused_before_reading() -> None:
+    """Content-Length is checked up front: the inner app never runs and no body is read."""
+    calls = {"app": 0, "receive": 0}
+
+    async def inner(scope, receive, send):
+        calls["app"] += 1
+
+    async def receive():
+        calls["receive"] += 1
+        return {"type": "http.request", "body": b"x" * 10, "more_body": False}
+
+    sent = []
+
+    async def send(message):
+        sent.append(message)
+
+    mw = BodyLimitMiddleware(inner, max_bytes=100)
+    scope = {"type": "http", "method": "POST", "path": "/detect", "headers": [(b"content-length", b"101")]}
+    asyncio.run(mw(scope, receive, send))
+    assert calls == {"app": 0, "receive": 0}
+    assert sent[0]["status"] == 413
+    assert json.loads(sent[1]["body"])["error"]["code"] == "payload_too_large"
+    # at the limit exactly: passed through
+    sent.clear()
+    scope["headers"] = [(b"content-length", b"100")]
+    asyncio.run(mw(scope, receive, send))
+    assert calls["app"] == 1 and not sent
+
+
+class _SlowDetector:
+    """Wraps the real detector with a delay and records how many run at once."""
+
+    def __init__(self, real, delay_s: float) -> None:
+        self.real, self.info, self.delay_s = real, real.info, delay_s
+        self.lock = threading.Lock()
+        self.running = 0
+        self.max_running = 0
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+    def detect(self, *args, **kwargs):
+        with self.lock:
+            self.running += 1
+            self.max_running = max(self.max_running, self.running)
+        try:
+            time.sleep(self.delay_s)
+            return self.real.detect(*args, **kwargs)
+        finally:
+            with self.lock:
+                self.running -= 1
+
+
+def test_bounded_concurrency_under_load(contract_model, scene) -> None:
+    """32 requests from 8 threads against 1 slot + 2 queue places: only 200 and 503, same results."""
+    settings = ServiceSettings(model=contract_model, max_concurrent=1, max_queue=2, retry_after_s=3)
+    holder = {}
+
+    def factory(s: ServiceSettings):
+        holder["slow"] = _SlowDetector(load_detector(s), delay_s=0.05)
+        return holder["slow"]
+
+    app = create_app(settings, detector_factory=factory)
+    files = detect_files(scene["left_png"], scene["right_png"], scene["calib"])
+    with live_server(app) as url:
+        with httpx.Client(base_url=url, timeout=60) as probe:
+            wait_ready(probe)
+        start = threading.Barrier(8)
+
+        def worker(_: int) -> list[httpx.Response]:
+            out = []
+            with httpx.Client(base_url=url, timeout=60) as c:
+                start.wait()
+                for _ in range(4):
+                    out.append(c.post("/detect", files=files))
+            return out
+
+        with ThreadPoolExecutor(8) as pool:
+            responses = [r for rs in pool.map(worker, range(8)) for r in rs]
+        with httpx.Client(base_url=url, timeout=60) as c:
+            assert c.get("/healthz").status_code == 200
+            after = c.post("/detect", files=files)
+            metrics = c.get("/metrics").text
+    assert len(responses) == 32
+    statuses = [r.status_code for r in responses]
+    assert set(statuses) <= {200, 503}, statuses
+    ok = [r for r in responses if r.status_code == 200]
+    busy = [r for r in responses if r.status_code == 503]
+    assert ok and busy, statuses
+    for r in busy:
+        assert r.headers["retry-after"] == "3"
+        assert r.json()["error"]["code"] == "saturated"
+    first = ok[0].json()["objects"]
+    assert len(first) == 2
+    assert all(r.json()["objects"] == first for r in ok)
+    assert holder["slow"].max_running == 1  # the slot limit held
+    assert after.status_code == 200 and after.json()["objects"] == first
+    rejected = [line for line in metrics.splitlines() if line.startswith("stereo_rcnn_saturated_rejections_total")]
+    assert float(rejected[0].split()[-1]) == len(busy)
+
+
+def test_queue_admits_up_to_its_size(contract_model, scene) -> None:
+    """With 1 slot and a queue of 3, four simultaneous requests all succeed (no premature 503)."""
+    settings = ServiceSettings(model=contract_model, max_concurrent=1, max_queue=3)
+    app = create_app(settings, detector_factory=lambda s: _SlowDetector(load_detector(s), delay_s=0.1))
+    files = detect_files(scene["left_png"], scene["right_png"], scene["calib"])
+    with live_server(app) as url:
+        with httpx.Client(base_url=url, timeout=60) as probe:
+            wait_ready(probe)
+        start = threading.Barrier(4)
+
+        def one(_: int) -> int:
+            with httpx.Client(base_url=url, timeout=60) as c:
+                start.wait()
+                return c.post("/detect", files=files).status_code
+
+        with ThreadPoolExecutor(4) as pool:
+            assert list(pool.map(one, range(4))) == [200] * 4
+
+
+def test_limiter_state_returns_to_zero(contract_model, scene) -> None:
+    with app_client(contract_model) as c:
+        files = detect_files(scene["left_png"], scene["right_png"], scene["calib"])
+        c.post("/detect", files=files)
+        c.post("/detect", files=detect_files(b"", b"", scene["calib"]))
+        limiter = c.app.state.limiter
+        assert limiter.admitted == 0 and limiter.running == 0
+
+
+def test_body_limit_over_a_real_socket(contract_model, scene) -> None:
+    """A 2.9 MB upload against a 50 kB limit: a clean 413 each time, and the server keeps serving."""
+    import numpy as np
+    from tests.support.service import encode_png
+
+    big = encode_png(np.random.default_rng(0).integers(0, 255, (600, 800, 3), dtype=np.uint8))
+    app = create_app(ServiceSettings(model=contract_model, max_upload_bytes=50_000))
+    with live_server(app) as url, httpx.Client(base_url=url, timeout=30) as c:
+        wait_ready(c)
+        for _ in range(3):
+            resp = c.post("/detect", files=detect_files(big, big, scene["calib"]))
+            assert resp.status_code == 413 and resp.json()["error"]["code"] == "payload_too_large"
+        assert c.get("/healthz").status_code == 200
+
+
+def test_saturated_request_is_refused_before_its_body_is_read(contract_model, scene) -> None:
+    """With the queue full, a /detect gets 503 without one byte of its body read or parsed."""
+    app = create_app(ServiceSettings(model=contract_model, max_concurrent=1, max_queue=0, retry_after_s=2))
+    body, content_type = _multipart(scene)
+    consumed = []
+
+    async def stream():
+        for i in range(0, len(body), 1000):
+            consumed.append(i)
+            yield body[i:i + 1000]
+
+    async def go():
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as client:
+                app.state.limiter.try_admit()  # the one place is taken
+                busy = await client.post("/detect", content=stream(), headers={"content-type": content_type})
+                app.state.limiter.release()
+                metrics = (await client.get("/metrics")).text
+                return busy, metrics
+
+    busy, metrics = asyncio.run(go())
+    assert busy.status_code == 503 and busy.headers["retry-after"] == "2"
+    assert busy.json()["error"]["code"] == "saturated"
+    assert consumed == []
+    assert 'stereo_rcnn_requests_total{method="POST",route="/detect",status="503"} 1.0' in metrics
