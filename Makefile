@@ -57,7 +57,7 @@ test-k8s: $(VENV)/.dev-installed
 	$(PY) -m pytest -q -m k8s -p no:xdist tests/k8s
 
 bench: $(VENV)/.dev-installed
-	$(PY) bench/run_all.py
+	$(PY) -m bench.run_all
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

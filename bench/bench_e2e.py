@@ -9,13 +9,13 @@ client-side total (decode, preprocess = resize + pad, estimate + align = geometr
 multipart parsing / validation / JSON document assembly, transport = HTTP + JSON encoding +
 client).
 
-    python bench/bench_e2e.py --model MODEL.onnx [--model OTHER.onnx ...] [--synthetic 20]
+    python -m bench.bench_e2e --model MODEL.onnx [--model OTHER.onnx ...] [--synthetic 20]
         [--demo-repeats 10] [--threads 2] [--json OUT]
 """
 
 from __future__ import annotations
 
-import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
+from bench import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
 if __name__ == "__main__":  # imported (run_all, tests): the importer pins
     common.pin_threads(common.threads_from_argv())
@@ -96,7 +96,7 @@ def run(models: dict[str, Path], pairs: list[common.Pair], demo: common.Pair, *,
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", action="append", required=True, help="ONNX model (repeat for several)")
-    p.add_argument("--synthetic", type=int, default=20, help="synthetic pairs (geometry.synth.scenes)")
+    p.add_argument("--synthetic", type=int, default=20, help="synthetic pairs (geometry.synth.dataset)")
     p.add_argument("--demo-repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads of the server")
     p.add_argument("--json", type=Path)

@@ -16,12 +16,12 @@ options, the node time aggregated per op type, and the achieved GFLOP/s inside t
 (the counted FLOPs over the time of the Conv-type kernels), which tells whether a miss comes from
 slow convolutions or from time spent outside them.
 
-    python bench/bench_efficiency.py --model MODEL.onnx [--threads 2] [--repeats 5] [--gemm-size 2048] [--json OUT]
+    python -m bench.bench_efficiency --model MODEL.onnx [--threads 2] [--repeats 5] [--gemm-size 2048] [--json OUT]
 """
 
 from __future__ import annotations
 
-import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
+from bench import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
 if __name__ == "__main__":  # imported (run_all, tests): the importer pins
     common.pin_threads(common.threads_from_argv())
@@ -178,7 +178,7 @@ def count_flops(model_path: Path, feed: dict[str, np.ndarray]) -> dict:
 def _session(model_path: Path, threads: int, profile_prefix: str | None = None):
     import onnxruntime as ort
 
-    from service.inference.detector import session_options
+    from service.inference.backends.onnxruntime import session_options
 
     so = session_options(threads, 1)
     if profile_prefix:

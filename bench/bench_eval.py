@@ -4,7 +4,7 @@ Generates the set in a temporary KITTI-layout folder (labels, calibs, right-imag
 prediction .txt and .json with right boxes), then times :func:`geometry.eval.kitti_eval.evaluate_folders`
 on one core (set OMP_NUM_THREADS=1; numpy here is single-threaded for these operations anyway).
 
-    python bench/bench_eval.py [--frames 3769] [--dets 10] [--seed 0] [--json OUT] [--in-memory]
+    python -m bench.bench_eval [--frames 3769] [--dets 10] [--seed 0] [--json OUT] [--in-memory]
 
 Target: under 60 s for 3769 frames on one core.
 """

@@ -2,11 +2,11 @@
 
 Usage::
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_geometry.py [--data DIR] [--frames 20] [--repeats 5]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_geometry [--data DIR] [--frames 20] [--repeats 5]
 
 Measurements come from the ground truth as in ``stereo-rcnn oracle`` (0.5 px noise, alignment
 started 3 m off). With ``--data`` the frames are read from a KITTI-layout folder with labels;
-without, frames are rendered by the synthetic generator (geometry/synth/scenes.py, numpy only). Image
+without, frames are rendered by the synthetic generator (geometry/synth/render.py, numpy only). Image
 decoding is not timed. Prints per-stage milliseconds per frame and per object, wall-clock and
 process CPU time (the CPU figure is the one that survives a machine shared with other jobs); the
 target is <= 3 ms per object for all three stages together.
@@ -43,7 +43,8 @@ def _frames(data: str | None, count: int, seed: int):
             yield folder.read_left(frame_id), folder.read_right(frame_id), folder.calib(frame_id).stereo, \
                 folder.labels(frame_id)
     else:
-        from geometry.synth.scenes import SynthSettings, render_frame
+        from geometry.synth.render import render_frame
+        from geometry.synth.settings import SynthSettings
 
         settings = SynthSettings()
         for i in range(count):

@@ -9,12 +9,12 @@ gets 503 (the server is saturated: the bounded queue refuses instead of letting 
 throughput, p50/p95/max latency of the 200s, the count of 503s and their latency (a refusal must
 be fast), other errors. The servers are stopped at the end (process group, see common.Server).
 
-    python bench/bench_load.py --model MODEL.onnx [--clients 1 4 12] [--duration 15] [--max-queue 2] [--json OUT]
+    python -m bench.bench_load --model MODEL.onnx [--clients 1 4 12] [--duration 15] [--max-queue 2] [--json OUT]
 """
 
 from __future__ import annotations
 
-import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
+from bench import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
 if __name__ == "__main__":  # imported (run_all, tests): the importer pins
     common.pin_threads(common.threads_from_argv())

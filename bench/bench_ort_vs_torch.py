@@ -1,21 +1,21 @@
 """onnxruntime against PyTorch eager: the same checkpoint, the same inputs, the same thread count.
 
 For each preset: the checkpoint (``--checkpoint PRESET=CKPT``, default a cached random-weight one,
-see bench/common.py) is loaded with :func:`model.predict.load_checkpoint` (eval mode,
+see bench/common.py) is loaded with :func:`model.checkpoint.load_checkpoint` (eval mode,
 ``torch.no_grad``, ``torch.set_num_threads(T)``), and its ONNX export (``--onnx PRESET=MODEL``,
 default exported from that checkpoint) runs in an onnxruntime session with the service's own
-options (:func:`service.inference.detector.session_options`, ``intra_op_num_threads=T``). Inputs are network
+options (:func:`service.inference.backends.onnxruntime.session_options`, ``intra_op_num_threads=T``). Inputs are network
 inputs (resized and padded per the preset) of the demo pair and synthetic pairs. The two runtimes
 alternate pair by pair, so machine load (shared machine) hits both alike. Reports median and p95
 per runtime and the ratio ``torch / onnxruntime`` of the medians (> 1: onnxruntime is faster).
 
-    python bench/bench_ort_vs_torch.py [--presets lite paper] [--pairs 4] [--repeats 3] [--threads 2]
+    python -m bench.bench_ort_vs_torch [--presets lite paper] [--pairs 4] [--repeats 3] [--threads 2]
         [--checkpoint lite=CKPT --onnx lite=MODEL.onnx] [--json OUT]
 """
 
 from __future__ import annotations
 
-import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
+from bench import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
 if __name__ == "__main__":  # imported (run_all, tests): the importer pins
     common.pin_threads(common.threads_from_argv())
@@ -59,8 +59,8 @@ def compare_preset(checkpoint: Path, onnx_path: Path, pairs: list[common.Pair], 
     import torch
 
     from export.parity import run_onnx, run_torch
-    from model.predict import load_checkpoint
-    from service.inference.detector import session_options
+    from model.checkpoint import load_checkpoint
+    from service.inference.backends.onnxruntime import session_options
 
     torch.set_num_threads(threads)
     model, cfg, _ = load_checkpoint(checkpoint)

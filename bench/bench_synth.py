@@ -1,6 +1,6 @@
 """Throughput of the synthetic stereo renderer, single-threaded (target: >= 1 frame/s per core).
 
-    python bench/bench_synth.py [--frames 20] [--image-scale 1] [--seed 7] [--json OUT.json]
+    python -m bench.bench_synth [--frames 20] [--image-scale 1] [--seed 7] [--json OUT.json]
 
 Measures, per 1242x375 stereo frame: rendering (both views, labels, buffers) and the whole
 ``generate_dataset`` step (rendering plus writing the two PNGs, the label and the calib file).
@@ -21,18 +21,17 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from geometry.synth.scenes import SynthSettings, generate_dataset, render_frame  # noqa: E402
+from geometry.synth.dataset import generate_dataset  # noqa: E402
+from geometry.synth.render import render_frame  # noqa: E402
+from geometry.synth.settings import SynthSettings  # noqa: E402
 
 
 def run(frames: int, image_scale: float, seed: int) -> dict:

@@ -1,7 +1,7 @@
 """Shared pieces of the benchmarks: thread pinning, the machine record, percentiles, the models and
 the data every benchmark runs on, and a real ``stereo-rcnn serve`` subprocess.
 
-Import this module first (``import common`` from a script in bench/): :func:`pin_threads` must
+Import this module first (``from bench import common``): :func:`pin_threads` must
 run before numpy starts its BLAS thread pool, so scripts call it at the top with their
 ``--threads`` value (default 2, the core count of the target machine).
 
@@ -27,10 +27,6 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 CACHE = REPO / "build" / "bench"
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
-
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
 
 def threads_from_argv(argv: list[str] | None = None, default: int = 2) -> int:
     """The ``--threads N`` value of a command line, read before argparse (and before numpy)."""
@@ -133,8 +129,8 @@ def demo_pair() -> Pair:
 
 
 def synthetic_dataset(count: int, seed: int = 0) -> Path:
-    """A KITTI-layout synthetic set of ``count`` frames (cached; ``geometry.synth.scenes``, no torch)."""
-    from geometry.synth.scenes import generate_dataset
+    """A KITTI-layout synthetic set of ``count`` frames (cached; ``geometry.synth.dataset``, no torch)."""
+    from geometry.synth.dataset import generate_dataset
 
     root = CACHE / "data" / f"synth_{count}_s{seed}"
     marker = root / "synth.json"
@@ -231,9 +227,10 @@ def int8_onnx(fp32_path: Path, calibration_count: int = 8) -> Path:
         return out
     from export.onnx_export import read_metadata
     from export.quantize import calibration_pairs, quantize_int8
+    from geometry.detections import metadata_key
     from model.config import config_from_dict
 
-    cfg = config_from_dict(json.loads(read_metadata(fp32_path)["stereo_rcnn.config"]))
+    cfg = config_from_dict(json.loads(read_metadata(fp32_path)[metadata_key("config")]))
     data = synthetic_dataset(max(calibration_count, 8), seed=1)  # not the timed pairs (seed 0)
     print(f"quantising {fp32_path.name} to int8 (once; cached)", file=sys.stderr, flush=True)
     quantize_int8(fp32_path, out, calibration_pairs(data, cfg, calibration_count, progress=True))
@@ -244,8 +241,10 @@ def onnx_preset(path: Path) -> str:
     """The preset name stored in an ONNX file's metadata."""
     import onnxruntime as ort
 
+    from geometry.detections import metadata_key
+
     meta = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
-    cfg = json.loads(meta.get("stereo_rcnn.config", "{}"))
+    cfg = json.loads(meta.get(metadata_key("config"), "{}"))
     return str(cfg.get("preset") or cfg.get("name") or "unknown")
 
 
@@ -253,9 +252,11 @@ def onnx_is_random(path: Path) -> bool:
     """True for the random-weight graphs this harness exports (version "random")."""
     import onnx
 
+    from geometry.detections import metadata_key
+
     proto = onnx.load(str(path), load_external_data=False)
     meta = {p.key: p.value for p in proto.metadata_props}
-    return meta.get("stereo_rcnn.version") == "random"
+    return meta.get(metadata_key("version")) == "random"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -4,7 +4,7 @@ Four panels: end-to-end stage times per model (p50, stacked, with the 250 ms tar
 onnxruntime per preset, network efficiency against the GEMM peak (with the 60 % target), and
 throughput / p95 under load for 1 and 2 workers.
 
-    python bench/make_chart.py [--json build/bench/results.json] [--out docs/benchmarks.png]
+    python -m bench.make_chart [--json build/bench/results.json] [--out docs/benchmarks.png]
 """
 
 from __future__ import annotations

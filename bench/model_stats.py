@@ -8,7 +8,7 @@ The heads are counted at their test-time worst case: the RPN's proposals are rep
 (an untrained network's proposal and detection counts are arbitrary; ResNet-101 with identity
 frozen BN even overflows to no proposals at all).
 
-Usage: ``python bench/model_stats.py [--presets tiny lite paper] [--width 1242 --height 375]
+Usage: ``python -m bench.model_stats [--presets tiny lite paper] [--width 1242 --height 375]
 [--json OUT] [--by-module]``.
 """
 

@@ -13,7 +13,7 @@ random-weight lite export), ``--int8`` (default the embedded int8 model, else qu
 ``--paper`` (default a random-weight paper export). Random-weight graphs are exported once and
 cached in build/bench/models.
 
-    python bench/run_all.py [--quick] [--threads 2] [--model M] [--int8 M] [--paper M] [--skip SECTION ...]
+    python -m bench.run_all [--quick] [--threads 2] [--model M] [--int8 M] [--paper M] [--skip SECTION ...]
 
 ``--quick`` shrinks every section (a few minutes, for development); the full run is sized for
 about 15 minutes on 2 cores once the models are cached.
@@ -21,7 +21,7 @@ about 15 minutes on 2 cores once the models are cached.
 
 from __future__ import annotations
 
-import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
+from bench import common  # noqa: I001 - first: pins the BLAS threads before numpy loads
 
 if __name__ == "__main__":  # imported (run_all, tests): the importer pins
     common.pin_threads(common.threads_from_argv())
@@ -138,36 +138,36 @@ def evaluate_targets(results: dict) -> list[dict]:
     p50 = _get(lite, "all", "client_ms", "p50")
     row("lite fp32 end-to-end /detect p50 (client wall clock, demo + synthetic pairs)", "<= 250 ms",
         _f(p50, "{:.0f} ms", None) if p50 is not None else None, p50 is not None and p50 <= TARGETS["e2e_p50_ms"],
-        "python bench/bench_e2e.py --model MODEL.onnx",
+        "python -m bench.bench_e2e --model MODEL.onnx",
         f"server-side total p50 {_f(_get(lite, 'all', 'stages_ms', 'total', 'p50'), '{:.0f}')} ms, "
         f"network p50 {_f(_get(lite, 'all', 'stages_ms', 'network', 'p50'), '{:.0f}')} ms")
     for preset, r in (results.get("ort_vs_torch") or {}).items():
         ratio = r.get("ratio_torch_over_ort")
         row(f"onnxruntime vs PyTorch eager, {preset} (same weights, inputs, {r.get('threads')} threads)", ">= 1.5x",
             _f(ratio, "{:.2f}x", None) if ratio is not None else None, ratio is not None and ratio >= TARGETS["ort_speedup"],
-            f"python bench/bench_ort_vs_torch.py --presets {preset}",
+            f"python -m bench.bench_ort_vs_torch --presets {preset}",
             f"torch p50 {_f(_get(r, 'torch_ms', 'p50'), '{:.0f}')} ms, onnxruntime p50 "
             f"{_f(_get(r, 'onnxruntime_ms', 'p50'), '{:.0f}')} ms")
     if not results.get("ort_vs_torch"):
-        row("onnxruntime vs PyTorch eager", ">= 1.5x", None, False, "python bench/bench_ort_vs_torch.py")
+        row("onnxruntime vs PyTorch eager", ">= 1.5x", None, False, "python -m bench.bench_ort_vs_torch")
     eff = results.get("efficiency") or {}
     for label in ("lite_fp32", "paper_fp32"):
         r = _get(eff, "models", label)
         if r is None:
             if label == "lite_fp32":
                 row("network FLOP/s as a share of the measured fp32 GEMM peak, lite", ">= 60 %", None, False,
-                    "python bench/bench_efficiency.py --model MODEL.onnx")
+                    "python -m bench.bench_efficiency --model MODEL.onnx")
             continue
         e = r["efficiency"]
         row(f"network FLOP/s as a share of the measured fp32 GEMM peak, {label.replace('_fp32', '')}", ">= 60 %",
-            f"{100 * e:.1f} %", e >= TARGETS["efficiency"], "python bench/bench_efficiency.py --model MODEL.onnx",
+            f"{100 * e:.1f} %", e >= TARGETS["efficiency"], "python -m bench.bench_efficiency --model MODEL.onnx",
             f"{r['flops']['gflops']:.2f} GFLOP/pair in {r['network_ms']['p50']:.0f} ms = {r['achieved_gflops']:.1f} "
             f"GFLOP/s vs peak {r['peak_gflops']:.1f} GFLOP/s; inside the conv/GEMM kernels "
             f"{100 * (r.get('conv_kernels_efficiency') or 0):.0f} % of peak")
     share = _get(lite, "all", "overhead", "non_network_share")
     row("non-network overhead share of the lite fp32 end-to-end time", "<= 15 %",
         _f(None if share is None else 100 * share, "{:.1f} %", None) if share is not None else None,
-        share is not None and share <= TARGETS["overhead_share"], "python bench/bench_e2e.py --model MODEL.onnx")
+        share is not None and share <= TARGETS["overhead_share"], "python -m bench.bench_e2e --model MODEL.onnx")
     i8 = e2e.get("lite_int8") or {}
     n_fp, n_i8 = _get(lite, "all", "stages_ms", "network", "p50"), _get(i8, "all", "stages_ms", "network", "p50")
     c_fp, c_i8 = _get(lite, "all", "client_ms", "p50"), _get(i8, "all", "client_ms", "p50")
@@ -177,7 +177,7 @@ def evaluate_targets(results: dict) -> list[dict]:
            f"{alt['baseline_ms']['p50']:.0f} vs {alt['other_ms']['p50']:.0f} ms; " if alt else "network stage of section 1; ")
     row("int8 vs fp32 speed-up, lite (network p50)", ">= 1.5x", _f(speed, "{:.2f}x", None) if speed else None,
         speed is not None and speed >= TARGETS["int8_speedup"],
-        "python bench/run_all.py (efficiency: int8_vs_fp32)",
+        "python -m bench.run_all (efficiency: int8_vs_fp32)",
         how + f"section 1 (one server after the other): network {_f(n_fp / n_i8 if n_fp and n_i8 else None, '{:.2f}')}x, "
         f"end to end {_f(c_fp / c_i8 if c_fp and c_i8 else None, '{:.2f}')}x")
     acc = results.get("int8_accuracy")
@@ -191,7 +191,7 @@ def evaluate_targets(results: dict) -> list[dict]:
            f"moderate drops {_get(acc, 'ap3d05_moderate_drop'):+.1f} points" if weak else None))
     row("int8 AP_3d@0.7 (Car, moderate, R40) within 1 point of fp32", "drop <= 1.0",
         _f(drop, "{:+.2f} points", None) if drop is not None else None,
-        drop is not None and drop <= TARGETS["int8_ap_drop"], "python bench/run_all.py (int8 accuracy)",
+        drop is not None and drop <= TARGETS["int8_ap_drop"], "python -m bench.run_all (int8 accuracy)",
         f"on {_get(acc, 'lite_fp32', 'frames')} synthetic pairs; AP_3d@0.5 moderate drop "
         f"{_f(_get(acc, 'ap3d05_moderate_drop'), '{:+.1f}')}", na=na)
     return rows
@@ -229,7 +229,7 @@ def _profile_table(prof: dict, top: int = 12) -> list[str]:
 def render_report(results: dict) -> str:
     m0, m1 = results.get("machine_start", {}), results.get("machine_end", {})
     L = ["# Benchmarks", "",
-         f"Generated by `make bench` (`{results.get('command', 'python bench/run_all.py')}`) on "
+         f"Generated by `make bench` (`{results.get('command', 'python -m bench.run_all')}`) on "
          f"{m0.get('time_utc', '?')} UTC{' in --quick mode (development sizes)' if results.get('quick') else ''}. "
          "Every figure below comes from this one run on this one machine; raw numbers in "
          "`build/bench/results.json`, chart in [benchmarks.png](benchmarks.png).", "",
@@ -248,7 +248,7 @@ def render_report(results: dict) -> str:
     d = results.get("data", {})
     img = _get(results, "e2e", "lite_fp32", "image") or {}
     L.append(f"- Pairs: the demo pair (`{d.get('demo_left')}`, {img.get('width', '?')}x{img.get('height', '?')}) and "
-             f"{d.get('synthetic_pairs')} synthetic 1242x375 pairs (`geometry.synth.scenes.generate_dataset`, seed 0).")
+             f"{d.get('synthetic_pairs')} synthetic 1242x375 pairs (`geometry.synth.dataset.generate_dataset`, seed 0).")
     randoms = [label for label, mm in models.items() if mm.get("random_weights")]
     if randoms:
         L += ["", f"> **Random weights: {', '.join(randoms)}.** Random-weight exports (no trained model of that "
@@ -267,7 +267,7 @@ def render_report(results: dict) -> str:
     for r in evaluate_targets(results):
         L.append(f"| {r['target']} | {r['goal']} | {r['measured'] or '-'} | **{r['status']}** | `{r['command']}` | "
                  f"{r['note']} |")
-    L += ["", "`make bench` runs all of them (`python bench/run_all.py`, `--quick` for a short run); each script "
+    L += ["", "`make bench` runs all of them (`python -m bench.run_all`, `--quick` for a short run); each script "
           "also runs alone with `--help` for its options."]
 
     e2e = results.get("e2e")
@@ -277,7 +277,7 @@ def render_report(results: dict) -> str:
           "wall clock (httpx) and the response's `timing_ms` (ms). `total` is measured by the server from "
           "the handler's start to the result document; the client time adds multipart transfer and "
           "parsing, JSON encoding and the HTTP round trip.", "",
-          "Command: `python bench/bench_e2e.py --model MODEL.onnx [--model ...] --synthetic 20 --demo-repeats 10`", ""]
+          "Command: `python -m bench.bench_e2e --model MODEL.onnx [--model ...] --synthetic 20 --demo-repeats 10`", ""]
     L += _stage_table(e2e) if e2e else ["(not run)"]
 
     ovt = results.get("ort_vs_torch")
@@ -285,7 +285,7 @@ def render_report(results: dict) -> str:
           "The same checkpoint (random weights unless `--lite-checkpoint` is given), the same network inputs "
           "(demo + synthetic pairs resized and padded per the preset), the same thread count; the two "
           "runtimes alternate pair by pair. Ratio = PyTorch p50 / onnxruntime p50.", "",
-          "Command: `python bench/bench_ort_vs_torch.py --presets tiny lite paper`", ""]
+          "Command: `python -m bench.bench_ort_vs_torch --presets tiny lite paper`", ""]
     if ovt:
         L += ["| preset | input (WxH) | runs | PyTorch p50 / p95 ms | onnxruntime p50 / p95 ms | ratio | same detection counts |",
               "|---|---|---|---|---|---|---|"]
@@ -302,7 +302,7 @@ def render_report(results: dict) -> str:
           "shapes from ONNX shape inference on the demo pair's network input (data-dependent RoI counts read "
           "from a run on that input). Peak: the best of numpy (OpenBLAS) and onnxruntime MatMul on square fp32 "
           "matrices with the same thread count, measured in this run (before and after the models).", "",
-          "Command: `python bench/bench_efficiency.py --model MODEL.onnx`", ""]
+          "Command: `python -m bench.bench_efficiency --model MODEL.onnx`", ""]
     if eff:
         pk, pk2 = eff["gemm_peak"], eff.get("gemm_peak_after") or {}
         L += [f"GEMM {pk['size']}x{pk['size']}, {pk['threads']} threads: numpy {pk['numpy_gflops']:.1f} GFLOP/s, "
@@ -357,7 +357,7 @@ def render_report(results: dict) -> str:
           "client threads for a fixed time; the same cores either way (1 worker x 2 onnxruntime threads, 2 "
           "workers x 1 thread), at most 1 inference running and 2 queued per worker, beyond that 503 with "
           "Retry-After (clients then pause 0.2 s). The client threads run on the same 2 cores as the server.", "",
-          "Command: `python bench/bench_load.py --model MODEL.onnx --clients 1 4 12 --duration 15 --max-queue 2`", ""]
+          "Command: `python -m bench.bench_load --model MODEL.onnx --clients 1 4 12 --duration 15 --max-queue 2`", ""]
     if ld:
         L += ["| workers x threads | clients | seconds | ok | throughput req/s | p50 / p95 / max ms (200s) | 503s | "
               "503 p50 / p95 ms | other errors | load avg after |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -479,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --skip paper: take the paper rows from this earlier results.json (labelled as such)")
     args = p.parse_args(argv)
 
-    import make_chart
+    from bench import make_chart
 
     if args.from_json:
         results = common.read_json(args.from_json)
@@ -492,7 +492,7 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     results: dict = {"quick": args.quick, "sizes": size, "targets": TARGETS,
                      "machine_start": common.machine_record(threads), "errors": {},
-                     "command": "python bench/run_all.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+                     "command": "python -m bench.run_all " + " ".join(argv if argv is not None else sys.argv[1:])}
     skip = set(args.skip)
 
     def section(name: str, fn):
@@ -530,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- 1 + 4: end to end, overhead -------------------------------------------------------
     def e2e():
-        import bench_e2e
+        from bench import bench_e2e
 
         models = {"lite_fp32": lite, "lite_int8": int8}
         caps = {}
@@ -552,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- 2: onnxruntime vs PyTorch ---------------------------------------------------------
     def ort_vs_torch():
-        import bench_ort_vs_torch
+        from bench import bench_ort_vs_torch
 
         presets = ["tiny", "lite"] + (["paper"] if with_paper else [])
         ckpts, onnx = {}, {}
@@ -568,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- 3: efficiency ---------------------------------------------------------------------
     def efficiency():
-        import bench_efficiency
+        from bench import bench_efficiency
 
         peak = bench_efficiency.gemm_peak(threads, size["gemm_size"])
         out = {"gemm_peak": peak, "models": {}}
@@ -595,7 +595,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- 5: load ---------------------------------------------------------------------------
     def load():
-        import bench_load
+        from bench import bench_load
 
         configs = ((1, threads), (2, max(1, threads // 2)))
         return bench_load.run(lite, clients=size["load_clients"], duration_s=size["load_duration_s"], max_queue=2,
@@ -605,13 +605,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- 6: the other engineers' benchmarks ------------------------------------------------
     section("geometry", lambda: _subprocess_json(
-        ["bench/bench_geometry.py", "--frames", str(size["geometry_frames"])], 1, 900))
+        ["-m", "bench.bench_geometry", "--frames", str(size["geometry_frames"])], 1, 900))
     section("eval", lambda: _subprocess_json(
-        ["bench/bench_eval.py", "--frames", str(size["eval_frames"])], 1, 900))
+        ["-m", "bench.bench_eval", "--frames", str(size["eval_frames"])], 1, 900))
     section("synth", lambda: _subprocess_json(
-        ["bench/bench_synth.py", "--frames", str(size["synth_frames"])], 1, 900))
+        ["-m", "bench.bench_synth", "--frames", str(size["synth_frames"])], 1, 900))
     section("model_stats", lambda: _subprocess_json(
-        ["bench/model_stats.py", "--presets", "tiny", "lite", *(["paper"] if with_paper else [])], threads, 900))
+        ["-m", "bench.model_stats", "--presets", "tiny", "lite", *(["paper"] if with_paper else [])], threads, 900))
 
     results["machine_end"] = common.machine_record(threads)
     results["total_seconds"] = time.perf_counter() - t_start

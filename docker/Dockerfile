@@ -21,6 +21,8 @@ RUN python3 -m venv /opt/venv
 WORKDIR /src
 # Dependencies first, in their own layer: it is rebuilt only when pyproject.toml changes.
 COPY pyproject.toml README.md ./
+# the version's one source, read by pyproject.toml
+COPY geometry/version.py geometry/version.py
 RUN mkdir -p stereo_rcnn geometry model export service \
     && /opt/venv/bin/pip install --no-cache-dir ".[serve]"
 # Then the project itself (with the packaged model and demo pair as package data).

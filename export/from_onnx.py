@@ -26,6 +26,7 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
+from geometry.detections import metadata_key
 from model.config import StereoRCNNConfig, config_from_dict, config_to_dict
 from model.stereo_rcnn import StereoRCNN, build_model
 
@@ -94,17 +95,17 @@ def _norm_affine(consumers: dict[str, list[onnx.NodeProto]], values: dict[str, n
 def checkpoint_from_onnx(path: str | Path) -> tuple[StereoRCNN, StereoRCNNConfig, dict]:
     """(model in eval mode, its config, a checkpoint dict: ``model``, ``config``, ``step``,
     ``epoch``, ``metrics``, no optimizer) with the weights of the graph at ``path``, in the form of
-    :func:`model.predict.load_checkpoint`; raises :class:`RebuildError` if any weight is missing or
+    :func:`model.checkpoint.load_checkpoint`; raises :class:`RebuildError` if any weight is missing or
     does not fit."""
     try:
         proto = onnx.load(str(path))
     except Exception as exc:  # noqa: BLE001 - protobuf's decode errors share no base class with OSError
         raise RebuildError(f"{path}: not an ONNX file ({type(exc).__name__})") from None
     meta = {p.key: p.value for p in proto.metadata_props}
-    if "stereo_rcnn.config" not in meta:
+    if metadata_key("config") not in meta:
         raise RebuildError(f"{path}: no stereo_rcnn.config metadata (not written by stereo-rcnn export)")
-    cfg = config_from_dict(json.loads(meta["stereo_rcnn.config"]))
-    training = json.loads(meta.get("stereo_rcnn.training", "{}"))
+    cfg = config_from_dict(json.loads(meta[metadata_key("config")]))
+    training = json.loads(meta.get(metadata_key("training"), "{}"))
     model = build_model(cfg)
     values, consumers = _constants(proto.graph), _consumers(proto.graph)
     reference = model.state_dict()
@@ -129,7 +130,7 @@ def checkpoint_from_onnx(path: str | Path) -> tuple[StereoRCNN, StereoRCNNConfig
     ckpt = {"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": None,
             "step": training.get("step"), "epoch": training.get("epoch"), "metrics": training.get("metrics") or {},
             "source": {"file": Path(path).name, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
-                       "name": meta.get("stereo_rcnn.name"), "version": meta.get("stereo_rcnn.version")}}
+                       "name": meta.get(metadata_key("name")), "version": meta.get(metadata_key("version"))}}
     return model.eval(), cfg, ckpt
 
 

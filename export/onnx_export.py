@@ -23,22 +23,20 @@ import torch
 from torch import Tensor, nn
 
 from export.onnx_ops import CUSTOM_TRANSLATION_TABLE, ONNX_OPSET
-from geometry.detections import OUTPUT_NAMES
+from geometry.detections import INPUT_NAMES, METADATA_PREFIX, MIN_INPUT_SIDE, OUTPUT_NAMES, metadata_key
 from geometry.errors import GeometryError
 from geometry.pipeline.silhouette import fit_box_silhouette_folder
+from geometry.version import __version__
 from model.config import StereoRCNNConfig, config_to_dict
 from model.config import replace as config_replace
-from model.predict import load_checkpoint
+from model.checkpoint import checkpoint_identity, load_checkpoint
 from model.stereo_rcnn import StereoRCNN
 
 # bump when the graph layout or the metadata written here changes
 EXPORTER_VERSION = "4"  # 2: the keypoint_score output; 3: each RoI pooled on its own level only;
 # 4: the official architecture's RoIs too (its graph was the only one still pooling on every level)
-INPUT_NAMES = ("left", "right")
-METADATA_PREFIX = "stereo_rcnn."
 # the example pair traced by torch.export: any size works (H, W are dynamic); KITTI at 0.5
 EXAMPLE_HW = (192, 640)
-MIN_SIDE = 65
 
 
 class ExportError(GeometryError):
@@ -61,8 +59,6 @@ class DetectionGraph(nn.Module):
 
 
 def exporter_version() -> str:
-    from stereo_rcnn import __version__
-
     return (f"stereo-rcnn {__version__} exporter {EXPORTER_VERSION} "
             f"(torch {torch.__version__.split('+')[0]}, onnx opset {ONNX_OPSET})")
 
@@ -73,22 +69,20 @@ def build_metadata(cfg: StereoRCNNConfig, training: dict | None = None, *, name:
 
     ``training``: the checkpoint's ``{"epoch", "step", "metrics"}`` (empty for a fresh model).
     """
-    from stereo_rcnn import __version__
-
     training = dict(training or {})
-    step = training.get("step")
+    default = checkpoint_identity(cfg, training.get("step"))
     return {
-        "stereo_rcnn.config": json.dumps(config_to_dict(cfg)),
-        "stereo_rcnn.classes": json.dumps(list(cfg.classes)),
-        "stereo_rcnn.input_policy": json.dumps(cfg.input_policy),
-        "stereo_rcnn.dimension_priors": json.dumps(
+        metadata_key("config"): json.dumps(config_to_dict(cfg)),
+        metadata_key("classes"): json.dumps(list(cfg.classes)),
+        metadata_key("input_policy"): json.dumps(cfg.input_policy),
+        metadata_key("dimension_priors"): json.dumps(
             {c: [float(v) for v in p] for c, p in zip(cfg.classes, cfg.dimension_priors)}),
-        "stereo_rcnn.box_silhouette": json.dumps(
+        metadata_key("box_silhouette"): json.dumps(
             {c: [float(v) for v in row] for c, row in zip(cfg.classes, cfg.silhouette_array())}),
-        "stereo_rcnn.training": json.dumps(training, default=float),
-        "stereo_rcnn.exporter_version": exporter_version(),
-        "stereo_rcnn.name": name or f"stereo-rcnn-{cfg.name}",
-        "stereo_rcnn.version": version or (f"{__version__}+step{step}" if step is not None else __version__),
+        metadata_key("training"): json.dumps(training, default=float),
+        metadata_key("exporter_version"): exporter_version(),
+        metadata_key("name"): name or default["name"],
+        metadata_key("version"): version or default["version"],
     }
 
 
@@ -111,7 +105,7 @@ def set_metadata(model_path: str | Path, metadata: dict[str, str]) -> None:
 def _export_program(graph: DetectionGraph, example: tuple[Tensor, Tensor]) -> torch.export.ExportedProgram:
     # below 65 px the coarsest FPN level (stride 64) degenerates; the traced graph assumes more
     # (a model may ask for more: the official architecture's RoIAlign needs P5 >= 2 pixels)
-    min_side = max(MIN_SIDE, int(getattr(graph.model, "export_min_side", MIN_SIDE)))
+    min_side = max(MIN_INPUT_SIDE, int(getattr(graph.model, "export_min_side", MIN_INPUT_SIDE)))
     height = torch.export.Dim("height", min=min_side, max=4096)
     width = torch.export.Dim("width", min=min_side, max=8192)
     dynamic = {"left": {2: height, 3: width}, "right": {2: height, 3: width}}
@@ -212,6 +206,6 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, name: str | No
     return record, model, cfg
 
 
-__all__ = ["DetectionGraph", "ExportError", "EXPORTER_VERSION", "INPUT_NAMES", "build_metadata",
+__all__ = ["DetectionGraph", "ExportError", "EXPORTER_VERSION", "build_metadata",
            "read_metadata", "set_metadata", "export_model", "export_checkpoint", "exporter_version",
            "replace_silhouette"]

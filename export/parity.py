@@ -174,7 +174,8 @@ def default_check_pairs(cfg: StereoRCNNConfig, seed: int = 0) -> list[tuple[str,
     The scenes are rendered at KITTI's 1242x375 and at a 0.7 crop-free rescale of it, so the
     network sees two different (H, W) after the input policy.
     """
-    from geometry.synth.scenes import SynthSettings, render_frame
+    from geometry.synth.render import render_frame
+    from geometry.synth.settings import SynthSettings
 
     pairs = []
     for i, image_scale in enumerate((1.0, 0.7)):

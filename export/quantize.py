@@ -25,12 +25,14 @@ import numpy as np
 from tqdm import tqdm
 
 from export.onnx_export import ExportError, read_metadata, set_metadata
+from geometry.detections import metadata_key
 from geometry.kitti.dataset import KittiFolder
-from model.config import StereoRCNNConfig
+from model.config import StereoRCNNConfig, config_from_dict
 
 
-class CalibrationError(ExportError):
-    """Calibration data that cannot be used (missing folder, no frames)."""
+class CalibrationDataError(ExportError):
+    """Quantisation calibration data (the pairs int8 ranges are measured on) that cannot be used: a
+    missing folder, no frames. Not :class:`geometry.errors.CalibrationError`, a camera calibration."""
 
 
 def calibration_pairs(data: str | Path, cfg: StereoRCNNConfig, count: int, split: str | None = None,
@@ -45,13 +47,13 @@ def calibration_pairs(data: str | Path, cfg: StereoRCNNConfig, count: int, split
 
     data = Path(data)
     if not data.exists():
-        raise CalibrationError(f"--calibration-data {data}: no such folder")
+        raise CalibrationDataError(f"--calibration-data {data}: no such folder")
     folder = KittiFolder(data)
     ids = folder.split_ids(split)
     if not ids:
-        raise CalibrationError(f"--calibration-data {data}: no frames in training/image_2")
+        raise CalibrationDataError(f"--calibration-data {data}: no frames in training/image_2")
     if count < 1:
-        raise CalibrationError(f"--calibration-count must be >= 1, got {count}")
+        raise CalibrationDataError(f"--calibration-count must be >= 1, got {count}")
     picks = np.unique(np.linspace(0, len(ids) - 1, num=min(count, len(ids))).round().astype(int))
     out = []
     for i in tqdm(picks, desc="calibration frames", disable=not progress):
@@ -62,14 +64,15 @@ def calibration_pairs(data: str | Path, cfg: StereoRCNNConfig, count: int, split
 
 def synthetic_calibration_pairs(cfg: StereoRCNNConfig, count: int, seed: int = 1000,
                                 progress: bool = False) -> list[dict[str, np.ndarray]]:
-    """``count`` synthetic KITTI-sized scenes (:mod:`geometry.synth.scenes`, frame i of ``seed``) as graph
+    """``count`` synthetic KITTI-sized scenes (:mod:`geometry.synth.render`, frame i of ``seed``) as graph
     inputs, like :func:`calibration_pairs`. The default seed is kept apart from the seeds the
     project's validation sets use, so calibration never sees a frame it is then scored on."""
     from export.parity import network_inputs
-    from geometry.synth.scenes import SynthSettings, render_frame
+    from geometry.synth.render import render_frame
+    from geometry.synth.settings import SynthSettings
 
     if count < 1:
-        raise CalibrationError(f"--calibration-count must be >= 1, got {count}")
+        raise CalibrationDataError(f"--calibration-count must be >= 1, got {count}")
     out = []
     for i in tqdm(range(count), desc="calibration frames", disable=not progress):
         frame = render_frame(np.random.default_rng([seed, i]), SynthSettings())
@@ -99,7 +102,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     if not calibration:
-        raise CalibrationError("no calibration pairs")
+        raise CalibrationDataError("no calibration pairs")
     fp32_path, out_path = Path(fp32_path), Path(out_path)
     metadata = read_metadata(fp32_path)
     with tempfile.TemporaryDirectory(prefix="stereo_rcnn_quant_") as tmp:
@@ -111,7 +114,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list
             op_types_to_quantize=["Conv"], per_channel=True, activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
         meta = dict(metadata)
-        meta["stereo_rcnn.quantization"] = json.dumps(
+        meta[metadata_key("quantization")] = json.dumps(
             {"scheme": "static int8 QDQ", "op_types": ["Conv"], "per_channel": True,
              "activations": "uint8", "weights": "int8", "calibration_pairs": len(calibration),
              "calibrate_method": "MinMax",
@@ -127,4 +130,33 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration: list
             "num_quantized_conv": num_q}
 
 
-__all__ = ["CalibrationError", "calibration_pairs", "quantize_int8", "synthetic_calibration_pairs"]
+def quantize_model(model: str | Path, out: str | Path, *, calibration_data: str | Path | None = None,
+                   calibration_split: str | None = None, calibration_count: int = 16,
+                   seed: int = 1000) -> dict:
+    """The int8 graph of an exported float32 graph ``model``, written to ``out``, with no checkpoint:
+    the graph's own ``config`` metadata gives the input policy the calibration pairs are prepared
+    with. Calibrates on ``calibration_count`` frames of the KITTI-layout folder
+    ``calibration_data`` (its ``calibration_split``), or on as many synthetic scenes of ``seed``.
+
+    Returns :func:`quantize_int8`'s record plus ``calibration_pairs`` (how many were used).
+    """
+    model = Path(model)
+    meta = read_metadata(model)
+    if metadata_key("quantization") in meta:
+        raise ValueError(f"--model {model} is already quantised")
+    config_key = metadata_key("config")
+    try:
+        cfg = config_from_dict(json.loads(meta[config_key]))
+    except (KeyError, ValueError, TypeError) as exc:
+        raise ValueError(f"--model {model}: no usable {config_key} metadata ({exc})") from None
+    if calibration_data:
+        calib = calibration_pairs(calibration_data, cfg, calibration_count, calibration_split, progress=True)
+    elif calibration_split:
+        raise CalibrationDataError("--calibration-split needs --calibration-data")
+    else:
+        calib = synthetic_calibration_pairs(cfg, calibration_count, seed, progress=True)
+    return {**quantize_int8(model, out, calib), "calibration_pairs": len(calib)}
+
+
+__all__ = ["CalibrationDataError", "calibration_pairs", "quantize_int8", "quantize_model",
+           "synthetic_calibration_pairs"]

@@ -148,7 +148,7 @@ class RectifiedStereo:
         for P, pname in ((P2, "P2"), (P3, "P3")):
             if abs(P[0, 1]) > tol or abs(P[1, 0]) > tol or np.any(np.abs(P[2, :3] - [0, 0, 1]) > _RECTIFIED_RTOL):
                 raise CalibrationError(f"{pname} must have zero skew and a last row (0, 0, 1, tz)")
-        baseline = (P2[0, 3] - P3[0, 3]) / fx
+        baseline = _baseline(P2, P3)
         if not baseline > 0:
             raise CalibrationError(f"baseline must be positive (right camera to the right), got {baseline}")
         self.P2 = P2
@@ -193,14 +193,17 @@ class RectifiedStereo:
     @property
     def baseline_m(self) -> float:
         """``(P2[0,3] - P3[0,3]) / P2[0,0]``: 0.5327 m for KITTI."""
-        return float((self.P2[0, 3] - self.P3[0, 3]) / self.P2[0, 0])
+        return float(_baseline(self.P2, self.P3))
 
     @property
     def left_translation(self) -> np.ndarray:
-        """(3,) P2's last column divided into metres: the left camera's offset in ``rect``."""
-        t = self.P2[:, 3]
-        tz = t[2]
-        return np.array([(t[0] - self.cx * tz) / self.fx, (t[1] - self.cy * tz) / self.fy, tz])
+        """(3,) the left camera's offset in ``rect`` (:func:`camera_offset` of P2)."""
+        return camera_offset(self.P2)
+
+    @property
+    def right_translation(self) -> np.ndarray:
+        """(3,) the right camera's offset in ``rect`` (:func:`camera_offset` of P3)."""
+        return camera_offset(self.P3)
 
     # --- projection -------------------------------------------------------------------------
     def project_left(self, xyz_in_rect: np.ndarray) -> np.ndarray:
@@ -220,6 +223,24 @@ class RectifiedStereo:
     def __repr__(self) -> str:
         return (f"RectifiedStereo(fx={self.fx:.4f}, fy={self.fy:.4f}, cx={self.cx:.4f}, cy={self.cy:.4f}, "
                 f"baseline_m={self.baseline_m:.4f})")
+
+
+def camera_offset(P: np.ndarray) -> np.ndarray:
+    """(3,) float64 offset ``o`` of the camera of a rectified ``P`` (3, 4) in ``rect``:
+    ``xyz_in_camera = xyz_in_rect + o``.
+
+    For P = [[fx, 0, cx, t0], [0, fy, cy, t1], [0, 0, 1, t2]] = K [I | o], the pixel of X is
+    ``u = (fx X + cx Z + t0) / (Z + t2)``, so ``(u - cx) / fx = (X + (t0 - cx t2) / fx) / (Z + t2)``
+    and ``o = ((t0 - cx t2) / fx, (t1 - cy t2) / fy, t2)``.
+    """
+    fx, fy, cx, cy = P[0, 0], P[1, 1], P[0, 2], P[1, 2]
+    t = P[:, 3]
+    return np.array([(t[0] - cx * t[2]) / fx, (t[1] - cy * t[2]) / fy, t[2]], dtype=np.float64)
+
+
+def _baseline(P2: np.ndarray, P3: np.ndarray) -> float:
+    """The baseline in metres as KITTI's devkit computes it: ``(P2[0,3] - P3[0,3]) / fx``."""
+    return (P2[0, 3] - P3[0, 3]) / P2[0, 0]
 
 
 def _project(P: np.ndarray, xyz: np.ndarray) -> np.ndarray:

@@ -43,6 +43,19 @@ _TRAILING = {"scores": (), "labels": (), "boxes_left": (4,), "boxes_right": (4,)
 _DTYPES = {"labels": np.int64, "keypoint_corner": np.int64}
 BOX_FIELDS = ("boxes_left", "boxes_right", "projected_boxes_left", "projected_boxes_right")
 
+# The rest of the ONNX graph's contract (docs/CONTRACTS.md), shared by the exporter and the service:
+INPUT_NAMES = ("left", "right")
+# the smallest network-input side (after resize and padding) a graph is exported for and served
+# with: below it the coarsest FPN level (stride 64) is empty
+MIN_INPUT_SIDE = 65
+# every metadata_props key the project writes starts with this (:func:`metadata_key`)
+METADATA_PREFIX = "stereo_rcnn."
+
+
+def metadata_key(name: str) -> str:
+    """The ONNX metadata key of ``name`` (``"config"`` -> ``"stereo_rcnn.config"``)."""
+    return METADATA_PREFIX + name
+
 
 @dataclass(frozen=True)
 class Detections:

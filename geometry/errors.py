@@ -31,3 +31,8 @@ class KittiFormatError(GeometryError):
         self.reason = reason
         where = f"{source}:{line}" if line is not None else source
         super().__init__(f"{where}: {reason}")
+
+
+class UsageError(ValueError):
+    """Bad command-line input that a subcommand detects after parsing (the dispatcher, like for any
+    ``ValueError``, prints one line and exits with code 2)."""

@@ -1,53 +1,31 @@
-"""``stereo-rcnn predict --checkpoint CKPT``: the whole pipeline in torch.
+"""The whole pipeline in torch: what ``stereo-rcnn predict --checkpoint CKPT`` runs.
 
 Network (``model.stereo_rcnn``) -> ``Detections`` in the submitted images' pixels ->
-``geometry.pipeline.objects3d.estimate_objects`` (estimator, dense alignment, rectify) -> per frame a KITTI
-result file ``NNNNNN.txt`` (16 fields; an empty file when nothing is found) and ``NNNNNN.json``
-``{"frame_id", "image": {"width", "height"}, "objects": [/detect object records, docs/SERVICE.md]}``.
-Arguments are defined in ``stereo_rcnn.commands.predict``.
+``geometry.pipeline.objects3d.estimate_objects`` (estimator, dense alignment, rectify) -> per frame
+the files of :func:`geometry.kitti.predictions.write_prediction`: ``NNNNNN.txt`` (KITTI result lines)
+and ``NNNNNN.json`` (the /detect result document of docs/SERVICE.md plus ``frame_id``), as
+``predict --model`` writes them.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from geometry.calib import RectifiedStereo
-from geometry.kitti.dataset import KittiFolder
 from geometry.detections import OUTPUT_NAMES, Detections
-from geometry.errors import GeometryError
+from geometry.kitti.dataset import KittiFolder, select_frames
+from geometry.kitti.predictions import frame_document, frame_kitti_text, write_prediction
 from geometry.pipeline.objects3d import estimate_objects
-from geometry.kitti.records import dropped_records, kitti_lines, object_records
-from model.config import StereoRCNNConfig, config_from_dict
+from model.checkpoint import checkpoint_identity, load_checkpoint
+from model.config import StereoRCNNConfig
 from model.data.kitti import pad_batch, resize_pair, to_tensor
-from model.stereo_rcnn import StereoRCNN, build_model
-
-
-class CheckpointError(GeometryError):
-    """A checkpoint file that cannot be used."""
-
-
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[StereoRCNN, StereoRCNNConfig, dict]:
-    """(model in eval mode on ``device``, its config, the raw checkpoint dict)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path}: no such file")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is bad input
-        raise CheckpointError(f"checkpoint {path}: cannot read ({exc})") from None
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        raise CheckpointError(f"checkpoint {path}: not a stereo-rcnn checkpoint (needs 'model' and 'config')")
-    cfg = config_from_dict(ckpt["config"])
-    model = build_model(cfg)
-    model.load_state_dict(ckpt["model"])
-    return model.to(device).eval(), cfg, ckpt
+from model.stereo_rcnn import StereoRCNN
 
 
 def preprocess(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig
@@ -71,33 +49,35 @@ def detect(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray, right
     return Detections.from_outputs(fields).rescaled(1.0 / sx, 1.0 / sy).clipped(w, h)
 
 
-def write_frame(out_dir: Path, frame_id: str, dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray,
-                right_rgb: np.ndarray, class_names: tuple[str, ...], align: bool,
-                dimension_priors: np.ndarray | None = None, silhouette: np.ndarray | None = None) -> int:
-    """3D boxes of one frame's detections, written as NNNNNN.txt and NNNNNN.json; returns the
-    number of objects written."""
+def predict_frame(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray, right_rgb: np.ndarray,
+                  stereo: RectifiedStereo, *, align: bool = True, score_threshold: float | None = None,
+                  kitti_score: str = "detection", identity: dict[str, Any] | None = None,
+                  device: str | torch.device = "cpu") -> tuple[str, dict[str, Any], int]:
+    """(KITTI text, result document, number of objects) of one pair: what ``NNNNNN.{txt,json}`` hold.
+    ``identity``: the document's ``model`` (default :func:`model.checkpoint.checkpoint_identity`)."""
     h, w = left_rgb.shape[:2]
+    t0 = time.perf_counter()
+    dets = detect(model, cfg, left_rgb, right_rgb, device)
+    network_ms = (time.perf_counter() - t0) * 1e3
+    if score_threshold is not None:
+        dets = dets[dets.scores >= score_threshold]
     objs = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=(w, h),
-                            dimension_priors=dimension_priors, silhouette=silhouette)
-    lines = kitti_lines(dets, objs, class_names)
-    records = object_records(dets, objs, class_names)
-    _atomic_text(out_dir / f"{frame_id}.txt", "".join(line + "\n" for line in lines))
-    _atomic_text(out_dir / f"{frame_id}.json", json.dumps(
-        {"frame_id": frame_id, "image": {"width": int(w), "height": int(h)}, "objects": records,
-         "dropped": dropped_records(dets, objs, class_names)}))
-    return len(lines)
+                            dimension_priors=np.asarray(cfg.dimension_priors, dtype=np.float64),
+                            silhouette=cfg.silhouette_array())
+    timing = {"network": network_ms, **(objs.timing_ms or {})}
+    doc = frame_document(dets, objs, cfg.classes, (w, h), identity or checkpoint_identity(cfg), timing, stereo)
+    return frame_kitti_text(dets, objs, cfg.classes, kitti_score), doc, int(objs.valid.sum())
 
 
 def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, out: str | Path, *,
                    split: str | Path | None = "val", subset: str = "training", align: bool = True,
-                   score_threshold: float | None = None,
-                   limit: int | None = None, device: str | torch.device = "cpu", progress: bool = True) -> dict:
+                   score_threshold: float | None = None, limit: int | None = None, kitti_score: str = "detection",
+                   identity: dict[str, Any] | None = None, device: str | torch.device = "cpu",
+                   progress: bool = True) -> dict:
     """Run the pipeline over a split of a KITTI-layout folder's ``subset`` (``training`` or
-    ``testing``); returns ``{"frames", "objects"}``."""
+    ``testing``), the first ``limit`` frames of it; returns ``{"frames", "objects"}``."""
     folder = KittiFolder(data, subset)
-    ids = folder.split_ids(split)
-    if limit is not None:
-        ids = ids[: max(0, int(limit))]
+    ids = select_frames(folder, split, limit)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     was_training = model.training
@@ -105,28 +85,23 @@ def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, o
     total = 0
     try:
         for fid in tqdm(ids, desc="predict", unit="frame", disable=not progress):
-            left, right = folder.read_left(fid), folder.read_right(fid)
-            dets = detect(model, cfg, left, right, device)
-            if score_threshold is not None:
-                dets = dets[dets.scores >= score_threshold]
-            total += write_frame(out, fid, dets, folder.calib(fid).stereo, left, right, cfg.classes, align,
-                                 np.asarray(cfg.dimension_priors, dtype=np.float64), cfg.silhouette_array())
+            kitti_text, doc, n = predict_frame(model, cfg, folder.read_left(fid), folder.read_right(fid),
+                                               folder.calib(fid).stereo, align=align,
+                                               score_threshold=score_threshold, kitti_score=kitti_score,
+                                               identity=identity, device=device)
+            write_prediction(out, fid, kitti_text, doc)
+            total += n
     finally:
         model.train(was_training)
     return {"frames": len(ids), "objects": total}
 
 
-def run(args: argparse.Namespace) -> int:
+def predict_checkpoint(checkpoint: str | Path, data: str | Path, out: str | Path, *, split: str | Path | None = "val",
+                       subset: str = "training", align: bool = True, score_threshold: float | None = None,
+                       limit: int | None = None, kitti_score: str = "detection", progress: bool = True) -> dict:
+    """:func:`predict_folder` with the network of a checkpoint file, on the GPU when there is one."""
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    model, cfg, _ = load_checkpoint(args.checkpoint, device)
-    summary = predict_folder(model, cfg, args.data, args.out, split=args.split,
-                             subset=getattr(args, "subset", "training"), align=not args.no_align,
-                             score_threshold=args.score_threshold, limit=args.limit, device=device)
-    print(f"predict: {summary['frames']} frames, {summary['objects']} objects -> {args.out}")
-    return 0
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    model, cfg, ckpt = load_checkpoint(checkpoint, device)
+    return predict_folder(model, cfg, data, out, split=split, subset=subset, align=align,
+                          score_threshold=score_threshold, limit=limit, kitti_score=kitti_score,
+                          identity=checkpoint_identity(cfg, ckpt.get("step")), device=device, progress=progress)

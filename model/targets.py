@@ -24,14 +24,11 @@ Rules (documented choices):
 - Viewpoint per view: ``alpha = ry - arctan2(x_c, z_c)`` with ``(x_c, z_c)`` the location in that
   camera's own frame (its centre from P's last column), so that mirroring the pair maps the
   right view's alpha to ``pi - alpha`` of the new left view exactly.
-- Perspective keypoint per view: the bottom corner (0-3) nearest to that camera's centre, if its
-  projection lies strictly inside the 2D box (more than 1 px from both edges); otherwise -1 (only
-  one face visible). ``keypoint_u`` is its projected u (0 where the corner is -1).
-- Boundary keypoints per view: the first and last visible pixel column (centres at integer u) of
-  the 2D box after removing the
-  columns covered by nearer objects (types Car/Van/Truck/Misc, nearer by the location's distance
-  from that camera) whose 2D box overlaps it vertically by at least half its height; the box's
-  own edges when nothing is visible.
+- Keypoints per view (:func:`geometry.kitti.label_keypoints.view_keypoints`, the same function the
+  oracle's measurements come from): the perspective keypoint, the bottom corner nearest to that
+  camera's centre if its projection lies strictly inside the 2D box (more than 1 px from both
+  edges), otherwise -1 (``keypoint_u`` 0); the boundary keypoints, the first and last visible pixel
+  column of the 2D box once the columns covered by nearer Car/Van/Truck/Misc objects are removed.
 """
 
 from __future__ import annotations
@@ -39,24 +36,14 @@ from __future__ import annotations
 import numpy as np
 
 from geometry.boxes3d import corners_from_boxes, wrap_angle
-from geometry.calib import KittiCalib, RectifiedStereo
+from geometry.calib import KittiCalib, RectifiedStereo, camera_offset
+from geometry.kitti.label_keypoints import MIN_DEPTH_M, in_front, occluder_mask, view_keypoints
 from geometry.kitti.labels import KittiObject
-from geometry.eval.oracle import project_boxes
 from geometry.pipeline.silhouette import label_right_box
+from geometry.projection import project_boxes
 from model.config import BOX_TARGETS
 
-OCCLUDER_TYPES = ("Car", "Van", "Truck", "Misc")
 IGNORE_TYPES = ("Van", "DontCare")
-_MIN_DEPTH_M = 0.1
-_EDGE_MARGIN_PX = 1.0
-
-
-def camera_offset(P: np.ndarray) -> np.ndarray:
-    """(3,) translation taking ``rect`` points into the frame of the camera of ``P`` (3, 4):
-    ``xyz_in_cam = xyz_in_rect + offset`` (P = K [I | offset])."""
-    fx, cx, fy, cy = P[0, 0], P[0, 2], P[1, 1], P[1, 2]
-    tz = P[2, 3]
-    return np.array([(P[0, 3] - cx * tz) / fx, (P[1, 3] - cy * tz) / fy, tz])
 
 
 def empty_targets() -> dict[str, np.ndarray]:
@@ -69,40 +56,6 @@ def empty_targets() -> dict[str, np.ndarray]:
             "boundary_u_right": np.zeros((0, 2), f), "ignore_left": np.zeros((0, 4), f),
             "ignore_right": np.zeros((0, 4), f), "projected_left": np.zeros((0, 4), f),
             "projected_right": np.zeros((0, 4), f)}
-
-
-def _perspective_keypoint(uv_bottom: np.ndarray, dist: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """uv_bottom (N, 4, 2), dist (N, 4) corner distances, boxes (N, 4) -> corner (N,) int64, u (N,)."""
-    nearest = np.argmin(dist, axis=1)
-    u = np.take_along_axis(uv_bottom[..., 0], nearest[:, None], axis=1)[:, 0]
-    inside = (u > boxes[:, 0] + _EDGE_MARGIN_PX) & (u < boxes[:, 2] - _EDGE_MARGIN_PX)
-    return np.where(inside, nearest, -1).astype(np.int64), np.where(inside, u, 0.0).astype(np.float32)
-
-
-def _boundary_keypoints(boxes: np.ndarray, dist: np.ndarray, occ_boxes: np.ndarray, occ_dist: np.ndarray,
-                        width: int) -> np.ndarray:
-    """Visible u extent of each box (N, 4) after occlusion by nearer occluders (M, 4) -> (N, 2).
-
-    Pixel centres are at integer u (KITTI); a column is covered when its centre lies in an
-    occluder's u range. Vectorised as an (N, M, W) mask (N, M are tens, W about a thousand)."""
-    n = boxes.shape[0]
-    if n == 0:
-        return np.zeros((0, 2), np.float32)
-    cols = np.arange(width, dtype=np.float64)                           # (W,)
-    in_box = (cols[None] >= boxes[:, 0:1]) & (cols[None] <= boxes[:, 2:3])  # (N, W)
-    h = np.maximum(boxes[:, 3] - boxes[:, 1], 1e-6)
-    v_overlap = (np.minimum(boxes[:, None, 3], occ_boxes[None, :, 3])
-                 - np.maximum(boxes[:, None, 1], occ_boxes[None, :, 1]))   # (N, M)
-    occludes = (occ_dist[None, :] < dist[:, None] - 1e-6) & (v_overlap >= 0.5 * h[:, None])
-    in_occ = (cols[None] >= occ_boxes[:, 0:1]) & (cols[None] <= occ_boxes[:, 2:3])  # (M, W)
-    covered = (occludes[:, :, None] & in_occ[None]).any(axis=1)         # (N, W)
-    visible = in_box & ~covered
-    any_vis = visible.any(axis=1)
-    first = np.argmax(visible, axis=1).astype(np.float64)
-    last = (width - 1 - np.argmax(visible[:, ::-1], axis=1)).astype(np.float64)
-    left = np.where(any_vis, np.maximum(first, boxes[:, 0]), boxes[:, 0])
-    right = np.where(any_vis, np.minimum(last, boxes[:, 2]), boxes[:, 2])
-    return np.stack([left, right], axis=1).astype(np.float32)
 
 
 def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStereo, image_size: tuple[int, int], *,
@@ -131,14 +84,10 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
     corners = corners_from_boxes(loc, hwl, ry)                          # (N, 8, 3) rect
     views = {}
     for name, P in (("left", stereo.P2), ("right", stereo.P3)):
-        offset = camera_offset(P)
-        in_cam = corners + offset                                       # (N, 8, 3)
         uvw = corners @ P[:, :3].T + P[:, 3]
-        depth_ok = np.all(uvw[..., 2] > _MIN_DEPTH_M, axis=1)
-        uv = uvw[..., :2] / np.where(uvw[..., 2:3] > _MIN_DEPTH_M, uvw[..., 2:3], 1.0)
-        loc_cam = loc + offset
-        views[name] = {"uv": uv, "depth_ok": depth_ok, "dist": np.linalg.norm(in_cam[:, :4], axis=2),
-                       "loc_dist": np.linalg.norm(loc_cam, axis=1),
+        uv = uvw[..., :2] / np.where(uvw[..., 2:3] > MIN_DEPTH_M, uvw[..., 2:3], 1.0)
+        loc_cam = loc + camera_offset(P)
+        views[name] = {"P": P, "uv": uv, "depth_ok": in_front(P, corners),
                        "alpha": wrap_angle(ry - np.arctan2(loc_cam[:, 0], loc_cam[:, 2]))}
     right = label_right_box(bbox, views["left"]["uv"][..., 0], views["right"]["uv"][..., 0], width)
     boxes = {"left": bbox, "right": right}
@@ -146,7 +95,7 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
               & (right[:, 2] - right[:, 0] > 1.0) & (bbox[:, 2] - bbox[:, 0] > 1.0)
               & (bbox[:, 3] - bbox[:, 1] >= max(min_height_px, 1.0)))
     ignored = ~usable & (np.isin(types, classes) | np.isin(types, IGNORE_TYPES))
-    occluder = np.isin(types, OCCLUDER_TYPES) & views["left"]["depth_ok"] & views["right"]["depth_ok"]
+    occluder = occluder_mask(types, corners, stereo)
     keep = np.flatnonzero(usable)
     cls_index = {c: i + 1 for i, c in enumerate(classes)}
     if box_target not in BOX_TARGETS:
@@ -164,11 +113,11 @@ def frame_targets(objects: list[KittiObject], calib: KittiCalib | RectifiedStere
         v = views[name]
         b = boxes[name]
         out["alpha" + suffix] = v["alpha"][keep].astype(np.float32)
-        corner, u = _perspective_keypoint(v["uv"][keep, :4], v["dist"][keep], b[keep])
+        corner, u, boundary = view_keypoints(v["P"], corners[keep], loc[keep], b[keep], b[occluder], loc[occluder],
+                                             width)
         out["keypoint_corner" + suffix] = corner
-        out["keypoint_u" + suffix] = u
-        out["boundary_u" + suffix] = _boundary_keypoints(
-            b[keep], v["loc_dist"][keep], b[occluder], v["loc_dist"][occluder], width)
+        out["keypoint_u" + suffix] = u.astype(np.float32)
+        out["boundary_u" + suffix] = boundary.astype(np.float32)
     out["ignore_left"] = np.concatenate([bbox[ignored], dontcare]).astype(np.float32)
     # a DontCare region has no depth: its right-image position is unknown, the left box stands in
     out["ignore_right"] = np.concatenate([right[ignored], dontcare]).astype(np.float32)

@@ -1,41 +1,52 @@
 #!/usr/bin/env bash
-# Builds the embedded default model (service/models/default.onnx) from nothing, on CPU:
-# synthetic data -> lite training (resumable) -> export (+ parity check) -> int8 variant ->
-# predict and evaluate on a separate synthetic validation set, with and without alignment -> oracle.
+# Rebuilds the shipped default model (stereo-rcnn-lite-synthetic 2.2.2, service/models/MODEL_CARD.md)
+# from the committed weights, on CPU, into WORK_DIR/models/default.onnx, and scores it:
+#   1. the card's data sets: train_v2 (1,200 frames, seed 1) and val_v2 (500 frames, seed 2);
+#   2. 2.2.0: checkpoints/lite-synthetic-both-30327.fp16.pt exported with --check
+#      (WORK_DIR/models/default-2.2.0.onnx);
+#   3. 2.2.2: the 3D confidence fitted on train_v2 (`fit-confidence`, WORK_DIR/models/default.onnx);
+#   4. predict + evaluate on val_v2: the default KITTI score, --kitti-score detection, --no-align
+#      (WORK_DIR/eval/eval_<variant>.txt, to compare with the card's first table).
+# The committed weights are the float16 copy of the run's float32 step 30,327, so the rebuilt graph
+# matches the shipped one to float16 rounding, not byte for byte.
 # Every step is skipped when its output exists, so an interrupted run continues where it stopped.
-# Usage: scripts/build_default_model.sh [WORK_DIR]   (default /work; needs `make install-dev`)
-# This is the from-scratch recipe. The shipped weights (2.1.0, re-exported as 2.1.1) continued a warm start (steps
-# in service/models/MODEL_CARD.md); to continue it, copy checkpoints/lite-synthetic-23000.fp16.pt to
-# WORK_DIR/runs/lite/last.pt first and set ITERS above 23000.
+# service/models/default.onnx is replaced only with INSTALL=1.
+# Usage: [INSTALL=1] scripts/build_default_model.sh [WORK_DIR]   (default build/default_model; needs
+# `make install-dev`). Training from scratch: the card's "How it was made" and "2.2.0: how it was made".
 set -euo pipefail
 cd "$(dirname "$0")/.."
-W=${1:-/work}
+W=${1:-build/default_model}
 SR=${SR:-.venv/bin/stereo-rcnn}
-ITERS=${ITERS:-20000}
-PRECISION=${PRECISION:-bf16}
+WEIGHTS=${WEIGHTS:-checkpoints/lite-synthetic-both-30327.fp16.pt}
+THREADS=${THREADS:-2}
 export OMP_WAIT_POLICY=PASSIVE
-mkdir -p "$W/data" "$W/runs" "$W/eval"
+mkdir -p "$W/data" "$W/models" "$W/eval"
 
-[ -f "$W/data/train/synth.json" ] || $SR synth --out "$W/data/train" --count 1200 --seed 1 --val-fraction 0
-[ -f "$W/data/val/synth.json" ]   || $SR synth --out "$W/data/val" --count 500 --seed 2 --val-fraction 1.0
+[ -f "$W/data/train_v2/synth.json" ] || $SR synth --out "$W/data/train_v2" --count 1200 --seed 1 --val-fraction 0
+[ -f "$W/data/val_v2/synth.json" ]   || $SR synth --out "$W/data/val_v2" --count 500 --seed 2 --val-fraction 1.0
 
-resume=(); [ -f "$W/runs/lite/last.pt" ] && resume=(--resume)
-$SR train --data "$W/data/train" --preset lite --out "$W/runs/lite" --iters "$ITERS" "${resume[@]}" \
-    --threads 2 --val-every 0 --checkpoint-every 250 --log-every 10 --precision "$PRECISION"
+# --check compares onnxruntime with PyTorch on the same (float16-derived) weights; its 1e-4 score tolerance
+# can be missed by a hair on another CPU (seen: keypoint_score off by 1.01e-4 on one pair), so a failed check
+# is reported, not fatal: the scores of step 4 are the measure of the rebuilt model.
+if [ ! -f "$W/models/default-2.2.0.onnx" ]; then
+  $SR export --checkpoint "$WEIGHTS" --out "$W/models/default-2.2.0.onnx" --check --name stereo-rcnn-lite-synthetic \
+      --model-version 2.2.0 --threads "$THREADS" --json "$W/eval/export.json" \
+    || echo "warning: export --check found differences over its tolerance: $W/eval/export.json" >&2
+fi
+[ -f "$W/models/default.onnx" ] || $SR fit-confidence --model "$W/models/default-2.2.0.onnx" \
+    --data "$W/data/train_v2" --split train --out "$W/models/default.onnx" --model-version 2.2.2 --threads "$THREADS"
 
-mkdir -p service/models
-$SR export --checkpoint "$W/runs/lite/last.pt" --out service/models/default.onnx --check \
-    --name stereo-rcnn-lite-synthetic --model-version 2.1.1 --json "$W/eval/export_fp32.json"
-$SR export --checkpoint "$W/runs/lite/last.pt" --out "$W/runs/lite_int8.onnx" --quantize int8 \
-    --calibration-data "$W/data/train" --name stereo-rcnn-lite-synthetic-int8 --model-version 1.0.0 \
-    --json "$W/eval/export_int8.json"
-
-for variant in align noalign int8; do
-  model=service/models/default.onnx; flags=()
+for variant in default detection noalign; do
+  flags=()
+  [ "$variant" = detection ] && flags=(--kitti-score detection)
   [ "$variant" = noalign ] && flags=(--no-align)
-  [ "$variant" = int8 ] && model="$W/runs/lite_int8.onnx"
-  $SR predict --model "$model" --data "$W/data/val" --split val --out "$W/eval/pred_$variant" "${flags[@]}"
-  $SR evaluate --gt "$W/data/val" --split val --pred "$W/eval/pred_$variant" --json "$W/eval/eval_$variant.json" \
+  $SR predict --model "$W/models/default.onnx" --data "$W/data/val_v2" --split val --out "$W/eval/pred_$variant" \
+      "${flags[@]}"
+  $SR evaluate --gt "$W/data/val_v2" --split val --pred "$W/eval/pred_$variant" --json "$W/eval/eval_$variant.json" \
       | tee "$W/eval/eval_$variant.txt"
 done
-$SR oracle --data "$W/data/val" --split val --depth-offset 3 --json "$W/eval/oracle.json" | tee "$W/eval/oracle.txt"
+
+if [ "${INSTALL:-0}" = 1 ]; then
+  cp "$W/models/default.onnx" service/models/default.onnx
+  echo "installed $W/models/default.onnx as service/models/default.onnx"
+fi

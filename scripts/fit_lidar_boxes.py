@@ -31,16 +31,13 @@ occluded" starts at two thirds of the box).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle  # noqa: E402
-from geometry.calib import read_calib  # noqa: E402
-from geometry.kitti.labels import KittiObject, write_labels  # noqa: E402
+from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
+from geometry.calib import read_calib
+from geometry.kitti.labels import KittiObject, write_labels
 
 DEMO = Path(__file__).resolve().parents[1] / "tests" / "data" / "kitti_demo"
 SEED_BOXES_PX = {"dark car, left kerb": (470, 180, 542, 235), "red car": (686, 180, 770, 255),

@@ -9,7 +9,6 @@ processes call (``uvicorn service.app:create_app_from_env --factory``).
 
 from __future__ import annotations
 
-import importlib.metadata
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -19,6 +18,7 @@ import anyio.to_thread
 import cv2
 from fastapi import FastAPI
 
+from geometry.version import __version__
 from service.request import decoder_env
 from service.inference.detector import Detector
 from service.errors import install_error_handlers
@@ -78,7 +78,7 @@ def create_app(settings: ServiceSettings | None = None, *,
         log.info("model %s %s (%s) loaded from %s", info.name, info.version, info.preset, info.path)
 
     app = FastAPI(
-        title="stereo-rcnn", version=_version(),
+        title="stereo-rcnn", version=__version__,
         description="3D car detection from a rectified stereo pair (Stereo R-CNN, onnxruntime on CPU). "
                     "Errors are {\"error\": {\"code\", \"message\", \"field\"}}.",
         lifespan=lifespan, docs_url=None, redoc_url=None)  # offline pages instead: service/routers/docs.py
@@ -109,10 +109,3 @@ def create_app(settings: ServiceSettings | None = None, *,
 def create_app_from_env() -> FastAPI:
     """Factory for uvicorn worker processes: settings from the ``STEREO_RCNN_*`` environment."""
     return create_app(get_settings())
-
-
-def _version() -> str:
-    try:
-        return importlib.metadata.version("stereo-rcnn")
-    except importlib.metadata.PackageNotFoundError:
-        return "0+unknown"

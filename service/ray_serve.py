@@ -19,9 +19,13 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
+import threading
 from dataclasses import dataclass
-from typing import Any
+from types import FrameType
+from typing import Any, Callable
 
+from service.request import decoder_env
 from service.settings import ServiceSettings
 
 APP_NAME = "stereo-rcnn"
@@ -64,9 +68,7 @@ class RayServeOptions:
 def decoder_env_vars(settings: ServiceSettings) -> dict[str, str]:
     """OpenCV's decoder limits (:mod:`service.request.decoder_env`) for the replica processes, which may run
     on other nodes: OpenCV reads them from the environment once, at import."""
-    side = str(settings.max_side)
-    return {"OPENCV_IO_MAX_IMAGE_PIXELS": str(settings.max_pixels), "OPENCV_IO_MAX_IMAGE_WIDTH": side,
-            "OPENCV_IO_MAX_IMAGE_HEIGHT": side}
+    return decoder_env.decoder_env_vars(settings.max_pixels, settings.max_side)
 
 
 def deployment_options(settings: ServiceSettings, options: RayServeOptions) -> dict[str, Any]:
@@ -149,3 +151,75 @@ def connect(address: str | None, object_store_bytes: int, attempts: int = 3) -> 
             if address is not None or attempt == attempts:
                 where = "a local Ray cluster" if address is None else f"the Ray cluster at {address}"
                 raise ValueError(f"could not start or reach {where}: {message}") from None
+
+
+# the serving path moves only requests through Ray's object store: a small one, not 30% of the RAM
+LOCAL_OBJECT_STORE_BYTES = 256 * 1024 * 1024
+
+
+class _StopSignal:
+    """SIGTERM and SIGINT set an event that the main thread waits on (then it shuts down cleanly)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self._previous = {}
+
+    def __enter__(self) -> "_StopSignal":
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, _frame: FrameType | None) -> None:
+        self.event.set()
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def serve_on_ray(settings: ServiceSettings, options: RayServeOptions, announce: Callable[[str], None] = print) -> None:
+    """Deploy the application and serve until SIGTERM or Ctrl-C, then shut it (and a local cluster
+    started here: ``options.address`` None) down. ``announce`` gets the one-line "serving" and
+    "shutting down" messages."""
+    if not settings.model.is_file():
+        raise FileNotFoundError(f"model file not found: {settings.model} (use --model or STEREO_RCNN_MODEL)")
+    from service.app import load_detector
+
+    # a file the backend cannot load fails here, in one line, not as replicas dying one after another
+    load_detector(settings.model_copy(update={"threads": 1}))
+    import ray
+    from ray import serve
+
+    local = options.address is None
+    connect(options.address, LOCAL_OBJECT_STORE_BYTES)
+    try:
+        # after ray.init, which installs its own SIGTERM handler (sys.exit)
+        with _StopSignal() as stop:
+            check_cluster_cpus(ray.cluster_resources().get("CPU", 0.0), settings, options)
+            serve.start(http_options={"host": settings.host, "port": settings.port})
+            try:
+                serve.run(build_application(settings, options), name=APP_NAME, route_prefix="/")
+            except Exception as exc:  # a replica that cannot load its model: the deployment fails
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise ValueError(f"the deployment did not start: {first}") from None
+            where = "a local Ray cluster" if local else f"the Ray cluster at {options.address}"
+            announce(f"ray-serve: {options.replicas} replica(s) of {settings.model.name} on {where}, "
+                     f"http://{settings.host}:{settings.port}")
+            while not stop.event.wait(0.5):
+                pass
+            announce("ray-serve: shutting down")
+    finally:
+        _shutdown(local)
+
+
+def _shutdown(local: bool) -> None:
+    import ray
+    from ray import serve
+
+    try:
+        if local:
+            serve.shutdown()  # the proxy, the controller and the replicas
+        else:
+            serve.delete(APP_NAME)  # only what this command deployed; the cluster is someone else's
+    finally:
+        ray.shutdown()  # for a local cluster: stops the GCS, raylet and worker processes it started

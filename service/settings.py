@@ -18,6 +18,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.inference.backends import BACKENDS, DEFAULT_BACKEND
+from service.request.decoder_env import DEFAULT_MAX_PIXELS, DEFAULT_MAX_SIDE
 
 ENV_PREFIX = "STEREO_RCNN_"
 
@@ -50,8 +51,8 @@ class ServiceSettings(BaseSettings):
                            description="requests waiting for an inference slot; beyond this 503")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with a 503")
     max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1, description="request body limit (413)")
-    max_pixels: int = Field(16_000_000, ge=1, description="width*height limit of each image (413)")
-    max_side: int = Field(8192, ge=1, description="limit on the width and the height of each image (413)")
+    max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="width*height limit of each image (413)")
+    max_side: int = Field(DEFAULT_MAX_SIDE, ge=1, description="limit on the width and the height of each image (413)")
     score_threshold: float | None = Field(None, ge=0.0, le=1.0,
                                           description="default minimum score (the query overrides it)")
     align: bool = Field(True, description="default of the align query parameter")

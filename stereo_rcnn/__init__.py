@@ -1,3 +1,5 @@
 """stereo-rcnn: the console script's dispatcher. The code lives in geometry/, model/, export/, service/."""
 
-__version__ = "0.1.0"
+from geometry.version import __version__
+
+__all__ = ["__version__"]

@@ -1,12 +1,14 @@
 """The ``stereo-rcnn`` console script.
 
-Each subcommand lives in the package that owns it, as a module with two functions:
-``add_arguments(parser)`` and ``run(args) -> int``. This file imports a subcommand's module only
-when that subcommand runs, so ``serve``/``detect``/``evaluate``/``oracle``/``synth`` work in an
-install without torch.
+Each subcommand is one module of :mod:`stereo_rcnn.commands` with two functions:
+``add_arguments(parser)`` and ``run(args) -> int``; it parses its flags and calls the library
+(geometry/, model/, export/, service/). This file imports a subcommand's module only when that
+subcommand runs, so ``serve``/``detect``/``evaluate``/``oracle``/``synth`` work in an install
+without torch.
 
-Errors: any ``ValueError`` (the project's input errors derive from it), ``FileNotFoundError`` or
-``UsageError`` raised by a subcommand is printed as one line and exits with code 2.
+Errors: any ``ValueError`` (the project's input errors derive from it, and so does
+:class:`geometry.errors.UsageError`), ``FileNotFoundError``, ``NotADirectoryError`` or
+``IsADirectoryError`` raised by a subcommand is printed as one line and exits with code 2.
 """
 
 from __future__ import annotations
@@ -15,13 +17,15 @@ import argparse
 import importlib
 import sys
 
+from geometry.version import __version__
+
 # subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("stereo_rcnn.commands.synth", "render a synthetic stereo dataset in KITTI layout"),
-    "train": ("model.train", "train a Stereo R-CNN preset"),
+    "train": ("stereo_rcnn.commands.train", "train a Stereo R-CNN preset"),
     "predict": ("stereo_rcnn.commands.predict", "run the whole pipeline over a KITTI-layout folder"),
     "evaluate": ("stereo_rcnn.commands.evaluate", "KITTI metrics (AP 2D/AOS/BEV/3D, R11 and R40)"),
-    "oracle": ("geometry.eval.oracle", "geometry alone on measurements derived from ground truth"),
+    "oracle": ("stereo_rcnn.commands.oracle", "geometry alone on measurements derived from ground truth"),
     "diagnose": ("stereo_rcnn.commands.diagnose", "AP with one group of network outputs replaced by ground truth"),
     "fit-confidence": ("stereo_rcnn.commands.fit_confidence", "fit a model's 3D confidence on labelled frames (into its ONNX metadata)"),
     "export": ("stereo_rcnn.commands.export", "checkpoint to one ONNX graph (optionally int8)"),
@@ -31,10 +35,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ray-serve": ("stereo_rcnn.commands.ray_serve", "serve the REST API with N replicas on a Ray cluster (extra: ray)"),
     "detect": ("stereo_rcnn.commands.detect", "detect 3D boxes in one stereo pair (local or via --url)"),
 }
-
-
-class UsageError(Exception):
-    """Bad command-line input detected by a subcommand after parsing."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -51,8 +51,6 @@ def _peek_subcommand(argv: list[str]) -> str | None:
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     parser = _Parser(prog="stereo-rcnn", description="Stereo R-CNN: 3D car detection from a stereo pair")
-    from stereo_rcnn import __version__
-
     parser.add_argument("--version", action="version", version=f"stereo-rcnn {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     chosen = _peek_subcommand(argv)
@@ -78,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args._module.run(args) or 0)
-    except (UsageError, ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError) as exc:
+    except (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"stereo-rcnn {args.command}: error: {msg}", file=sys.stderr)
         return 2

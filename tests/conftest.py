@@ -5,11 +5,11 @@ import pytest
 from fastapi.testclient import TestClient
 
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
+from tests.support import TEST_DATA
 from tests.support.contract_model import build_contract_model, render_pair
 from tests.support.service import SCENE_OBJECTS, SCENE_SIZE, app_client, calib_text, encode_png
 
-DATA = Path(__file__).parent / "data"
-KITTI_DEMO = DATA / "kitti_demo"  # one real KITTI frame; see its SOURCES.md (CC BY-NC-SA 3.0)
+KITTI_DEMO = TEST_DATA / "kitti_demo"  # one real KITTI frame; see its SOURCES.md (CC BY-NC-SA 3.0)
 
 
 @pytest.fixture(scope="session")

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
 _FOLDERS = ("bench", "docker", "docs", "export", "geometry", "model", "scripts", "service", "stereo_rcnn", "tests",
             ".ci")
 _FILES = ("README.md", "Makefile", "pyproject.toml")
@@ -20,9 +20,9 @@ _FOREIGN = re.compile("|".join([r"DESIGN" + r"\.md", r"DEVELOPERS" + r"\.md", r"
 
 
 def _text_files() -> list[Path]:
-    files = [ROOT / f for f in _FILES]
+    files = [REPO / f for f in _FILES]
     for folder in _FOLDERS:
-        files += [p for p in (ROOT / folder).rglob("*") if p.is_file() and p.suffix in _SUFFIXES
+        files += [p for p in (REPO / folder).rglob("*") if p.is_file() and p.suffix in _SUFFIXES
                   and "__pycache__" not in p.parts and p.stat().st_size < 2_000_000]
     return files
 
@@ -36,5 +36,5 @@ def test_no_document_cites_a_file_outside_the_repository() -> None:
             continue
         for n, line in enumerate(text.splitlines(), 1):
             if _FOREIGN.search(line):
-                hits.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()[:100]}")
+                hits.append(f"{path.relative_to(REPO)}:{n}: {line.strip()[:100]}")
     assert hits == [], "\n".join(hits)

@@ -22,9 +22,10 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import ServiceSettings, default_model_path, demo_dir
+from tests.support import TEST_DATA
 from tests.support.service import detect_files, wait_ready
 
-GOLDEN = Path(__file__).parent / "data" / "layout_golden"
+GOLDEN = TEST_DATA / "layout_golden"
 TOLERANCE = 1e-4
 
 

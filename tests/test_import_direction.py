@@ -4,7 +4,8 @@
     geometry <- model <- export  (torch lives only in model/ and export/)
 
 Checked two ways: statically on every import statement, and dynamically by importing each
-service and geometry module in a fresh interpreter and asserting torch was not loaded.
+service and geometry module (and the torch-free subcommands: serve, detect, evaluate, oracle,
+synth) in a fresh interpreter and asserting torch was not loaded.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("geometry", "model", "export", "service", "stereo_rcnn")
 # package -> project packages it may import
 ALLOWED = {
@@ -28,6 +29,9 @@ ALLOWED = {
     "stereo_rcnn": {"geometry", "model", "export", "service"},
 }
 NO_TORCH = ("geometry", "service")
+# the subcommands that work in an install without torch (stereo_rcnn/cli.py)
+NO_TORCH_COMMANDS = ("stereo_rcnn.cli", "stereo_rcnn.commands.serve", "stereo_rcnn.commands.detect",
+                     "stereo_rcnn.commands.evaluate", "stereo_rcnn.commands.oracle", "stereo_rcnn.commands.synth")
 
 
 def _imports(path: Path) -> set[str]:
@@ -42,7 +46,7 @@ def _imports(path: Path) -> set[str]:
 
 
 def _modules(pkg: str) -> list[Path]:
-    return sorted((ROOT / pkg).rglob("*.py"))
+    return sorted((REPO / pkg).rglob("*.py"))
 
 
 @pytest.mark.parametrize("pkg", PACKAGES)
@@ -52,11 +56,11 @@ def test_static_import_direction(pkg: str) -> None:
         imported = _imports(path)
         project = imported & set(PACKAGES)
         for other in project - {pkg} - ALLOWED[pkg]:
-            bad.append(f"{path.relative_to(ROOT)} imports {other}")
+            bad.append(f"{path.relative_to(REPO)} imports {other}")
         if pkg in NO_TORCH and imported & {"torch", "torchvision", "onnxscript"}:
-            bad.append(f"{path.relative_to(ROOT)} imports torch")
+            bad.append(f"{path.relative_to(REPO)} imports torch")
         if pkg == "geometry" and imported & {"onnxruntime", "fastapi"}:
-            bad.append(f"{path.relative_to(ROOT)} imports a serving dependency")
+            bad.append(f"{path.relative_to(REPO)} imports a serving dependency")
     assert not bad, "\n".join(bad)
 
 
@@ -66,10 +70,12 @@ def test_checker_sees_a_violation(tmp_path: Path) -> None:
     assert {"torch", "model"} <= _imports(bad)
 
 
-@pytest.mark.parametrize("pkg", NO_TORCH)
+@pytest.mark.parametrize("pkg", (*NO_TORCH, "stereo_rcnn"))
 def test_runtime_no_torch(pkg: str) -> None:
-    mods = [".".join(p.relative_to(ROOT).with_suffix("").parts) for p in _modules(pkg)]
+    mods = [".".join(p.relative_to(REPO).with_suffix("").parts) for p in _modules(pkg)]
     mods = [m.removesuffix(".__init__") for m in mods]
+    if pkg == "stereo_rcnn":  # only the subcommands that must work without torch
+        mods = list(NO_TORCH_COMMANDS)
     code = (
         "import importlib, sys\n"
         f"for m in {mods!r}:\n"
@@ -78,5 +84,5 @@ def test_runtime_no_torch(pkg: str) -> None:
         "print(bad)\n"
         "sys.exit(1 if bad else 0)\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr

@@ -4,10 +4,9 @@ For each Car of the labels (truncation <= 0.3, occlusion <= 1, label box >= 25 p
 measurements a perfect network would give are derived from the 3D label:
 
 - left / right boxes: the 8 corners projected with P2 / P3, their extent, clipped to the image;
-- perspective keypoint: the bottom corner nearest to the left camera, if its u lies strictly inside
-  the left box (else none); boundary keypoints: the longest stretch of the object's u-extent not
-  covered by a nearer Car/Van/Truck/Misc whose projected box overlaps the lower half of this one
-  (sampled at 64 u positions);
+- perspective and boundary keypoints: the training targets' own
+  (:func:`geometry.kitti.label_keypoints.view_keypoints` in the left view, from the label boxes),
+  so the oracle measures the geometry on what the network is trained to output;
 - dimensions and alpha from the label.
 
 ``--noise-px`` adds Gaussian noise (sigma in pixels) to the box edges and keypoints; the noisy
@@ -29,8 +28,6 @@ over the cars whose label says they are cut by the border (truncated > 0).
 
 from __future__ import annotations
 
-import argparse
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,96 +36,19 @@ import numpy as np
 from geometry.pipeline.alignment import AlignmentOptions
 from geometry.boxes3d import corners_from_boxes
 from geometry.calib import RectifiedStereo
+from geometry.kitti.label_keypoints import occluder_mask, view_keypoints
 from geometry.kitti.dataset import KittiFolder
 from geometry.detections import Detections
 from geometry.pipeline.estimator import EstimatorOptions
 from geometry.iou3d import iou3d_pairs
 from geometry.kitti.labels import KittiObject, labels_to_arrays
 from geometry.pipeline.objects3d import estimate_objects
+from geometry.projection import project_boxes
 
 BUCKETS_M = ((0.0, 20.0), (20.0, 40.0), (40.0, 80.0))
-OCCLUDER_TYPES = ("Car", "Van", "Truck", "Misc")
 MAX_TRUNCATION = 0.3
 MAX_OCCLUSION = 1
 MIN_HEIGHT_PX = 25.0
-_BOUNDARY_SAMPLES = 64
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="KITTI-layout folder with training/label_2")
-    p.add_argument("--split", default=None, help="ImageSets name or list file (default: every frame)")
-    p.add_argument("--depth-offset", type=float, default=0.0,
-                   help="start the solvers this many metres from the true depth (random sign)")
-    p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian noise (px) on box edges and keypoints")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise and of the offset signs")
-    p.add_argument("--truncation-margins", type=float, nargs=2, metavar=("U", "V"), default=None,
-                   help="estimator truncation margins in pixels (default: EstimatorOptions, 20 10)")
-    p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames of the split")
-    p.add_argument("--surface", choices=("front", "box"), default="front",
-                   help="the alignment's surface model: front (default) or box (the paper's SSD alone)")
-    p.add_argument("--json", default=None, help="write the results as JSON to this path")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def project_boxes(stereo: RectifiedStereo, corners: np.ndarray, image_size: tuple[int, int]
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 8, 3) corners -> left and right (N, 4) boxes, extents of the projections clipped to the image."""
-    w, h = image_size
-    hi = np.array([w - 1, h - 1, w - 1, h - 1], dtype=np.float64)
-    out = []
-    for uv in (stereo.project_left(corners), stereo.project_right(corners)):
-        out.append(np.clip(np.concatenate([uv.min(1), uv.max(1)], axis=1), 0.0, hi))
-    return out[0], out[1]
-
-
-def perspective_keypoints(stereo: RectifiedStereo, corners: np.ndarray, boxes_left: np.ndarray
-                          ) -> tuple[np.ndarray, np.ndarray]:
-    """The nearest bottom corner if it projects strictly inside the left box: u (N,) (NaN = none)
-    and corner (N,) int (-1 = none)."""
-    n = corners.shape[0]
-    cam = -stereo.left_translation
-    dist = np.linalg.norm(corners[:, :4, [0, 2]] - cam[[0, 2]], axis=2)
-    k = np.argmin(dist, axis=1)
-    u = stereo.project_left(corners[np.arange(n), k])[:, 0]
-    inside = (u > boxes_left[:, 0]) & (u < boxes_left[:, 2])
-    return np.where(inside, u, np.nan), np.where(inside, k, -1)
-
-
-def boundary_keypoints(boxes_left: np.ndarray, range_m: np.ndarray, occluder_boxes: np.ndarray,
-                       occluder_range_m: np.ndarray) -> np.ndarray:
-    """(N, 2) u of the left and right end of the longest visible stretch of each box.
-
-    boxes_left: (N, 4); range_m: (N,) distance of each object; occluder_boxes: (M, 4) projected
-    boxes of the possible occluders, occluder_range_m: (M,). An occluder hides a sample u of a box
-    when it is nearer, covers u, and overlaps the box's lower half vertically.
-    """
-    n = boxes_left.shape[0]
-    t = (np.arange(_BOUNDARY_SAMPLES) + 0.5) / _BOUNDARY_SAMPLES
-    us = boxes_left[:, 0:1] + t[None, :] * (boxes_left[:, 2:3] - boxes_left[:, 0:1])  # (N, S)
-    if occluder_boxes.shape[0]:
-        mid = 0.5 * (boxes_left[:, 1] + boxes_left[:, 3])
-        nearer = occluder_range_m[None, :] < range_m[:, None] - 1e-6
-        v_overlap = (occluder_boxes[None, :, 1] < boxes_left[:, None, 3]) & (occluder_boxes[None, :, 3] > mid[:, None])
-        covers = ((us[:, :, None] >= occluder_boxes[None, None, :, 0])
-                  & (us[:, :, None] <= occluder_boxes[None, None, :, 2]))  # (N, S, M)
-        hidden = np.any(covers & (nearer & v_overlap)[:, None, :], axis=2)
-    else:
-        hidden = np.zeros_like(us, dtype=bool)
-    visible = ~hidden
-    # Longest run of visible samples: a loop over the 64 sample positions, vectorised over objects.
-    run = np.zeros(n, dtype=np.int64)
-    best_len = np.zeros(n, dtype=np.int64)
-    best_end = np.zeros(n, dtype=np.int64)
-    for s in range(_BOUNDARY_SAMPLES):
-        run = np.where(visible[:, s], run + 1, 0)
-        longer = run > best_len
-        best_len = np.where(longer, run, best_len)
-        best_end = np.where(longer, s, best_end)
-    step = (boxes_left[:, 2] - boxes_left[:, 0]) / _BOUNDARY_SAMPLES
-    start = best_end - best_len + 1
-    lo = np.where(start == 0, boxes_left[:, 0], boxes_left[:, 0] + start * step)
-    hi = np.where(best_end == _BOUNDARY_SAMPLES - 1, boxes_left[:, 2], boxes_left[:, 0] + (best_end + 1) * step)
-    return np.where(best_len[:, None] > 0, np.stack([lo, hi], axis=1), boxes_left[:, [0, 2]])
 
 
 def truth_measurements(arr: dict[str, np.ndarray], sel: np.ndarray, stereo: RectifiedStereo,
@@ -138,14 +58,12 @@ def truth_measurements(arr: dict[str, np.ndarray], sel: np.ndarray, stereo: Rect
     arr: ``labels_to_arrays`` of all the frame's labels (the others can occlude the selected ones);
     sel: (N,) row indices. Scores are 1, labels 1, dimensions and alpha those of the labels.
     """
-    occ = np.isin(arr["type"], OCCLUDER_TYPES)
-    corners_all = corners_from_boxes(arr["location"], arr["dimensions"], arr["rotation_y"])
-    bl_all, br_all = project_boxes(stereo, corners_all, image_size)
-    range_all = np.hypot(arr["location"][:, 0], arr["location"][:, 2])
-    bl, br = bl_all[sel], br_all[sel]
-    kp_u, kp_c = perspective_keypoints(stereo, corners_all[sel], bl)
-    occ_idx = np.flatnonzero(occ)
-    bnd = boundary_keypoints(bl, range_all[sel], bl_all[occ_idx], range_all[occ_idx])
+    corners = corners_from_boxes(arr["location"], arr["dimensions"], arr["rotation_y"])
+    bl, br = project_boxes(stereo, corners[sel], image_size)
+    occ = occluder_mask(arr["type"], corners, stereo)
+    kp_c, kp_u, bnd = view_keypoints(stereo.P2, corners[sel], arr["location"][sel], arr["bbox"][sel],
+                                     arr["bbox"][occ], arr["location"][occ], int(image_size[0]))
+    kp_u = np.where(kp_c >= 0, kp_u, np.nan)  # Detections spell "no keypoint" NaN
     n = sel.size
     return Detections(scores=np.ones(n), labels=np.ones(n, dtype=np.int64), boxes_left=bl, boxes_right=br,
                       dimensions=arr["dimensions"][sel], alpha=arr["alpha"][sel], keypoint_u=kp_u,
@@ -272,23 +190,12 @@ def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
-def run(args: argparse.Namespace) -> int:
-    options = EstimatorOptions()
-    if args.truncation_margins is not None:
-        u, v = args.truncation_margins
-        if u < 0 or v < 0:
-            raise ValueError("--truncation-margins must be >= 0")
-        options = EstimatorOptions(truncation_margin_u_px=u, truncation_margin_v_px=v)
-    result = run_oracle(args.data, args.split, args.depth_offset, args.noise_px, args.seed, args.max_frames,
-                        progress=not args.no_progress, alignment_options=AlignmentOptions(surface=args.surface),
-                        estimator_options=options)
-    print(f"oracle: {result['objects']} cars, depth offset {args.depth_offset} m, noise {args.noise_px} px")
-    print(f"{'range m':>9} {'n':>5} {'coarse|dz|':>10} {'aligned|dz|':>11} {'rect|dz|':>9} {'disp px':>8} {'IoU3d':>6}")
+def format_table(result: dict) -> str:
+    """The summary of :func:`run_oracle` as a table: one row per depth bucket and one over all objects."""
+    rows = [f"{'range m':>9} {'n':>5} {'coarse|dz|':>10} {'aligned|dz|':>11} {'rect|dz|':>9} {'disp px':>8} {'IoU3d':>6}"]
     for b in [*result["buckets"], {**result["overall"], "range_m": ["all", ""]}]:
         lo, hi = b["range_m"]
-        print(f"{f'{lo}-{hi}':>9} {b['n']:>5} {_fmt(b['coarse_abs_dz_median'], '10.3f')} "
-              f"{_fmt(b['aligned_abs_dz_median'], '11.3f')} {_fmt(b['rectified_abs_dz_median'], '9.3f')} "
-              f"{_fmt(b['disparity_err_px_median'], '8.3f')} {_fmt(b['rectified_iou3d_mean'], '6.3f')}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
-    return 0
+        rows.append(f"{f'{lo}-{hi}':>9} {b['n']:>5} {_fmt(b['coarse_abs_dz_median'], '10.3f')} "
+                    f"{_fmt(b['aligned_abs_dz_median'], '11.3f')} {_fmt(b['rectified_abs_dz_median'], '9.3f')} "
+                    f"{_fmt(b['disparity_err_px_median'], '8.3f')} {_fmt(b['rectified_iou3d_mean'], '6.3f')}")
+    return "".join(row + "\n" for row in rows)

@@ -24,6 +24,22 @@ class DatasetError(GeometryError):
     """A dataset folder is missing a part or names a frame that is not there."""
 
 
+def png_size(path: str | Path) -> tuple[int, int]:
+    """(W, H) of an image file, from the PNG header (no decoding); other formats are decoded."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(24)
+    except OSError as exc:
+        raise DatasetError(f"cannot read image {path}: {exc}") from None
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetError(f"cannot decode image {path}")
+    return int(img.shape[1]), int(img.shape[0])
+
+
 class KittiFolder:
     def __init__(self, root: str | Path, subset: str = "training") -> None:
         self.root = Path(root)
@@ -73,6 +89,19 @@ class KittiFolder:
         if not path.is_file():
             raise DatasetError(f"missing file {path}")
         return path
+
+
+def select_frames(folder: KittiFolder, split: str | Path | None, limit: int | None = None) -> list[str]:
+    """The frames a command runs on: ``split`` of ``folder`` (:meth:`KittiFolder.split_ids`), the first
+    ``limit`` of them. :class:`DatasetError` for a ``limit`` below 1 or a selection without frames."""
+    frame_ids = folder.split_ids(split)
+    if limit is not None:
+        if limit < 1:
+            raise DatasetError(f"--limit must be >= 1, got {limit}")
+        frame_ids = frame_ids[:limit]
+    if not frame_ids:
+        raise DatasetError(f"split {split!r} of {folder.root} has no frames")
+    return frame_ids
 
 
 def read_rgb(path: str | Path) -> np.ndarray:

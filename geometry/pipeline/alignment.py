@@ -24,7 +24,7 @@ import numpy as np
 
 from geometry.calib import RectifiedStereo
 from geometry.boxes3d import matrix_from_ry
-from geometry.pipeline.estimator import camera_offsets
+from geometry.pipeline.cameras import camera_offsets
 from geometry.errors import ShapeError
 from geometry.shapes import check_shape
 from geometry.pipeline.surface_alignment import FrontSurfaceOptions, front_surface_depth, grey_margin, grey_of

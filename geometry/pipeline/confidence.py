@@ -11,7 +11,7 @@ knows which 3D boxes to trust is worth as much as better boxes.
 score, depth, how far the dense alignment moved the coarse box and how well its pixels matched,
 whether the keypoint and the width/length fit took part, how well the final box reprojects onto
 the boxes it was solved from, how much of it a nearer detection covers, ...). It is fitted per model on labelled frames
-(``stereo-rcnn fit-confidence``, in :mod:`stereo_rcnn.commands.fit_confidence`) and travels in the model's ONNX
+(``stereo-rcnn fit-confidence``; the fitting half is :mod:`geometry.eval.confidence_fit`) and travels in the model's ONNX
 metadata (``stereo_rcnn.confidence_3d``): its weights describe one network's errors, not a
 constant of the geometry.
 """
@@ -26,13 +26,11 @@ import numpy as np
 
 from geometry.boxes3d import wrap_angle
 from geometry.calib import RectifiedStereo
-from geometry.detections import Detections
-from geometry.eval.diagnose import match_to_labels
+from geometry.detections import Detections, metadata_key
 from geometry.errors import ShapeError
-from geometry.iou3d import iou2d_matrix, iou3d_pairs
-from geometry.kitti.labels import KittiObject, labels_to_arrays
-from geometry.eval.oracle import project_boxes
+from geometry.iou3d import iou2d_matrix
 from geometry.pipeline.objects3d import Objects3D, geometry_boxes
+from geometry.projection import project_boxes
 
 # name -> what it measures; the order is the order of the weights
 FEATURES: tuple[str, ...] = (
@@ -57,11 +55,7 @@ FEATURES: tuple[str, ...] = (
 # a detection this much nearer (box disparity ratio) and this confident counts as a possible occluder
 _NEARER_RATIO = 1.05
 _OCCLUDER_MIN_SCORE = 0.3
-META_KEY = "stereo_rcnn.confidence_3d"
-# the regularisers of the fit: the 17 linear weights barely need one (it keeps separable data
-# finite); the 153 of a model with interactions are chosen among 0.01 / 1 / 10 (docs/GEOMETRY.md 1e)
-LINEAR_L2 = 1e-2
-INTERACTIONS_L2 = 1.0
+META_KEY = metadata_key("confidence_3d")
 
 
 def design_matrix(features: np.ndarray, interactions: bool) -> np.ndarray:
@@ -183,7 +177,7 @@ class ConfidenceModel:
 
     def probability(self, features: np.ndarray) -> np.ndarray:
         """(N,) the confidence of (N, len(FEATURES)) rows of :func:`confidence_features`."""
-        return _sigmoid(design_matrix(features, self.interactions) @ np.asarray(self.weights, np.float64))
+        return sigmoid(design_matrix(features, self.interactions) @ np.asarray(self.weights, np.float64))
 
     def to_json(self) -> str:
         return json.dumps({"features": list(FEATURES), "interactions": self.interactions,
@@ -216,54 +210,5 @@ class ConfidenceModel:
                    interactions)
 
 
-def _sigmoid(x: np.ndarray) -> np.ndarray:
+def sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))  # overflow-free logistic
-
-
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = LINEAR_L2, max_iterations: int = 100) -> np.ndarray:
-    """Weights of an L2-regularised logistic regression of ``y`` (N,) in [0, 1] on ``x`` (N, F) by
-    Newton's method (the regulariser keeps separable data finite; the bias column is penalised
-    like the rest, which at this size changes nothing)."""
-    x = np.asarray(x, np.float64)
-    y = np.asarray(y, np.float64)
-    if x.ndim != 2 or y.shape != (x.shape[0],):
-        raise ShapeError(f"fit_logistic needs x (N, F) and y (N,), got {x.shape} and {y.shape}")
-    if x.shape[0] == 0:
-        raise ValueError("fit_logistic: no samples")
-    w = np.zeros(x.shape[1])
-    eye = l2 * np.eye(x.shape[1])
-    for _ in range(max_iterations):
-        p = _sigmoid(x @ w)
-        grad = x.T @ (p - y) + l2 * w
-        hess = (x * (p * (1 - p))[:, None]).T @ x + eye
-        step = np.linalg.solve(hess, grad)
-        w -= step
-        if np.max(np.abs(step)) < 1e-9:
-            break
-    return w
-
-
-def matched_iou3d(dets: Detections, objs: Objects3D, labels: list[KittiObject], class_names: tuple[str, ...]) -> np.ndarray:
-    """(N,) 3D IoU of each reported row's box with the label it matches, 0 for the others.
-
-    Matching as ``stereo-rcnn diagnose`` does (:func:`geometry.eval.diagnose.match_to_labels`: greedy
-    by score, left-box IoU >= 0.5), per class among the labels of that type.
-    """
-    n = len(dets)
-    iou = np.zeros(n)
-    if n == 0 or not labels:
-        return iou
-    arr = labels_to_arrays(labels)
-    names = np.array([class_names[int(k) - 1] for k in dets.labels])
-    for name in np.unique(names):
-        rows = np.flatnonzero(names == name)
-        gt = np.flatnonzero(arr["type"] == name)
-        if not gt.size:
-            continue
-        match = match_to_labels(dets.boxes_left[rows], dets.scores[rows], arr["bbox"][gt])
-        ok = (match >= 0) & objs.valid[rows]
-        r, g = rows[ok], gt[match[ok]]
-        if r.size:
-            iou[r] = iou3d_pairs(np.c_[objs.location[r], objs.dimensions[r], objs.rotation_y[r]],
-                                 np.c_[arr["location"][g], arr["dimensions"][g], arr["rotation_y"][g]])
-    return iou

@@ -32,7 +32,7 @@ import numpy as np
 
 from geometry.boxes3d import CORNER_SIGNS
 from geometry.calib import RectifiedStereo
-from geometry.pipeline.estimator import camera_offsets
+from geometry.pipeline.cameras import camera_offsets
 from geometry.shapes import check_shape
 
 # bottom corners 0-3 in the object frame are (l/2 * SX, 0, w/2 * SZ)

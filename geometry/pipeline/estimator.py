@@ -20,11 +20,12 @@ slot  measurement            model
 ====  =====================  ===============================================
 
 Residuals are (N, 8), the analytic Jacobian (N, 8, 4), one batched solve per LM iteration; a
-mask switches off dropped slots.
+mask switches off dropped slots (:mod:`geometry.pipeline.box_solver`).
 
 Both cameras are modelled with their full projection matrices: P2 = K [I | t2] is not a pure
 intrinsic matrix in KITTI, so the normalised projection of a point X is
-``(X + o) / (Z + o_z)`` with each camera's own offset ``o`` (see :func:`camera_offsets`).
+``(X + o) / (Z + o_z)`` with each camera's own offset ``o``
+(:func:`geometry.pipeline.cameras.camera_offsets`).
 
 Correspondences (which box corner each edge measures) come from the perspective keypoint when
 there is one (corner ``k`` lies inside the box, so the leftmost/rightmost corners are its
@@ -57,20 +58,18 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from geometry.boxes3d import CORNER_SIGNS, alpha_from_ry, corners_from_boxes, wrap_angle
+from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
 from geometry.calib import RectifiedStereo
+from geometry.pipeline.box_solver import (NUM_MEASUREMENTS, local_corners, near_ties, residuals_and_jacobian, solve,
+                                          take_rows)
+from geometry.pipeline.cameras import NormalisedCamera, camera_offsets
 from geometry.shapes import check_shape
-
-NUM_MEASUREMENTS = 7
-SLOT_NAMES = ("u_l", "v_t", "u_r", "v_b", "u_l_right", "u_r_right", "u_p", "alpha")  # residual slots
 
 STATUS_OK = "ok"
 STATUS_NOT_CONVERGED = "not_converged"
 STATUS_INVALID = "invalid_input"
 KEYPOINT_CONFLICT = "keypoint contradicts the boxes: solved without it"
 KEYPOINT_GATED = "keypoint score below the gate: solved without it"
-
-_SX, _SY, _SZ = CORNER_SIGNS.T
 
 
 @dataclass(frozen=True)
@@ -146,280 +145,6 @@ class BoxEstimate:
         """The rows ``rows`` (an index array or a boolean mask) of every field."""
         return BoxEstimate(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[rows]
                               for f in fields(self)})
-
-
-@dataclass(frozen=True)
-class _Camera:
-    """One rectified camera as seen by the estimator: normalisation and its offset in ``rect``."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    offset: np.ndarray  # (3,): normalised projection is (X + ox, Y + oy) / (Z + oz)
-
-
-def camera_offsets(stereo: RectifiedStereo) -> tuple[_Camera, _Camera]:
-    """The left and right cameras of ``stereo`` with their ``rect``-frame offsets.
-
-    For P = [[fx, 0, cx, t0], [0, fy, cy, t1], [0, 0, 1, t2]], the pixel of X is
-    ``u = (fx X + cx Z + t0) / (Z + t2)``, so ``(u - cx) / fx = (X + (t0 - cx t2) / fx) / (Z + t2)``.
-    """
-    cams = []
-    for P in (stereo.P2, stereo.P3):
-        fx, fy, cx, cy = P[0, 0], P[1, 1], P[0, 2], P[1, 2]
-        t = P[:, 3]
-        cams.append(_Camera(float(fx), float(fy), float(cx), float(cy),
-                            np.array([(t[0] - cx * t[2]) / fx, (t[1] - cy * t[2]) / fy, t[2]])))
-    return cams[0], cams[1]
-
-
-def _local_corners(hwl: np.ndarray) -> np.ndarray:
-    """(N, 3) h w l -> (N, 8, 3) corner offsets in the object frame (before yaw)."""
-    h, w, l = hwl[:, 0:1], hwl[:, 1:2], hwl[:, 2:3]
-    return np.stack([l / 2 * _SX, h * _SY, w / 2 * _SZ], axis=-1)
-
-
-def _pose_corners(state: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """State (N, 4) and local corners (N, 8, 3) -> corners (N, 8, 3) in rect and d(corner)/d(theta)."""
-    c = np.cos(state[:, 3:4])
-    s = np.sin(state[:, 3:4])
-    a, b, d = local[..., 0], local[..., 1], local[..., 2]
-    xyz = np.stack([state[:, 0:1] + c * a + s * d,
-                    state[:, 1:2] + b,
-                    state[:, 2:3] - s * a + c * d], axis=-1)
-    dxyz_dtheta = np.stack([-s * a + c * d, np.zeros_like(a), -c * a - s * d], axis=-1)
-    return xyz, dxyz_dtheta
-
-
-def _project_norm(xyz: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """(..., 3) rect points -> (..., 2) normalised image coordinates of one camera."""
-    zc = xyz[..., 2] + offset[2]
-    return np.stack([(xyz[..., 0] + offset[0]) / zc, (xyz[..., 1] + offset[1]) / zc], axis=-1)
-
-
-def _extreme_corners(state: np.ndarray, local: np.ndarray, left: _Camera, right: _Camera) -> np.ndarray:
-    """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes).
-
-    The arithmetic of :func:`_pose_corners` and :func:`_project_norm` (the same values), without the
-    stacked arrays and the derivative: it runs at every evaluation of the exact extent model."""
-    c = np.cos(state[:, 3:4])
-    s = np.sin(state[:, 3:4])
-    a, d = local[..., 0], local[..., 2]
-    x = state[:, 0:1] + c * a + s * d
-    z = state[:, 2:3] - s * a + c * d
-    z_l = z + left.offset[2]
-    u_l = (x + left.offset[0]) / z_l
-    v_l = (state[:, 1:2] + local[..., 1] + left.offset[1]) / z_l
-    u_r = (x + right.offset[0]) / (z + right.offset[2])
-    out = np.empty((state.shape[0], 6), dtype=np.int64)
-    out[:, 0] = np.argmin(u_l, 1)
-    out[:, 1] = 4 + np.argmin(v_l[:, 4:], 1)
-    out[:, 2] = np.argmax(u_l, 1)
-    out[:, 3] = np.argmax(v_l[:, :4], 1)
-    out[:, 4] = np.argmin(u_r, 1)
-    out[:, 5] = np.argmax(u_r, 1)
-    return out
-
-
-_EYE4 = np.eye(4)
-_IS_RIGHT = np.array([False, False, False, False, True, True, False])
-_IS_V = np.array([False, True, False, True, False, False, False])
-_V_F = _IS_V.astype(np.float64)
-_U_F = 1.0 - _V_F
-
-
-def _residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.ndarray, dynamic: bool,
-                            meas: np.ndarray, used: np.ndarray, use_alpha: np.ndarray, alpha: np.ndarray,
-                            left: _Camera, right: _Camera, alpha_weight: float
-                            ) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals (N, 8) and Jacobian (N, 8, 4) w.r.t. (x, y, z, theta); unused slots are zero.
-
-    Slots 0-6 are the measurements (normalised coordinates), slot 7 the viewpoint residual.
-    corner_idx: (N, 7) corner per slot; with ``dynamic`` slots 0-5 use the extreme corners of the
-    box posed at ``state`` instead (the exact "box = extent of the projected corners" model).
-    meas: (N, 7) normalised measurements.
-    """
-    if dynamic:
-        corner_idx = corner_idx.copy()
-        corner_idx[:, :6] = _extreme_corners(state, local, left, right)
-    sel = local[np.arange(local.shape[0])[:, None], corner_idx]  # (N, 7, 3) object-frame corners
-    return _residuals_at(state, sel, meas, _slot_mask(used, use_alpha), alpha, _slot_offsets(left, right),
-                         alpha_weight)
-
-
-def _slot_mask(used: np.ndarray, use_alpha: np.ndarray) -> np.ndarray:
-    """(N, 8) float: 1 for the residual slots that take part."""
-    mask = np.empty((used.shape[0], NUM_MEASUREMENTS + 1))
-    mask[:, :7] = used
-    mask[:, 7] = use_alpha
-    return mask
-
-
-def _slot_offsets(left: _Camera, right: _Camera) -> np.ndarray:
-    """(7, 3): the camera offset of each measurement slot."""
-    return np.where(_IS_RIGHT[:, None], right.offset[None, :], left.offset[None, :])
-
-
-def _residuals_at(state: np.ndarray, sel: np.ndarray, meas: np.ndarray, mask: np.ndarray, alpha: np.ndarray,
-                  offs: np.ndarray, alpha_weight: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_residuals_and_jacobian` with the slots' object-frame corners ``sel`` (N, 7, 3), the
-    slot mask (N, 8) and offsets (7, 3) given (fixed during a solve with fixed correspondences)."""
-    n = state.shape[0]
-    a, b, d = sel[..., 0], sel[..., 1], sel[..., 2]
-    c = np.cos(state[:, 3:4])
-    s = np.sin(state[:, 3:4])
-    # X = x + c a + s d, Z = z - s a + c d, so dX/dtheta = Z - z and dZ/dtheta = -(X - x).
-    x_rel = a * c + d * s
-    z_rel = d * c - a * s
-    dx_dtheta, dz_dtheta = z_rel, -x_rel
-    inv_z = 1.0 / (state[:, 2:3] + z_rel + offs[:, 2])
-    # u slots: (x + X_rel + o_x) / Z, v slots: (y + b + o_y) / Z, each slot computing only its own
-    num = np.where(_IS_V, state[:, 1:2] + b, state[:, 0:1] + x_rel)
-    pred = (num + np.where(_IS_V, offs[:, 1], offs[:, 0])) * inv_z
-    jac = np.empty((n, NUM_MEASUREMENTS + 1, 4))
-    # du/dx = 1/Z, du/dz = -u/Z, du/dtheta = (dX - u dZ)/Z; dv/dy = 1/Z, dv/dz = -v/Z, dv/dtheta = -v dZ/Z
-    jac[:, :7, 0] = inv_z * _U_F
-    jac[:, :7, 1] = inv_z * _V_F
-    jac[:, :7, 2] = -pred * inv_z
-    jac[:, :7, 3] = (dx_dtheta * _U_F - pred * dz_dtheta) * inv_z
-    res = np.empty((n, NUM_MEASUREMENTS + 1))
-    res[:, :7] = pred - meas
-    # Slot 7: the viewpoint residual alpha_pred - alpha, wrapped to [-pi, pi).
-    x, z = state[:, 0], state[:, 2]
-    r2 = x * x + z * z
-    res[:, 7] = alpha_weight * wrap_angle(state[:, 3] - np.arctan2(x, z) - alpha)
-    jac[:, 7, 0] = -alpha_weight * z / r2
-    jac[:, 7, 1] = 0.0
-    jac[:, 7, 2] = alpha_weight * x / r2
-    jac[:, 7, 3] = alpha_weight
-    return res * mask, jac * mask[..., None]
-
-
-def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray, corner_idx: np.ndarray,
-                         dynamic: bool, args: tuple, options: EstimatorOptions
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Batched LM. state (N, 4); active (N,) bool rows to solve; free (4,) bool state components.
-
-    Returns the new state, converged (N,) bool and the iterations (N,) int spent.
-    """
-    n = state.shape[0]
-    local, left = args[0], args[5]
-    rest = args[1:]
-    state = state.copy()
-    lam = np.full(n, 1e-5)  # near Gauss-Newton: the start is usually in the quadratic basin
-    converged = np.zeros(n, dtype=bool)
-    iters = np.zeros(n, dtype=np.int64)
-    fixed_diag = np.diag((~free).astype(np.float64))  # pins fixed components: their step is 0
-    # the slot mask and offsets are the same at every evaluation, and with fixed correspondences
-    # (not ``dynamic``) so are the slots' corners
-    meas, used, use_alpha, alpha, _, right, weight = rest
-    mask, offs = _slot_mask(used, use_alpha), _slot_offsets(left, right)
-    rows = np.arange(n)[:, None]
-    if dynamic:
-        idx = corner_idx.copy()
-
-        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            idx[:, :6] = _extreme_corners(x, local, left, right)
-            return _residuals_at(x, local[rows, idx], meas, mask, alpha, offs, weight)
-    else:
-        sel = local[rows, corner_idx]
-
-        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return _residuals_at(x, sel, meas, mask, alpha, offs, weight)
-    res, jac = model(state)
-    cost = np.einsum("ni,ni->n", res, res)
-    running = active.copy()
-    all_free = bool(free.all())
-    for _ in range(options.max_iterations):
-        if not running.any():
-            break
-        jac_f = jac if all_free else jac * free
-        jac_t_f = jac_f.transpose(0, 2, 1)
-        jtj = jac_t_f @ jac_f
-        jtr = (jac_t_f @ res[..., None])[..., 0]
-        diag = np.einsum("nkk->nk", jtj)
-        damp = lam[:, None] * np.maximum(diag, 1e-12)
-        a = jtj + damp[:, :, None] * _EYE4 + fixed_diag
-        step = -np.linalg.solve(a, jtr[..., None])[..., 0]
-        step = np.where(running[:, None], step, 0.0)
-        trial = state + step
-        trial[:, 3] = wrap_angle(trial[:, 3])
-        res_t, jac_t = model(trial)
-        cost_t = np.einsum("ni,ni->n", res_t, res_t)
-        better = running & np.isfinite(cost_t) & (cost_t <= cost) & (trial[:, 2] + left.offset[2] > 0.1)
-        state = np.where(better[:, None], trial, state)
-        res = np.where(better[:, None], res_t, res)
-        jac = np.where(better[:, None, None], jac_t, jac)
-        small = np.max(np.abs(step), axis=1) < options.step_tolerance
-        flat = better & (cost - cost_t <= options.cost_rtol * cost)
-        converged |= running & (small | flat | (better & (cost_t < 1e-30)))
-        lam = np.where(better, lam * 0.1, lam * 10.0)
-        # A damping this large means no descent direction is left: the cost is at its minimum.
-        converged |= running & (lam > 1e10)
-        iters += running
-        cost = np.where(better, cost_t, cost)
-        running &= ~converged
-    return state, converged, iters
-
-
-def _near_ties(state: np.ndarray, local: np.ndarray, left: _Camera, right: _Camera, tol: float) -> np.ndarray:
-    """(N,) bool: some box edge of the posed box has a runner-up corner within ``tol`` (normalised).
-
-    Only bottom corners are compared for u (a top corner has its bottom corner's u) and only the
-    corners of the edge's own level for v.
-    """
-    xyz, _ = _pose_corners(state, local)
-    gaps = []
-    for uv, axis, sl in ((_project_norm(xyz, left.offset), 0, slice(0, 4)),
-                         (_project_norm(xyz, right.offset), 0, slice(0, 4)),
-                         (_project_norm(xyz, left.offset), 1, slice(0, 4)),
-                         (_project_norm(xyz, left.offset), 1, slice(4, 8))):
-        vals = np.sort(uv[:, sl, axis], axis=1)
-        gaps.append(np.minimum(vals[:, 1] - vals[:, 0], vals[:, -1] - vals[:, -2]))
-    return np.min(np.stack(gaps, axis=1), axis=1) < tol
-
-
-def _take_args(args: tuple, rows: np.ndarray) -> tuple:
-    local, meas, used, use_alpha, alpha, left, right, weight = args
-    return (local[rows], meas[rows], used[rows], use_alpha[rows], alpha[rows], left, right, weight)
-
-
-def _solve(state: np.ndarray, active: np.ndarray, has_kp: np.ndarray, kp_corner: np.ndarray,
-           free: np.ndarray, args: tuple, options: EstimatorOptions
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One start: correspondences from the keypoint or the posed box, LM, then polish passes.
-
-    Returns state (N, 4), converged (N,), iterations (N,), final cost (N,), corners (N, 7).
-    """
-    local, left, right = args[0], args[5], args[6]
-    n = state.shape[0]
-    corner_idx = np.zeros((n, NUM_MEASUREMENTS), dtype=np.int64)
-    corner_idx[:, :6] = _extreme_corners(state, local, left, right)
-    # Corner k inside the box: its neighbours are the extremes, k+1 on the left and k-1 on the
-    # right in both images (corners 0-3 run clockwise seen from above), and k is the lowest.
-    k = kp_corner
-    for slot, corner in ((0, (k + 1) % 4), (4, (k + 1) % 4), (2, (k + 3) % 4), (5, (k + 3) % 4), (3, k)):
-        corner_idx[:, slot] = np.where(has_kp, corner, corner_idx[:, slot])
-    corner_idx[:, 6] = k
-    used = args[2]
-    # Pass 0 keeps these correspondences; later passes polish with the exact extent model
-    # (correspondences re-read from the box at every evaluation), where they turned out wrong.
-    state, converged, total_iters = _levenberg_marquardt(state, active, free, corner_idx, False, args, options)
-    for _pass in range(options.correspondence_passes):
-        new_idx = corner_idx.copy()
-        new_idx[:, :6] = _extreme_corners(state, local, left, right)
-        changed = np.any((new_idx != corner_idx) & used, axis=1) & active
-        if not changed.any():
-            break
-        state, conv, iters = _levenberg_marquardt(state, changed, free, new_idx, True, args, options)
-        corner_idx = np.where(changed[:, None], new_idx, corner_idx)
-        converged = np.where(changed, conv, converged)
-        total_iters += iters
-    corner_idx[:, :6] = _extreme_corners(state, local, left, right)
-    res, _ = _residuals_and_jacobian(state, local, corner_idx, False, *args[1:])
-    cost = np.einsum("ni,ni->n", res, res)
-    return state, converged, total_iters, np.where(active, cost, np.inf), corner_idx
 
 
 def _as_float(arr: np.ndarray, spec: tuple, name: str) -> np.ndarray:
@@ -519,21 +244,74 @@ def _estimate(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.nd
     width, height = float(image_size[0]), float(image_size[1])
     left, right = camera_offsets(stereo)
     opt = options
+    used, disparity_px = _edges_and_disparity(bl, br, width, height, left, right, opt)
+    if z_fixed is not None:
+        z_fixed = _as_float(z_fixed, (n,), "z_fixed")
+    reason = _invalid_reasons(bl, br, hwl, alpha, disparity_px, z_fixed, opt)
+    valid = reason == ""
 
-    # --- validity ------------------------------------------------------------------------------
-    reason = np.full(n, "", dtype=object)
+    def safe(arr: np.ndarray, fill) -> np.ndarray:
+        """Harmless finite values in invalid rows, so that the batch can run on all rows."""
+        return np.where(valid.reshape(-1, *([1] * (arr.ndim - 1))), arr, fill)
 
-    def flag(mask: np.ndarray, why: str) -> None:
-        reason[mask & (reason == "")] = why
+    bl = safe(bl, np.array([0.0, 0.0, 10.0, 10.0]))
+    br = safe(br, np.array([0.0, 0.0, 9.0, 10.0]))
+    hwl = safe(hwl, 1.0)
+    alpha = safe(alpha, 0.0)
+    disparity_px = safe(disparity_px, 1.0)
+    used = safe(used, True)
+    has_kp, meas = _measurements(bl, br, kp_u, kp_c, left, right, opt)
+    n_geometric = used[:, :6].sum(1) + has_kp
+    _flag(reason, valid & (n_geometric + (z_fixed is not None) < 3), "fewer than 3 usable measurements")
+    valid = reason == ""
 
-    flag(~np.all(np.isfinite(bl), 1) | ~np.all(np.isfinite(br), 1), "non-finite box")
-    flag(~np.all(np.isfinite(hwl), 1) | ~np.isfinite(alpha), "non-finite dimensions or alpha")
-    flag((bl[:, 2] <= bl[:, 0]) | (bl[:, 3] <= bl[:, 1]), "empty left box")
-    flag((br[:, 2] <= br[:, 0]) | (br[:, 3] <= br[:, 1]), "empty right box")
-    flag(np.any(hwl <= 0, axis=1), "non-positive dimensions")
-    # --- truncation: edges near the border are not measurements ---------------------------------
+    local = local_corners(hwl)
+    state0 = _initial_state(bl, hwl, alpha, disparity_px, meas, valid, left, right, opt,
+                            z_init=z_init, z_fixed=z_fixed, state_init=state_init)
+    # The viewpoint residual where the geometry leaves theta unobservable: no keypoint (fewer than
+    # two faces seen, or truncated), or no more measurements than unknowns.
+    n_unknowns = 3 if z_fixed is not None else 4
+    use_alpha = ~has_kp | (used[:, :6].sum(1) + has_kp <= n_unknowns)
+    used[:, 6] = has_kp
+    free = np.array([True, True, z_fixed is None, True])
+    args = (local, meas, used, use_alpha, alpha, left, right, opt.alpha_weight)
+    retry_rows = np.flatnonzero(valid & ~has_kp) if state_init is None else np.zeros(0, dtype=np.int64)
+    state, converged, total_iters, corner_idx = _solve_with_tie_retries(
+        state0, valid, has_kp, np.clip(kp_c, 0, 3), free, args, retry_rows, opt)
+
+    res, _ = residuals_and_jacobian(state, local, corner_idx, True, *args[1:])
+    geo = np.concatenate([used, np.zeros((n, 1), bool)], axis=1)
+    rms_px = np.sqrt(np.sum((res * left.fx) ** 2 * geo, 1) / np.maximum(geo.sum(1), 1))
+    box = geo.copy()
+    box[:, 6] = False
+    box_rms_px = np.sqrt(np.sum((res * left.fx) ** 2 * box, 1) / np.maximum(box.sum(1), 1))
+    finite = np.all(np.isfinite(state), axis=1) & (state[:, 2] > 0)
+    status = np.where(valid, np.where(converged & finite, STATUS_OK, STATUS_NOT_CONVERGED), STATUS_INVALID)
+    reason = np.where((status == STATUS_NOT_CONVERGED) & (reason == ""), "iteration limit or bad geometry", reason)
+    state = np.where(valid[:, None], state, np.nan)
+    location = state[:, :3]
+    ry = wrap_angle(state[:, 3])
+    corners = corners_from_boxes(np.nan_to_num(location), hwl, np.nan_to_num(ry))
+    corners = np.where(valid[:, None, None], corners, np.nan)
+    return BoxEstimate(location=location, rotation_y=ry, alpha=alpha_from_ry(ry, location[:, 0], location[:, 2]),
+                       corners=corners, status=status.astype(str), reason=reason.astype(str), used=used,
+                       use_alpha=use_alpha,
+                       has_keypoint=has_kp, rms_px=np.where(valid, rms_px, np.nan), iterations=total_iters,
+                       box_rms_px=np.where(valid, box_rms_px, np.nan))
+
+
+def _flag(reason: np.ndarray, mask: np.ndarray, why: str) -> None:
+    """Give the rows ``mask`` the reason ``why``, where they have none yet (the first reason wins)."""
+    reason[mask & (reason == "")] = why
+
+
+def _edges_and_disparity(bl: np.ndarray, br: np.ndarray, width: float, height: float, left: NormalisedCamera,
+                         right: NormalisedCamera, opt: EstimatorOptions) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 7) bool, the box slots 0-5 that are measurements (edges near the border of the
+    ``width`` x ``height`` images are not; slot 6 is set later), and (N,) the box disparity in
+    pixels, from an edge seen in both images."""
     mu, mv = opt.truncation_margin_u_px, opt.truncation_margin_v_px
-    used = np.ones((n, NUM_MEASUREMENTS), dtype=bool)
+    used = np.ones((bl.shape[0], NUM_MEASUREMENTS), dtype=bool)
     used[:, 0] = bl[:, 0] > mu
     used[:, 1] = bl[:, 1] > mv
     used[:, 2] = bl[:, 2] < width - 1 - mu
@@ -546,38 +324,44 @@ def _estimate(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.nd
     pair_ok = used[:, [0, 2]] & used[:, [4, 5]]
     d_centre = (bl[:, 0] + bl[:, 2] - br[:, 0] - br[:, 2]) / 2.0
     d_edges = np.sum(np.where(pair_ok, d_pairs, 0.0), axis=1) / np.maximum(pair_ok.sum(1), 1)
-    disparity_px = np.where(pair_ok.any(1), d_edges, d_centre) - (left.cx - right.cx)
+    return used, np.where(pair_ok.any(1), d_edges, d_centre) - (left.cx - right.cx)
+
+
+def _invalid_reasons(bl: np.ndarray, br: np.ndarray, hwl: np.ndarray, alpha: np.ndarray, disparity_px: np.ndarray,
+                     z_fixed: np.ndarray | None, opt: EstimatorOptions) -> np.ndarray:
+    """(N,) object array: why each row cannot be solved, "" for the valid ones."""
+    reason = np.full(bl.shape[0], "", dtype=object)
+    _flag(reason, ~np.all(np.isfinite(bl), 1) | ~np.all(np.isfinite(br), 1), "non-finite box")
+    _flag(reason, ~np.all(np.isfinite(hwl), 1) | ~np.isfinite(alpha), "non-finite dimensions or alpha")
+    _flag(reason, (bl[:, 2] <= bl[:, 0]) | (bl[:, 3] <= bl[:, 1]), "empty left box")
+    _flag(reason, (br[:, 2] <= br[:, 0]) | (br[:, 3] <= br[:, 1]), "empty right box")
+    _flag(reason, np.any(hwl <= 0, axis=1), "non-positive dimensions")
     if opt.use_right_box:
-        flag(~(disparity_px > 0), "non-positive box disparity")
+        _flag(reason, ~(disparity_px > 0), "non-positive box disparity")
     if z_fixed is not None:
-        z_fixed = _as_float(z_fixed, (n,), "z_fixed")
-        flag(~(z_fixed > 0), "non-positive fixed depth")
-    valid = reason == ""
+        _flag(reason, ~(z_fixed > 0), "non-positive fixed depth")
+    return reason
 
-    def safe(arr: np.ndarray, fill) -> np.ndarray:
-        """Harmless finite values in invalid rows, so that the batch can run on all rows."""
-        return np.where(valid.reshape(-1, *([1] * (arr.ndim - 1))), arr, fill)
 
-    bl = safe(bl, np.array([0.0, 0.0, 10.0, 10.0]))
-    br = safe(br, np.array([0.0, 0.0, 9.0, 10.0]))
-    hwl = safe(hwl, 1.0)
-    alpha = safe(alpha, 0.0)
-    disparity_px = safe(disparity_px, 1.0)
-
-    # --- measurements and masks -------------------------------------------------------------
+def _measurements(bl: np.ndarray, br: np.ndarray, kp_u: np.ndarray, kp_c: np.ndarray, left: NormalisedCamera,
+                  right: NormalisedCamera, opt: EstimatorOptions) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) bool, the keypoint is one (the "none" rule), and the (N, 7) normalised measurements."""
     has_kp = (kp_c >= 0) & (kp_c <= 3) & np.isfinite(kp_u)
     has_kp &= (kp_u > bl[:, 0] + opt.keypoint_edge_margin_px) & (kp_u < bl[:, 2] - opt.keypoint_edge_margin_px)
-    used = safe(used, True)
     meas = np.stack([(bl[:, 0] - left.cx) / left.fx, (bl[:, 1] - left.cy) / left.fy,
                      (bl[:, 2] - left.cx) / left.fx, (bl[:, 3] - left.cy) / left.fy,
                      (br[:, 0] - right.cx) / right.fx, (br[:, 2] - right.cx) / right.fx,
                      np.where(has_kp, (kp_u - left.cx) / left.fx, 0.0)], axis=1)
-    n_geometric = used[:, :6].sum(1) + has_kp
-    flag(valid & (n_geometric + (z_fixed is not None) < 3), "fewer than 3 usable measurements")
-    valid = reason == ""
+    return has_kp, meas
 
-    # --- initial guess ------------------------------------------------------------------------
-    local = _local_corners(hwl)
+
+def _initial_state(bl: np.ndarray, hwl: np.ndarray, alpha: np.ndarray, disparity_px: np.ndarray, meas: np.ndarray,
+                   valid: np.ndarray, left: NormalisedCamera, right: NormalisedCamera, opt: EstimatorOptions, *,
+                   z_init: np.ndarray | None, z_fixed: np.ndarray | None, state_init: np.ndarray | None
+                   ) -> np.ndarray:
+    """(N, 4) start of the solve: ``state_init``, else depth from the disparity (or the box height
+    without the right box) and x, y, theta from the left box and the viewpoint."""
+    n = bl.shape[0]
     if state_init is not None:
         state = _as_float(state_init, (n, 4), "state_init").copy()
         state = np.where(valid[:, None] & np.all(np.isfinite(state), 1, keepdims=True), state, 0.0)
@@ -601,35 +385,35 @@ def _estimate(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.nd
         state = np.stack([x0, y0, z0, theta0], axis=1)
     if z_fixed is not None:
         state[:, 2] = np.where(valid, z_fixed, state[:, 2])
-    state0 = state.copy()
+    return state
 
-    # --- correspondences: keypoint or viewpoint -------------------------------------------------
-    k = np.clip(kp_c, 0, 3)
-    # The viewpoint residual where the geometry leaves theta unobservable: no keypoint (fewer than
-    # two faces seen, or truncated), or no more measurements than unknowns.
-    n_unknowns = 3 if z_fixed is not None else 4
-    use_alpha = ~has_kp | (used[:, :6].sum(1) + has_kp <= n_unknowns)
-    used[:, 6] = has_kp
-    free = np.array([True, True, z_fixed is None, True])
-    args = (local, meas, used, use_alpha, alpha, left, right, opt.alpha_weight)
-    # Without a keypoint the viewpoint alone picks the corners, and near an edge-on face (two
-    # corners within ``tie_px`` of the same edge) a small yaw error picks the wrong one: those
-    # objects are solved again from yaws +-0.15 rad and the lowest cost is kept. Which objects
-    # need it is known only after the solve, but the retries do not depend on it (they start from
-    # the initial guess): every candidate's retries run in the main solve's batch (rows are
-    # independent; one LM loop instead of two) and are used where the tie test asks for them.
-    candidates = valid & ~has_kp
-    spec = np.flatnonzero(candidates) if state_init is None else np.zeros(0, dtype=np.int64)
+
+def _solve_with_tie_retries(state0: np.ndarray, valid: np.ndarray, has_kp: np.ndarray, k: np.ndarray,
+                            free: np.ndarray, args: tuple, spec: np.ndarray, opt: EstimatorOptions
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Solve every row from ``state0``; the rows ``spec`` (valid, no keypoint) also from yaws +-0.15 rad,
+    kept where the solved box is near an edge-on face and a retry costs less.
+
+    Without a keypoint the viewpoint alone picks the corners, and near an edge-on face (two
+    corners within ``tie_px`` of the same edge) a small yaw error picks the wrong one: those
+    objects are solved again from yaws +-0.15 rad and the lowest cost is kept. Which objects
+    need it is known only after the solve, but the retries do not depend on it (they start from
+    the initial guess): every candidate's retries run in the main solve's batch (rows are
+    independent; one LM loop instead of two) and are used where the tie test asks for them.
+    Returns state (N, 4), converged (N,), iterations (N,) and the corners of the slots (N, 7).
+    """
+    n = state0.shape[0]
+    local, left, right = args[0], args[5], args[6]
     # rows [n, n + c) start at +0.15 rad, rows [n + c, n + 2c) at -0.15 rad (c candidates)
     both = np.concatenate([spec, spec])
     start = state0[both].copy()
     start[:, 3] = wrap_angle(start[:, 3] + np.repeat([0.15, -0.15], spec.size))
     batch = np.concatenate([np.arange(n), both])
-    out = _solve(np.concatenate([state, start]), np.concatenate([valid, np.ones(both.size, bool)]),
-                 has_kp[batch], k[batch], free, _take_args(args, batch) if spec.size else args, opt)
+    out = solve(np.concatenate([state0, start]), np.concatenate([valid, np.ones(both.size, bool)]),
+                has_kp[batch], k[batch], free, take_rows(args, batch) if spec.size else args, opt)
     state, converged, total_iters, cost, corner_idx = (a[:n] for a in out)
     if spec.size:
-        tie = _near_ties(state[spec], local[spec], left, right, opt.tie_px / left.fx)
+        tie = near_ties(state[spec], local[spec], left, right, opt.tie_px / left.fx)
         c = spec.size
         retry, at = spec[tie], np.flatnonzero(tie)
         st_r, conv_r, it_r, cost_r, idx_r = (np.concatenate([a[n + at], a[n + c + at]]) for a in out)
@@ -639,23 +423,4 @@ def _estimate(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.nd
         better = cost_r[pick] < cost[retry] * (1 - 1e-9)
         rows, pick = retry[better], pick[better]
         state[rows], converged[rows], cost[rows], corner_idx[rows] = st_r[pick], conv_r[pick], cost_r[pick], idx_r[pick]
-
-    res, _ = _residuals_and_jacobian(state, local, corner_idx, True, *args[1:])
-    geo = np.concatenate([used, np.zeros((n, 1), bool)], axis=1)
-    rms_px = np.sqrt(np.sum((res * left.fx) ** 2 * geo, 1) / np.maximum(geo.sum(1), 1))
-    box = geo.copy()
-    box[:, 6] = False
-    box_rms_px = np.sqrt(np.sum((res * left.fx) ** 2 * box, 1) / np.maximum(box.sum(1), 1))
-    finite = np.all(np.isfinite(state), axis=1) & (state[:, 2] > 0)
-    status = np.where(valid, np.where(converged & finite, STATUS_OK, STATUS_NOT_CONVERGED), STATUS_INVALID)
-    reason = np.where((status == STATUS_NOT_CONVERGED) & (reason == ""), "iteration limit or bad geometry", reason)
-    state = np.where(valid[:, None], state, np.nan)
-    location = state[:, :3]
-    ry = wrap_angle(state[:, 3])
-    corners = corners_from_boxes(np.nan_to_num(location), hwl, np.nan_to_num(ry))
-    corners = np.where(valid[:, None, None], corners, np.nan)
-    return BoxEstimate(location=location, rotation_y=ry, alpha=alpha_from_ry(ry, location[:, 0], location[:, 2]),
-                       corners=corners, status=status.astype(str), reason=reason.astype(str), used=used,
-                       use_alpha=use_alpha,
-                       has_keypoint=has_kp, rms_px=np.where(valid, rms_px, np.nan), iterations=total_iters,
-                       box_rms_px=np.where(valid, box_rms_px, np.nan))
+    return state, converged, total_iters, corner_idx

@@ -47,8 +47,9 @@ from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.pipeline.dimension_fit import DimensionFitOptions, fit_dimensions
 from geometry.errors import ShapeError
+from geometry.pipeline.cameras import camera_offsets
 from geometry.pipeline.estimator import (KEYPOINT_CONFLICT, STATUS_INVALID, STATUS_NOT_CONVERGED, STATUS_OK,
-                                EstimatorOptions, camera_offsets, estimate_boxes)
+                                         EstimatorOptions, estimate_boxes)
 from geometry.pipeline.plausibility import PlausibilityBounds, implausible_reasons
 from geometry.pipeline.silhouette import to_projected_boxes
 

@@ -16,8 +16,9 @@ So, starting from the SSD depth ``z0``:
    single pixel's match is too noisy at range), and the cell's depth the parabola vertex through
    its best three candidates;
 3. a cell counts only with enough textured pixels (20; 5 where fewer than 3 cells have 20), a
-   clear peak (NCC >= 0.6) and that peak inside the searched window: cells that disagree with the box model by more than the window (an
-   occluder, the background) or match nothing are dropped, and so is a cell more than 3 robust
+   clear peak (NCC >= 0.6) and that peak inside the searched window: cells that disagree with the
+   box model by more than the window (an occluder, the background) or match nothing are dropped,
+   and so is a cell more than 3 robust
    standard deviations (at least 0.3 m) in front of the cells' median: nothing of a car lies in
    front of its box face, so that is a mismatch, and a low quantile of few cells would follow it;
 4. the box depth is a low quantile of the cells' depths: the box face goes to the front part of
@@ -204,8 +205,7 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     z0 = np.asarray(z0_m, dtype=np.float64)
     ncols, nrows = options.cells
     if n == 0 or not mask.any():
-        return FrontSurfaceResult(z0.copy(), np.zeros(n, bool), np.zeros(n, np.int64),
-                                  np.full((n, ncols * nrows), np.nan))
+        return _unrefined(z0, n, ncols * nrows)
     fb = stereo.fx * stereo.baseline_m
     r = int(options.patch_radius)
     du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)))
@@ -217,40 +217,81 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
         grey_r, _ = grey_rows(right_rgb, rows)
     else:
         grey_l, grey_r, row0 = grey
+    disp = _candidate_disparities(z0, fb, options)                          # (N, K)
 
-    # candidates: evenly spaced in disparity (the box centre's) from max_back_m behind the SSD depth
-    # to max_forward_m in front of it: the SSD depth is too deep by about the median recess, never
-    # by metres, so a match further away is another surface (an occluder, the background)
-    k = options.candidates
+    u = uv_px[..., 0].astype(np.float32)
+    v = uv_px[..., 1].astype(np.float32)
+    lpatch = _left_patches(left_rgb, grey_l, grey_r.shape[0], row0, uv_px, u, v, du, dv)
+    lz, lnorm = _zero_mean(lpatch)
+    texture = lnorm / np.sqrt(np.float32(du.size))
+    textured = mask & (texture >= options.min_texture)
+    cell = _cell_of_pixels(u, v, mask, ncols, nrows)
+    if not textured.any():
+        return _unrefined(z0, n, ncols * nrows)
+    # only the textured pixels enter a curve: the right image is matched for them alone
+    textured, uv_px, dz_m, lz, lnorm, cell = compact_pixels(textured, uv_px, dz_m, lz, lnorm, cell)
+    curve, count = _cell_curves(grey_r, row0, r, uv_px, dz_m, textured, fb / disp, stereo, lz, lnorm, cell,
+                                ncols * nrows)
+    cell_depth, keep = _cell_depths(curve, count, disp, fb, options)
+    n_kept = keep.sum(axis=1)
+    refined = n_kept >= options.min_cells
+    z_a, z_b = options.quantile_ramp_m
+    level = options.quantile_near + (options.quantile_far - options.quantile_near) * np.clip(
+        (z0 - z_a) / max(z_b - z_a, 1e-9), 0.0, 1.0)
+    r_a, r_b = options.residual_recess_ramp_m
+    recess = options.residual_recess_m * np.clip((r_b - z0) / max(r_b - r_a, 1e-9), 0.0, 1.0)
+    q = low_quantile(cell_depth, level) - recess
+    return FrontSurfaceResult(np.where(refined, q, z0), refined, n_kept, cell_depth)
+
+
+def _unrefined(z0: np.ndarray, n: int, n_cells: int) -> FrontSurfaceResult:
+    """All N depths left at the SSD depth: no pixel, or no textured pixel, to refine them with."""
+    return FrontSurfaceResult(z0.copy(), np.zeros(n, bool), np.zeros(n, np.int64), np.full((n, n_cells), np.nan))
+
+
+def _candidate_disparities(z0: np.ndarray, fb: float, options: FrontSurfaceOptions) -> np.ndarray:
+    """(N, K) candidate disparities (of the box centre), evenly spaced from ``max_back_m`` behind the
+    SSD depth to ``max_forward_m`` in front of it.
+
+    The SSD depth is too deep by about the median recess, never by metres, so a match further away
+    is another surface (an occluder, the background).
+    """
     z_far = z0 + options.max_back_m
     z_near = np.maximum(z0 - options.max_forward_m, 0.5 * z0)
-    disp = fb / z_far[:, None] + (fb / z_near - fb / z_far)[:, None] * np.linspace(0.0, 1.0, k)[None, :]
-    z_cand = fb / disp                                                       # (N, K)
+    steps = np.linspace(0.0, 1.0, options.candidates)[None, :]
+    return fb / z_far[:, None] + (fb / z_near - fb / z_far)[:, None] * steps
 
-    f32 = np.float32
-    u = uv_px[..., 0].astype(f32)
-    v = uv_px[..., 1].astype(f32)
+
+def _left_patches(left_rgb: np.ndarray, grey_l: np.ndarray | None, band_rows: int, row0: int, uv_px: np.ndarray,
+                  u: np.ndarray, v: np.ndarray, du: np.ndarray, dv: np.ndarray) -> np.ndarray:
+    """(N, P, S) float32 grey patches of the left image around the pixels (``u``, ``v``: float32).
+
+    ``grey_l``: the left grey band from ``row0`` (``band_rows`` rows, those of the right band), or
+    None: then integer pixels take their patches' grey straight from ``left_rgb``.
+    """
     integer = np.array_equal(uv_px, np.rint(uv_px))
     if grey_l is None and not integer:
-        grey_l, _ = grey_rows(left_rgb, (row0, row0 + grey_r.shape[0]))
-    if integer:
-        # the valid region's grid is integer pixels: their patches are plain gathers
-        ui = uv_px[..., 0].astype(np.int64)[..., None] + du.astype(np.int64)
-        vi = uv_px[..., 1].astype(np.int64)[..., None] + dv.astype(np.int64)
-        if grey_l is None:  # the grey of the patches' pixels only (the mean per pixel, as grey_rows)
-            h, w = left_rgb.shape[:2]
-            flat = np.clip(vi, max(row0, 0), min(row0 + grey_r.shape[0], h) - 1) * w + np.clip(ui, 0, w - 1)
-            rgb = np.take(np.ascontiguousarray(left_rgb).reshape(-1, 3), flat.ravel(), axis=0)
-            lpatch = grey_of(rgb.reshape(-1, du.size, 3).astype(f32)).reshape(ui.shape)  # (N, P, S)
-        else:
-            lpatch = grey_l[np.clip(vi - row0, 0, grey_l.shape[0] - 1), np.clip(ui, 0, grey_l.shape[1] - 1)]
-    else:
-        lpatch = _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)
-    lz, lnorm = _zero_mean(lpatch)
-    texture = lnorm / np.sqrt(f32(du.size))
-    textured = mask & (texture >= options.min_texture)
-    # cells: the region cut into a grid; each cell's NCC curve is the mean of its textured pixels'
-    # (a per-pixel match is too noisy at 20 m and beyond: 0.3 px is 0.7 m at 30 m)
+        grey_l, _ = grey_rows(left_rgb, (row0, row0 + band_rows))
+    if not integer:
+        return _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)
+    # the valid region's grid is integer pixels: their patches are plain gathers
+    ui = uv_px[..., 0].astype(np.int64)[..., None] + du.astype(np.int64)
+    vi = uv_px[..., 1].astype(np.int64)[..., None] + dv.astype(np.int64)
+    if grey_l is not None:
+        return grey_l[np.clip(vi - row0, 0, grey_l.shape[0] - 1), np.clip(ui, 0, grey_l.shape[1] - 1)]
+    # the grey of the patches' pixels only (the mean per pixel, as grey_rows)
+    h, w = left_rgb.shape[:2]
+    flat = np.clip(vi, max(row0, 0), min(row0 + band_rows, h) - 1) * w + np.clip(ui, 0, w - 1)
+    rgb = np.take(np.ascontiguousarray(left_rgb).reshape(-1, 3), flat.ravel(), axis=0)
+    return grey_of(rgb.reshape(-1, du.size, 3).astype(np.float32)).reshape(ui.shape)
+
+
+def _cell_of_pixels(u: np.ndarray, v: np.ndarray, mask: np.ndarray, ncols: int, nrows: int) -> np.ndarray:
+    """(N, P) int64 cell (row-major) of each pixel in its region's ``ncols`` x ``nrows`` grid.
+
+    Each cell's NCC curve is the mean of its textured pixels' (a per-pixel match is too noisy at
+    20 m and beyond: 0.3 px is 0.7 m at 30 m).
+    """
     big = 1e9
     u_lo = np.min(np.where(mask, u, big), axis=1, keepdims=True)
     u_hi = np.max(np.where(mask, u, -big), axis=1, keepdims=True)
@@ -258,25 +299,37 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     v_hi = np.max(np.where(mask, v, -big), axis=1, keepdims=True)
     cu = np.clip(((u - u_lo) / np.maximum(u_hi - u_lo + 1, 1) * ncols).astype(np.int64), 0, ncols - 1)
     cv = np.clip(((v - v_lo) / np.maximum(v_hi - v_lo + 1, 1) * nrows).astype(np.int64), 0, nrows - 1)
-    cell = cv * ncols + cu
-    if not textured.any():
-        return FrontSurfaceResult(z0.copy(), np.zeros(n, bool), np.zeros(n, np.int64),
-                                  np.full((n, ncols * nrows), np.nan))
-    # only the textured pixels enter a curve: the right image is matched for them alone
-    textured, uv_px, dz_m, lz, lnorm, cell = compact_pixels(textured, uv_px, dz_m, lz, lnorm, cell)
+    return cv * ncols + cu
+
+
+def _cell_curves(grey_r: np.ndarray, row0: int, r: int, uv_px: np.ndarray, dz_m: np.ndarray, textured: np.ndarray,
+                 z_cand: np.ndarray, stereo: RectifiedStereo, lz: np.ndarray, lnorm: np.ndarray, cell: np.ndarray,
+                 n_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, K, C) each cell's mean NCC at the (N, K) candidate depths ``z_cand``, and (N, C) its
+    textured pixels; ``lz``, ``lnorm``: the zero-mean left patches (N, P, S) and their norms."""
+    f32 = np.float32
     u_r, v_r = warp_to_right(uv_px, dz_m, textured, z_cand, stereo)         # (N, K, P)
     inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
     rpatch = shifted_patches(grey_r, u_r, v_r - f32(row0), r)                # (S, N, K, P)
     # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))
-    s = f32(du.size)
+    s = f32(rpatch.shape[0])
     r_sum = rpatch.sum(axis=0)
     r_var = np.einsum("snkp,snkp->nkp", rpatch, rpatch) - r_sum * r_sum / s
     with np.errstate(divide="ignore", invalid="ignore"):
         ncc = np.einsum("snkp,nps->nkp", rpatch, lz) / (np.sqrt(np.maximum(r_var, 0)) * lnorm[:, None, :])
     ncc = np.where(np.isfinite(ncc) & inside, ncc, -1.0)
-    onehot = (cell[..., None] == np.arange(ncols * nrows)) & textured[..., None]   # (N, P, C)
-    count = onehot.sum(axis=1)                                                       # (N, C)
+    onehot = (cell[..., None] == np.arange(n_cells)) & textured[..., None]   # (N, P, C)
+    count = onehot.sum(axis=1)                                               # (N, C)
     curve = np.einsum("nkp,npc->nkc", ncc, onehot.astype(np.float32)) / np.maximum(count, 1)[:, None, :]
+    return curve, count
+
+
+def _cell_depths(curve: np.ndarray, count: np.ndarray, disp: np.ndarray, fb: float, options: FrontSurfaceOptions
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, C) each cell's box depth at the parabola vertex of its best three candidates (NaN where
+    the cell is not kept), and (N, C) bool the kept cells: a clear peak inside the searched window,
+    enough textured pixels, and not far in front of the other cells."""
+    k = disp.shape[1]
     best = curve.argmax(axis=1)                                                      # (N, C)
     take = lambda a, j: np.take_along_axis(a, j[:, None, :], axis=1)[:, 0, :]  # noqa: E731
     c0 = take(curve, best)
@@ -297,18 +350,9 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
     # nothing of a car lies in front of its box face: a cell far in front of the others is a
     # mismatch (or an occluder), and a low quantile of few cells would follow it
     some = keep.any(axis=1, keepdims=True)  # rows without cells: zeros, not an all-NaN median
-    half = np.full(n, 0.5)  # the median, as the sort-based quantile (np.nanmedian loops over rows)
+    half = np.full(curve.shape[0], 0.5)  # the median, as the sort-based quantile (np.nanmedian loops over rows)
     centre = low_quantile(np.where(some, cell_depth, 0.0), half)[:, None]
     spread = 1.4826 * low_quantile(np.where(some, np.abs(cell_depth - centre), 0.0), half)[:, None]
     front_limit = centre - np.maximum(options.outlier_sigmas * spread, options.outlier_floor_m)
     keep &= ~(cell_depth < front_limit)
-    cell_depth = np.where(keep, cell_depth, np.nan)
-    n_kept = keep.sum(axis=1)
-    refined = n_kept >= options.min_cells
-    z_a, z_b = options.quantile_ramp_m
-    level = options.quantile_near + (options.quantile_far - options.quantile_near) * np.clip(
-        (z0 - z_a) / max(z_b - z_a, 1e-9), 0.0, 1.0)
-    r_a, r_b = options.residual_recess_ramp_m
-    recess = options.residual_recess_m * np.clip((r_b - z0) / max(r_b - r_a, 1e-9), 0.0, 1.0)
-    q = low_quantile(cell_depth, level) - recess
-    return FrontSurfaceResult(np.where(refined, q, z0), refined, n_kept, cell_depth)
+    return np.where(keep, cell_depth, np.nan), keep

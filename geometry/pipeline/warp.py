@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from geometry.calib import RectifiedStereo
-from geometry.pipeline.estimator import camera_offsets
+from geometry.pipeline.cameras import camera_offsets
 
 
 def warp_to_right(uv_px: np.ndarray, dz_m: np.ndarray, mask: np.ndarray, z_candidates_m: np.ndarray,

@@ -15,7 +15,6 @@ bottom/right) and returns ``(left (N, 3, H, W), right, targets list, samples lis
 
 from __future__ import annotations
 
-import struct
 from pathlib import Path
 
 import cv2
@@ -23,24 +22,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from geometry.kitti.dataset import DatasetError, KittiFolder
+from geometry.kitti.dataset import DatasetError, KittiFolder, png_size
 from model.config import StereoRCNNConfig
 from model.data.flip import flip_sample
 from model.structures import TARGET_KEYS
 from model.targets import frame_targets, scale_targets
-
-
-def png_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of a PNG from its IHDR chunk, without decoding; falls back to OpenCV."""
-    with open(path, "rb") as fh:
-        head = fh.read(24)
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        w, h = struct.unpack(">II", head[16:24])
-        return int(w), int(h)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DatasetError(f"cannot decode image {path}")
-    return int(img.shape[1]), int(img.shape[0])
 
 
 def resize_pair(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig

@@ -12,13 +12,13 @@ network these presets describe, never a near miss that loads and computes garbag
 from __future__ import annotations
 
 import hashlib
-import os
 import pickle
 import warnings
 from pathlib import Path
 
 import torch
 
+from model.checkpoint import write_checkpoint
 from model.config import StereoRCNNConfig, config_to_dict, get_preset
 from model.official.network import OfficialStereoRCNN
 
@@ -175,9 +175,7 @@ def import_official(checkpoint: str | Path, out: str | Path, *, preset: str = "o
                    "sha256": digest},
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, out)
+    write_checkpoint(out, ckpt)
     return {"out": str(out), "keys": len(state), "parameters": int(sum(t.numel() for t in state.values())),
             "sha256": digest}
 

@@ -1,1 +1,2 @@
-"""Batch prediction over KITTI-layout folders, locally or on a Ray cluster."""
+"""The detector outside the HTTP server: one stereo pair (``detect``), or batch prediction over
+KITTI-layout folders, locally or on a Ray cluster (``predict --model``)."""

@@ -2,7 +2,8 @@
 
 A pool of Ray actors, each with its own onnxruntime session (``--threads`` intra-op threads, one
 Ray CPU per thread, as many actors as the cluster's CPUs allow), runs the very code of the local
-run (:func:`service.batch.predict.frame_outputs`), so the files are the same. Only the driver touches
+run (:func:`service.batch.predict.frame_outputs`, written by the same
+:func:`geometry.kitti.predictions.write_prediction`), so the files are the same. Only the driver touches
 the file system: it reads each frame, ships the decoded images through Ray's object store, and writes
 what comes back; the model travels as bytes (for the default backend; other backends open the same
 path on every node). Worker nodes therefore need the package, not the data or the model. At most two frames per actor are in flight, so memory stays bounded on big splits.
@@ -13,16 +14,19 @@ cluster and leaves it running.
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
+from geometry.kitti.dataset import KittiFolder, select_frames
+from geometry.kitti.predictions import write_prediction
 from geometry.kitti.records import DEFAULT_KITTI_SCORE
-from service.batch.predict import frame_outputs, select_frames, write_frame
+from service.batch.predict import frame_outputs
 from service.ray_serve import connect
 
+DEFAULT_THREADS = 1  # intra-op threads per actor: one single-threaded session per core is the fastest use
 IN_FLIGHT_PER_ACTOR = 2  # one running, one waiting: the actor never idles on the driver's reads
 LOCAL_OBJECT_STORE_BYTES = 512 * 1024 * 1024
 
@@ -45,11 +49,10 @@ class FrameWorker:
         self._score_threshold = score_threshold
         self._kitti_score = kitti_score
 
-    def run(self, frame_id: str, left, right, stereo) -> tuple[str, str, str, int]:
-        kitti_text, json_text, n = frame_outputs(self._detector, frame_id, left, right, stereo,
-                                                 align=self._align, score_threshold=self._score_threshold,
-                                                 kitti_score=self._kitti_score)
-        return frame_id, kitti_text, json_text, n
+    def run(self, frame_id: str, left, right, stereo) -> tuple[str, str, dict[str, Any], int]:
+        kitti_text, document, n = frame_outputs(self._detector, left, right, stereo, align=self._align,
+                                                score_threshold=self._score_threshold, kitti_score=self._kitti_score)
+        return frame_id, kitti_text, document, n
 
 
 def actor_count(cluster_cpus: float, threads: int, frames: int) -> int:
@@ -60,40 +63,46 @@ def actor_count(cluster_cpus: float, threads: int, frames: int) -> int:
     return min(n, frames)
 
 
-def run(args: argparse.Namespace) -> int:
-    folder, frame_ids = select_frames(args)
-    model = Path(args.model)
+def predict_folder_on_ray(model: str | Path, data: str | Path, out: str | Path, *, subset: str = "training",
+                          split: str | Path | None = "val", limit: int | None = None, align: bool = True,
+                          score_threshold: float | None = None, kitti_score: str = DEFAULT_KITTI_SCORE,
+                          backend: str | None = None, threads: int | None = None, test_time_flip: bool = False,
+                          address: str | None = None) -> dict:
+    """:func:`service.batch.predict.predict_folder` with the frames spread over the Ray cluster at
+    ``address`` (None: a local one, started and stopped here); returns ``{"frames", "objects",
+    "actors"}``. ``threads`` None: 1 per actor."""
+    folder = KittiFolder(data, subset)
+    frame_ids = select_frames(folder, split, limit)
+    model = Path(model)
     if not model.is_file():
         raise FileNotFoundError(f"model file not found: {model}")
-    threads = getattr(args, "threads", None) or 1
+    threads = threads or DEFAULT_THREADS
     from service.inference.backends import DEFAULT_BACKEND
     from service.inference.detector import Detector
 
-    backend = getattr(args, "backend", None) or DEFAULT_BACKEND
+    backend = backend or DEFAULT_BACKEND
     Detector(model, intra_op_threads=1, backend=backend)  # a model that cannot load fails here, as one line
-    out = Path(args.out)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     import ray
 
-    connect(getattr(args, "address", None), LOCAL_OBJECT_STORE_BYTES)
+    connect(address, LOCAL_OBJECT_STORE_BYTES)
     try:
         n_actors = actor_count(ray.cluster_resources().get("CPU", 0.0), threads, len(frame_ids))
         worker_cls = ray.remote(num_cpus=threads)(FrameWorker)
         # the default backend needs the .onnx file alone: it travels; other backends read files beside
         # it (an int8 sibling, a compiled cache), so their actors open the same path on their node
         model_ref = ray.put(model.read_bytes()) if backend == DEFAULT_BACKEND else None
-        actors = [worker_cls.remote(str(model.resolve()), model_ref, backend, threads, not args.no_align,
-                                    args.score_threshold, getattr(args, "test_time_flip", False),
-                                    getattr(args, "kitti_score", None) or DEFAULT_KITTI_SCORE)
+        actors = [worker_cls.remote(str(model.resolve()), model_ref, backend, threads, align, score_threshold,
+                                    test_time_flip, kitti_score)
                   for _ in range(n_actors)]
         n_objects = _drive(folder, frame_ids, actors, out)
     finally:
         ray.shutdown()  # a local cluster stops with it; a joined one is only disconnected from
-    print(f"predict: {len(frame_ids)} frames, {n_objects} objects on {n_actors} Ray actor(s) -> {out}")
-    return 0
+    return {"frames": len(frame_ids), "objects": n_objects, "actors": n_actors}
 
 
-def _drive(folder, frame_ids: list[str], actors: list, out: Path) -> int:
+def _drive(folder: KittiFolder, frame_ids: list[str], actors: list, out: Path) -> int:
     """Feed the actors frame by frame (bounded in-flight), write each result as it comes back."""
     import ray
 
@@ -118,12 +127,12 @@ def _drive(folder, frame_ids: list[str], actors: list, out: Path) -> int:
                 actor, frame_id = pending.pop(ref)
                 free.append(actor)
                 try:
-                    _, kitti_text, json_text, n = ray.get(ref)
+                    _, kitti_text, document, n = ray.get(ref)
                 except ray.exceptions.RayTaskError as exc:  # the frame's own error, as the local run has it
                     cause = exc.cause
                     if isinstance(cause, (ValueError, FileNotFoundError)):
                         raise ValueError(f"frame {frame_id}: {cause}") from None
                     raise
-                write_frame(out, frame_id, kitti_text, json_text)
+                write_prediction(out, frame_id, kitti_text, document)
                 n_objects += n
                 bar.update(1)

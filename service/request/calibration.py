@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from geometry.calib import RectifiedStereo, parse_calib
+from geometry.calib import RectifiedStereo, camera_offset, parse_calib
 from geometry.errors import CalibrationError, KittiFormatError
 from service.errors import ServiceError, calibration_error, too_large
 
@@ -85,7 +85,7 @@ def check_camera(stereo: RectifiedStereo, width: int, height: int, *, from_form:
         fail("fx", "non-finite entries")
     fx, fy, cx, cy = stereo.fx, stereo.fy, stereo.cx, stereo.cy
     with np.errstate(all="ignore"):
-        baseline = float((P2[0, 3] - P3[0, 3]) / P2[0, 0])
+        baseline = stereo.baseline_m
     if not math.isfinite(baseline) or not 0.0 < baseline <= MAX_BASELINE_M:
         fail("baseline", f"{_fmt(baseline)} m is outside (0, {MAX_BASELINE_M:g}] m")
     side = float(max(width, height))
@@ -103,8 +103,8 @@ def check_camera(stereo: RectifiedStereo, width: int, height: int, *, from_form:
         tz = float(P[2, 3])
         if not abs(tz) <= MAX_TZ_M:
             fail("tz", f"{name} tz = {_fmt(tz)} m exceeds {MAX_TZ_M:g} m")
-        tx = (P[0, 3] - cx * tz) / fx
-        ty = (P[1, 3] - cy * tz) / fy
+        with np.errstate(all="ignore"):
+            tx, ty, _ = camera_offset(P)
         if not (abs(tx) <= MAX_BASELINE_M + baseline and abs(ty) <= MAX_BASELINE_M):
             fail("tx", f"{name}'s camera is {_fmt(tx)}, {_fmt(ty)} m from the rect origin "
                        f"(more than {MAX_BASELINE_M:g} m)")

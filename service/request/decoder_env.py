@@ -26,12 +26,18 @@ def cv2_loaded() -> bool:
     return "cv2" in sys.modules
 
 
+def decoder_env_vars(max_pixels: int, max_side: int) -> dict[str, str]:
+    """The environment variables that give OpenCV's decoders these limits (this process's, or a
+    replica's on another node)."""
+    return dict(zip(_VARS, (str(int(max_pixels)), str(int(max_side)), str(int(max_side)))))
+
+
 def set_decoder_limits(max_pixels: int, max_side: int, *, override: bool = True) -> bool:
     """Export the limits for OpenCV; False when ``cv2`` is already imported (then they do not apply)."""
     global _APPLIED
-    for name, value in zip(_VARS, (max_pixels, max_side, max_side)):
+    for name, value in decoder_env_vars(max_pixels, max_side).items():
         if override or name not in os.environ:
-            os.environ[name] = str(int(value))
+            os.environ[name] = value
     if cv2_loaded():
         return False
     _APPLIED = (_env_int(_VARS[0], 1 << 30), _env_int(_VARS[1], 1 << 20))

@@ -23,9 +23,11 @@ from fastapi.responses import PlainTextResponse, Response
 
 from geometry.calib import RectifiedStereo
 from geometry.errors import CalibrationError
+from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
 from service.request.calibration import check_camera, read_calib_bytes, stereo_from_text
 from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
-from service.inference.detector import Detector, InputSizeError
+from service.inference.detector import Detector
+from service.inference.input_policy import InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.request.images import ImageHeader, check_limits, decode_pair, read_header
 from service.request.limits import InferenceLimiter
@@ -137,8 +139,8 @@ async def detect(
     align: bool | None = Query(None, description="dense alignment (default true)"),
     format: Literal["json", "kitti", "png"] = Query("json", description="json document, KITTI result lines or "
                                                                        "the rendered picture"),
-    kitti_score: Literal["detection", "3d"] = Query(
-        "3d", description="format=kitti: the lines' score, the 3D confidence (score_3d, the default; the "
+    kitti_score: Literal[KITTI_SCORES] = Query(
+        DEFAULT_KITTI_SCORE, description="format=kitti: the lines' score, the 3D confidence (score_3d, the default; the "
                           "detection score for a model without one) or the detection score"),
     detector: Detector = Depends(get_detector),
     settings: ServiceSettings = Depends(get_app_settings),

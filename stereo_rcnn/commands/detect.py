@@ -1,8 +1,8 @@
 """``stereo-rcnn detect``: 3D boxes in one stereo pair, locally or through a running server.
 
 Local mode loads the model (``--model``, default the packaged one) and runs the same code path as
-POST /detect: header check, OpenCV decode, :class:`service.inference.detector.Detector`, the same result
-document. ``--url`` posts the files to a server with :class:`service.client.DetectClient` instead
+POST /detect (:func:`service.inference.detect_pair.detect_pair`): header check, OpenCV decode,
+:class:`service.inference.detector.Detector`, the same result document. ``--url`` posts the files to a server with :class:`service.client.DetectClient` instead
 (retries on 503, the API's error as a one-line message). Both print the same objects.
 """
 
@@ -11,14 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 from geometry.calib import read_calib
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
 from service.inference.backends import BACKENDS, DEFAULT_BACKEND
-from service.request.images import decode_pair, decode_rgb8, read_header
+from service.request.images import decode_rgb8, read_header
 from service.settings import default_model_path, get_settings
 
 _FORMATS = ("json", "kitti")
@@ -57,25 +56,6 @@ def _read(path: str) -> bytes:
     return p.read_bytes()
 
 
-def detect_local(args: argparse.Namespace, left_bytes: bytes, right_bytes: bytes, stereo) -> tuple[dict, str]:
-    """(JSON document, KITTI text) from running the model in this process."""
-    from service.inference.detector import Detector
-    from service.inference.results import result_document, result_kitti_text
-
-    detector = Detector(args.model or default_model_path(), intra_op_threads=args.threads,
-                        backend=args.backend or get_settings().backend, test_time_flip=args.test_time_flip)
-    t0 = time.perf_counter()
-    left, right = decode_pair(left_bytes, read_header(left_bytes, "left"), right_bytes,
-                              read_header(right_bytes, "right"))
-    decode_ms = (time.perf_counter() - t0) * 1e3
-    if left.shape != right.shape:
-        raise ValueError(f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
-    result = detector.detect(left, right, stereo, align=not args.no_align, score_threshold=args.score_threshold)
-    timing = {"decode": decode_ms, **result.timing_ms, "total": (time.perf_counter() - t0) * 1e3}
-    return (result_document(result, detector.info, timing, stereo),
-            result_kitti_text(result, detector.info, args.kitti_score))
-
-
 def detect_remote(args: argparse.Namespace, fmt: str) -> Any:
     """POST the files to ``--url`` with :class:`service.client.DetectClient`: the JSON document, or the KITTI text."""
     from service.client import DetectClient
@@ -96,7 +76,12 @@ def run(args: argparse.Namespace) -> int:
         doc = detect_remote(args, "json") if (args.format == "json" or args.visualize) else None
         text = json.dumps(doc, indent=2) if args.format == "json" else detect_remote(args, "kitti")
     else:
-        doc, kitti = detect_local(args, _read(args.left), _read(args.right), stereo)
+        from service.inference.detect_pair import detect_pair
+
+        doc, kitti = detect_pair(args.model or default_model_path(), _read(args.left), _read(args.right), stereo,
+                                 backend=args.backend or get_settings().backend, threads=args.threads,
+                                 test_time_flip=args.test_time_flip, align=not args.no_align,
+                                 score_threshold=args.score_threshold, kitti_score=args.kitti_score)
         text = json.dumps(doc, indent=2) if args.format == "json" else kitti
     if args.visualize:
         from service.inference.visualize import write_visualization

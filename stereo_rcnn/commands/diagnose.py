@@ -1,8 +1,8 @@
 """``stereo-rcnn diagnose --model MODEL.onnx --data DIR``: which network output limits the 3D boxes.
 
 Runs the exported model on each frame of a labelled KITTI-layout folder exactly as the service
-does (:class:`service.inference.detector.Detector`), then :mod:`geometry.eval.diagnose` replaces one group of
-outputs at a time by its ground-truth value and scores each variant. Prints a Markdown table;
+does, replacing one group of outputs at a time by its ground-truth value
+(:mod:`service.batch.diagnose`, :mod:`geometry.eval.diagnose`). Prints a Markdown table;
 ``--json`` writes the whole summary.
 """
 
@@ -12,11 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
-from tqdm import tqdm
-
-from geometry.kitti.dataset import KittiFolder
-from geometry.eval.diagnose import DiagnoseAccumulator, format_summary
-from service.inference.detector import Detector
+from geometry.eval.diagnose import format_summary
+from service.batch.diagnose import diagnose_model
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,26 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    folder = KittiFolder(args.data)
-    if not folder.has_labels():
-        raise ValueError(f"{args.data}: no training/label_2 folder: diagnose needs labels")
-    ids = folder.split_ids(args.split)
-    if args.limit is not None:
-        if args.limit < 1:
-            raise ValueError(f"--limit must be >= 1, got {args.limit}")
-        ids = ids[: args.limit]
-    if not ids:
-        raise ValueError(f"split {args.split!r} of {args.data} has no frames")
-    detector = Detector(args.model, intra_op_threads=args.threads)
-    acc = DiagnoseAccumulator(tuple(detector.class_names), align=not args.no_align, silhouette=detector.silhouette)
-    for frame_id in tqdm(ids, desc="diagnose", unit="frame", disable=args.no_progress):
-        left, right = folder.read_left(frame_id), folder.read_right(frame_id)
-        stereo = folder.calib(frame_id).stereo
-        # the network's detections in the images' pixels; the 3D part is redone per variant
-        dets = detector.detect(left, right, stereo, align=False, score_threshold=args.score_threshold).detections
-        acc.add_frame(dets, folder.labels(frame_id), stereo, left, right)
-    summary = acc.summary()
-    summary["model"] = str(args.model)
+    summary = diagnose_model(args.model, args.data, split=args.split, limit=args.limit,
+                             score_threshold=args.score_threshold, align=not args.no_align, threads=args.threads,
+                             progress=not args.no_progress)
     print(format_summary(summary), end="")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")

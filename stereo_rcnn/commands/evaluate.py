@@ -15,7 +15,8 @@ import json
 from pathlib import Path
 
 from geometry.errors import GeometryError
-from geometry.eval.kitti_eval import CLASS_SPECS, evaluate_folders, format_table
+from geometry.eval.kitti_eval import evaluate_folders, format_table
+from geometry.eval.kitti_metrics import CLASS_SPECS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,15 +1,17 @@
 """``stereo-rcnn predict``: the same pipeline with a PyTorch checkpoint or an exported ONNX model.
 
 ``--checkpoint`` runs the network in torch (``model.predict``); ``--model`` runs it in
-onnxruntime exactly as the service does (``service.batch.predict``). Both write the same files.
-``--model ... --ray`` spreads the frames over a Ray cluster (``service.batch.ray_predict``, extra ``ray``),
-again with the same files.
+onnxruntime exactly as the service does (``service.batch.predict``). Both write the same files
+(:func:`geometry.kitti.predictions.write_prediction`). ``--model ... --ray`` spreads the frames over
+a Ray cluster (``service.batch.ray_predict``, extra ``ray``), again with the same files.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+from pathlib import Path
+
+from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,8 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --model: run the network on the flipped pair too and average the boxes "
                         "(a second network pass per frame; docs/GEOMETRY.md 1d)")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
-    # geometry.kitti.records.KITTI_SCORES (this dispatcher package may not import geometry)
-    p.add_argument("--kitti-score", choices=("detection", "3d"), default=None,
+    p.add_argument("--kitti-score", choices=KITTI_SCORES, default=None,
                    help="the score of the KITTI lines: the 3D confidence of a model fitted with `stereo-rcnn "
                         "fit-confidence` (docs/GEOMETRY.md 1e; the default with --model, the detection score for "
                         "a model without one) or the detection score (the default with --checkpoint)")
@@ -50,8 +51,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     if args.kitti_score == "3d" and not args.model:
         raise ValueError("--kitti-score 3d needs the 3D confidence of an exported model: use --model MODEL.onnx")
-    if args.kitti_score is None:  # geometry.kitti.records.DEFAULT_KITTI_SCORE where there is a confidence
-        args.kitti_score = "3d" if args.model else "detection"
+    if args.kitti_score is None:  # the default where there can be a 3D confidence: an exported model
+        args.kitti_score = DEFAULT_KITTI_SCORE if args.model else "detection"
     if args.test_time_flip and not args.model:
         raise ValueError("--test-time-flip runs an exported model: use --model MODEL.onnx")
     if args.ray and not args.model:
@@ -60,5 +61,23 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--address needs --ray")
     if args.split is None:
         args.split = "val" if args.subset == "training" else "all"
-    module = "service.batch.ray_predict" if args.ray else "model.predict" if args.checkpoint else "service.batch.predict"
-    return int(importlib.import_module(module).run(args) or 0)
+    options = {"subset": args.subset, "split": args.split, "limit": args.limit, "align": not args.no_align,
+                 "score_threshold": args.score_threshold, "kitti_score": args.kitti_score}
+    if args.checkpoint:
+        from model.predict import predict_checkpoint
+
+        summary = predict_checkpoint(args.checkpoint, args.data, args.out, **options)
+    else:
+        onnx = {"backend": args.backend, "threads": args.threads, "test_time_flip": args.test_time_flip}
+        if args.ray:
+            from service.batch.ray_predict import predict_folder_on_ray
+
+            summary = predict_folder_on_ray(args.model, args.data, args.out, **options, **onnx,
+                                            address=args.address)
+        else:
+            from service.batch.predict import predict_folder
+
+            summary = predict_folder(args.model, args.data, args.out, **options, **onnx)
+    where = f" on {summary['actors']} Ray actor(s)" if args.ray else ""
+    print(f"predict: {summary['frames']} frames, {summary['objects']} objects{where} -> {Path(args.out)}")
+    return 0

@@ -2,15 +2,15 @@
 
 The float32 graph's own metadata (``stereo_rcnn.config``) gives the input policy the calibration
 frames are prepared with, so no checkpoint is needed. Calibration frames are synthetic scenes
-rendered here (``--calibration-count`` of them, ``--seed``) unless ``--calibration-data DIR``
+rendered on the fly (``--calibration-count`` of them, ``--seed``) unless ``--calibration-data DIR``
 names a KITTI-layout folder. ``--out`` defaults to ``<stem>.int8.onnx`` beside the model, where
-``stereo-rcnn serve --backend onnxruntime-int8`` looks for it.
+``stereo-rcnn serve --backend onnxruntime-int8`` looks for it. The work is
+:func:`export.quantize.quantize_model`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 
@@ -25,9 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.onnx_export import read_metadata
-    from export.quantize import CalibrationError, calibration_pairs, quantize_int8, synthetic_calibration_pairs
-    from model.config import config_from_dict
+    from export.quantize import quantize_model
 
     model = Path(args.model)
     if not model.is_file():
@@ -35,21 +33,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else model.with_name(model.stem + ".int8.onnx")
     if out.suffix.lower() != ".onnx" or out.resolve() == model.resolve():
         raise ValueError(f"--out {out}: expected a new .onnx file name")
-    meta = read_metadata(model)
-    if "stereo_rcnn.quantization" in meta:
-        raise ValueError(f"--model {model} is already quantised")
-    try:
-        cfg = config_from_dict(json.loads(meta["stereo_rcnn.config"]))
-    except (KeyError, ValueError, TypeError) as exc:
-        raise ValueError(f"--model {model}: no usable stereo_rcnn.config metadata ({exc})") from None
-    if args.calibration_data:
-        calib = calibration_pairs(args.calibration_data, cfg, args.calibration_count, args.calibration_split,
-                                  progress=True)
-    elif args.calibration_split:
-        raise CalibrationError("--calibration-split needs --calibration-data")
-    else:
-        calib = synthetic_calibration_pairs(cfg, args.calibration_count, args.seed, progress=True)
-    q = quantize_int8(model, out, calib)
+    q = quantize_model(model, out, calibration_data=args.calibration_data, calibration_split=args.calibration_split,
+                       calibration_count=args.calibration_count, seed=args.seed)
     print(f"quantize: {out} ({q['bytes'] / 1e6:.1f} MB, {q['num_quantized_conv']}/{q['num_conv']} Conv int8, "
-          f"{len(calib)} calibration pairs)")
+          f"{q['calibration_pairs']} calibration pairs)")
     return 0

@@ -12,18 +12,13 @@ SIGTERM and Ctrl-C shut the application (and a cluster it started) down before e
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
-from types import FrameType
 
 from stereo_rcnn.commands.serve import add_arguments as add_serve_arguments
 from stereo_rcnn.commands.serve import settings_from_args
-from service.ray_serve import APP_NAME, RayServeOptions, build_application, check_cluster_cpus, connect
+from service.ray_serve import RayServeOptions, serve_on_ray
 from service.settings import ServiceSettings
 
 DEFAULT_THREADS = 1
-# the serving path moves only requests through Ray's object store: a small one, not 30% of the RAM
-LOCAL_OBJECT_STORE_BYTES = 256 * 1024 * 1024
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -55,68 +50,7 @@ def options_from_args(args: argparse.Namespace) -> tuple[ServiceSettings, RaySer
     return settings, options
 
 
-class _StopSignal:
-    """SIGTERM and SIGINT set an event that the main thread waits on (then it shuts down cleanly)."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        self._previous = {}
-
-    def __enter__(self) -> "_StopSignal":
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum: int, _frame: FrameType | None) -> None:
-        self.event.set()
-
-    def __exit__(self, *exc) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-
-
 def run(args: argparse.Namespace) -> int:
     settings, options = options_from_args(args)
-    if not settings.model.is_file():
-        raise FileNotFoundError(f"model file not found: {settings.model} (use --model or STEREO_RCNN_MODEL)")
-    from service.app import load_detector
-
-    # a file the backend cannot load fails here, in one line, not as replicas dying one after another
-    load_detector(settings.model_copy(update={"threads": 1}))
-    import ray
-    from ray import serve
-
-    local = options.address is None
-    connect(options.address, LOCAL_OBJECT_STORE_BYTES)
-    try:
-        # after ray.init, which installs its own SIGTERM handler (sys.exit)
-        with _StopSignal() as stop:
-            check_cluster_cpus(ray.cluster_resources().get("CPU", 0.0), settings, options)
-            serve.start(http_options={"host": settings.host, "port": settings.port})
-            try:
-                serve.run(build_application(settings, options), name=APP_NAME, route_prefix="/")
-            except Exception as exc:  # a replica that cannot load its model: the deployment fails
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise ValueError(f"the deployment did not start: {first}") from None
-            where = "a local Ray cluster" if local else f"the Ray cluster at {options.address}"
-            print(f"ray-serve: {options.replicas} replica(s) of {settings.model.name} on {where}, "
-                  f"http://{settings.host}:{settings.port}", flush=True)
-            while not stop.event.wait(0.5):
-                pass
-            print("ray-serve: shutting down", flush=True)
-            return 0
-    finally:
-        _shutdown(local)
-
-
-def _shutdown(local: bool) -> None:
-    import ray
-    from ray import serve
-
-    try:
-        if local:
-            serve.shutdown()  # the proxy, the controller and the replicas
-        else:
-            serve.delete(APP_NAME)  # only what this command deployed; the cluster is someone else's
-    finally:
-        ray.shutdown()  # for a local cluster: stops the GCS, raylet and worker processes it started
+    serve_on_ray(settings, options, announce=lambda line: print(line, flush=True))
+    return 0

@@ -1,24 +1,22 @@
 """``stereo-rcnn serve``: the REST API under uvicorn.
 
 Command-line values override the ``STEREO_RCNN_*`` environment, which overrides the defaults of
-:class:`service.settings.ServiceSettings`. One worker serves an app built here; ``--workers N``
-(N > 1) makes uvicorn start N processes that each build their app from the environment through the
-import string ``service.app:create_app_from_env`` (uvicorn needs an import string to spawn them),
-so the settings are exported to the environment first.
+:class:`service.settings.ServiceSettings`; :mod:`service.server` runs them (``--workers N``: N
+uvicorn processes).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from typing import Any
 
 from pydantic import ValidationError
 
 from service.inference.backends import BACKENDS, DEFAULT_BACKEND
-from service.request.decoder_env import set_decoder_limits
-from service.settings import ServiceSettings, get_settings, oversubscription
+from service.request.decoder_env import DEFAULT_MAX_PIXELS, DEFAULT_MAX_SIDE
+from service.server import run_server, startup_warning
+from service.settings import ServiceSettings
 
 # CLI option dest -> settings field (None values are left to the environment / defaults)
 _OPTIONS = ("model", "backend", "host", "port", "workers", "threads", "inter_op_threads", "max_concurrent", "max_queue",
@@ -38,8 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-concurrent", type=int, help="inferences running at once per worker (default 1)")
     p.add_argument("--max-queue", type=int, help="requests waiting for a slot before 503 (default 8)")
     p.add_argument("--max-upload-bytes", type=int, help="request body limit in bytes (default 32 MiB)")
-    p.add_argument("--max-pixels", type=int, help="pixel limit per image (default 16e6)")
-    p.add_argument("--max-side", type=int, help="side limit per image in pixels (default 8192)")
+    p.add_argument("--max-pixels", type=int, help=f"pixel limit per image (default {DEFAULT_MAX_PIXELS / 1e6:g}e6)")
+    p.add_argument("--max-side", type=int, help=f"side limit per image in pixels (default {DEFAULT_MAX_SIDE})")
     p.add_argument("--score-threshold", type=float, help="default minimum score")
     p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"),
                    help="log level of uvicorn and the service")
@@ -66,34 +64,10 @@ def settings_from_args(args: argparse.Namespace) -> ServiceSettings:
         raise ValueError(f"--{name.replace('_', '-')}: {err.get('msg')}") from None
 
 
-def uvicorn_kwargs(settings: ServiceSettings) -> tuple[Any, dict[str, Any]]:
-    """(app or import string, keyword arguments) for ``uvicorn.run``; exports the env for workers > 1."""
-    # the service writes its own access line, with the request id (service.request.middleware)
-    common = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
-              "access_log": False}
-    if settings.workers == 1:
-        from service.app import create_app
-
-        return create_app(settings), common
-    # worker processes rebuild the settings from the environment; a cached object from before is stale
-    os.environ.update(settings.to_env())
-    get_settings.cache_clear()
-    return "service.app:create_app_from_env", {**common, "factory": True, "workers": settings.workers}
-
-
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
-    if not settings.model.is_file():
-        raise FileNotFoundError(f"model file not found: {settings.model} (use --model or STEREO_RCNN_MODEL)")
-    problem = oversubscription(settings)
-    if problem and settings.strict_threads:
-        raise ValueError(f"--strict-threads: {problem}")
+    problem = startup_warning(settings)
     if problem:  # once here, not in each worker process
         print(f"stereo-rcnn serve: warning: {problem}", file=sys.stderr)
-    # before the app (and cv2) is imported: OpenCV reads its decoders' limits once, at import
-    set_decoder_limits(settings.max_pixels, settings.max_side)
-    import uvicorn
-
-    app, kwargs = uvicorn_kwargs(settings)
-    uvicorn.run(app, **kwargs)
+    run_server(settings)
     return 0

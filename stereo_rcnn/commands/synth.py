@@ -1,8 +1,7 @@
 """``stereo-rcnn synth``: render a synthetic stereo dataset in KITTI layout (numpy only, no torch).
 
-Bad arguments raise :class:`geometry.synth.scenes.SynthError` (a ``ValueError``): the dispatcher prints
-one line and exits 2. (``model`` may import only ``geometry``, so ``stereo_rcnn.cli.UsageError``
-is not used here.)
+Bad arguments raise :class:`geometry.synth.settings.SynthError` (a ``ValueError``): the dispatcher prints
+one line and exits 2.
 """
 
 from __future__ import annotations
@@ -10,7 +9,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from geometry.synth.scenes import SynthError, SynthSettings, generate_dataset
+from geometry.synth.dataset import generate_dataset
+from geometry.synth.settings import SynthError, SynthSettings
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -5,7 +5,6 @@ drive and then stop. Timings themselves are not asserted (speed targets live in 
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,15 +12,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-BENCH = Path(__file__).resolve().parents[2] / "bench"
-sys.path.insert(0, str(BENCH))
-sys.path.insert(0, str(BENCH.parent / "tests" / "service"))
-
-import bench_e2e  # noqa: E402
-import bench_efficiency  # noqa: E402
-import bench_load  # noqa: E402
-import common  # noqa: E402
-import run_all  # noqa: E402
+from bench import bench_e2e, bench_efficiency, bench_load, common, run_all
 
 
 def _flop_graph(path: Path) -> Path:

@@ -38,12 +38,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.support import REPO
 
 pytestmark = pytest.mark.docker
 
-ROOT = Path(__file__).resolve().parents[2]
-DOCKERFILE = ROOT / "docker" / "Dockerfile"
-BUILD_BASE = ROOT / "docker" / "build_base.sh"
+DOCKERFILE = REPO / "docker" / "Dockerfile"
+BUILD_BASE = REPO / "docker" / "build_base.sh"
 LOCAL_BASE = "stereo-rcnn-base:local"
 SYSTEM_CA_BUNDLE = "/etc/ssl/certs/ca-certificates.crt"
 SIZE_LIMIT_BYTES = 600_000_000
@@ -154,7 +154,7 @@ def image(base_image) -> Iterator[str]:
     # The classic builder: it honours --network host without BuildKit entitlements.
     env = {**os.environ, "DOCKER_BUILDKIT": "0"}
     try:
-        _docker(*cmd, str(ROOT), timeout=1800, env=env)
+        _docker(*cmd, str(REPO), timeout=1800, env=env)
         yield tag
     finally:
         _docker("image", "rm", "--force", tag, check=False)
@@ -278,7 +278,7 @@ def test_baked_in_default_model_answers_like_the_local_service(image: str) -> No
 
     model, demo = default_model_path(), demo_dir()
     needed = [model, demo / "left.png", demo / "right.png", demo / "calib.txt"]
-    missing = [str(p.relative_to(ROOT)) for p in needed if not p.is_file()]
+    missing = [str(p.relative_to(REPO)) for p in needed if not p.is_file()]
     assert not missing, f"not committed yet: {missing} (the image must serve the packaged default model)"
     files = {name: (f"{name}.png", (demo / f"{name}.png").read_bytes(), "image/png") for name in ("left", "right")}
     files["calib"] = ("calib.txt", (demo / "calib.txt").read_bytes(), "text/plain")
@@ -296,7 +296,7 @@ def test_baked_in_default_model_answers_like_the_local_service(image: str) -> No
 
 
 def _load_contract_model():
-    path = ROOT / "tests" / "service" / "contract_model.py"
+    path = REPO / "tests" / "service" / "contract_model.py"
     spec = importlib.util.spec_from_file_location("contract_model_for_docker", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

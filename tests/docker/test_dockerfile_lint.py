@@ -20,9 +20,8 @@ from pathlib import Path
 import pytest
 from tests.support import REPO
 
-ROOT = REPO
-DOCKERFILE = ROOT / "docker" / "Dockerfile"
-HEALTHCHECK_PY = ROOT / "docker" / "healthcheck.py"
+DOCKERFILE = REPO / "docker" / "Dockerfile"
+HEALTHCHECK_PY = REPO / "docker" / "healthcheck.py"
 
 
 def _hadolint() -> str:
@@ -88,7 +87,7 @@ def test_dockerfile_structure() -> None:
 
 
 def test_dockerignore_sends_only_what_the_build_copies() -> None:
-    lines = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
+    lines = [ln.strip() for ln in (REPO / ".dockerignore").read_text().splitlines()
              if ln.strip() and not ln.startswith("#")]
     assert lines[0] == "*"  # an allow-list: .venv, .git, runs and data never reach the engine
     allowed = {ln[1:].rstrip("/") for ln in lines if ln.startswith("!")}
@@ -96,6 +95,8 @@ def test_dockerignore_sends_only_what_the_build_copies() -> None:
     for word, args in _instructions(DOCKERFILE.read_text()):
         if word == "COPY" and "--from=" not in args:
             copied.update(src.rstrip("/") for src in args.split()[:-1])
+    # a file copied early (the version's source, for the dependency layer) inside a copied folder
+    copied = {c for c in copied if not any(c.startswith(other + "/") for other in copied)}
     assert copied == allowed, (copied, allowed)
 
 
@@ -165,18 +166,24 @@ def test_healthcheck_prefers_the_server_command_line(tmp_path: Path, monkeypatch
     assert hc.readyz_url() == "http://[fd00::5]:9999/readyz"
 
 
-def test_dependency_layer_creates_every_package_and_every_package_is_declared():
-    """The image installs the dependencies before copying the code, from empty package folders:
-    each package of pyproject.toml must be among them (setuptools refuses a missing one), and each
-    folder with an __init__.py must be a declared package (a wheel would silently lack it)."""
+def test_dependency_layer_creates_every_package_and_every_package_is_found():
+    """The image installs the dependencies before copying the code, from empty package folders and
+    the version's source file: each top-level package pyproject.toml includes must be created there,
+    and every folder of the packages that holds Python code must be a package (an __init__.py),
+    or setuptools' package discovery would leave it out of the wheel silently."""
     import tomllib
 
     root = REPO
-    declared = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
-    line = next(x for x in (root / "docker" / "Dockerfile").read_text().splitlines() if "mkdir -p" in x)
-    made = {p.replace("/", ".") for p in line.split("mkdir -p", 1)[1].split("\\")[0].split()}
-    parents = {".".join(p.split(".")[:i]) for p in made for i in range(1, p.count(".") + 1)}
-    assert declared <= made | parents, f"not created in the Dockerfile: {sorted(declared - made - parents)}"
-    found = {".".join(p.parent.relative_to(root).parts) for pkg in ("stereo_rcnn", "geometry", "model", "export",
-                                                                    "service") for p in (root / pkg).rglob("__init__.py")}
-    assert found <= declared, f"packages not declared in pyproject.toml: {sorted(found - declared)}"
+    project = tomllib.loads((root / "pyproject.toml").read_text())
+    include = project["tool"]["setuptools"]["packages"]["find"]["include"]
+    top = {pattern.removesuffix("*") for pattern in include}
+    assert top == {"stereo_rcnn", "geometry", "model", "export", "service"}
+    dockerfile = (root / "docker" / "Dockerfile").read_text()
+    line = next(x for x in dockerfile.splitlines() if "mkdir -p" in x)
+    made = set(line.split("mkdir -p", 1)[1].split("\\")[0].split())
+    assert top <= made, f"not created in the Dockerfile: {sorted(top - made)}"
+    version_file = project["tool"]["setuptools"]["dynamic"]["version"]["attr"].rsplit(".", 1)[0].replace(".", "/") + ".py"
+    assert f"COPY {version_file} {version_file}" in dockerfile
+    missing = sorted(str(d.relative_to(root)) for pkg in top for d in [root / pkg, *(root / pkg).rglob("*")]
+                     if d.is_dir() and any(d.glob("*.py")) and not (d / "__init__.py").is_file())
+    assert not missing, f"folders with Python code but no __init__.py: {missing}"

@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 from filelock import FileLock
 
-from geometry.synth.scenes import SynthSettings, generate_dataset
+from geometry.synth.dataset import generate_dataset
+from geometry.synth.settings import SynthSettings
 from stereo_rcnn.cli import main
 
 TRAIN_ITERS = 30

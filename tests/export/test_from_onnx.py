@@ -15,10 +15,10 @@ import torch
 from onnx import numpy_helper
 
 from export.from_onnx import RebuildError, checkpoint_from_onnx
-from model.predict import load_checkpoint
+from model.checkpoint import load_checkpoint
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = [sys.executable, str(ROOT / "scripts" / "checkpoint_from_onnx.py")]
+SCRIPT = [sys.executable, str(REPO / "scripts" / "checkpoint_from_onnx.py")]
 
 
 def test_the_graph_gives_back_every_weight_of_its_checkpoint(exported) -> None:
@@ -37,7 +37,7 @@ def test_the_graph_gives_back_every_weight_of_its_checkpoint(exported) -> None:
 
 def test_the_script_checks_the_rebuilt_model_against_the_graph(exported, tmp_path: Path) -> None:
     out = tmp_path / "rebuilt.pt"
-    done = subprocess.run(SCRIPT + [str(exported["fp32"]), str(out)], capture_output=True, text=True, cwd=ROOT)
+    done = subprocess.run(SCRIPT + [str(exported["fp32"]), str(out)], capture_output=True, text=True, cwd=REPO)
     assert done.returncode == 0, done.stderr
     assert "reproduces" in done.stdout and out.is_file()
     _, cfg, ckpt = load_checkpoint(out)
@@ -68,6 +68,6 @@ def test_graphs_that_do_not_fit_are_refused(exported, tmp_path: Path) -> None:
         checkpoint_from_onnx(tmp_path / "shape.onnx")
     (tmp_path / "junk.onnx").write_bytes(b"not a graph")
     for src in (broken, tmp_path / "junk.onnx", tmp_path / "absent.onnx"):
-        done = subprocess.run(SCRIPT + [str(src), str(tmp_path / "x.pt")], capture_output=True, text=True, cwd=ROOT)
+        done = subprocess.run(SCRIPT + [str(src), str(tmp_path / "x.pt")], capture_output=True, text=True, cwd=REPO)
         assert done.returncode == 2 and done.stderr.count("\n") == 1 and "Traceback" not in done.stderr, done.stderr
         assert done.stderr.startswith("checkpoint_from_onnx: ") and not (tmp_path / "x.pt").exists()

@@ -19,8 +19,9 @@ from export.onnx_export import read_metadata
 from export.parity import check_parity, default_check_pairs, network_inputs
 from geometry.detections import OUTPUT_NAMES
 from model.config import config_from_dict
-from geometry.synth.scenes import SynthSettings, render_frame
-from model.predict import load_checkpoint
+from geometry.synth.render import render_frame
+from geometry.synth.settings import SynthSettings
+from model.checkpoint import load_checkpoint
 
 INT64_OUTPUTS = {"labels", "keypoint_corner"}
 TRAILING = {"boxes_left": [4], "boxes_right": [4], "dimensions": [3], "boundary_u": [2],
@@ -146,13 +147,13 @@ def test_cli_bad_input(tmp_path, capsys, exported) -> None:
 
 @pytest.mark.parametrize("bad", ["missing", "empty"])
 def test_calibration_data_errors(bad, tmp_path, exported) -> None:
-    from export.quantize import CalibrationError, calibration_pairs
+    from export.quantize import CalibrationDataError, calibration_pairs
 
     _, cfg, _ = load_checkpoint(exported["checkpoint"])
     folder = tmp_path / "data"
     if bad == "empty":
         (folder / "training" / "image_2").mkdir(parents=True)
-    with pytest.raises(CalibrationError):
+    with pytest.raises(CalibrationDataError):
         calibration_pairs(folder, cfg, 4)
 
 
@@ -160,7 +161,7 @@ def test_silhouette_data_replaces_the_checkpoints_silhouette(exported, tmp_path)
     """`export --silhouette-data DIR` measures the silhouette on DIR's labels (car bodies: each
     side several % inside the projection) and writes it to the metadata and the record."""
     from geometry.pipeline.silhouette import fit_box_silhouette_folder
-    from geometry.synth.scenes import generate_dataset
+    from geometry.synth.dataset import generate_dataset
     from stereo_rcnn.cli import main
 
     _, cfg, _ = load_checkpoint(exported["checkpoint"])

@@ -16,11 +16,11 @@ import pytest
 import yaml
 
 from service.settings import ENV_PREFIX, ServiceSettings
+from tests.support import REPO
 
 pytestmark = pytest.mark.k8s
 
-ROOT = Path(__file__).resolve().parents[2]
-K8S = ROOT / "docker" / "k8s"
+K8S = REPO / "docker" / "k8s"
 KINDS = {"ConfigMap", "Service", "Deployment", "HorizontalPodAutoscaler", "PodDisruptionBudget"}
 
 
@@ -44,7 +44,7 @@ def _cpu(value) -> float:
 
 
 def _image_uid() -> int:
-    m = re.search(r"^USER\s+(\d+)", (ROOT / "docker" / "Dockerfile").read_text(), re.M)
+    m = re.search(r"^USER\s+(\d+)", (REPO / "docker" / "Dockerfile").read_text(), re.M)
     assert m, "the Dockerfile has no numeric USER"
     return int(m.group(1))
 

@@ -18,8 +18,8 @@ from export.parity import check_parity, network_inputs
 from model.config import config_to_dict, get_preset
 from model.roi_heads import StereoBoxHead, box_geometry_features
 from model.stereo_rcnn import build_model
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_features_are_aspect_ratios_and_sizes_per_pixel_of_disparity() -> None:
@@ -66,7 +66,7 @@ def test_grow_checkpoint_keeps_the_outputs_and_refuses_what_does_not_fit(tmp_pat
     torch.save({"model": model.state_dict(), "config": config_to_dict(cfg), "optimizer": {"x": 1}, "epoch": 1,
                 "step": 7, "uncertainty": {}, "metrics": {}, "run": {}}, old)
     new = tmp_path / "run" / "last.pt"
-    run = [sys.executable, str(ROOT / "scripts" / "grow_checkpoint.py")]
+    run = [sys.executable, str(REPO / "scripts" / "grow_checkpoint.py")]
     done = subprocess.run(run + [str(old), str(new), "box_geometry_features"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     ckpt = torch.load(new, map_location="cpu", weights_only=False)

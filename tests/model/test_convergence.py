@@ -23,9 +23,12 @@ import torch
 from geometry.kitti.dataset import KittiFolder
 from geometry.eval.kitti_eval import evaluate_folders
 from model.config import get_preset, replace
-from geometry.synth.scenes import SynthSettings, generate_dataset
-from model.predict import load_checkpoint, predict_folder
-from model.train import train
+from geometry.synth.dataset import generate_dataset
+from geometry.synth.settings import SynthSettings
+from model.checkpoint import load_checkpoint
+from model.predict import predict_folder
+from model.training.train import train
+from model.training.options import TrainOptions
 
 FRAMES = 12
 ITERS = 800
@@ -58,8 +61,9 @@ def _run(tmp_path):
                                             x_limit_m=15.0, van_probability=0.0))
     assert _moderate_cars(data) >= 41
     cfg = replace(get_preset("tiny"), flip=False, warmup_iters=20)
-    summary = train(data, cfg, tmp_path / "run", iters=ITERS, train_split="train", val_split=None,
-                    checkpoint_every=10**9, progress=False, seed=0, cache_images=True)
+    summary = train(data, cfg, tmp_path / "run", TrainOptions(iters=ITERS, train_split="train", val_split=None,
+                                                              checkpoint_every=10**9, progress=False, seed=0,
+                                                              cache_images=True))
     assert summary["step"] == ITERS and np.isfinite(summary["loss"])
     logged = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     steps = [x for x in logged if x["type"] == "train"]

@@ -21,7 +21,7 @@ from model.config import get_preset  # noqa: E402
 from model.official.importer import expected_shapes, import_official  # noqa: E402
 from model.official.network import RELEASE_TO_PROJECT_CORNER, OfficialStereoRCNN  # noqa: E402
 from model.official.release_file import save_release_file  # noqa: E402
-from model.predict import load_checkpoint  # noqa: E402
+from model.checkpoint import load_checkpoint  # noqa: E402
 from model.stereo_rcnn import build_model  # noqa: E402
 from stereo_rcnn.cli import main  # noqa: E402
 

@@ -6,8 +6,8 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_a_resume_line_is_neither_a_loss_nor_a_validation(tmp_path) -> None:
@@ -18,7 +18,7 @@ def test_a_resume_line_is_neither_a_loss_nor_a_validation(tmp_path) -> None:
     log = tmp_path / "log.jsonl"
     log.write_text("".join(json.dumps(r) + "\n" for r in rows))
     out = tmp_path / "curve.png"
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_training_curve.py"), str(log), "--out", str(out)],
+    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "plot_training_curve.py"), str(log), "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "20 train lines, 1 validations" in proc.stdout, proc.stdout

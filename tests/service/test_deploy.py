@@ -14,8 +14,8 @@ from tests.support.service import live_server, wait_ready
 
 from service.app import create_app
 from service.settings import ServiceSettings
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _interpolate_default(value: str) -> str:
@@ -24,7 +24,7 @@ def _interpolate_default(value: str) -> str:
 
 
 def test_compose_binds_loopback_and_limits_each_replica() -> None:
-    doc = yaml.safe_load((ROOT / "docker" / "compose.yml").read_text())
+    doc = yaml.safe_load((REPO / "docker" / "compose.yml").read_text())
     assert len(doc["services"]) >= 1
     for name, svc in doc["services"].items():
         command = [_interpolate_default(str(c)) for c in svc["command"]]
@@ -37,13 +37,13 @@ def test_compose_binds_loopback_and_limits_each_replica() -> None:
 
 
 def test_image_pins_the_thread_pools() -> None:
-    text = (ROOT / "docker" / "Dockerfile").read_text()
+    text = (REPO / "docker" / "Dockerfile").read_text()
     for var in ("OMP_NUM_THREADS=1", "OPENBLAS_NUM_THREADS=1", "MKL_NUM_THREADS=1", "STEREO_RCNN_OPENCV_THREADS=1"):
         assert var in text
 
 
 def test_healthcheck_turns_unhealthy_when_detect_cannot_be_served(contract_model, monkeypatch) -> None:
-    spec = importlib.util.spec_from_file_location("docker_healthcheck", ROOT / "docker" / "healthcheck.py")
+    spec = importlib.util.spec_from_file_location("docker_healthcheck", REPO / "docker" / "healthcheck.py")
     hc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(hc)
     monkeypatch.setattr(hc, "Path", lambda _: Path("/nonexistent/cmdline"))  # not in a container

@@ -2,7 +2,7 @@
 
 - :func:`service.request.images.decode_rgb8` decodes straight to RGB; the reference is what the training
   and evaluation readers do (``IMREAD_UNCHANGED`` then :func:`geometry.kitti.dataset.to_rgb8`).
-- :meth:`service.inference.detector.InputPolicy.to_tensor` against the plain formula (resize, zero canvas,
+- :meth:`service.inference.input_policy.InputPolicy.to_tensor` against the plain formula (resize, zero canvas,
   per-channel copy, affine range), for policies the torch parity test does not cover (BGR,
   other value ranges, no resize, no padding).
 """
@@ -17,7 +17,7 @@ import pytest
 from PIL import Image
 
 from geometry.kitti.dataset import to_rgb8
-from service.inference.detector import InputPolicy
+from service.inference.input_policy import InputPolicy
 from service.request.images import decode_rgb8, read_header
 
 

@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 from tests.support import REPO
 
-ROOT = REPO
 
 
 def _cli(*args: str, hide_torch: bool = False) -> subprocess.CompletedProcess:
@@ -17,7 +16,7 @@ def _cli(*args: str, hide_torch: bool = False) -> subprocess.CompletedProcess:
     prelude = "import sys; sys.modules['torch'] = None; " if hide_torch else "import sys; "
     code = (prelude + "from stereo_rcnn.cli import main; rc = main(sys.argv[1:]); "
             "assert 'torch' not in sys.modules or sys.modules['torch'] is None, 'torch imported'; sys.exit(rc)")
-    return subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-c", code, *args], cwd=REPO, capture_output=True, text=True,
                           timeout=120)
 
 
@@ -30,11 +29,18 @@ def _one_line_error(res: subprocess.CompletedProcess) -> str:
 
 
 def test_help_lists_the_subcommands() -> None:
-    res = subprocess.run([sys.executable, "-m", "stereo_rcnn", "--help"], cwd=ROOT, capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "stereo_rcnn", "--help"], cwd=REPO, capture_output=True,
                          text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     for name in ("synth", "train", "predict", "evaluate", "oracle", "export", "serve", "detect"):
         assert name in res.stdout
+
+
+@pytest.mark.parametrize("command", ["serve", "detect", "evaluate", "oracle", "synth"])
+def test_torch_free_commands_parse_without_torch(command: str) -> None:
+    res = _cli(command, "--help", hide_torch=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith(f"usage: stereo-rcnn {command}")
 
 
 def test_synth_help() -> None:

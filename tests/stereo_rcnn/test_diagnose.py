@@ -9,7 +9,7 @@ import pytest
 
 import service
 from geometry.eval.diagnose import VARIANTS
-from geometry.synth.scenes import generate_dataset
+from geometry.synth.dataset import generate_dataset
 from stereo_rcnn.cli import main
 
 MODEL = Path(service.__file__).parent / "models" / "default.onnx"

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
-from geometry.eval.kitti_eval import evaluate, evaluate_folders, png_size, right_boxes_from_labels
+from geometry.eval.kitti_eval import evaluate, evaluate_folders, right_boxes_from_labels
+from geometry.kitti.dataset import png_size
 from geometry.kitti.labels import KittiObject, format_labels
 from stereo_rcnn.cli import main
 

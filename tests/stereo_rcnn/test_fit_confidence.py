@@ -14,9 +14,9 @@ import service
 from tests.support.service import app_client, detect_files
 from geometry.pipeline.confidence import FEATURES, META_KEY, confidence_features, n_weights
 from geometry.kitti.dataset import KittiFolder
-from geometry.synth.scenes import generate_dataset
+from geometry.synth.dataset import generate_dataset
 from service.inference.backends import ModelError
-from service.inference.backends.onnx_meta import read_metadata, with_metadata
+from service.inference.backends.onnx_meta import parse_metadata, with_metadata
 from service.inference.detector import Detector
 from service.inference.results import result_kitti_text
 from stereo_rcnn.cli import main
@@ -40,13 +40,13 @@ def fitted(dataset, tmp_path_factory):
 
 
 def test_fit_writes_the_model_with_its_confidence(fitted, dataset, tmp_path):
-    meta = read_metadata(fitted.read_bytes())
+    meta = parse_metadata(fitted.read_bytes())
     doc = json.loads(meta[META_KEY])
     assert doc["features"] == list(FEATURES) and len(doc["weights"]) == len(FEATURES)
     assert doc["target_iou"] == 0.5 and doc["fitted_on"]["frames"] == 8
     assert doc["fitted_on"]["boxes"] > doc["fitted_on"]["positives"] >= 20
     # everything else is the packaged model's, byte for byte in its values
-    original = read_metadata(MODEL.read_bytes())
+    original = parse_metadata(MODEL.read_bytes())
     assert meta["stereo_rcnn.version"] == "7.7.7"
     assert {k: v for k, v in meta.items() if k not in (META_KEY, "stereo_rcnn.version")} == {
         k: v for k, v in original.items() if k not in (META_KEY, "stereo_rcnn.version")}
@@ -81,7 +81,7 @@ def test_fit_with_interactions_writes_153_weights_that_the_detector_uses(dataset
     out = tmp_path / "i.onnx"
     assert main(["fit-confidence", "--model", str(MODEL), "--data", str(dataset), "--out", str(out), "--interactions",
                  "--target-iou", "0.5", "--threads", "1", "--no-progress"]) == 0
-    doc = json.loads(read_metadata(out.read_bytes())[META_KEY])
+    doc = json.loads(parse_metadata(out.read_bytes())[META_KEY])
     assert doc["interactions"] is True and len(doc["weights"]) == n_weights(True) > len(FEATURES)
     folder = KittiFolder(dataset)
     fid = folder.split_ids("train")[0]
@@ -116,13 +116,13 @@ def test_metadata_writer_replaces_one_key_and_keeps_a_loadable_graph(tmp_path):
     data = MODEL.read_bytes()
     once = with_metadata(data, {"stereo_rcnn.version": "9.9.9", "stereo_rcnn.extra": "x"})
     twice = with_metadata(once, {"stereo_rcnn.extra": "y"})
-    meta = read_metadata(twice)
+    meta = parse_metadata(twice)
     assert meta["stereo_rcnn.version"] == "9.9.9" and meta["stereo_rcnn.extra"] == "y"
     session = ort.InferenceSession(twice, providers=["CPUExecutionProvider"])
     props = session.get_modelmeta().custom_metadata_map
-    assert props["stereo_rcnn.extra"] == "y" and props["stereo_rcnn.name"] == read_metadata(data)["stereo_rcnn.name"]
+    assert props["stereo_rcnn.extra"] == "y" and props["stereo_rcnn.name"] == parse_metadata(data)["stereo_rcnn.name"]
     assert with_metadata(data, {}) == data
-    assert "stereo_rcnn.extra" not in read_metadata(with_metadata(twice, {"stereo_rcnn.extra": None}))
+    assert "stereo_rcnn.extra" not in parse_metadata(with_metadata(twice, {"stereo_rcnn.extra": None}))
 
 
 def test_an_unusable_confidence_in_the_metadata_fails_at_load(tmp_path):

@@ -18,11 +18,12 @@ from tests.support.service import detect_files, encode_png, free_port, live_serv
 
 from geometry.kitti.labels import read_labels
 from service.app import create_app
-from stereo_rcnn.commands.serve import settings_from_args, uvicorn_kwargs
+from service.server import uvicorn_kwargs
+from stereo_rcnn.commands.serve import settings_from_args
 from service.settings import ServiceSettings
 from stereo_rcnn.cli import build_parser, main
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[2]
 CLI = Path(sys.executable).parent / "stereo-rcnn"
 
 
@@ -39,7 +40,7 @@ def pair_files(tmp_path_factory, scene) -> dict[str, Path]:
 def _serve(args: list[str]) -> subprocess.Popen:
     cmd = [str(CLI)] if CLI.exists() else [sys.executable, "-m", "stereo_rcnn"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([*cmd, "serve", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+    return subprocess.Popen([*cmd, "serve", *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True)
 
 

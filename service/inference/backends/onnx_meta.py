@@ -3,12 +3,17 @@
 An ONNX file is a protobuf ``ModelProto``; ``metadata_props`` is its field 14, repeated
 ``StringStringEntryProto {key = 1, value = 2}``. Only the top-level fields are walked and the
 (large) graph field is skipped by its length, so this takes microseconds on any model: the service
-reads the metadata before it picks the file a backend loads.
+reads the metadata before it picks the file a backend loads, and before it imports any runtime.
+(:func:`export.onnx_export.read_metadata` reads a file's ``stereo_rcnn.*`` keys with the onnx
+package, on the exporting side.)
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from geometry.errors import GeometryError
+from service.inference.backends.base import ModelError
 
 _METADATA_PROPS = 14
 
@@ -60,7 +65,7 @@ def _fields(buf: bytes):
         yield number, wire, value
 
 
-def read_metadata(data: bytes) -> dict[str, str]:
+def parse_metadata(data: bytes) -> dict[str, str]:
     """``metadata_props`` of the ONNX ``ModelProto`` in ``data`` as a dict (later keys win)."""
     out: dict[str, str] = {}
     view = memoryview(data)
@@ -70,6 +75,14 @@ def read_metadata(data: bytes) -> dict[str, str]:
         entry = {n: bytes(v).decode("utf-8", "replace") for n, w, v in _fields(value) if w == 2}
         out[entry.get(1, "")] = entry.get(2, "")
     return out
+
+
+def model_metadata(data: bytes, path: Path) -> dict[str, str]:
+    """The model file's metadata_props; :class:`ModelError` if it is not an ONNX protobuf."""
+    try:
+        return parse_metadata(data)
+    except OnnxFormatError as exc:
+        raise ModelError(f"{path}: not an ONNX model ({exc})") from None
 
 
 def _encode_varint(value: int) -> bytes:

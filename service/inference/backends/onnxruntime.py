@@ -17,9 +17,10 @@ import numpy as np
 import onnxruntime as ort
 
 from service.inference.backends.base import BackendInfo, BackendOptions, ModelError
-from service.inference.backends.onnx_meta import OnnxFormatError, read_metadata
+from geometry.detections import metadata_key
+from service.inference.backends.onnx_meta import model_metadata
 
-QUANT_KEY = "stereo_rcnn.quantization"
+QUANT_KEY = metadata_key("quantization")
 
 
 def session_options(intra_op_threads: int, inter_op_threads: int, arena: bool = False) -> ort.SessionOptions:
@@ -83,7 +84,7 @@ class OnnxRuntimeInt8Backend(OnnxRuntimeBackend):
             raise ModelError(f"backend onnxruntime-int8 needs the int8 graph of {path.name}: {sibling} does "
                              f"not exist (make it with `stereo-rcnn quantize --model {path}`)")
         int8 = sibling.read_bytes()
-        quant = _quantization(onnx_metadata(int8, sibling), sibling)
+        quant = _quantization(model_metadata(int8, sibling), sibling)
         if not quant:
             raise ModelError(f"{sibling}: not an int8 graph (no {QUANT_KEY} metadata)")
         source = quant.get("source_sha256")
@@ -91,14 +92,6 @@ class OnnxRuntimeInt8Backend(OnnxRuntimeBackend):
             raise ModelError(f"{sibling} was made from another model (source sha256 {source}), not from "
                              f"{path.name}: quantise it again with `stereo-rcnn quantize --model {path}`")
         return sibling, int8
-
-
-def onnx_metadata(data: bytes, path: Path) -> dict[str, str]:
-    """The file's metadata_props; :class:`ModelError` if it is not an ONNX protobuf."""
-    try:
-        return read_metadata(data)
-    except OnnxFormatError as exc:
-        raise ModelError(f"{path}: not an ONNX model ({exc})") from None
 
 
 def _quantization(metadata: dict[str, str], path: Path) -> dict | None:

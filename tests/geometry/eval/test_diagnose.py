@@ -14,7 +14,7 @@ from geometry.eval.diagnose import (VARIANTS, DiagnoseAccumulator, format_output
 from geometry.eval.kitti_eval import evaluate
 from geometry.kitti.labels import labels_to_arrays
 from geometry.eval.oracle import truth_measurements
-from geometry.synth.scenes import generate_dataset
+from geometry.synth.dataset import generate_dataset
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,9 @@ import pytest
 from geometry.calib import KITTI_P3
 from geometry.errors import GeometryError
 from geometry.iou3d import bev_from_box3d, bev_iou_matrix, iou2d_matrix, iou3d_matrix
-from geometry.eval.kitti_eval import (average_precision, evaluate, format_table, interpolate_precision, load_predictions,
-                                 metric_keys, right_boxes_from_labels, sample_thresholds, CLASS_SPECS)
+from geometry.eval.kitti_eval import evaluate, format_table, load_predictions, right_boxes_from_labels
+from geometry.eval.kitti_metrics import (CLASS_SPECS, average_precision, interpolate_precision, metric_keys,
+                                         sample_thresholds)
 from geometry.kitti.labels import KittiObject, read_labels
 from tests.support import TEST_DATA
 

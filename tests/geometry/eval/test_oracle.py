@@ -10,8 +10,9 @@ import pytest
 from geometry.boxes3d import corners_from_boxes
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
 from geometry.kitti.labels import KittiObject
-from geometry.eval.oracle import boundary_keypoints, oracle_measurements, perspective_keypoints, project_boxes
-from geometry.synth.scenes import generate_dataset
+from geometry.eval.oracle import oracle_measurements
+from geometry.projection import project_boxes
+from geometry.synth.dataset import generate_dataset
 from stereo_rcnn.cli import main
 
 STEREO = RectifiedStereo(KITTI_P2, KITTI_P3)
@@ -30,28 +31,30 @@ def car(x, z, ry=0.5, truncated=0.0, occluded=0, kind="Car", box_height=100.0):
     return KittiObject(kind, truncated, occluded, 0.0, (0.0, 0.0, 100.0, box_height), (1.5, 1.6, 4.0), (x, 1.65, z), ry)
 
 
-def test_perspective_keypoint_is_the_nearest_bottom_corner_inside() -> None:
-    loc = np.array([[2.0, 1.65, 12.0], [0.0, 1.65, 12.0]])
-    hwl = np.array([[1.5, 1.6, 4.0]] * 2)
-    ry = np.array([0.6, np.pi / 2])  # oblique (two faces) / seen from behind (one face)
-    c = corners_from_boxes(loc, hwl, ry)
-    bl, _ = project_boxes(STEREO, c, (1242, 375))
-    u, k = perspective_keypoints(STEREO, c, bl)
-    d = np.linalg.norm(c[0, :4, [0, 2]].T, axis=1)
-    assert k[0] == np.argmin(d) and bl[0, 0] < u[0] < bl[0, 2]
-    assert k[1] == -1 and np.isnan(u[1])
+def labelled(x, z, ry) -> KittiObject:
+    """A Car whose label box is its projected 3D box, a little shrunk (as annotated boxes are)."""
+    corners = corners_from_boxes(np.array([[x, 1.65, z]]), np.array([[1.5, 1.6, 4.0]]), np.array([ry]))
+    box, _ = project_boxes(STEREO, corners, (1242, 375))
+    return KittiObject("Car", 0.0, 0, 0.0, tuple(box[0] + [3.0, 2.0, -3.0, -2.0]), (1.5, 1.6, 4.0), (x, 1.65, z), ry)
 
 
-def test_boundary_keypoints_cut_by_a_nearer_object() -> None:
-    boxes = np.array([[100.0, 100.0, 300.0, 200.0]])
-    occluder = np.array([[250.0, 90.0, 400.0, 220.0], [50.0, 0.0, 150.0, 120.0]])
-    # the first occluder is nearer and covers the right part; the second is nearer but only
-    # overlaps the upper half, so it hides nothing
-    bnd = boundary_keypoints(boxes, np.array([20.0]), occluder, np.array([10.0, 10.0]))
-    assert bnd[0, 0] == 100.0
-    assert 245 <= bnd[0, 1] <= 253
-    far = boundary_keypoints(boxes, np.array([20.0]), occluder, np.array([30.0, 30.0]))
-    np.testing.assert_allclose(far, [[100.0, 300.0]])
+def test_keypoints_are_the_training_targets() -> None:
+    """The oracle measures the geometry on what the network is trained to output: its keypoints are
+    model.targets' (geometry.kitti.label_keypoints, one function), its boxes the projected 3D boxes."""
+    from model.targets import frame_targets
+
+    # oblique (two faces: a keypoint), seen from behind (one face: none), and one hidden in part
+    labels = [labelled(2.0, 12.0, 0.6), labelled(0.0, 14.0, np.pi / 2), labelled(-1.5, 25.0, 0.0)]
+    dets, _ = oracle_measurements(labels, STEREO, (1242, 375), np.random.default_rng(0), 0.0)
+    targets = frame_targets(labels, STEREO, (1242, 375))
+    assert len(dets) == 3
+    np.testing.assert_array_equal(dets.keypoint_corner, targets["keypoint_corner"])
+    has = dets.keypoint_corner >= 0
+    assert has.any() and not has.all()
+    np.testing.assert_allclose(dets.keypoint_u[has], targets["keypoint_u"][has], rtol=1e-6)
+    assert np.all(np.isnan(dets.keypoint_u[~has]))
+    np.testing.assert_allclose(dets.boundary_u, targets["boundary_u"], rtol=1e-6)
+    np.testing.assert_allclose(dets.boxes_left, targets["projected_left"], rtol=1e-6)
 
 
 def test_measurements_filter_and_noise() -> None:

@@ -9,7 +9,9 @@ from geometry.pipeline.alignment import (ALIGN_OK, ALIGN_TOO_FEW_PIXELS, Alignme
                                 ray_box_depth, row_image, valid_region_pixels)
 from geometry.boxes3d import corners_from_boxes
 from geometry.errors import ShapeError
-from geometry.synth import scenes as synth  # the numpy-only renderer of the model package
+from geometry.synth.render import render_scene
+from geometry.synth.scenes import Scene
+from geometry.synth.settings import SynthSettings
 
 LOC = np.array([[-4.0, 1.65, 8.0], [3.0, 1.65, 15.0], [-2.5, 1.65, 25.0], [-9.0, 1.65, 33.0]])
 HWL = np.array([[1.5, 1.7, 4.2], [1.45, 1.6, 3.9], [1.55, 1.75, 4.4], [1.5, 1.6, 4.0]])
@@ -18,8 +20,8 @@ RY = np.array([0.4, -1.2, 2.5, 0.9])
 
 @pytest.fixture(scope="module")
 def scene_frame():
-    settings = synth.SynthSettings(body="box")  # box bodies: the exact model of the alignment
-    frame = synth.render_scene(synth.Scene.from_boxes(LOC, HWL, RY, seed=3), settings)
+    settings = SynthSettings(body="box")  # box bodies: the exact model of the alignment
+    frame = render_scene(Scene.from_boxes(LOC, HWL, RY, seed=3), settings)
     return frame, settings
 
 
@@ -147,8 +149,8 @@ def test_bad_images_raise(scene_frame) -> None:
 @pytest.fixture(scope="module")
 def car_frame():
     """The same four objects as car bodies (rounded, recessed, wheels, specular paint)."""
-    settings = synth.SynthSettings()
-    return synth.render_scene(synth.Scene.from_boxes(LOC, HWL, RY, seed=3), settings), settings
+    settings = SynthSettings()
+    return render_scene(Scene.from_boxes(LOC, HWL, RY, seed=3), settings), settings
 
 
 def test_car_bodies_bias_the_paper_alignment_deep_and_the_front_surface_fixes_it(car_frame) -> None:

@@ -1,5 +1,5 @@
-"""geometry.pipeline.confidence: the 3D confidence's features, its logistic fit, its JSON form, and its use
-as the KITTI score."""
+"""geometry.pipeline.confidence: the 3D confidence's features, its JSON form, its prediction and its
+use as the KITTI score (its fit: tests/geometry/eval/test_confidence_fit.py)."""
 
 from __future__ import annotations
 
@@ -9,34 +9,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geometry.pipeline.confidence import (FEATURES, ConfidenceModel, confidence_features, design_matrix, fit_logistic,
-                                 matched_iou3d, n_weights)
-from geometry.kitti.dataset import KittiFolder
-from geometry.kitti.labels import labels_to_arrays
-from geometry.eval.oracle import truth_measurements
-from geometry.pipeline.objects3d import estimate_objects
 from geometry.kitti.records import kitti_objects, object_records
-from geometry.synth.scenes import generate_dataset
+from geometry.pipeline.confidence import FEATURES, ConfidenceModel, confidence_features, n_weights
+from tests.support.truth_frame import truth_frame
 
 
 @pytest.fixture(scope="module")
 def frame(tmp_path_factory):
-    """One synthetic frame with its perfect measurements (distinct scores) and their 3D boxes."""
-    out = tmp_path_factory.mktemp("confidence_synth")
-    generate_dataset(out, 1, seed=33, val_fraction=1.0, progress=False)
-    folder = KittiFolder(out)
-    fid = folder.split_ids("val")[0]
-    labels = folder.labels(fid)
-    left = folder.read_left(fid)
-    stereo = folder.calib(fid).stereo
-    arr = labels_to_arrays(labels)
-    cars = np.flatnonzero(arr["type"] == "Car")
-    size = (left.shape[1], left.shape[0])
-    truth = truth_measurements(arr, cars, stereo, size)
-    truth = replace(truth, scores=np.linspace(0.95, 0.6, len(truth)).astype(np.float32))
-    objs = estimate_objects(truth, stereo, None, None, align=False, image_size=size)
-    assert len(truth) >= 3 and objs.valid.sum() >= 3
-    return {"labels": labels, "stereo": stereo, "size": size, "dets": truth, "objs": objs}
+    return truth_frame(tmp_path_factory.mktemp("confidence_synth"))
 
 
 def test_features_are_finite_one_row_per_detection(frame):
@@ -80,20 +60,6 @@ def test_empty_input_gives_no_rows(frame):
     assert x.shape == (0, len(FEATURES))
 
 
-def test_fit_logistic_recovers_the_weights_that_made_the_labels():
-    rng = np.random.default_rng(0)
-    x = np.c_[np.ones(20000), rng.normal(size=(20000, 3))]
-    w_true = np.array([-0.5, 2.0, -1.0, 0.0])
-    y = (rng.random(20000) < 1 / (1 + np.exp(-(x @ w_true)))).astype(float)
-    w = fit_logistic(x, y)
-    np.testing.assert_allclose(w, w_true, atol=0.1)
-    # separable data: the regulariser keeps the weights finite
-    y_sep = (x[:, 1] > 0).astype(float)
-    assert np.all(np.isfinite(fit_logistic(x, y_sep)))
-    with pytest.raises(ValueError):
-        fit_logistic(x[:0], y[:0])
-
-
 def test_model_json_round_trip_and_refusals():
     weights = tuple(float(i) / 10 for i in range(len(FEATURES)))
     model = ConfidenceModel(weights, 0.7, {"frames": 3})
@@ -116,25 +82,6 @@ def test_model_json_round_trip_and_refusals():
     for bad in ({**doc, "interactions": True}, {**doc, "interactions": "yes"}):
         with pytest.raises(ValueError):
             ConfidenceModel.from_json(json.dumps(bad))
-
-
-def test_interactions_capture_what_depends_on_two_features_together():
-    rng = np.random.default_rng(1)
-    n = 20000
-    x = np.c_[np.ones(n), rng.normal(size=(n, len(FEATURES) - 1))]
-    # a box is right when two features agree in sign: no linear score can tell that
-    y = (rng.random(n) < 1 / (1 + np.exp(-3.0 * x[:, 1] * x[:, 2]))).astype(float)
-    d = design_matrix(x, True)
-    assert d.shape == (n, n_weights(True))
-    np.testing.assert_array_equal(d[:, :len(FEATURES)], x)
-    assert np.allclose(d[:, len(FEATURES) + 1], x[:, 1] * x[:, 2])  # (1, 2) follows (1, 1)
-    linear = ConfidenceModel(tuple(fit_logistic(x, y)), interactions=False)
-    paired = ConfidenceModel(tuple(fit_logistic(d, y, l2=1.0)), interactions=True)
-    def accuracy(model):
-        return float(np.mean((model.probability(x) > 0.5) == (y > 0.5)))
-    assert accuracy(paired) > accuracy(linear) + 0.2
-    with pytest.raises(ValueError):
-        design_matrix(x[:, :-1], True)
 
 
 def test_prediction_follows_the_weights(frame):
@@ -164,12 +111,3 @@ def test_kitti_lines_rank_by_the_3d_confidence_by_default_and_records_carry_it(f
     assert records[-1]["score_3d"] == pytest.approx(round(conf[-1], 4))
     with pytest.raises(ValueError, match="kitti_score"):
         kitti_objects(dets, scored, ("Car",), kitti_score="2d")
-
-
-def test_matched_iou_is_one_for_exact_boxes_and_zero_for_the_unmatched(frame):
-    dets, objs = frame["dets"], frame["objs"]
-    iou = matched_iou3d(dets, objs, frame["labels"], ("Car",))
-    assert np.all(iou[objs.valid] > 0.95)
-    away = replace(dets, boxes_left=dets.boxes_left + np.float32(2000))
-    assert np.all(matched_iou3d(away, objs, frame["labels"], ("Car",)) == 0)
-    assert np.all(matched_iou3d(dets, objs, [], ("Car",)) == 0)

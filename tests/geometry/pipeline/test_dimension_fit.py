@@ -16,7 +16,9 @@ from geometry.iou3d import iou3d_pairs
 from geometry.eval.oracle import oracle_measurements
 from geometry.pipeline.objects3d import estimate_objects
 from geometry.kitti.records import object_records
-from geometry.synth import scenes as synth
+from geometry.synth.render import render_scene
+from geometry.synth.scenes import Scene
+from geometry.synth.settings import SynthSettings
 
 STEREO = RectifiedStereo(KITTI_P2, KITTI_P3)
 MEAN_HWL = np.array([1.53, 1.63, 3.88])  # KITTI's mean car: what a network that learnt no size says
@@ -108,7 +110,7 @@ def car_frame():
     loc = np.array([[-4.0, 1.65, 9.5], [3.0, 1.7, 14.0], [-2.5, 1.6, 21.0], [5.0, 1.6, 26.0]])
     hwl = np.array([[1.5, 1.78, 4.6], [1.45, 1.50, 3.3], [1.55, 1.75, 4.5], [1.5, 1.55, 3.4]])
     ry = np.array([0.5, -2.3, 2.2, -0.8])
-    return synth.render_scene(synth.Scene.from_boxes(loc, hwl, ry, seed=3), synth.SynthSettings())
+    return render_scene(Scene.from_boxes(loc, hwl, ry, seed=3), SynthSettings())
 
 
 def test_pipeline_recovers_length_from_the_images(car_frame) -> None:

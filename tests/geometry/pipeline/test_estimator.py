@@ -8,8 +8,9 @@ import pytest
 from geometry.boxes3d import alpha_from_ry, corners_from_boxes, wrap_angle
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
 from geometry.errors import ShapeError
+from geometry.pipeline.cameras import camera_offsets
 from geometry.pipeline.estimator import (KEYPOINT_CONFLICT, KEYPOINT_GATED, STATUS_INVALID, STATUS_OK, EstimatorOptions,
-                                camera_offsets, estimate_boxes)
+                                         estimate_boxes)
 
 W, H = 1242, 375
 STEREO = RectifiedStereo(KITTI_P2, KITTI_P3)

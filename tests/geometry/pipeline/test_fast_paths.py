@@ -8,26 +8,24 @@
   shifted-band patches against one remap at the offset positions, the packed pixels, the warp
   against float64 projection.
 
-The reference file is written by running this module as a script with the old tree first on the
-path (``PYTHONPATH=OLD_TREE python tests/geometry/pipeline/test_fast_paths.py --write``); the rendered
-frames' checksums are stored with it, so a changed renderer is told apart from a changed geometry.
+The reference file holds the old implementation's inputs (the oracle measurements of that time)
+and outputs, and the rendered frames' checksums, so a changed renderer is told apart from a changed
+geometry.
 """
 
 from __future__ import annotations
 
 import hashlib
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from geometry.pipeline.alignment import AlignmentOptions
 from geometry.calib import KITTI_P2, KITTI_P3, RectifiedStereo
 from geometry.pipeline.dimension_fit import DimensionFitOptions
-from geometry.pipeline.estimator import EstimatorOptions, camera_offsets, estimate_boxes
-from geometry.eval.oracle import oracle_measurements
+from geometry.pipeline.cameras import camera_offsets
+from geometry.pipeline.estimator import EstimatorOptions, estimate_boxes
+from geometry.detections import OUTPUT_NAMES, Detections
 from geometry.pipeline.objects3d import estimate_objects
 from geometry.pipeline.surface_alignment import FrontSurfaceOptions
 from tests.support import TEST_DATA
@@ -39,42 +37,33 @@ SEED, FRAMES = 41, 8
 
 
 def _frames():
-    from geometry.synth.scenes import SynthSettings, render_frame
+    from geometry.synth.render import render_frame
+    from geometry.synth.settings import SynthSettings
 
     settings = SynthSettings()
     for i in range(FRAMES):
         yield render_frame(np.random.default_rng([SEED, i]), settings)
 
 
-def _run(frame, i: int):
-    """Oracle measurements with 0.5 px noise, alignment started 3 m off (as bench_geometry.py)."""
-    rng = np.random.default_rng([SEED, i, 1])
-    size = (frame.left.shape[1], frame.left.shape[0])
-    dets, truth = oracle_measurements(frame.labels, frame.stereo, size, rng, noise_px=0.5)
-    z_start = truth["location"][:, 2] + 3.0 * rng.choice([-1.0, 1.0], len(dets))
+def _stored_measurements(ref, i: int) -> tuple[Detections, np.ndarray]:
+    """Frame ``i``'s oracle measurements (0.5 px noise) and alignment start (3 m off, as
+    bench_geometry.py), stored with the reference: the pipeline is compared on the very inputs the
+    old implementation saw, whatever the oracle's keypoint rule is today."""
+    rows = ref["input_frame"] == i
+    dets = Detections(**{name: ref[f"input_{name}"][rows] for name in OUTPUT_NAMES})
+    return dets, ref["z_start"][rows]
+
+
+def _run(frame, dets: Detections, z_start: np.ndarray):
     # stages 1-4 only, with the settings of that time: the width/length refit (stage 3b) and the
     # denser pixel grids came after the speed work
     return estimate_objects(dets, frame.stereo, frame.left, frame.right, z_start_m=z_start,
                             alignment_options=SPEED_WORK_OPTIONS,
-                            dimension_fit=DimensionFitOptions(enabled=False)), truth
+                            dimension_fit=DimensionFitOptions(enabled=False))
 
 
 def _checksum(frame) -> str:
     return hashlib.sha256(frame.left.tobytes() + frame.right.tobytes()).hexdigest()[:16]
-
-
-def write_reference(path: Path = REFERENCE) -> None:
-    out: dict[str, list] = {"frame": [], "location": [], "rotation_y": [], "status": [], "align_status": []}
-    sums = []
-    for i, frame in enumerate(_frames()):
-        sums.append(_checksum(frame))
-        objs, _ = _run(frame, i)
-        out["frame"].append(np.full(len(objs), i))
-        out["location"].append(objs.location)
-        out["rotation_y"].append(objs.rotation_y)
-        out["status"].append(objs.status)
-        out["align_status"].append(objs.align_status)
-    np.savez_compressed(path, checksums=np.array(sums), **{k: np.concatenate(v) for k, v in out.items()})
 
 
 def test_pipeline_matches_the_implementation_before_the_speed_work() -> None:
@@ -83,7 +72,7 @@ def test_pipeline_matches_the_implementation_before_the_speed_work() -> None:
     for i, frame in enumerate(_frames()):
         assert _checksum(frame) == ref["checksums"][i], \
             "the synthetic renderer changed: the reference frames are gone (rewrite it with the old tree)"
-        objs, _ = _run(frame, i)
+        objs = _run(frame, *_stored_measurements(ref, i))
         loc.append(objs.location)
         ry.append(objs.rotation_y)
         status.append(objs.status)
@@ -204,9 +193,3 @@ def test_warp_matches_the_float64_projection() -> None:
     assert u_r.dtype == np.float32
     assert np.abs(u_r - u_true).max() < 3e-4 and np.abs(v_r - v_true).max() < 1e-4
 
-
-if __name__ == "__main__":
-    if sys.argv[1:] != ["--write"]:
-        raise SystemExit("usage: PYTHONPATH=OLD_TREE python tests/geometry/pipeline/test_fast_paths.py --write")
-    write_reference()
-    print(f"wrote {REFERENCE}")

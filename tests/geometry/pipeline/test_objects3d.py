@@ -18,7 +18,9 @@ from geometry.eval.oracle import oracle_measurements
 from geometry.pipeline.objects3d import ALIGN_DISABLED, estimate_objects, scale_along_ray
 from geometry.kitti.records import kitti_lines, object_records
 from geometry.pipeline.surface_alignment import FrontSurfaceOptions
-from geometry.synth import scenes as synth
+from geometry.synth.render import render_scene
+from geometry.synth.scenes import Scene
+from geometry.synth.settings import SynthSettings
 
 SECTION5_KEYS = {"class", "score", "score_3d", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
                  "alpha", "depth_coarse", "aligned", "corners", "estimate"}
@@ -29,8 +31,8 @@ def frame():
     loc = np.array([[-4.0, 1.65, 9.0], [3.5, 1.7, 16.0], [-3.0, 1.6, 27.0]])
     hwl = np.array([[1.5, 1.7, 4.2], [1.45, 1.6, 3.9], [1.55, 1.75, 4.4]])
     ry = np.array([0.4, -1.2, 2.5])
-    settings = synth.SynthSettings(body="box")  # box bodies: the exact model of the alignment
-    return synth.render_scene(synth.Scene.from_boxes(loc, hwl, ry, seed=5), settings)
+    settings = SynthSettings(body="box")  # box bodies: the exact model of the alignment
+    return render_scene(Scene.from_boxes(loc, hwl, ry, seed=5), settings)
 
 
 def detections_of(frame, rng=None, noise_px=0.0):

@@ -23,7 +23,7 @@ import pytest
 from geometry.pipeline.alignment import AlignmentOptions, row_image, search_depth
 from geometry.calib import read_calib
 from geometry.kitti.dataset import read_rgb
-from geometry.pipeline.estimator import camera_offsets
+from geometry.pipeline.cameras import camera_offsets
 
 CAR_BOXES_PX = {"dark car, left kerb": (470, 180, 542, 235), "red car": (686, 180, 770, 255),
                 "grey car, right": (735, 185, 905, 310), "blue SUV, right edge": (825, 190, 1242, 375),

@@ -17,7 +17,8 @@ from geometry.eval.oracle import truth_measurements
 from geometry.pipeline.objects3d import estimate_objects
 from geometry.pipeline.silhouette import (check_silhouette, fit_box_silhouette_folder, label_right_box, to_label_boxes,
                                  to_projected_boxes)
-from geometry.synth.scenes import SynthSettings, generate_dataset
+from geometry.synth.dataset import generate_dataset
+from geometry.synth.settings import SynthSettings
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ import torch
 from geometry.kitti.dataset import DatasetError
 from model.config import get_preset, replace
 from model.data.kitti import StereoKittiDataset
-from geometry.synth.scenes import SynthSettings, generate_dataset
+from geometry.synth.dataset import generate_dataset
+from geometry.synth.settings import SynthSettings
 
 FRAMES = 8
 

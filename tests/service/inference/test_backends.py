@@ -20,7 +20,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app, load_detector
 from service.inference.backends import BACKENDS, BackendOptions, ModelError, load_backend
-from service.inference.backends.onnx_meta import read_metadata
+from service.inference.backends.onnx_meta import parse_metadata
 from service.inference.backends.onnxruntime import QUANT_KEY, int8_sibling
 from stereo_rcnn.commands.serve import settings_from_args
 from service.inference.detector import Detector
@@ -54,7 +54,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def test_metadata_reader_matches_onnx() -> None:
     path = default_model_path()
-    assert read_metadata(path.read_bytes()) == {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert parse_metadata(path.read_bytes()) == {p.key: p.value for p in onnx.load(str(path)).metadata_props}
 
 
 def test_not_an_onnx_file_is_a_model_error(tmp_path) -> None:
@@ -105,7 +105,7 @@ def test_openvino_compiles_each_input_shape_once(reference, demo_rgb) -> None:
 def test_openvino_default_keeps_the_confident_objects(reference) -> None:
     """bf16 where the CPU has it: every confident reference object (score >= 0.5) found again with
     its label. bf16 moves boxes: on this model one demo box lands at IoU 0.70 (the IoU >= 0.9
-    criterion is a benchmark row, bench/bench_backends.py, not a promise)."""
+    criterion is a benchmark row, bench/experiments/bench_backends.py, not a promise)."""
     import openvino as ov
 
     inputs, ref = reference
@@ -209,7 +209,7 @@ def test_openvino_missing_is_a_clear_error(monkeypatch, contract_model) -> None:
     monkeypatch.setattr(builtins, "__import__", no_openvino)
     data = Path(contract_model).read_bytes()
     with pytest.raises(ModelError, match=r"pip install 'stereo-rcnn\[openvino\]'"):
-        load_backend("openvino", Path(contract_model), data, read_metadata(data), BackendOptions())
+        load_backend("openvino", Path(contract_model), data, parse_metadata(data), BackendOptions())
 
 
 @pytest.mark.parametrize("backend", ["onnxruntime", "openvino", "openvino-mixed"])

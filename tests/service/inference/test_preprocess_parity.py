@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from geometry.kitti.dataset import read_rgb
-from service.inference.detector import InputPolicy
+from service.inference.input_policy import InputPolicy
 
 
 @pytest.mark.parametrize("preset", ["tiny", "lite", "paper"])

@@ -10,7 +10,8 @@ import onnx
 import pytest
 from tests.support.service import app_client
 
-from service.inference.detector import Detector, ModelError
+from service.inference.backends.base import ModelError
+from service.inference.detector import Detector
 
 SILHOUETTE = [0.1, 0.0, 0.1, 0.0]
 

@@ -10,7 +10,9 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
 from service.app import create_app, create_app_from_env, load_detector
-from service.inference.detector import Detector, ModelError, session_options
+from service.inference.backends.base import ModelError
+from service.inference.backends.onnxruntime import session_options
+from service.inference.detector import Detector
 from service.settings import ServiceSettings, get_settings
 
 

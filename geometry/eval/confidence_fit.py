@@ -1,0 +1,83 @@
+"""Fitting the 3D confidence (:class:`geometry.pipeline.confidence.ConfidenceModel`) on labelled frames.
+
+The run-time half (the features and the model's ``probability``) is
+:mod:`geometry.pipeline.confidence`; this half needs the labels: which label each detection matches
+(:func:`matched_iou3d`, matched as ``stereo-rcnn diagnose`` matches), the regression itself
+(:func:`fit_logistic`) and how well a score ranks the boxes (:func:`auc`). ``stereo-rcnn
+fit-confidence`` runs them and writes the model into the ONNX metadata.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geometry.detections import Detections
+from geometry.errors import ShapeError
+from geometry.eval.diagnose import match_to_labels
+from geometry.iou3d import iou3d_pairs
+from geometry.kitti.labels import KittiObject, labels_to_arrays
+from geometry.pipeline.confidence import sigmoid
+from geometry.pipeline.objects3d import Objects3D
+
+# the regularisers of the fit: the 17 linear weights barely need one (it keeps separable data
+# finite); the 153 of a model with interactions are chosen among 0.01 / 1 / 10 (docs/GEOMETRY.md 1e)
+LINEAR_L2 = 1e-2
+INTERACTIONS_L2 = 1.0
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = LINEAR_L2, max_iterations: int = 100) -> np.ndarray:
+    """Weights of an L2-regularised logistic regression of ``y`` (N,) in [0, 1] on ``x`` (N, F) by
+    Newton's method (the regulariser keeps separable data finite; the bias column is penalised
+    like the rest, which at this size changes nothing)."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    if x.ndim != 2 or y.shape != (x.shape[0],):
+        raise ShapeError(f"fit_logistic needs x (N, F) and y (N,), got {x.shape} and {y.shape}")
+    if x.shape[0] == 0:
+        raise ValueError("fit_logistic: no samples")
+    w = np.zeros(x.shape[1])
+    eye = l2 * np.eye(x.shape[1])
+    for _ in range(max_iterations):
+        p = sigmoid(x @ w)
+        grad = x.T @ (p - y) + l2 * w
+        hess = (x * (p * (1 - p))[:, None]).T @ x + eye
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.max(np.abs(step)) < 1e-9:
+            break
+    return w
+
+
+def matched_iou3d(dets: Detections, objs: Objects3D, labels: list[KittiObject], class_names: tuple[str, ...]) -> np.ndarray:
+    """(N,) 3D IoU of each reported row's box with the label it matches, 0 for the others.
+
+    Matching as ``stereo-rcnn diagnose`` does (:func:`geometry.eval.diagnose.match_to_labels`: greedy
+    by score, left-box IoU >= 0.5), per class among the labels of that type.
+    """
+    n = len(dets)
+    iou = np.zeros(n)
+    if n == 0 or not labels:
+        return iou
+    arr = labels_to_arrays(labels)
+    names = np.array([class_names[int(k) - 1] for k in dets.labels])
+    for name in np.unique(names):
+        rows = np.flatnonzero(names == name)
+        gt = np.flatnonzero(arr["type"] == name)
+        if not gt.size:
+            continue
+        match = match_to_labels(dets.boxes_left[rows], dets.scores[rows], arr["bbox"][gt])
+        ok = (match >= 0) & objs.valid[rows]
+        r, g = rows[ok], gt[match[ok]]
+        if r.size:
+            iou[r] = iou3d_pairs(np.c_[objs.location[r], objs.dimensions[r], objs.rotation_y[r]],
+                                 np.c_[arr["location"][g], arr["dimensions"][g], arr["rotation_y"][g]])
+    return iou
+
+
+def auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve: the chance that a random positive outranks a random negative."""
+    pos, neg = score[positive], score[~positive]
+    if not pos.size or not neg.size:
+        return float("nan")
+    ranks = np.argsort(np.argsort(np.r_[pos, neg], kind="stable"), kind="stable") + 1.0
+    return float((ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))

@@ -1,0 +1,77 @@
+"""One frame's prediction: the result document of /detect and the files ``predict`` writes.
+
+:func:`frame_document` builds the JSON result document of docs/SERVICE.md from a frame's detections
+and 3D objects; the HTTP route, ``detect`` and both ``predict`` paths (``--model`` through
+:mod:`service.inference.results`, ``--checkpoint`` through :mod:`model.predict`) all build it here, so
+a pair gives the same objects whichever way it is run. :func:`write_prediction` is the one writer of
+``OUT/NNNNNN.txt`` (KITTI result lines; an empty file when nothing is found, so evaluators count
+the frame) and ``OUT/NNNNNN.json`` (the document plus ``frame_id``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+from geometry.calib import RectifiedStereo
+from geometry.detections import Detections
+from geometry.kitti.records import DEFAULT_KITTI_SCORE, dropped_records, kitti_lines, object_records
+from geometry.pipeline.objects3d import Objects3D
+from geometry.projection import add_image_corners
+
+
+def _finite(value: Any) -> Any:
+    """Non-finite floats have no JSON spelling: they become null (a failed estimate, not a number)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def frame_document(dets: Detections, objs: Objects3D, class_names: Sequence[str], image_size: tuple[int, int],
+                   model: dict[str, Any], timing_ms: dict[str, float] | None = None,
+                   stereo: RectifiedStereo | None = None) -> dict[str, Any]:
+    """The JSON result document (docs/SERVICE.md) of one pair (``timing_ms`` omitted when None).
+
+    ``model``: ``{"name", "version", "preset"}`` of the model that ran. With the pair's ``stereo``,
+    each object also gets ``corners_left`` (:mod:`geometry.projection`)."""
+    doc: dict[str, Any] = {
+        "objects": _finite(object_records(dets, objs, class_names)),
+        "dropped": _finite(dropped_records(dets, objs, class_names)),
+        "image": {"width": int(image_size[0]), "height": int(image_size[1])},
+        "model": {"name": model["name"], "version": model["version"], "preset": model["preset"]},
+    }
+    if timing_ms is not None:
+        doc["timing_ms"] = {k: round(float(v), 3) for k, v in timing_ms.items()}
+    if stereo is not None:
+        add_image_corners(doc, stereo)
+    return doc
+
+
+def frame_kitti_text(dets: Detections, objs: Objects3D, class_names: Sequence[str],
+                     kitti_score: str = DEFAULT_KITTI_SCORE) -> str:
+    """KITTI result lines (16 fields, with the score: :func:`geometry.kitti.records.kitti_objects`),
+    one per object; empty when nothing."""
+    lines = kitti_lines(dets, objs, class_names, kitti_score=kitti_score)
+    return "".join(line.rstrip("\n") + "\n" for line in lines)
+
+
+def write_prediction(out_dir: str | Path, frame_id: str, kitti_text: str, document: dict[str, Any]) -> None:
+    """Write ``NNNNNN.txt`` and ``NNNNNN.json`` of one frame into ``out_dir``, each atomically: an
+    evaluator reading the folder meanwhile, or a run stopped halfway, never sees half a file."""
+    out_dir = Path(out_dir)
+    _write_atomic(out_dir / f"{frame_id}.txt", kitti_text)
+    _write_atomic(out_dir / f"{frame_id}.json", json.dumps({"frame_id": frame_id, **document}, indent=1))
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    # a temporary name in the same folder (the same file system), then a rename over the target
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -1,0 +1,276 @@
+"""The batched solve behind :func:`geometry.pipeline.estimator.estimate_boxes`.
+
+The model of a posed box (x, y, z, theta) in the normalised coordinates of both cameras: which
+corner each measurement slot sees (the box's extreme corners, or the keypoint's neighbours), the
+residuals (N, 8) and their analytic Jacobian (N, 8, 4), and batched Levenberg-Marquardt with
+correspondence passes (the correspondences re-read from the solved box where they changed).
+The slots are those of the table in :mod:`geometry.pipeline.estimator`; a mask switches off
+dropped slots.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from geometry.boxes3d import CORNER_SIGNS, wrap_angle
+from geometry.pipeline.cameras import NormalisedCamera
+
+if TYPE_CHECKING:  # the options type only: estimator imports this module
+    from geometry.pipeline.estimator import EstimatorOptions
+
+NUM_MEASUREMENTS = 7
+SLOT_NAMES = ("u_l", "v_t", "u_r", "v_b", "u_l_right", "u_r_right", "u_p", "alpha")  # residual slots
+
+_SX, _SY, _SZ = CORNER_SIGNS.T
+
+
+def local_corners(hwl: np.ndarray) -> np.ndarray:
+    """(N, 3) h w l -> (N, 8, 3) corner offsets in the object frame (before yaw)."""
+    h, w, l = hwl[:, 0:1], hwl[:, 1:2], hwl[:, 2:3]
+    return np.stack([l / 2 * _SX, h * _SY, w / 2 * _SZ], axis=-1)
+
+
+def _pose_corners(state: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """State (N, 4) and local corners (N, 8, 3) -> corners (N, 8, 3) in rect and d(corner)/d(theta)."""
+    c = np.cos(state[:, 3:4])
+    s = np.sin(state[:, 3:4])
+    a, b, d = local[..., 0], local[..., 1], local[..., 2]
+    xyz = np.stack([state[:, 0:1] + c * a + s * d,
+                    state[:, 1:2] + b,
+                    state[:, 2:3] - s * a + c * d], axis=-1)
+    dxyz_dtheta = np.stack([-s * a + c * d, np.zeros_like(a), -c * a - s * d], axis=-1)
+    return xyz, dxyz_dtheta
+
+
+def _project_norm(xyz: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """(..., 3) rect points -> (..., 2) normalised image coordinates of one camera."""
+    zc = xyz[..., 2] + offset[2]
+    return np.stack([(xyz[..., 0] + offset[0]) / zc, (xyz[..., 1] + offset[1]) / zc], axis=-1)
+
+
+def extreme_corners(state: np.ndarray, local: np.ndarray, left: NormalisedCamera, right: NormalisedCamera
+                    ) -> np.ndarray:
+    """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes).
+
+    The arithmetic of :func:`_pose_corners` and :func:`_project_norm` (the same values), without the
+    stacked arrays and the derivative: it runs at every evaluation of the exact extent model."""
+    c = np.cos(state[:, 3:4])
+    s = np.sin(state[:, 3:4])
+    a, d = local[..., 0], local[..., 2]
+    x = state[:, 0:1] + c * a + s * d
+    z = state[:, 2:3] - s * a + c * d
+    z_l = z + left.offset[2]
+    u_l = (x + left.offset[0]) / z_l
+    v_l = (state[:, 1:2] + local[..., 1] + left.offset[1]) / z_l
+    u_r = (x + right.offset[0]) / (z + right.offset[2])
+    out = np.empty((state.shape[0], 6), dtype=np.int64)
+    out[:, 0] = np.argmin(u_l, 1)
+    out[:, 1] = 4 + np.argmin(v_l[:, 4:], 1)
+    out[:, 2] = np.argmax(u_l, 1)
+    out[:, 3] = np.argmax(v_l[:, :4], 1)
+    out[:, 4] = np.argmin(u_r, 1)
+    out[:, 5] = np.argmax(u_r, 1)
+    return out
+
+
+_EYE4 = np.eye(4)
+_IS_RIGHT = np.array([False, False, False, False, True, True, False])
+_IS_V = np.array([False, True, False, True, False, False, False])
+_V_F = _IS_V.astype(np.float64)
+_U_F = 1.0 - _V_F
+
+
+def residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.ndarray, dynamic: bool,
+                            meas: np.ndarray, used: np.ndarray, use_alpha: np.ndarray, alpha: np.ndarray,
+                            left: NormalisedCamera, right: NormalisedCamera, alpha_weight: float
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (N, 8) and Jacobian (N, 8, 4) w.r.t. (x, y, z, theta); unused slots are zero.
+
+    Slots 0-6 are the measurements (normalised coordinates), slot 7 the viewpoint residual.
+    corner_idx: (N, 7) corner per slot; with ``dynamic`` slots 0-5 use the extreme corners of the
+    box posed at ``state`` instead (the exact "box = extent of the projected corners" model).
+    meas: (N, 7) normalised measurements.
+    """
+    if dynamic:
+        corner_idx = corner_idx.copy()
+        corner_idx[:, :6] = extreme_corners(state, local, left, right)
+    sel = local[np.arange(local.shape[0])[:, None], corner_idx]  # (N, 7, 3) object-frame corners
+    return _residuals_at(state, sel, meas, _slot_mask(used, use_alpha), alpha, _slot_offsets(left, right),
+                         alpha_weight)
+
+
+def _slot_mask(used: np.ndarray, use_alpha: np.ndarray) -> np.ndarray:
+    """(N, 8) float: 1 for the residual slots that take part."""
+    mask = np.empty((used.shape[0], NUM_MEASUREMENTS + 1))
+    mask[:, :7] = used
+    mask[:, 7] = use_alpha
+    return mask
+
+
+def _slot_offsets(left: NormalisedCamera, right: NormalisedCamera) -> np.ndarray:
+    """(7, 3): the camera offset of each measurement slot."""
+    return np.where(_IS_RIGHT[:, None], right.offset[None, :], left.offset[None, :])
+
+
+def _residuals_at(state: np.ndarray, sel: np.ndarray, meas: np.ndarray, mask: np.ndarray, alpha: np.ndarray,
+                  offs: np.ndarray, alpha_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`residuals_and_jacobian` with the slots' object-frame corners ``sel`` (N, 7, 3), the
+    slot mask (N, 8) and offsets (7, 3) given (fixed during a solve with fixed correspondences)."""
+    n = state.shape[0]
+    a, b, d = sel[..., 0], sel[..., 1], sel[..., 2]
+    c = np.cos(state[:, 3:4])
+    s = np.sin(state[:, 3:4])
+    # X = x + c a + s d, Z = z - s a + c d, so dX/dtheta = Z - z and dZ/dtheta = -(X - x).
+    x_rel = a * c + d * s
+    z_rel = d * c - a * s
+    dx_dtheta, dz_dtheta = z_rel, -x_rel
+    inv_z = 1.0 / (state[:, 2:3] + z_rel + offs[:, 2])
+    # u slots: (x + X_rel + o_x) / Z, v slots: (y + b + o_y) / Z, each slot computing only its own
+    num = np.where(_IS_V, state[:, 1:2] + b, state[:, 0:1] + x_rel)
+    pred = (num + np.where(_IS_V, offs[:, 1], offs[:, 0])) * inv_z
+    jac = np.empty((n, NUM_MEASUREMENTS + 1, 4))
+    # du/dx = 1/Z, du/dz = -u/Z, du/dtheta = (dX - u dZ)/Z; dv/dy = 1/Z, dv/dz = -v/Z, dv/dtheta = -v dZ/Z
+    jac[:, :7, 0] = inv_z * _U_F
+    jac[:, :7, 1] = inv_z * _V_F
+    jac[:, :7, 2] = -pred * inv_z
+    jac[:, :7, 3] = (dx_dtheta * _U_F - pred * dz_dtheta) * inv_z
+    res = np.empty((n, NUM_MEASUREMENTS + 1))
+    res[:, :7] = pred - meas
+    # Slot 7: the viewpoint residual alpha_pred - alpha, wrapped to [-pi, pi).
+    x, z = state[:, 0], state[:, 2]
+    r2 = x * x + z * z
+    res[:, 7] = alpha_weight * wrap_angle(state[:, 3] - np.arctan2(x, z) - alpha)
+    jac[:, 7, 0] = -alpha_weight * z / r2
+    jac[:, 7, 1] = 0.0
+    jac[:, 7, 2] = alpha_weight * x / r2
+    jac[:, 7, 3] = alpha_weight
+    return res * mask, jac * mask[..., None]
+
+
+def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray, corner_idx: np.ndarray,
+                         dynamic: bool, args: tuple, options: EstimatorOptions
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched LM. state (N, 4); active (N,) bool rows to solve; free (4,) bool state components.
+
+    Returns the new state, converged (N,) bool and the iterations (N,) int spent.
+    """
+    n = state.shape[0]
+    local, left = args[0], args[5]
+    rest = args[1:]
+    state = state.copy()
+    lam = np.full(n, 1e-5)  # near Gauss-Newton: the start is usually in the quadratic basin
+    converged = np.zeros(n, dtype=bool)
+    iters = np.zeros(n, dtype=np.int64)
+    fixed_diag = np.diag((~free).astype(np.float64))  # pins fixed components: their step is 0
+    # the slot mask and offsets are the same at every evaluation, and with fixed correspondences
+    # (not ``dynamic``) so are the slots' corners
+    meas, used, use_alpha, alpha, _, right, weight = rest
+    mask, offs = _slot_mask(used, use_alpha), _slot_offsets(left, right)
+    rows = np.arange(n)[:, None]
+    if dynamic:
+        idx = corner_idx.copy()
+
+        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            idx[:, :6] = extreme_corners(x, local, left, right)
+            return _residuals_at(x, local[rows, idx], meas, mask, alpha, offs, weight)
+    else:
+        sel = local[rows, corner_idx]
+
+        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return _residuals_at(x, sel, meas, mask, alpha, offs, weight)
+    res, jac = model(state)
+    cost = np.einsum("ni,ni->n", res, res)
+    running = active.copy()
+    all_free = bool(free.all())
+    for _ in range(options.max_iterations):
+        if not running.any():
+            break
+        jac_f = jac if all_free else jac * free
+        jac_t_f = jac_f.transpose(0, 2, 1)
+        jtj = jac_t_f @ jac_f
+        jtr = (jac_t_f @ res[..., None])[..., 0]
+        diag = np.einsum("nkk->nk", jtj)
+        damp = lam[:, None] * np.maximum(diag, 1e-12)
+        a = jtj + damp[:, :, None] * _EYE4 + fixed_diag
+        step = -np.linalg.solve(a, jtr[..., None])[..., 0]
+        step = np.where(running[:, None], step, 0.0)
+        trial = state + step
+        trial[:, 3] = wrap_angle(trial[:, 3])
+        res_t, jac_t = model(trial)
+        cost_t = np.einsum("ni,ni->n", res_t, res_t)
+        better = running & np.isfinite(cost_t) & (cost_t <= cost) & (trial[:, 2] + left.offset[2] > 0.1)
+        state = np.where(better[:, None], trial, state)
+        res = np.where(better[:, None], res_t, res)
+        jac = np.where(better[:, None, None], jac_t, jac)
+        small = np.max(np.abs(step), axis=1) < options.step_tolerance
+        flat = better & (cost - cost_t <= options.cost_rtol * cost)
+        converged |= running & (small | flat | (better & (cost_t < 1e-30)))
+        lam = np.where(better, lam * 0.1, lam * 10.0)
+        # A damping this large means no descent direction is left: the cost is at its minimum.
+        converged |= running & (lam > 1e10)
+        iters += running
+        cost = np.where(better, cost_t, cost)
+        running &= ~converged
+    return state, converged, iters
+
+
+def near_ties(state: np.ndarray, local: np.ndarray, left: NormalisedCamera, right: NormalisedCamera,
+              tol: float) -> np.ndarray:
+    """(N,) bool: some box edge of the posed box has a runner-up corner within ``tol`` (normalised).
+
+    Only bottom corners are compared for u (a top corner has its bottom corner's u) and only the
+    corners of the edge's own level for v.
+    """
+    xyz, _ = _pose_corners(state, local)
+    gaps = []
+    for uv, axis, sl in ((_project_norm(xyz, left.offset), 0, slice(0, 4)),
+                         (_project_norm(xyz, right.offset), 0, slice(0, 4)),
+                         (_project_norm(xyz, left.offset), 1, slice(0, 4)),
+                         (_project_norm(xyz, left.offset), 1, slice(4, 8))):
+        vals = np.sort(uv[:, sl, axis], axis=1)
+        gaps.append(np.minimum(vals[:, 1] - vals[:, 0], vals[:, -1] - vals[:, -2]))
+    return np.min(np.stack(gaps, axis=1), axis=1) < tol
+
+
+def take_rows(args: tuple, rows: np.ndarray) -> tuple:
+    local, meas, used, use_alpha, alpha, left, right, weight = args
+    return (local[rows], meas[rows], used[rows], use_alpha[rows], alpha[rows], left, right, weight)
+
+
+def solve(state: np.ndarray, active: np.ndarray, has_kp: np.ndarray, kp_corner: np.ndarray,
+           free: np.ndarray, args: tuple, options: EstimatorOptions
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One start: correspondences from the keypoint or the posed box, LM, then polish passes.
+
+    Returns state (N, 4), converged (N,), iterations (N,), final cost (N,), corners (N, 7).
+    """
+    local, left, right = args[0], args[5], args[6]
+    n = state.shape[0]
+    corner_idx = np.zeros((n, NUM_MEASUREMENTS), dtype=np.int64)
+    corner_idx[:, :6] = extreme_corners(state, local, left, right)
+    # Corner k inside the box: its neighbours are the extremes, k+1 on the left and k-1 on the
+    # right in both images (corners 0-3 run clockwise seen from above), and k is the lowest.
+    k = kp_corner
+    for slot, corner in ((0, (k + 1) % 4), (4, (k + 1) % 4), (2, (k + 3) % 4), (5, (k + 3) % 4), (3, k)):
+        corner_idx[:, slot] = np.where(has_kp, corner, corner_idx[:, slot])
+    corner_idx[:, 6] = k
+    used = args[2]
+    # Pass 0 keeps these correspondences; later passes polish with the exact extent model
+    # (correspondences re-read from the box at every evaluation), where they turned out wrong.
+    state, converged, total_iters = _levenberg_marquardt(state, active, free, corner_idx, False, args, options)
+    for _pass in range(options.correspondence_passes):
+        new_idx = corner_idx.copy()
+        new_idx[:, :6] = extreme_corners(state, local, left, right)
+        changed = np.any((new_idx != corner_idx) & used, axis=1) & active
+        if not changed.any():
+            break
+        state, conv, iters = _levenberg_marquardt(state, changed, free, new_idx, True, args, options)
+        corner_idx = np.where(changed[:, None], new_idx, corner_idx)
+        converged = np.where(changed, conv, converged)
+        total_iters += iters
+    corner_idx[:, :6] = extreme_corners(state, local, left, right)
+    res, _ = residuals_and_jacobian(state, local, corner_idx, False, *args[1:])
+    cost = np.einsum("ni,ni->n", res, res)
+    return state, converged, total_iters, np.where(active, cost, np.inf), corner_idx

@@ -1,0 +1,1 @@
+"""The training run: its options, a new or resumed run's settings, the loop."""

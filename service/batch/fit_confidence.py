@@ -1,0 +1,101 @@
+"""Fitting a model's 3D confidence on labelled frames: what ``stereo-rcnn fit-confidence`` runs.
+
+Runs the model with the full pipeline (alignment on, as the service runs it) over the labelled
+frames of a KITTI-layout folder, scores each reported 3D box against the labels (its 3D IoU with
+the car it matches), fits :class:`geometry.pipeline.confidence.ConfidenceModel` on how each box
+was solved (:mod:`geometry.eval.confidence_fit`), and writes a copy of the ONNX file whose metadata
+carries it (``stereo_rcnn.confidence_3d``; docs/GEOMETRY.md, section 1e).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from geometry.detections import metadata_key
+from geometry.eval.confidence_fit import INTERACTIONS_L2, LINEAR_L2, auc, fit_logistic, matched_iou3d
+from geometry.kitti.dataset import KittiFolder, select_frames
+from geometry.pipeline.confidence import META_KEY, ConfidenceModel, confidence_features, design_matrix
+from service.inference.backends.onnx_meta import with_metadata
+from service.inference.detector import Detector
+
+VERSION_KEY = metadata_key("version")
+MIN_EXAMPLES = 20  # positives and negatives each: fewer fit noise
+
+
+@dataclass(frozen=True)
+class ConfidenceFit:
+    """A fitted confidence and what it was fitted on."""
+
+    model: ConfidenceModel
+    frames: int
+    boxes: int
+    positives: int
+    auc_detection: float  # how well the detection score ranks the boxes on these frames
+    auc_confidence: float  # how well the fitted 3D confidence does
+
+
+def _examples(detector: Detector, folder: KittiFolder, frame_ids: list[str], progress: bool
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(features, 3D IoU with the matched label, detection score) of every reported box of the frames."""
+    classes = tuple(detector.class_names)
+    features, ious, scores = [], [], []
+    for frame_id in tqdm(frame_ids, desc="fit-confidence", unit="frame", disable=not progress):
+        left, right = folder.read_left(frame_id), folder.read_right(frame_id)
+        stereo = folder.calib(frame_id).stereo
+        result = detector.detect(left, right, stereo)
+        dets, objs = result.detections, result.objects
+        valid = objs.valid
+        features.append(confidence_features(dets, objs, stereo, result.image_size, detector.silhouette)[valid])
+        ious.append(matched_iou3d(dets, objs, folder.labels(frame_id), classes)[valid])
+        scores.append(dets.scores[valid])
+    return np.concatenate(features), np.concatenate(ious), np.concatenate(scores)
+
+
+def fit_model_confidence(model: str | Path, data: str | Path, *, split: str | Path | None = "train",
+                         limit: int | None = None, target_iou: float = 0.7, interactions: bool = False,
+                         threads: int = 2, progress: bool = True) -> ConfidenceFit:
+    """Fit P(3D IoU >= ``target_iou``) of ``model``'s reported boxes on the first ``limit`` frames of
+    ``split`` of ``data`` (with the pairwise products of the features if ``interactions``)."""
+    folder = KittiFolder(data)
+    if not folder.has_labels():
+        raise ValueError(f"{data}: no training/label_2 folder: fit-confidence needs labels")
+    frame_ids = select_frames(folder, split, limit)
+    x, iou, score = _examples(Detector(model, intra_op_threads=threads), folder, frame_ids, progress)
+    positive = iou >= target_iou
+    if positive.sum() < MIN_EXAMPLES or (~positive).sum() < MIN_EXAMPLES:
+        raise ValueError(f"{len(iou)} reported boxes in {len(frame_ids)} frames, {int(positive.sum())} with 3D IoU >= "
+                         f"{target_iou}: need at least {MIN_EXAMPLES} boxes on each side (more frames)")
+    weights = fit_logistic(design_matrix(x, interactions), positive.astype(np.float64),
+                           l2=INTERACTIONS_L2 if interactions else LINEAR_L2)
+    fitted = ConfidenceModel(tuple(float(w) for w in weights), target_iou,
+                             {"data": Path(data).name, "split": str(split), "frames": len(frame_ids),
+                              "boxes": int(len(iou)), "positives": int(positive.sum())}, interactions)
+    return ConfidenceFit(fitted, len(frame_ids), int(len(iou)), int(positive.sum()), auc(score, positive),
+                         auc(fitted.probability(x), positive))
+
+
+def write_model_with_confidence(model: str | Path, out: str | Path, confidence: ConfidenceModel,
+                                model_version: str | None = None) -> None:
+    """A copy of the ONNX file ``model`` at ``out`` whose metadata carries ``confidence`` (and
+    ``model_version`` as its stereo_rcnn.version, if given)."""
+    out = Path(out)
+    updates = {META_KEY: confidence.to_json()}
+    if model_version:
+        updates[VERSION_KEY] = model_version
+    data = with_metadata(Path(model).read_bytes(), updates)
+    # written next to the target and renamed: a reader never sees half a model
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        Detector(tmp, intra_op_threads=1)  # the written file loads and its confidence parses
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
