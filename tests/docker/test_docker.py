@@ -22,7 +22,6 @@ What is proven:
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import json
 import math
 import os
@@ -295,20 +294,13 @@ def test_baked_in_default_model_answers_like_the_local_service(image: str) -> No
     assert_same_objects(got["objects"], expected["objects"])
 
 
-def _load_contract_model():
-    path = REPO / "tests" / "service" / "contract_model.py"
-    spec = importlib.util.spec_from_file_location("contract_model_for_docker", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_mounted_model_selected_by_env_is_served(image: str, tmp_path: Path) -> None:
     import cv2
 
     from geometry.calib import RectifiedStereo
 
-    contract = _load_contract_model()
+    from tests.support import contract_model as contract
+
     models = tmp_path / "models"
     models.mkdir()
     model = contract.build_contract_model(models / "mine.onnx", name="mounted-contract", version="9.9.9")
