@@ -65,18 +65,13 @@ class RayServeOptions:
         return self.min_replicas is not None
 
 
-def decoder_env_vars(settings: ServiceSettings) -> dict[str, str]:
-    """OpenCV's decoder limits (:mod:`service.request.decoder_env`) for the replica processes, which may run
-    on other nodes: OpenCV reads them from the environment once, at import."""
-    return decoder_env.decoder_env_vars(settings.max_pixels, settings.max_side)
-
-
 def deployment_options(settings: ServiceSettings, options: RayServeOptions) -> dict[str, Any]:
     """Keyword arguments of ``serve.deployment``: one CPU per onnxruntime intra-op thread per replica."""
+    # replicas may run on other nodes, and OpenCV reads its decoder limits from the environment at import
+    env_vars = decoder_env.decoder_env_vars(settings.max_pixels, settings.max_side)
     kwargs: dict[str, Any] = {
         "name": DEPLOYMENT_NAME,
-        "ray_actor_options": {"num_cpus": settings.threads,
-                              "runtime_env": {"env_vars": decoder_env_vars(settings)}},
+        "ray_actor_options": {"num_cpus": settings.threads, "runtime_env": {"env_vars": env_vars}},
         "max_ongoing_requests": settings.max_concurrent + settings.max_queue + PROBE_HEADROOM,
         "max_queued_requests": options.max_queued_requests,
         "backpressure_config": {"status_code": 503, "retry_after_s": settings.retry_after_s},

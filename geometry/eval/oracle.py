@@ -190,7 +190,7 @@ def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
-def format_table(result: dict) -> str:
+def format_oracle_table(result: dict) -> str:
     """The summary of :func:`run_oracle` as a table: one row per depth bucket and one over all objects."""
     rows = [f"{'range m':>9} {'n':>5} {'coarse|dz|':>10} {'aligned|dz|':>11} {'rect|dz|':>9} {'disp px':>8} {'IoU3d':>6}"]
     for b in [*result["buckets"], {**result["overall"], "range_m": ["all", ""]}]:

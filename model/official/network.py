@@ -92,7 +92,7 @@ def _layer(inplanes: int, planes: int, blocks: int, stride: int) -> nn.Sequentia
     return nn.Sequential(*layers)
 
 
-class StereoRPNHead(nn.Module):
+class OfficialStereoRPNHead(nn.Module):
     """``RCNN_rpn`` of the release (its parameters only)."""
 
     def __init__(self, in_channels: int, channels: int, num_anchors: int) -> None:
@@ -153,7 +153,7 @@ class OfficialStereoRCNN(nn.Module):
         self.RCNN_latlayer1 = nn.Conv2d(c4, fpn, 1)
         self.RCNN_latlayer2 = nn.Conv2d(c3, fpn, 1)
         self.RCNN_latlayer3 = nn.Conv2d(c2, fpn, 1)
-        self.RCNN_rpn = StereoRPNHead(fpn, cfg.rpn_channels, len(cfg.anchor_ratios))
+        self.RCNN_rpn = OfficialStereoRPNHead(fpn, cfg.rpn_channels, len(cfg.anchor_ratios))
         s = cfg.box_roi_size
         self.RCNN_top = nn.Sequential(nn.Conv2d(2 * fpn, cfg.fc_dim, s, s), nn.ReLU(), nn.Dropout(0.2),
                                       nn.Conv2d(cfg.fc_dim, cfg.fc_dim, 1), nn.ReLU(), nn.Dropout(0.2))

@@ -10,7 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-from geometry.eval.oracle import format_table, run_oracle
+from geometry.eval.oracle import format_oracle_table, run_oracle
 from geometry.pipeline.alignment import AlignmentOptions
 from geometry.pipeline.estimator import EstimatorOptions
 
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
                         progress=not args.no_progress, alignment_options=AlignmentOptions(surface=args.surface),
                         estimator_options=options)
     print(f"oracle: {result['objects']} cars, depth offset {args.depth_offset} m, noise {args.noise_px} px")
-    print(format_table(result), end="")
+    print(format_oracle_table(result), end="")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0
