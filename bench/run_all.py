@@ -4,7 +4,7 @@ docs/benchmarks.png (and the raw figures to build/bench/results.json).
 Sections (issue 10): 1 end-to-end /detect over HTTP (lite fp32, lite int8, paper), 2 onnxruntime
 against PyTorch eager per preset, 3 efficiency against the measured GEMM peak, 4 non-network
 overhead, 5 load with 1 and 2 workers, 6 geometry, evaluation, synthetic data and model size (the
-scripts of the other engineers, run as subprocesses: bench_geometry.py, bench_eval.py,
+separate scripts, run as subprocesses: bench_geometry.py, bench_eval.py,
 bench_synth.py, model_stats.py). The int8 accuracy check (AP_3d within 1 point) scores the
 synthetic pairs' /detect responses of fp32 and int8 against their labels.
 
@@ -372,7 +372,7 @@ def render_report(results: dict) -> str:
         L.append("(not run)")
 
     L += ["", "## 6. Geometry, evaluation, synthetic data, model size", "",
-          "The benchmarks of the geometry, evaluation, data and model engineers, run by `run_all.py` as "
+          "The geometry, evaluation, data and model benchmarks, run by `run_all.py` as "
           "subprocesses (one thread for the numpy-only ones).", ""]
     g = _get(results, "geometry", "result")
     if g:
@@ -603,7 +603,7 @@ def main(argv: list[str] | None = None) -> int:
 
     section("load", load)
 
-    # ---- 6: the other engineers' benchmarks ------------------------------------------------
+    # ---- 6: the geometry, evaluation, data and model benchmarks ------------------------------------------------
     section("geometry", lambda: _subprocess_json(
         ["-m", "bench.bench_geometry", "--frames", str(size["geometry_frames"])], 1, 900))
     section("eval", lambda: _subprocess_json(
