@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from geometry.calib import KITTI_P2
 from geometry.detections import OUTPUT_NAMES, Detections
 from model.config import StereoRCNNConfig
 from model.predict import preprocess
@@ -161,10 +162,11 @@ def make_session(model_path: str, threads: int = 1, overrides: dict[str, np.ndar
     return session
 
 
-def network_inputs(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig
+def network_inputs(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig, focal_px: float
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W, 3) uint8 RGB pair -> the graph's (1, 3, h, w) float32 inputs (resized, padded)."""
-    left, right, _ = preprocess(left_rgb, right_rgb, cfg)
+    """(H, W, 3) uint8 RGB pair of a camera of focal length ``focal_px`` -> the graph's (1, 3, h, w)
+    float32 inputs (resized, padded)."""
+    left, right, _ = preprocess(left_rgb, right_rgb, cfg, focal_px)
     return left.numpy().astype(np.float32), right.numpy().astype(np.float32)
 
 
@@ -180,13 +182,13 @@ def default_check_pairs(cfg: StereoRCNNConfig, seed: int = 0) -> list[tuple[str,
     pairs = []
     for i, image_scale in enumerate((1.0, 0.7)):
         frame = render_frame(np.random.default_rng([seed, i]), SynthSettings(image_scale=image_scale))
-        left, right = network_inputs(frame.left, frame.right, cfg)
+        left, right = network_inputs(frame.left, frame.right, cfg, float(frame.calib.P2[0, 0]))
         pairs.append((f"synthetic{i}", left, right))
     # faint noise on grey rather than a constant image: a constant image makes many proposals
     # tie exactly, and tied scores are ordered differently by torch and by onnxruntime
     rng = np.random.default_rng([seed, 99])
     noise = lambda: np.clip(128 + rng.normal(0, 8, (375, 1242, 3)), 0, 255).astype(np.uint8)  # noqa: E731
-    left, right = network_inputs(noise(), noise(), cfg)
+    left, right = network_inputs(noise(), noise(), cfg, float(KITTI_P2[0, 0]))
     pairs.append(("featureless", left, right))
     return pairs
 

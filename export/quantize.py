@@ -57,7 +57,8 @@ def calibration_pairs(data: str | Path, cfg: StereoRCNNConfig, count: int, split
     picks = np.unique(np.linspace(0, len(ids) - 1, num=min(count, len(ids))).round().astype(int))
     out = []
     for i in tqdm(picks, desc="calibration frames", disable=not progress):
-        left, right = network_inputs(folder.read_left(ids[i]), folder.read_right(ids[i]), cfg)
+        left, right = network_inputs(folder.read_left(ids[i]), folder.read_right(ids[i]), cfg,
+                                     folder.calib(ids[i]).stereo.fx)
         out.append({"left": left, "right": right})
     return out
 
@@ -76,7 +77,7 @@ def synthetic_calibration_pairs(cfg: StereoRCNNConfig, count: int, seed: int = 1
     out = []
     for i in tqdm(range(count), desc="calibration frames", disable=not progress):
         frame = render_frame(np.random.default_rng([seed, i]), SynthSettings())
-        left, right = network_inputs(frame.left, frame.right, cfg)
+        left, right = network_inputs(frame.left, frame.right, cfg, float(frame.calib.P2[0, 0]))
         out.append({"left": left, "right": right})
     return out
 

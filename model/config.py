@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.pipeline.input_policy import resize_factor
+from geometry.pipeline.input_policy import camera_scale, resize_factor
 
 
 BOX_TARGETS = ("label", "projected", "both")
@@ -55,6 +55,9 @@ class StereoRCNNConfig:
     # (capped by ``max_side``), then pad bottom/right to ``pad_multiple``. RGB 0-255 enters the
     # network; BGR mean subtraction happens inside it.
     input_scale: float | None = None
+    # with input_scale: each camera is resized by input_scale * reference_focal_px / its focal
+    # length (geometry.pipeline.input_policy.camera_scale), so the network sees every lens alike
+    reference_focal_px: float | None = None
     short_side: int | None = 600
     max_side: int | None = 2000
     pad_multiple: int = 32
@@ -144,11 +147,19 @@ class StereoRCNNConfig:
     @property
     def input_policy(self) -> dict:
         """The ``stereo_rcnn.input_policy`` metadata dict of docs/CONTRACTS.md."""
-        return {"scale": self.input_scale, "short_side": self.short_side, "max_side": self.max_side,
-                "pad_multiple": self.pad_multiple, "color": "RGB", "range": [0, 255]}
+        policy = {"scale": self.input_scale, "short_side": self.short_side, "max_side": self.max_side,
+                  "pad_multiple": self.pad_multiple, "color": "RGB", "range": [0, 255]}
+        if self.reference_focal_px is not None:
+            policy["reference_focal_px"] = self.reference_focal_px
+        return policy
 
-    def resize_factor(self, width: int, height: int) -> float:
-        """The factor by which a (width, height) image is resized before entering the network."""
+    def resize_factor(self, width: int, height: int, focal_px: float | None = None) -> float:
+        """The factor by which a (width, height) image of a camera of focal length ``focal_px`` is
+        resized before entering the network (``focal_px`` only matters with ``reference_focal_px``)."""
+        if self.reference_focal_px is not None:
+            if focal_px is None:
+                raise ValueError("this preset resizes by the camera's focal length: focal_px is needed")
+            return camera_scale(self.input_scale, self.reference_focal_px, focal_px)
         return resize_factor(width, height, scale=self.input_scale, short_side=self.short_side,
                              max_side=self.max_side)
 
@@ -176,6 +187,8 @@ class StereoRCNNConfig:
             raise ValueError(f"optimizer must be sgd or adamw, got {self.optimizer!r}")
         if (self.input_scale is None) == (self.short_side is None):
             raise ValueError("set exactly one of input_scale and short_side")
+        if self.reference_focal_px is not None and not (self.input_scale is not None and self.reference_focal_px > 0):
+            raise ValueError("reference_focal_px needs input_scale and must be positive")
 
 
 # torchvision's ImageNet ResNet-101 initialises the backbone (model.backbone.load_backbone_weights)

@@ -28,20 +28,20 @@ from model.data.kitti import pad_batch, resize_pair, to_tensor
 from model.stereo_rcnn import StereoRCNN
 
 
-def preprocess(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig
+def preprocess(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig, focal_px: float
                ) -> tuple[torch.Tensor, torch.Tensor, tuple[float, float]]:
-    """(H, W, 3) uint8 RGB pair -> (1, 3, h, w) float tensors resized and padded per the input
-    policy, and (sx, sy) network pixels per image pixel."""
-    left, right, scale = resize_pair(left_rgb, right_rgb, cfg)
+    """(H, W, 3) uint8 RGB pair of a camera of focal length ``focal_px`` -> (1, 3, h, w) float tensors
+    resized and padded per the input policy, and (sx, sy) network pixels per image pixel."""
+    left, right, scale = resize_pair(left_rgb, right_rgb, cfg, focal_px)
     return (pad_batch([to_tensor(left)], cfg.pad_multiple), pad_batch([to_tensor(right)], cfg.pad_multiple),
             scale)
 
 
 @torch.no_grad()
 def detect(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray, right_rgb: np.ndarray,
-           device: str | torch.device = "cpu") -> Detections:
-    """Network detections of one pair, in the submitted images' pixels."""
-    left, right, (sx, sy) = preprocess(left_rgb, right_rgb, cfg)
+           focal_px: float, device: str | torch.device = "cpu") -> Detections:
+    """Network detections of one pair (a camera of focal length ``focal_px``), in the submitted images' pixels."""
+    left, right, (sx, sy) = preprocess(left_rgb, right_rgb, cfg, focal_px)
     outputs, _ = model(left.to(device), right.to(device))
     fields = {k: outputs[0][k].detach().cpu().numpy() for k in OUTPUT_NAMES if k in outputs[0]}
     # the network clips to the padded input; clip again to the submitted image (as the service does)
@@ -57,7 +57,7 @@ def predict_frame(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray
     ``identity``: the document's ``model`` (default :func:`model.checkpoint.checkpoint_identity`)."""
     h, w = left_rgb.shape[:2]
     t0 = time.perf_counter()
-    dets = detect(model, cfg, left_rgb, right_rgb, device)
+    dets = detect(model, cfg, left_rgb, right_rgb, stereo.fx, device)
     network_ms = (time.perf_counter() - t0) * 1e3
     if score_threshold is not None:
         dets = dets[dets.scores >= score_threshold]

@@ -248,13 +248,13 @@ def main() -> int:
         runs = []
         for _ in tqdm(range(max(1, args.repeats - 1)), desc="torch", unit="run"):
             t0, c0 = time.perf_counter(), time.process_time()
-            dets = detect(model, cfg, left, right)
+            dets = detect(model, cfg, left, right, stereo.fx)
             runs.append({"total_s": round(time.perf_counter() - t0, 2), "cpu_s": round(time.process_time() - c0, 2)})
         record["torch"] = {"runs": runs, "detections": len(dets)}
         record["rss_mb"]["torch"] = rss_mb()
         # the served graph against PyTorch on the demo pair at its network size (1987x600 for
         # KITTI), and with the class bias pushed down (both must then find nothing)
-        net_left, net_right = network_inputs(left, right, cfg)
+        net_left, net_right = network_inputs(left, right, cfg, stereo.fx)
         report = check_parity(model, str(path), [(f"kitti_demo/{fid}", net_left, net_right)], threads=THREADS)
         record["torch_vs_onnxruntime"] = report.as_dict()
         print(report.summary(), flush=True)

@@ -15,7 +15,7 @@ import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from functools import partial
 from pathlib import Path
 
@@ -24,6 +24,7 @@ import numpy as np
 
 from geometry.kitti.labels import KittiObject, write_labels
 from geometry.synth.render import Frame, render_frame
+from geometry.synth.rig import RigRange
 from geometry.synth.settings import SynthError, SynthSettings
 
 FORMAT_VERSION = 2  # 2: car-shaped, specular bodies (1: two matte boxes per object)
@@ -69,19 +70,38 @@ def write_frame(root: str | Path, frame_id: str, frame: Frame, png_compression: 
     (t / "calib" / f"{frame_id}.txt").write_text(frame.calib.to_text())
 
 
-def _render_and_write(out: Path, seed: int, index: int, settings: SynthSettings
+def frame_settings(settings: SynthSettings, rigs: RigRange | None, seed: int, index: int) -> SynthSettings:
+    """The settings of frame ``index``: ``settings`` with the rig and camera height ``rigs`` draws for it."""
+    if rigs is None:
+        return settings
+    rig, camera_height = rigs.draw(seed, index)
+    return replace(settings, rig=rig, camera_height_m=camera_height)
+
+
+def _render_and_write(out: Path, seed: int, index: int, settings: SynthSettings, rigs: RigRange | None
                       ) -> tuple[list[KittiObject], int, bool]:
     """Frame ``index`` of the dataset ``seed``, rendered from its own generator and written:
     (its labels, its number of objects, whether the right image's brightness differs)."""
-    frame = render_frame(np.random.default_rng([seed, index]), settings)
+    frame = render_frame(np.random.default_rng([seed, index]), frame_settings(settings, rigs, seed, index))
     write_frame(out, f"{index:06d}", frame, settings.png_compression)
     return frame.labels, frame.scene.num_objects, bool(frame.scene.right_gain != 1.0)
 
 
+def _settings_record(settings: SynthSettings) -> dict:
+    """``settings`` as ``synth.json`` holds them; KITTI's rig (None) is left out, as before rigs existed."""
+    record = asdict(settings)
+    if record["rig"] is None:
+        del record["rig"]
+    return record
+
+
 def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: float = 0.5,
                      progress: bool = True, settings: SynthSettings | None = None,
-                     overwrite: bool = False, workers: int = 1) -> dict:
+                     overwrite: bool = False, workers: int = 1, rigs: RigRange | None = None) -> dict:
     """Render ``count`` frames into ``out`` (KITTI layout) and return the ``synth.json`` record.
+
+    ``rigs``: a rig drawn per frame (:class:`geometry.synth.rig.RigRange`; its camera heights
+    replace ``settings.camera_height_m``); None renders every frame with ``settings.rig``.
 
     ``workers`` > 1 renders in that many processes (at most one per usable CPU and frame): frame i
     depends on (seed, i) alone, so the files are the same bytes whatever the number of workers.
@@ -103,15 +123,17 @@ def generate_dataset(out: str | Path, count: int, seed: int = 0, val_fraction: f
     _prepare_out(out, overwrite)
     train, val = split_ids(int(count), int(seed), float(val_fraction))
     record = {"generator": "stereo-rcnn synth", "format_version": FORMAT_VERSION, "seed": int(seed),
-              "count": int(count), "val_fraction": float(val_fraction), "settings": asdict(settings),
-              "image_size": [settings.width, settings.height], "train": len(train), "val": len(val),
-              "complete": False}
+              "count": int(count), "val_fraction": float(val_fraction), "settings": _settings_record(settings),
+              "image_size": None if rigs else [settings.width, settings.height], "train": len(train),
+              "val": len(val), "complete": False}
+    if rigs is not None:
+        record["rigs"] = rigs.record()
     # written first, so that an interrupted run is still recognised (and replaced by --overwrite)
     (out / "synth.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
     stats = {"Car": 0, "Van": 0, "DontCare": 0, "objects": 0, "frames_with_brightness_diff": 0,
              "truncated_labels": 0, "occluded_labels": 0}
     indices = range(int(count))
-    render = partial(_render_and_write, out, int(seed), settings=settings)
+    render = partial(_render_and_write, out, int(seed), settings=settings, rigs=rigs)
     with ExitStack() as stack:
         if workers > 1:
             # no more processes than frames or usable CPUs (each holds a renderer's buffers); spawn,

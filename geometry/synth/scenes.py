@@ -99,7 +99,7 @@ def sample_scene(rng: np.random.Generator, settings: SynthSettings) -> Scene:
     # slightly more near than far objects; x spread over the field of view plus a margin, so that
     # some objects are cut by the image border
     z = z0 + (z1 - z0) * rng.random(k) ** 1.4
-    x_lim = np.minimum(settings.x_limit_m, 0.8 * z + 1.0)
+    x_lim = np.minimum(settings.x_limit_m, settings.lateral_spread * z + 1.0)
     x = (2.0 * rng.random(k) - 1.0) * x_lim
     ry = rng.uniform(-np.pi, np.pi, k)
     y = np.full(k, settings.camera_height_m)

@@ -1,7 +1,7 @@
 """What shapes a synthetic dataset besides the seed: image size, cameras, scene ranges, noise.
 
-The cameras are KITTI's P2/P3 (scaled with the image); the calib files also carry KITTI's P0/P1 and
-extrinsics so that they read like KITTI's.
+The cameras are KITTI's P2/P3 (scaled with the image; the calib files also carry KITTI's P0/P1 and
+extrinsics so that they read like KITTI's) or another rig (:mod:`geometry.synth.rig`).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import numpy as np
 
 from geometry.calib import KITTI_P2, KITTI_P3, KittiCalib, RectifiedStereo
 from geometry.errors import GeometryError
+from geometry.synth.rig import StereoRig
 
 BASE_WIDTH, BASE_HEIGHT = 1242, 375
 
@@ -39,8 +40,9 @@ class SynthError(GeometryError):
 class SynthSettings:
     """Everything that shapes a dataset besides the seed (recorded in ``synth.json``).
 
-    ``image_scale`` scales the 1242x375 image and KITTI's P2/P3 together (``diag(s, s, 1) P``), so
-    small test datasets keep KITTI's field of view. Pixel thresholds are given at full resolution.
+    ``rig``: the stereo rig; None is KITTI's 1242x375 camera pair. ``image_scale`` scales the image
+    and the intrinsics together (``diag(s, s, 1) P``), so that small test datasets keep the field of
+    view. Pixel thresholds are given at full resolution.
     """
 
     image_scale: float = 1.0
@@ -58,6 +60,7 @@ class SynthSettings:
     truncation_grid: int = 48
     png_compression: int = 1
     body: str = "car"
+    rig: StereoRig | None = None
 
     def __post_init__(self) -> None:
         if self.body not in ("car", "box"):
@@ -74,32 +77,43 @@ class SynthSettings:
             raise SynthError(f"z_range_m must satisfy 1 <= z0 < z1 < wall - 10, got {self.z_range_m}")
 
     @property
+    def _rig(self) -> StereoRig | None:
+        return None if self.rig is None else self.rig.scaled(self.image_scale)
+
+    @property
     def width(self) -> int:
-        return int(round(BASE_WIDTH * self.image_scale))
+        return int(round(BASE_WIDTH * self.image_scale)) if self.rig is None else self._rig.width
 
     @property
     def height(self) -> int:
-        return int(round(BASE_HEIGHT * self.image_scale))
+        return int(round(BASE_HEIGHT * self.image_scale)) if self.rig is None else self._rig.height
+
+    @property
+    def lateral_spread(self) -> float:
+        """Objects are placed up to this times their depth (plus 1 m) to each side of the camera."""
+        return 0.8 if self.rig is None else self.rig.lateral_spread
 
     def _scaled(self, P: np.ndarray) -> np.ndarray:
         return np.diag([self.image_scale, self.image_scale, 1.0]) @ P
 
     @property
     def P2(self) -> np.ndarray:
-        """(3, 4) float64 left projection matrix (KITTI's, scaled to the image)."""
-        return self._scaled(KITTI_P2)
+        """(3, 4) float64 left projection matrix (the rig's, scaled to the image)."""
+        return self._scaled(KITTI_P2) if self.rig is None else self._rig.P2
 
     @property
     def P3(self) -> np.ndarray:
-        """(3, 4) float64 right projection matrix (KITTI's, scaled to the image)."""
-        return self._scaled(KITTI_P3)
+        """(3, 4) float64 right projection matrix (the rig's, scaled to the image)."""
+        return self._scaled(KITTI_P3) if self.rig is None else self._rig.P3
 
     @property
     def stereo(self) -> RectifiedStereo:
         return RectifiedStereo(self.P2, self.P3)
 
     def calib(self) -> KittiCalib:
-        """The calib file's content: P0-P3, R0_rect = I, KITTI's Tr_velo_to_cam and Tr_imu_to_velo."""
-        return KittiCalib(P0=self._scaled(_KITTI_P0), P1=self._scaled(_KITTI_P1), P2=self.P2, P3=self.P3,
+        """The calib file's content: P0-P3 (another rig's P0/P1 are its P2/P3), R0_rect = I, KITTI's
+        Tr_velo_to_cam and Tr_imu_to_velo."""
+        P0, P1 = (self._scaled(_KITTI_P0), self._scaled(_KITTI_P1)) if self.rig is None else (self.P2, self.P3)
+        return KittiCalib(P0=P0, P1=P1, P2=self.P2, P3=self.P3,
                           R0_rect=np.eye(3), Tr_velo_to_cam=_TR_VELO_TO_CAM.copy(),
                           Tr_imu_to_velo=_TR_IMU_TO_VELO.copy())

@@ -29,13 +29,14 @@ from model.structures import TARGET_KEYS
 from model.targets import frame_targets, scale_targets
 
 
-def resize_pair(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig
+def resize_pair(left_rgb: np.ndarray, right_rgb: np.ndarray, cfg: StereoRCNNConfig, focal_px: float
                 ) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
-    """Resize both (H, W, 3) uint8 images per the input policy -> (h, w, 3) images and (sx, sy)."""
+    """Resize both (H, W, 3) uint8 images of a camera of focal length ``focal_px`` per the input
+    policy -> (h, w, 3) images and (sx, sy)."""
     height, width = left_rgb.shape[:2]
     if right_rgb.shape != left_rgb.shape:
         raise DatasetError(f"left {left_rgb.shape} and right {right_rgb.shape} images differ in size")
-    s = cfg.resize_factor(width, height)
+    s = cfg.resize_factor(width, height, focal_px)
     new_w, new_h = max(1, int(round(width * s))), max(1, int(round(height * s)))
     if (new_w, new_h) == (width, height):
         return left_rgb, right_rgb, (1.0, 1.0)
@@ -116,7 +117,7 @@ class StereoKittiDataset(torch.utils.data.Dataset):
             if np.random.default_rng([self.seed, self.epoch, index]).random() < 0.5:
                 sample = flip_sample(sample)
         h, w = sample["left"].shape[:2]
-        left, right, (sx, sy) = resize_pair(sample["left"], sample["right"], self.cfg)
+        left, right, (sx, sy) = resize_pair(sample["left"], sample["right"], self.cfg, float(sample["P2"][0, 0]))
         out = {"frame_id": sample["frame_id"], "left": to_tensor(left), "right": to_tensor(right),
                "scale": (sx, sy), "image_size": (w, h), "P2": sample["P2"], "P3": sample["P3"],
                "flipped": sample["flipped"]}

@@ -24,7 +24,8 @@ class TrainOptions:
 
     Length: ``iters`` or ``epochs`` (on ``resume`` the schedule's new length, an extended cosine,
     never below the checkpoint's step). ``lr``, ``batch_size``, ``optimizer``, ``flip``,
-    ``input_scale`` (the resize factor) and ``box_target`` (model/targets.py) override the preset
+    ``input_scale`` (the resize factor), ``reference_focal_px`` (resize each camera to the focal
+    length ``input_scale * reference_focal_px``: model.config) and ``box_target`` (model/targets.py) override the preset
     and are saved in the checkpoint; on ``resume`` see :func:`model.training.run_settings.resume_settings` for
     which may change. ``precision``: ``fp32`` or ``bf16`` (:mod:`model.precision`; default fp32, on
     resume the checkpoint's). Validation: every ``val_every`` iterations and at the end (None or 0:
@@ -48,6 +49,7 @@ class TrainOptions:
     optimizer: str | None = None
     flip: bool = True
     input_scale: float | None = None
+    reference_focal_px: float | None = None
     box_target: str | None = None
     num_workers: int = 0
     seed: int = 0
@@ -67,6 +69,9 @@ class TrainOptions:
             raise TrainError(f"--time-limit must be a positive number of minutes, got {self.time_limit_min}")
         if self.input_scale is not None and not (math.isfinite(self.input_scale) and 0.1 <= self.input_scale <= 4.0):
             raise TrainError(f"--input-scale must lie in [0.1, 4], got {self.input_scale}")
+        if self.reference_focal_px is not None and not (math.isfinite(self.reference_focal_px)
+                                                        and 50.0 <= self.reference_focal_px <= 20000.0):
+            raise TrainError(f"--reference-focal must lie in [50, 20000] px, got {self.reference_focal_px}")
         if self.val_limit is not None and self.val_limit < 1:
             raise TrainError(f"--val-limit must be >= 1, got {self.val_limit}")
 

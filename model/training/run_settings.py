@@ -16,11 +16,14 @@ from model.config import StereoRCNNConfig, config_from_dict, get_preset, replace
 from model.training.options import TrainError, TrainOptions
 
 
-def check_input_scale(cfg: StereoRCNNConfig, input_scale: float | None) -> None:
-    """An ``input_scale`` only for a preset that resizes by a scale (not to a fixed short side)."""
-    if input_scale is not None and cfg.input_scale is None:
-        raise TrainError(f"--input-scale: preset {cfg.name!r} resizes to a short side of {cfg.short_side} px, "
-                         "not by a scale")
+def check_input_scale(cfg: StereoRCNNConfig, input_scale: float | None, reference_focal_px: float | None = None
+                      ) -> None:
+    """An ``input_scale`` or a reference focal length only for a preset that resizes by a scale (not
+    to a fixed short side)."""
+    for flag, value in (("--input-scale", input_scale), ("--reference-focal", reference_focal_px)):
+        if value is not None and cfg.input_scale is None:
+            raise TrainError(f"{flag}: preset {cfg.name!r} resizes to a short side of {cfg.short_side} px, "
+                             "not by a scale")
 
 
 def new_run_settings(preset: str | StereoRCNNConfig, options: TrainOptions) -> tuple[StereoRCNNConfig, str]:
@@ -31,9 +34,11 @@ def new_run_settings(preset: str | StereoRCNNConfig, options: TrainOptions) -> t
                if v is not None}
     if not options.flip:
         changes["flip"] = False
-    check_input_scale(cfg, options.input_scale)
+    check_input_scale(cfg, options.input_scale, options.reference_focal_px)
     if options.input_scale is not None:
         changes["input_scale"] = options.input_scale
+    if options.reference_focal_px is not None:
+        changes["reference_focal_px"] = options.reference_focal_px
     if changes:
         cfg = replace(cfg, **changes)
     return cfg, options.precision or "fp32"
@@ -45,7 +50,8 @@ def resume_settings(ckpt: dict, where: Path, preset: str | StereoRCNNConfig, opt
 
     Honoured: ``lr`` (the schedule's base), ``flip=False``, ``precision`` (master weights are
     float32 either way), ``input_scale`` (the same layers see the images larger or smaller: a
-    fine-tune at another resolution; the checkpoint then records the new scale), ``box_target``
+    fine-tune at another resolution; the checkpoint then records the new scale),
+    ``reference_focal_px`` (from then on each camera is resized by its focal length), ``box_target``
     (the box head's last layer moves to the other targets; the postprocess follows; to or from
     "both" the projected-box regressor is added as a copy of the label one, or dropped). Refused
     (:class:`TrainError`): another preset, another batch size (the
@@ -70,9 +76,12 @@ def resume_settings(ckpt: dict, where: Path, preset: str | StereoRCNNConfig, opt
         changes["lr"] = [cfg.lr, lr]
     if not flip and cfg.flip:
         changes["flip"] = [True, False]
-    check_input_scale(cfg, input_scale)
+    check_input_scale(cfg, input_scale, options.reference_focal_px)
     if input_scale is not None and input_scale != cfg.input_scale:
         changes["input_scale"] = [cfg.input_scale, input_scale]
+    focal = options.reference_focal_px
+    if focal is not None and focal != cfg.reference_focal_px:
+        changes["reference_focal_px"] = [cfg.reference_focal_px, focal]
     if box_target is not None and box_target != cfg.box_target:
         changes["box_target"] = [cfg.box_target, box_target]
     if changes:

@@ -79,10 +79,10 @@ class Detector:
     def class_names(self) -> list[str]:
         return self.info.classes
 
-    def check_input_size(self, width: int, height: int) -> None:
+    def check_input_size(self, width: int, height: int, focal_px: float) -> None:
         """Raise :class:`~service.inference.input_policy.InputSizeError` unless a (width, height) image
-        makes a valid network input for this model."""
-        self.info.input_policy.check_size(width, height)
+        of a camera of focal length ``focal_px`` makes a valid network input for this model."""
+        self.info.input_policy.for_camera(focal_px).check_size(width, height)
 
     def run_network(self, left_in: np.ndarray, right_in: np.ndarray) -> Detections:
         """Network inputs (1, 3, Hp, Wp) float32 -> Detections in network-input pixels."""
@@ -102,10 +102,10 @@ class Detector:
             raise GeometryError(f"left {left_rgb.shape[1]}x{left_rgb.shape[0]} and right "
                                 f"{right_rgb.shape[1]}x{right_rgb.shape[0]} differ in size")
         height, width = left_rgb.shape[:2]
-        self.check_input_size(width, height)
+        self.check_input_size(width, height, stereo.fx)
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
-        policy = self.info.input_policy
+        policy = self.info.input_policy.for_camera(stereo.fx)
         left_in = policy.to_tensor(left_rgb)
         right_in = policy.to_tensor(right_rgb)
         new_w, new_h = policy.resized_size(width, height)

@@ -7,7 +7,7 @@ be smaller than the graph's ``MIN_INPUT_SIDE`` once resized and padded.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -15,7 +15,7 @@ import numpy as np
 
 from geometry.detections import MIN_INPUT_SIDE, metadata_key
 from geometry.errors import GeometryError
-from geometry.pipeline.input_policy import resize_factor
+from geometry.pipeline.input_policy import camera_scale, resize_factor
 from service.inference.backends.base import ModelError
 
 META_KEY = metadata_key("input_policy")
@@ -32,6 +32,8 @@ class InputPolicy:
     Resize by the fixed factor ``scale``, or so that the short side is ``short_side`` px (capped so
     that the long side is at most ``max_side``); then pad bottom/right with zeros to a multiple of
     ``pad_multiple``. ``color`` "RGB" or "BGR"; ``range`` (0, 255) or (0, 1).
+    ``reference_focal_px``: with ``scale``, the factor is ``scale * reference_focal_px / fx`` for a
+    camera of focal length ``fx`` (:meth:`for_camera` gives that camera's policy).
     """
 
     scale: float | None = None
@@ -40,6 +42,7 @@ class InputPolicy:
     pad_multiple: int = 32
     color: str = "RGB"
     value_range: tuple[float, float] = (0.0, 255.0)
+    reference_focal_px: float | None = None
 
     @classmethod
     def from_metadata(cls, meta: dict[str, Any]) -> "InputPolicy":
@@ -50,22 +53,36 @@ class InputPolicy:
                          max_side=None if meta.get("max_side") is None else int(meta["max_side"]),
                          pad_multiple=1 if meta.get("pad_multiple") is None else int(meta["pad_multiple"]),
                          color=str(meta.get("color", "RGB")).upper(),
-                         value_range=(float(rng[0]), float(rng[1])))
+                         value_range=(float(rng[0]), float(rng[1])),
+                         reference_focal_px=(None if meta.get("reference_focal_px") is None
+                                             else float(meta["reference_focal_px"])))
         except (TypeError, ValueError, IndexError, KeyError) as exc:
             raise ModelError(f"malformed {META_KEY} {meta!r}: {exc}") from None
         if policy.color not in ("RGB", "BGR") or policy.pad_multiple < 1:
             raise ModelError(f"unsupported {META_KEY} {meta!r}")
         if policy.scale is not None and not policy.scale > 0:
             raise ModelError(f"input_policy scale must be positive, got {policy.scale}")
+        if policy.reference_focal_px is not None and not (policy.scale is not None and policy.reference_focal_px > 0):
+            raise ModelError(f"input_policy reference_focal_px needs a scale and must be positive: {meta!r}")
         return policy
 
     def public(self) -> dict[str, Any]:
         """The ``input_policy`` of the /v1/model document."""
         return {"scale": self.scale, "short_side": self.short_side, "max_side": self.max_side,
-                "pad_multiple": self.pad_multiple, "color": self.color, "range": list(self.value_range)}
+                "pad_multiple": self.pad_multiple, "color": self.color, "range": list(self.value_range),
+                "reference_focal_px": self.reference_focal_px}
+
+    def for_camera(self, focal_px: float) -> "InputPolicy":
+        """The policy of a camera of focal length ``focal_px``: a fixed factor (itself when the
+        policy does not depend on the camera)."""
+        if self.reference_focal_px is None:
+            return self
+        return replace(self, scale=camera_scale(self.scale, self.reference_focal_px, focal_px), reference_focal_px=None)
 
     def resize_factor(self, width: int, height: int) -> float:
         """The factor applied to a (width, height) image (same rule as ``model.config``)."""
+        if self.reference_focal_px is not None:
+            raise ValueError("this input policy depends on the camera: use for_camera(focal_px) first")
         return resize_factor(width, height, scale=self.scale, short_side=self.short_side, max_side=self.max_side)
 
     def resized_size(self, width: int, height: int) -> tuple[int, int]:

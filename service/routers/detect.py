@@ -160,12 +160,12 @@ async def detect(
         raise ServiceError(422, "size_mismatch", f"left is {lh.width}x{lh.height} but right is "
                                                  f"{rh.width}x{rh.height}; they must be the same size", "right")
     try:
-        detector.check_input_size(lh.width, lh.height)
+        detector.check_input_size(lh.width, lh.height, stereo.fx)
     except InputSizeError as exc:
         raise ServiceError(422, "image_too_small", f"left: {exc}", "left") from None
     # one rule set for calib files and intrinsics fields, now that the image size is known
     check_camera(stereo, lh.width, lh.height, from_form=calib_text is None)
-    policy = detector.info.input_policy
+    policy = detector.info.input_policy.for_camera(stereo.fx)
     resized = policy.resized_size(lh.width, lh.height)
     padded = policy.padded_size(*resized)
     check_budget(request_bytes(lh, rh, resized, padded, settings.network_bytes_per_pixel),

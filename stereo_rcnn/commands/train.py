@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-scale", type=float, default=None, metavar="S",
                    help="resize factor of the images (presets with an input_scale; with --resume: "
                         "fine-tune the weights at another scale)")
+    p.add_argument("--reference-focal", type=float, default=None, metavar="PX",
+                   help="resize each camera's images by S x PX / its focal length instead of by S alone, so "
+                        "that the network sees every lens at the focal length S x PX (a model for many cameras)")
     p.add_argument("--box-target", choices=BOX_TARGETS, default=None,
                    help="what the box head regresses: label (annotated 2D boxes), projected (the 3D "
                         "box's projection) or both (two regressors); default: preset's; with --resume: "
@@ -59,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         iters=args.iters, epochs=args.epochs, resume=args.resume, device=args.device,
         backbone_weights=args.backbone_weights, val_every=args.val_every, train_split=args.train_split,
         val_split=args.val_split, val_limit=args.val_limit, lr=args.lr, batch_size=args.batch_size,
-        optimizer=args.optimizer, flip=not args.no_flip, input_scale=args.input_scale, box_target=args.box_target,
+        optimizer=args.optimizer, flip=not args.no_flip, input_scale=args.input_scale,
+        reference_focal_px=args.reference_focal, box_target=args.box_target,
         num_workers=args.workers, seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every,
         precision=args.precision, time_limit_min=args.time_limit, threads=args.threads)
     summary = train(args.data, args.preset, args.out, options)

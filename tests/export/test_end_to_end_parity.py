@@ -152,7 +152,7 @@ def test_the_3d_boxes_agree_with_the_bounds_open(both_paths, exported) -> None:
     for fid in folder.split_ids("val"):
         left, right, stereo = folder.read_left(fid), folder.read_right(fid), folder.calib(fid).stereo
         h, w = left.shape[:2]
-        dets = detect(model, cfg, left, right)
+        dets = detect(model, cfg, left, right, stereo.fx)
         torch_objs = estimate_objects(dets, stereo, left, right, bounds=wide,
                                       dimension_priors=np.asarray(cfg.dimension_priors))
         served = detector.detect(left, right, stereo, bounds=wide)
