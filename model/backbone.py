@@ -38,10 +38,26 @@ class FrozenBatchNorm2d(nn.Module):
         return x * scale.reshape(1, -1, 1, 1) + shift.reshape(1, -1, 1, 1)
 
 
+class ChannelAffine(nn.Module):
+    """A trained per-channel scale and shift, no statistics: a GroupNorm frozen into what it does to
+    typical inputs (:mod:`model.freeze_norm`). The output no longer depends on the image size or
+    its padding, and the exported graph folds it into the convolution before it."""
+
+    def __init__(self, num_features: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num_features))
+        self.bias = nn.Parameter(torch.zeros(num_features))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * self.weight.reshape(1, -1, 1, 1) + self.bias.reshape(1, -1, 1, 1)
+
+
 def make_norm(kind: str, channels: int) -> nn.Module:
-    """``frozen_bn`` | ``bn`` | ``gn`` (groups of about 8 channels, at most 32 groups)."""
+    """``frozen_bn`` | ``bn`` | ``gn`` (groups of about 8 channels, at most 32 groups) | ``affine``."""
     if kind == "frozen_bn":
         return FrozenBatchNorm2d(channels)
+    if kind == "affine":
+        return ChannelAffine(channels)
     if kind == "bn":
         return nn.BatchNorm2d(channels)
     if kind == "gn":

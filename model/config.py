@@ -72,7 +72,9 @@ class StereoRCNNConfig:
     # --- backbone + FPN -------------------------------------------------------------------------
     backbone_depth: int = 101          # 18, 34, 50 or 101
     width_multiplier: float = 1.0      # scales every ResNet stage's channels
-    norm: str = "frozen_bn"            # "frozen_bn" (ImageNet init), "gn" (from scratch), "bn"
+    # "frozen_bn" (ImageNet init), "gn" (from scratch), "bn", "affine" (a trained GroupNorm frozen
+    # into a per-channel scale and shift: model/freeze_norm.py)
+    norm: str = "frozen_bn"
     fpn_channels: int = 256
 
     # --- anchors / stereo RPN -------------------------------------------------------------------
@@ -166,8 +168,8 @@ class StereoRCNNConfig:
     def __post_init__(self) -> None:
         if self.backbone_depth not in (18, 34, 50, 101):
             raise ValueError(f"backbone_depth must be 18, 34, 50 or 101, got {self.backbone_depth}")
-        if self.norm not in ("frozen_bn", "gn", "bn"):
-            raise ValueError(f"norm must be frozen_bn, gn or bn, got {self.norm!r}")
+        if self.norm not in ("frozen_bn", "gn", "bn", "affine"):
+            raise ValueError(f"norm must be frozen_bn, gn, bn or affine, got {self.norm!r}")
         if len(self.anchor_sizes) != 5:
             raise ValueError("anchor_sizes needs one size per FPN level P2..P6 (5)")
         if len(self.dimension_priors) != len(self.classes):
