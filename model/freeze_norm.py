@@ -22,6 +22,9 @@ from model.backbone import ChannelAffine
 from model.config import StereoRCNNConfig
 from model.stereo_rcnn import StereoRCNN, build_model
 
+# training frames whose statistics a frozen GroupNorm keeps, spread over the split
+FREEZE_FRAMES = 64
+
 
 @torch.no_grad()
 def group_norm_statistics(model: StereoRCNN, batches: Iterable[tuple[torch.Tensor, torch.Tensor]]
@@ -87,3 +90,15 @@ def freeze_norms(model: StereoRCNN, cfg: StereoRCNNConfig, batches: Iterable[tup
     assert not any(isinstance(m, nn.GroupNorm) for m in frozen.modules())
     assert any(isinstance(m, ChannelAffine) for m in frozen.modules())
     return frozen, frozen_cfg
+
+
+def freeze_checkpoint_norms(state: dict[str, torch.Tensor], cfg: StereoRCNNConfig, frames, collate,
+                            count: int = FREEZE_FRAMES) -> dict[str, torch.Tensor]:
+    """The state dict of a GroupNorm model (config ``cfg``) frozen on ``count`` frames spread over
+    ``frames`` (a :class:`model.data.kitti.StereoKittiDataset`; ``collate`` pads them as in training)."""
+    model = build_model(cfg)
+    model.load_state_dict(state)
+    picks = sorted({round(i * (len(frames) - 1) / max(1, count - 1)) for i in range(min(count, len(frames)))})
+    batches = (collate([frames[i]])[:2] for i in picks)
+    frozen, _ = freeze_norms(model, cfg, batches)
+    return frozen.state_dict()

@@ -50,6 +50,7 @@ class TrainOptions:
     flip: bool = True
     input_scale: float | None = None
     reference_focal_px: float | None = None
+    freeze_norm: bool = False
     box_target: str | None = None
     num_workers: int = 0
     seed: int = 0
@@ -74,6 +75,8 @@ class TrainOptions:
             raise TrainError(f"--reference-focal must lie in [50, 20000] px, got {self.reference_focal_px}")
         if self.val_limit is not None and self.val_limit < 1:
             raise TrainError(f"--val-limit must be >= 1, got {self.val_limit}")
+        if self.freeze_norm and not self.resume:
+            raise TrainError("--freeze-norm converts a trained checkpoint: it needs --resume")
 
     @property
     def validation_every(self) -> int | None:

@@ -51,7 +51,9 @@ def resume_settings(ckpt: dict, where: Path, preset: str | StereoRCNNConfig, opt
     Honoured: ``lr`` (the schedule's base), ``flip=False``, ``precision`` (master weights are
     float32 either way), ``input_scale`` (the same layers see the images larger or smaller: a
     fine-tune at another resolution; the checkpoint then records the new scale),
-    ``reference_focal_px`` (from then on each camera is resized by its focal length), ``box_target``
+    ``reference_focal_px`` (from then on each camera is resized by its focal length),
+    ``freeze_norm`` (``norm`` "gn" -> "affine"; the weights are converted by
+    :func:`model.freeze_norm.freeze_checkpoint_norms`), ``box_target``
     (the box head's last layer moves to the other targets; the postprocess follows; to or from
     "both" the projected-box regressor is added as a copy of the label one, or dropped). Refused
     (:class:`TrainError`): another preset, another batch size (the
@@ -71,6 +73,8 @@ def resume_settings(ckpt: dict, where: Path, preset: str | StereoRCNNConfig, opt
                          f"its state cannot continue as {optimizer} (start a new run)")
     if options.backbone_weights is not None:
         raise TrainError("--resume: --backbone-weights would overwrite the trained backbone (drop it)")
+    if options.freeze_norm and cfg.norm != "gn":
+        raise TrainError(f"--freeze-norm: {where} has norm {cfg.norm!r}; only GroupNorm ('gn') checkpoints are frozen")
     changes: dict[str, list] = {}
     if lr is not None and lr != cfg.lr:
         changes["lr"] = [cfg.lr, lr]
@@ -84,6 +88,8 @@ def resume_settings(ckpt: dict, where: Path, preset: str | StereoRCNNConfig, opt
         changes["reference_focal_px"] = [cfg.reference_focal_px, focal]
     if box_target is not None and box_target != cfg.box_target:
         changes["box_target"] = [cfg.box_target, box_target]
+    if options.freeze_norm:
+        changes["norm"] = [cfg.norm, "affine"]
     if changes:
         cfg = replace(cfg, **{k: v[1] for k, v in changes.items()})
     # checkpoints written before --precision existed trained in float32

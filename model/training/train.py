@@ -37,7 +37,8 @@ from geometry.kitti.dataset import KittiFolder, select_frames
 from geometry.pipeline.silhouette import fit_box_silhouette_folder
 from model.backbone import load_backbone_weights
 from model.checkpoint import read_checkpoint, save_checkpoint
-from model.config import StereoRCNNConfig, replace
+from model.config import StereoRCNNConfig, config_from_dict, replace
+from model.freeze_norm import freeze_checkpoint_norms
 from model.data.kitti import Collate, StereoKittiDataset
 from model.losses import LOSS_NAMES, UncertaintyWeighting
 from model.precision import autocast, check_precision, fp32_head_outputs, fp32_losses
@@ -217,6 +218,15 @@ def _start_settings(preset: str | StereoRCNNConfig, opts: TrainOptions, last_pat
     return ckpt, cfg, precision, changes
 
 
+def _freeze_norms(ckpt: dict, data: str | Path, opts: TrainOptions) -> dict:
+    """The checkpoint with its GroupNorms frozen on training frames (``--freeze-norm``); its
+    optimizer moments belong to the normalised layers and are dropped."""
+    gn_cfg = config_from_dict(ckpt["config"])
+    frames = StereoKittiDataset(data, opts.train_split, gn_cfg, train=False)
+    frozen = freeze_checkpoint_norms(ckpt["model"], gn_cfg, frames, Collate(gn_cfg.pad_multiple))
+    return {**{k: v for k, v in ckpt.items() if k != "optimizer"}, "model": frozen}
+
+
 def _check_validation_split(data: str | Path, split: str | Path) -> None:
     # fail before training, not after it: an empty validation split would only be found at the end
     if not KittiFolder(data).split_ids(split):
@@ -294,6 +304,8 @@ def train(data: str | Path, preset: str | StereoRCNNConfig, out: str | Path,
     if opts.validation_every is not None:
         _check_validation_split(data, opts.val_split)
     cfg = _with_box_silhouette(cfg, data, opts, rank)
+    if "norm" in resume_changes:
+        ckpt = _freeze_norms(ckpt, data, opts)
 
     torch.manual_seed(opts.seed + rank)
     dataset = StereoKittiDataset(data, opts.train_split, cfg, train=True, seed=opts.seed, cache=opts.cache_images)

@@ -37,6 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference-focal", type=float, default=None, metavar="PX",
                    help="resize each camera's images by S x PX / its focal length instead of by S alone, so "
                         "that the network sees every lens at the focal length S x PX (a model for many cameras)")
+    p.add_argument("--freeze-norm", action="store_true",
+                   help="with --resume: freeze a GroupNorm checkpoint's norms into per-channel scale and shift, "
+                        "measured on training frames (a faster network whose output does not depend on the "
+                        "image size; docs/MODEL.md)")
     p.add_argument("--box-target", choices=BOX_TARGETS, default=None,
                    help="what the box head regresses: label (annotated 2D boxes), projected (the 3D "
                         "box's projection) or both (two regressors); default: preset's; with --resume: "
@@ -63,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         backbone_weights=args.backbone_weights, val_every=args.val_every, train_split=args.train_split,
         val_split=args.val_split, val_limit=args.val_limit, lr=args.lr, batch_size=args.batch_size,
         optimizer=args.optimizer, flip=not args.no_flip, input_scale=args.input_scale,
-        reference_focal_px=args.reference_focal, box_target=args.box_target,
+        reference_focal_px=args.reference_focal, freeze_norm=args.freeze_norm,
+        box_target=args.box_target,
         num_workers=args.workers, seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every,
         precision=args.precision, time_limit_min=args.time_limit, threads=args.threads)
     summary = train(args.data, args.preset, args.out, options)
