@@ -35,8 +35,9 @@ def project_boxes(stereo: RectifiedStereo, corners: np.ndarray, image_size: tupl
 
 
 def add_image_corners(document: dict[str, Any], stereo: RectifiedStereo) -> dict[str, Any]:
-    """Add ``corners_left`` to each object of ``document`` in place; returns ``document``."""
-    objects = document.get("objects", [])
+    """Add ``corners_left`` to each object of ``document`` (``objects`` and ``uncertain``) in place;
+    returns ``document``. ``stereo``: anything with ``project_left`` of the corners' frame."""
+    objects = document.get("objects", []) + document.get("uncertain", [])
     if not objects:
         return document
     corners_in_rect = np.array([o["corners"] for o in objects], dtype=np.float64)  # (N, 8, 3)

@@ -102,8 +102,17 @@ class Timing(BaseModel):
     total: float
 
 
+class Thresholds(BaseModel):
+    score: Optional[float] = Field(None, description="minimum detection score of `objects` (null: none)")
+    score_3d: Optional[float] = Field(None, description="minimum 3D confidence of `objects` (null: none applied)")
+    score_3d_skipped: Optional[str] = Field(None, description="why the 3D threshold did not apply (no 3D confidence)")
+
+
 class DetectResponse(BaseModel):
-    objects: list[DetectedObject]
+    objects: list[DetectedObject] = Field(description="the 3D boxes at or above `thresholds`: likely right")
+    uncertain: list[DetectedObject] = Field(default_factory=list,
+                                            description="solved 3D boxes below `thresholds` (same fields)")
+    thresholds: Optional[Thresholds] = None
     dropped: list[DroppedObject] = Field(default_factory=list,
                                          description="detections whose 3D box is not reported, with the reason")
     image: ImageSize

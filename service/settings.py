@@ -54,7 +54,11 @@ class ServiceSettings(BaseSettings):
     max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="width*height limit of each image (413)")
     max_side: int = Field(DEFAULT_MAX_SIDE, ge=1, description="limit on the width and the height of each image (413)")
     score_threshold: float | None = Field(None, ge=0.0, le=1.0,
-                                          description="default minimum score (the query overrides it)")
+                                          description="default minimum detection score of `objects` (the query "
+                                                      "overrides it)")
+    min_score_3d: float | None = Field(None, ge=0.0, le=1.0,
+                                       description="default minimum 3D confidence of `objects` (the query overrides "
+                                                   "it); None: the model's recommendation")
     align: bool = Field(True, description="default of the align query parameter")
     test_time_flip: bool = Field(False, description="also run the network on the mirrored, swapped pair and "
                                  "average the boxes (docs/GEOMETRY.md 1d): a second network pass per request")

@@ -81,3 +81,27 @@ def auc(score: np.ndarray, positive: np.ndarray) -> float:
         return float("nan")
     ranks = np.argsort(np.argsort(np.r_[pos, neg], kind="stable"), kind="stable") + 1.0
     return float((ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
+
+
+# the report threshold keeps the share of right boxes among those it reports at least this on the
+# fitting frames: above the 90 % a user is promised, as validation frames come out a little lower
+REPORT_PRECISION = 0.93
+REPORT_MIN_IOU = 0.5
+
+
+def choose_min_score_3d(score_3d: np.ndarray, iou: np.ndarray, precision: float = REPORT_PRECISION,
+                        min_iou: float = REPORT_MIN_IOU) -> float:
+    """The lowest 3D confidence threshold at which at least ``precision`` of the boxes at or above
+    it have 3D IoU >= ``min_iou`` with their car (the most boxes a user can be given at that
+    precision); 1.0 when no threshold reaches it."""
+    score_3d = np.asarray(score_3d, np.float64)
+    right = np.asarray(iou, np.float64) >= min_iou
+    if score_3d.shape != right.shape:
+        raise ShapeError(f"score_3d {score_3d.shape} and iou {right.shape} differ")
+    order = np.argsort(-score_3d, kind="stable")
+    ranked = score_3d[order]
+    share = np.cumsum(right[order]) / np.arange(1, order.size + 1)  # precision when the k best are kept
+    # a threshold keeps whole groups of equal scores: only the last box of each group is a cut
+    last_of_group = np.r_[ranked[1:] != ranked[:-1], True]
+    cuts = np.flatnonzero(last_of_group & (share >= precision))
+    return round(float(ranked[cuts[-1]]), 4) if cuts.size else 1.0

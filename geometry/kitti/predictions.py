@@ -16,10 +16,13 @@ import os
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
+
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, dropped_records, kitti_lines, object_records
 from geometry.pipeline.objects3d import Objects3D
+from geometry.pipeline.report_thresholds import ReportThresholds
 from geometry.projection import add_image_corners
 
 
@@ -36,17 +39,27 @@ def _finite(value: Any) -> Any:
 
 def frame_document(dets: Detections, objs: Objects3D, class_names: Sequence[str], image_size: tuple[int, int],
                    model: dict[str, Any], timing_ms: dict[str, float] | None = None,
-                   stereo: RectifiedStereo | None = None) -> dict[str, Any]:
+                   stereo: RectifiedStereo | None = None, thresholds: ReportThresholds | None = None,
+                   score_3d_skipped: str | None = None) -> dict[str, Any]:
     """The JSON result document (docs/SERVICE.md) of one pair (``timing_ms`` omitted when None).
 
     ``model``: ``{"name", "version", "preset"}`` of the model that ran. With the pair's ``stereo``,
-    each object also gets ``corners_left`` (:mod:`geometry.projection`)."""
+    each object also gets ``corners_left`` (:mod:`geometry.projection`). With ``thresholds``, the
+    boxes below them go to ``uncertain`` and ``thresholds`` records what applied
+    (``score_3d_skipped``: why the 3D threshold could not); without, every box is in ``objects``
+    (``predict``: AP needs the low scores)."""
+    records = _finite(object_records(dets, objs, class_names))
     doc: dict[str, Any] = {
-        "objects": _finite(object_records(dets, objs, class_names)),
+        "objects": records,
         "dropped": _finite(dropped_records(dets, objs, class_names)),
         "image": {"width": int(image_size[0]), "height": int(image_size[1])},
         "model": {"name": model["name"], "version": model["version"], "preset": model["preset"]},
     }
+    if thresholds is not None:
+        keep, doc["thresholds"] = thresholds.split(dets, objs.score_3d, score_3d_skipped)
+        reported = keep[np.flatnonzero(objs.valid)]
+        doc["objects"] = [r for r, k in zip(records, reported) if k]
+        doc["uncertain"] = [r for r, k in zip(records, reported) if not k]
     if timing_ms is not None:
         doc["timing_ms"] = {k: round(float(v), 3) for k, v in timing_ms.items()}
     if stereo is not None:

@@ -155,12 +155,15 @@ class ConfidenceModel:
     pairwise products too); ``predict`` gives P(3D IoU >= ``target_iou``).
 
     ``fitted_on``: what it was fitted on (frames, detections, positives, data), for the record.
+    ``min_score_3d``: the 3D confidence below which a result reports a box as uncertain, chosen on
+    the same frames (:mod:`geometry.pipeline.report_thresholds`); None: no recommendation.
     """
 
     weights: tuple[float, ...]
     target_iou: float = 0.7
     fitted_on: dict = field(default_factory=dict)
     interactions: bool = False
+    min_score_3d: float | None = None
 
     def __post_init__(self) -> None:
         need = n_weights(self.interactions)
@@ -169,6 +172,8 @@ class ConfidenceModel:
                              f"{need} finite weights, got {len(self.weights)}")
         if not 0.0 < self.target_iou < 1.0:
             raise ValueError(f"target_iou must lie in (0, 1), got {self.target_iou}")
+        if self.min_score_3d is not None and not 0.0 <= self.min_score_3d <= 1.0:
+            raise ValueError(f"min_score_3d must lie in [0, 1], got {self.min_score_3d}")
 
     def predict(self, dets: Detections, objs: Objects3D, stereo: RectifiedStereo, image_size: tuple[int, int],
                 silhouette: np.ndarray | None = None) -> np.ndarray:
@@ -182,7 +187,8 @@ class ConfidenceModel:
     def to_json(self) -> str:
         return json.dumps({"features": list(FEATURES), "interactions": self.interactions,
                            "weights": [float(w) for w in self.weights],
-                           "target_iou": self.target_iou, "fitted_on": self.fitted_on})
+                           "target_iou": self.target_iou, "fitted_on": self.fitted_on,
+                           "min_score_3d": self.min_score_3d})
 
     @classmethod
     def from_json(cls, text: str) -> "ConfidenceModel":
@@ -206,8 +212,11 @@ class ConfidenceModel:
         interactions = doc.get("interactions", False)
         if not isinstance(interactions, bool):
             raise ValueError("confidence model interactions must be true or false")
+        threshold = doc.get("min_score_3d")
+        if threshold is not None and (not isinstance(threshold, (int, float)) or isinstance(threshold, bool)):
+            raise ValueError("confidence model min_score_3d must be a number or null")
         return cls(tuple(float(w) for w in weights), float(target), fitted_on if isinstance(fitted_on, dict) else {},
-                   interactions)
+                   interactions, None if threshold is None else float(threshold))
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from geometry.detections import metadata_key
-from geometry.eval.confidence_fit import INTERACTIONS_L2, LINEAR_L2, auc, fit_logistic, matched_iou3d
+from geometry.eval.confidence_fit import (INTERACTIONS_L2, LINEAR_L2, REPORT_MIN_IOU, REPORT_PRECISION, auc,
+                                         choose_min_score_3d, fit_logistic, matched_iou3d)
 from geometry.kitti.dataset import KittiFolder, select_frames
 from geometry.pipeline.confidence import META_KEY, ConfidenceModel, confidence_features, design_matrix
 from service.inference.backends.onnx_meta import with_metadata
@@ -76,8 +77,14 @@ def fit_model_confidence(model: str | Path, data: str | Path, *, split: str | Pa
     fitted = ConfidenceModel(tuple(float(w) for w in weights), target_iou,
                              {"data": Path(data).name, "split": str(split), "frames": len(frame_ids),
                               "boxes": int(len(iou)), "positives": int(positive.sum())}, interactions)
+    confidence = fitted.probability(x)
+    # the report threshold on the same frames: the most boxes at REPORT_PRECISION right (IoU >= 0.5)
+    threshold = choose_min_score_3d(confidence, iou)
+    fitted = replace(fitted, min_score_3d=threshold, fitted_on={
+        **fitted.fitted_on, "min_score_3d_rule": f"lowest threshold with >= {REPORT_PRECISION:.0%} of the boxes "
+                                                 f"above it at 3D IoU >= {REPORT_MIN_IOU}"})
     return ConfidenceFit(fitted, len(frame_ids), int(len(iou)), int(positive.sum()), auc(score, positive),
-                         auc(fitted.probability(x), positive))
+                         auc(confidence, positive))
 
 
 def write_model_with_confidence(model: str | Path, out: str | Path, confidence: ConfidenceModel,

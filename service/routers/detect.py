@@ -33,7 +33,7 @@ from service.request.images import ImageHeader, check_limits, decode_pair, read_
 from service.request.limits import InferenceLimiter
 from service.request.memory import check_budget, release_memory_soon, request_bytes
 from service.request.middleware import ARRIVAL_KEY
-from service.inference.results import result_document, result_kitti_text
+from service.inference.results import report_thresholds, result_document, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
 from service.telemetry import ServiceMetrics
@@ -99,8 +99,7 @@ def _image_headers(left_bytes: bytes, right_bytes: bytes, settings: ServiceSetti
 
 
 def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
-              right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None,
-              keep_left: bool = False):
+              right_header: ImageHeader, stereo: RectifiedStereo, align: bool, keep_left: bool = False):
     """Decode and detect (runs in a worker thread).
 
     Returns (DetectResult, stage times in ms, the left RGB image if ``keep_left`` (format=png) else None)."""
@@ -108,7 +107,8 @@ def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, r
         t0 = time.perf_counter()
         left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
         decode_ms = (time.perf_counter() - t0) * 1e3
-        result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
+        # every detection is solved: the thresholds only say which go to ``objects`` and which to ``uncertain``
+        result = detector.detect(left, right, stereo, align=align)
         del right
         kept_left = left if keep_left else None
         del left  # freed before the heap is trimmed unless the picture needs it
@@ -135,7 +135,11 @@ async def detect(
     cx: float | None = Form(None, description="principal point x, pixels"),
     cy: float | None = Form(None, description="principal point y, pixels"),
     baseline: float | None = Form(None, description="stereo baseline, metres"),
-    score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="drop objects below this score"),
+    score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="minimum detection score of `objects`: "
+                                          "objects below it are listed in `uncertain`"),
+    min_score_3d: float | None = Query(None, ge=0.0, le=1.0, description="minimum 3D confidence (`score_3d`) of "
+                                       "`objects`: below it in `uncertain` (default: the model's recommendation; "
+                                       "skipped with align=false)"),
     align: bool | None = Query(None, description="dense alignment (default true)"),
     format: Literal["json", "kitti", "png"] = Query("json", description="json document, KITTI result lines or "
                                                                        "the rendered picture"),
@@ -171,11 +175,11 @@ async def detect(
     check_budget(request_bytes(lh, rh, resized, padded, settings.network_bytes_per_pixel),
                  settings.max_request_bytes, padded)
     do_align = settings.align if align is None else align
-    threshold = settings.score_threshold if score_threshold is None else score_threshold
+    thresholds = report_thresholds(detector.info, settings.score_threshold if score_threshold is None else score_threshold,
+                                   settings.min_score_3d if min_score_3d is None else min_score_3d)
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
     result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
-                                                 do_align, threshold, format == "png",
-                                                 client_gone=request.is_disconnected)
+                                                 do_align, format == "png", client_gone=request.is_disconnected)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     arrival = request.scope.get(ARRIVAL_KEY)
     if arrival is not None:  # before the handler: the upload, multipart parsing, the dependencies
@@ -183,11 +187,12 @@ async def detect(
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))
     if format == "kitti":
-        return PlainTextResponse(result_kitti_text(result, detector.info, kitti_score), headers=_server_timing(timing))
-    document = result_document(result, detector.info, timing, stereo)
+        return PlainTextResponse(result_kitti_text(result, detector.info, kitti_score, thresholds),
+                                 headers=_server_timing(timing))
+    document = result_document(result, detector.info, timing, stereo, thresholds)
     if format == "png":
         t_render = time.perf_counter()
-        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, stereo)
+        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, stereo)  # draws `objects` only
         timing["render"] = (time.perf_counter() - t_render) * 1e3
         return Response(png, media_type="image/png", headers=_server_timing(timing))
     return document
