@@ -156,11 +156,6 @@ class RectifiedStereo:
         self.P2.setflags(write=False)
         self.P3.setflags(write=False)
 
-    @property
-    def fx(self) -> float:
-        """The focal length in pixels (x), which the input policy scales by."""
-        return float(self.P2[0, 0])
-
     @classmethod
     def from_intrinsics(cls, fx: float, fy: float, cx: float, cy: float, baseline_m: float) -> "RectifiedStereo":
         """A pair from plain intrinsics; the ``rect`` frame is then the left camera's frame."""
