@@ -59,6 +59,10 @@ class DetectedObject(BaseModel):
         None, description="3D confidence: the probability that the 3D box overlaps the car with IoU >= the "
                           "model's target (0.7), from how the box was solved; null for a model without a "
                           "fitted confidence or without dense alignment")
+    depth_interval_m: Optional[list[NFloat]] = Field(
+        None, min_length=2, max_length=2,
+        description="[lo, hi] metres: a 90 % interval of the box's depth z, calibrated per distance on training "
+                    "frames; null where not aligned or for a model without fitted intervals")
     box_left: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, left-image pixels")
     box_right: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, right-image pixels")
     keypoints: Keypoints

@@ -54,10 +54,16 @@ def matched_iou3d(dets: Detections, objs: Objects3D, labels: list[KittiObject], 
     Matching as ``stereo-rcnn diagnose`` does (:func:`geometry.eval.diagnose.match_to_labels`: greedy
     by score, left-box IoU >= 0.5), per class among the labels of that type.
     """
+    return matched_labels(dets, objs, labels, class_names)[0]
+
+
+def matched_labels(dets: Detections, objs: Objects3D, labels: list[KittiObject], class_names: tuple[str, ...]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) 3D IoU as :func:`matched_iou3d`, (N,) depth of the matched label's box, NaN for the others)."""
     n = len(dets)
-    iou = np.zeros(n)
+    iou, depth = np.zeros(n), np.full(n, np.nan)
     if n == 0 or not labels:
-        return iou
+        return iou, depth
     arr = labels_to_arrays(labels)
     names = np.array([class_names[int(k) - 1] for k in dets.labels])
     for name in np.unique(names):
@@ -71,7 +77,8 @@ def matched_iou3d(dets: Detections, objs: Objects3D, labels: list[KittiObject], 
         if r.size:
             iou[r] = iou3d_pairs(np.c_[objs.location[r], objs.dimensions[r], objs.rotation_y[r]],
                                  np.c_[arr["location"][g], arr["dimensions"][g], arr["rotation_y"][g]])
-    return iou
+            depth[r] = arr["location"][g][:, 2]
+    return iou, depth
 
 
 def auc(score: np.ndarray, positive: np.ndarray) -> float:

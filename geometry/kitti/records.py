@@ -53,6 +53,8 @@ def object_records(dets: Detections, objs: Objects3D, class_names: Sequence[str]
             "class": _class_name(int(dets.labels[i]), class_names),
             "score": round(float(dets.scores[i]), 4),
             "score_3d": None if objs.score_3d is None else _num(objs.score_3d[i], 4),
+            "depth_interval_m": (None if objs.depth_interval is None or not np.all(np.isfinite(objs.depth_interval[i]))
+                                 else _floats(objs.depth_interval[i], 3)),
             "box_left": _floats(dets.boxes_left[i], 2),
             "box_right": _floats(dets.boxes_right[i], 2),
             "keypoints": {"perspective_u": _num(dets.keypoint_u[i], 2),

@@ -76,7 +76,9 @@ class Objects3D:
     keypoint; dimensions_fitted: (N,) bool, width and length from the image extents (stage 3b);
     align_cost: (N,) mean SSD per pixel at the aligned depth (NaN where not aligned); align_pixels:
     (N,) int, the pixels it used; score_3d: (N,) optional confidence of the 3D box (:mod:`geometry.pipeline.confidence`: set after the
-    pipeline for a model that carries a confidence model, else None);
+    pipeline for a model that carries a confidence model, else None); depth_interval: (N, 2) optional
+    90 % interval [lo, hi] metres of the depth z (:mod:`geometry.pipeline.depth_interval`; NaN where
+    not aligned);
     timing_ms: {"estimate": ms, "align": ms (alignment and rectify)}.
     """
 
@@ -97,6 +99,7 @@ class Objects3D:
     align_cost: np.ndarray | None = None
     align_pixels: np.ndarray | None = None
     score_3d: np.ndarray | None = None
+    depth_interval: np.ndarray | None = None
     timing_ms: dict = field(default_factory=dict)
 
     def __len__(self) -> int:

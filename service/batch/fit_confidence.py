@@ -19,9 +19,11 @@ from tqdm import tqdm
 
 from geometry.detections import metadata_key
 from geometry.eval.confidence_fit import (INTERACTIONS_L2, LINEAR_L2, REPORT_MIN_IOU, REPORT_PRECISION, auc,
-                                         choose_min_score_3d, fit_logistic, matched_iou3d)
+                                         choose_min_score_3d, fit_logistic, matched_labels)
+from geometry.eval.depth_interval_fit import MIN_CELL, fit_depth_intervals
 from geometry.kitti.dataset import KittiFolder, select_frames
 from geometry.pipeline.confidence import META_KEY, ConfidenceModel, confidence_features, design_matrix
+from geometry.pipeline.depth_interval import META_KEY as INTERVAL_META_KEY, DepthIntervalModel
 from service.inference.backends.onnx_meta import with_metadata
 from service.inference.detector import Detector
 
@@ -39,23 +41,38 @@ class ConfidenceFit:
     positives: int
     auc_detection: float  # how well the detection score ranks the boxes on these frames
     auc_confidence: float  # how well the fitted 3D confidence does
+    depth_interval: DepthIntervalModel | None = None  # fitted on the same frames' aligned, matched boxes
 
 
-def _examples(detector: Detector, folder: KittiFolder, frame_ids: list[str], progress: bool
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(features, 3D IoU with the matched label, detection score) of every reported box of the frames."""
+@dataclass(frozen=True)
+class Examples:
+    """Every reported box of the fitting frames: (N, F) ``features``, (N,) ``iou`` with the matched
+    label (0: none), ``score`` (detection), ``z`` and ``z_true`` (the matched label's, NaN: none),
+    ``aligned``, ``fb`` (the rig's focal length x baseline)."""
+
+    features: np.ndarray
+    iou: np.ndarray
+    score: np.ndarray
+    z: np.ndarray
+    z_true: np.ndarray
+    aligned: np.ndarray
+    fb: np.ndarray
+
+
+def _examples(detector: Detector, folder: KittiFolder, frame_ids: list[str], progress: bool) -> Examples:
     classes = tuple(detector.class_names)
-    features, ious, scores = [], [], []
+    rows: list[tuple] = []
     for frame_id in tqdm(frame_ids, desc="fit-confidence", unit="frame", disable=not progress):
         left, right = folder.read_left(frame_id), folder.read_right(frame_id)
         stereo = folder.calib(frame_id).stereo
         result = detector.detect(left, right, stereo)
         dets, objs = result.detections, result.objects
         valid = objs.valid
-        features.append(confidence_features(dets, objs, stereo, result.image_size, detector.silhouette)[valid])
-        ious.append(matched_iou3d(dets, objs, folder.labels(frame_id), classes)[valid])
-        scores.append(dets.scores[valid])
-    return np.concatenate(features), np.concatenate(ious), np.concatenate(scores)
+        iou, z_true = matched_labels(dets, objs, folder.labels(frame_id), classes)
+        rows.append((confidence_features(dets, objs, stereo, result.image_size, detector.silhouette)[valid],
+                     iou[valid], dets.scores[valid], objs.location[valid, 2], z_true[valid], objs.aligned[valid],
+                     np.full(int(valid.sum()), stereo.fx * stereo.baseline_m)))
+    return Examples(*(np.concatenate(column) for column in zip(*rows)))
 
 
 def fit_model_confidence(model: str | Path, data: str | Path, *, split: str | Path | None = "train",
@@ -67,7 +84,8 @@ def fit_model_confidence(model: str | Path, data: str | Path, *, split: str | Pa
     if not folder.has_labels():
         raise ValueError(f"{data}: no training/label_2 folder: fit-confidence needs labels")
     frame_ids = select_frames(folder, split, limit)
-    x, iou, score = _examples(Detector(model, intra_op_threads=threads), folder, frame_ids, progress)
+    examples = _examples(Detector(model, intra_op_threads=threads), folder, frame_ids, progress)
+    x, iou, score = examples.features, examples.iou, examples.score
     positive = iou >= target_iou
     if positive.sum() < MIN_EXAMPLES or (~positive).sum() < MIN_EXAMPLES:
         raise ValueError(f"{len(iou)} reported boxes in {len(frame_ids)} frames, {int(positive.sum())} with 3D IoU >= "
@@ -83,16 +101,23 @@ def fit_model_confidence(model: str | Path, data: str | Path, *, split: str | Pa
     fitted = replace(fitted, min_score_3d=threshold, fitted_on={
         **fitted.fitted_on, "min_score_3d_rule": f"lowest threshold with >= {REPORT_PRECISION:.0%} of the boxes "
                                                  f"above it at 3D IoU >= {REPORT_MIN_IOU}"})
+    matched = (iou > 0) & examples.aligned & np.isfinite(examples.z_true)
+    # too few matched boxes for a quantile per distance: no intervals rather than noise
+    intervals = (fit_depth_intervals(examples.z[matched], examples.z_true[matched], confidence[matched],
+                                     examples.fb[matched]) if matched.sum() >= MIN_CELL else None)
     return ConfidenceFit(fitted, len(frame_ids), int(len(iou)), int(positive.sum()), auc(score, positive),
-                         auc(confidence, positive))
+                         auc(confidence, positive), intervals)
 
 
 def write_model_with_confidence(model: str | Path, out: str | Path, confidence: ConfidenceModel,
-                                model_version: str | None = None) -> None:
-    """A copy of the ONNX file ``model`` at ``out`` whose metadata carries ``confidence`` (and
-    ``model_version`` as its stereo_rcnn.version, if given)."""
+                                model_version: str | None = None,
+                                depth_interval: DepthIntervalModel | None = None) -> None:
+    """A copy of the ONNX file ``model`` at ``out`` whose metadata carries ``confidence`` and the
+    ``depth_interval`` model (and ``model_version`` as its stereo_rcnn.version, if given)."""
     out = Path(out)
     updates = {META_KEY: confidence.to_json()}
+    if depth_interval is not None:
+        updates[INTERVAL_META_KEY] = depth_interval.to_json()
     if model_version:
         updates[VERSION_KEY] = model_version
     data = with_metadata(Path(model).read_bytes(), updates)

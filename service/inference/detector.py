@@ -129,6 +129,9 @@ class Detector:
             # fitted on aligned results: without alignment its features mean something else
             objects = replace(objects, score_3d=confidence.predict(dets, objects, stereo, (width, height),
                                                                    self.silhouette))
+        if self.info.depth_interval is not None and align and len(dets):
+            interval = self.info.depth_interval.interval(objects.location[:, 2], objects.score_3d, stereo)
+            objects = replace(objects, depth_interval=np.where(objects.aligned[:, None], interval, np.nan))
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3
         timing["network"] = (t2 - t1) * 1e3

@@ -19,6 +19,7 @@ import numpy as np
 from geometry.detections import REQUIRED_OUTPUT_NAMES, metadata_key
 from geometry.errors import ShapeError
 from geometry.pipeline.confidence import META_KEY as CONFIDENCE_META_KEY, ConfidenceModel
+from geometry.pipeline.depth_interval import META_KEY as INTERVAL_META_KEY, DepthIntervalModel
 from geometry.pipeline.silhouette import check_silhouette
 from service.inference.backends.base import BackendInfo, ModelError
 from service.inference.input_policy import InputPolicy
@@ -46,6 +47,8 @@ class ModelInfo:
     box_silhouette: dict[str, list[float]] = field(default_factory=dict)
     # the 3D confidence fitted for this model (geometry/pipeline/confidence.py), None when it has none
     confidence_3d: ConfidenceModel | None = None
+    # the 90 % depth intervals fitted for this model (geometry/pipeline/depth_interval.py), None when it has none
+    depth_interval: DepthIntervalModel | None = None
 
     def silhouette_array(self) -> np.ndarray | None:
         """(C, 4) box silhouette per class in ``classes`` order (geometry/pipeline/silhouette.py), or None
@@ -72,7 +75,10 @@ class ModelInfo:
                 "input_policy": self.input_policy.public(),
                 "dimension_priors": self.dimension_priors, "box_silhouette": self.box_silhouette or None,
                 "confidence_3d": None if self.confidence_3d is None else
-                {"target_iou": self.confidence_3d.target_iou, "fitted_on": self.confidence_3d.fitted_on},
+                {"target_iou": self.confidence_3d.target_iou, "fitted_on": self.confidence_3d.fitted_on,
+                 "min_score_3d": self.confidence_3d.min_score_3d},
+                "depth_interval": None if self.depth_interval is None else
+                {"coverage": self.depth_interval.coverage, "fitted_on": self.depth_interval.fitted_on},
                 "config": self.config, "training": self.training,
                 "exporter_version": self.exporter_version, "sha256": self.sha256,
                 "size_bytes": self.size_bytes, "file": Path(self.path).name, "outputs": list(self.outputs),
@@ -108,6 +114,12 @@ def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes,
             confidence = ConfidenceModel.from_json(meta[CONFIDENCE_META_KEY])
         except ValueError as exc:
             raise ModelError(f"{path}: metadata {CONFIDENCE_META_KEY} is unusable ({exc})") from None
+    intervals = None
+    if INTERVAL_META_KEY in meta:
+        try:
+            intervals = DepthIntervalModel.from_json(meta[INTERVAL_META_KEY])
+        except ValueError as exc:
+            raise ModelError(f"{path}: metadata {INTERVAL_META_KEY} is unusable ({exc})") from None
     return ModelInfo(
         path=str(path), name=meta.get(metadata_key("name"), path.stem),
         version=meta.get(metadata_key("version"), "unknown"), preset=preset, classes=classes,
@@ -117,4 +129,4 @@ def model_info_from_metadata(path: Path, meta: dict[str, str], data: bytes,
         config=config if isinstance(config, dict) else {}, training=_json_meta(meta, "training", {}),
         exporter_version=meta.get(metadata_key("exporter_version"), "unknown"),
         sha256=hashlib.sha256(data).hexdigest(), size_bytes=len(data), metadata=dict(meta), backend=backend,
-        confidence_3d=confidence)
+        confidence_3d=confidence, depth_interval=intervals)

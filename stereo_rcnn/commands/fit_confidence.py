@@ -42,6 +42,12 @@ def run(args: argparse.Namespace) -> int:
                                progress=not args.no_progress)
     print(f"{fit.frames} frames, {fit.boxes} reported boxes, {fit.positives} with 3D IoU >= {args.target_iou}")
     print(f"AUC on these frames: detection score {fit.auc_detection:.3f}, 3D confidence {fit.auc_confidence:.3f}")
-    write_model_with_confidence(args.model, out, fit.model, args.model_version)
+    print(f"report threshold: min_score_3d {fit.model.min_score_3d}")
+    if fit.depth_interval is not None:
+        print(f"depth intervals ({fit.depth_interval.coverage:.0%}) from {fit.depth_interval.fitted_on['boxes']} "
+              "matched, aligned boxes")
+    else:
+        print("depth intervals: too few matched, aligned boxes on these frames; none written")
+    write_model_with_confidence(args.model, out, fit.model, args.model_version, fit.depth_interval)
     print(f"wrote {out}")
     return 0
