@@ -16,13 +16,15 @@ A point of the rectified left camera's frame is ``R1^T x`` in the raw left camer
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
+from geometry.boxes3d import alpha_from_ry, wrap_angle
 from geometry.calib import RectifiedStereo
 from geometry.errors import CalibrationError
+from geometry.pipeline.objects3d import Objects3D
 from geometry.stereo_calibration import StereoCalibration
 
 MIN_VALID_FRACTION = 0.5
@@ -63,6 +65,25 @@ class Rectification:
         ry = np.asarray(rotation_y, dtype=np.float64)
         heading = np.stack([np.cos(ry), np.zeros_like(ry), -np.sin(ry)], axis=-1) @ self.R1
         return np.arctan2(-heading[..., 2], heading[..., 0])
+
+    def to_raw_frame(self, objects: Objects3D) -> Objects3D:
+        """3D boxes of the rectified frame -> the raw left camera's frame: locations and corners
+        rotated, yaws of the headings projected onto the raw x-z plane, alphas from those."""
+        location = self.to_raw_points(objects.location)
+        rotation_y = self.to_raw_yaw(objects.rotation_y)
+        return replace(objects, location=location, rotation_y=wrap_angle(rotation_y),
+                       alpha=alpha_from_ry(rotation_y, location[:, 0], location[:, 2]),
+                       corners=self.to_raw_points(objects.corners))
+
+    def public(self) -> dict:
+        """The ``rectified`` record of a result: the rectified images' size and projection matrices."""
+        return {"width": self.size[0], "height": self.size[1], "P1": np.round(self.stereo.P2, 6).tolist(),
+                "P2": np.round(self.stereo.P3, 6).tolist(), "valid_fraction": round(self.valid_fraction, 4)}
+
+    def project_left(self, points_raw: np.ndarray) -> np.ndarray:
+        """What ``RectifiedStereo.project_left`` is for a rectified pair: raw-frame points into the
+        submitted (raw) left image (:meth:`project_raw`)."""
+        return self.project_raw(points_raw)
 
     def project_raw(self, points_raw: np.ndarray) -> np.ndarray:
         """(..., 3) points of the raw left camera's frame -> (..., 2) pixels of the raw (distorted)

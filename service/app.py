@@ -21,6 +21,7 @@ from fastapi import FastAPI
 from geometry.version import __version__
 from service.request import decoder_env
 from service.inference.detector import Detector
+from service.inference.rectifier import RectificationCache
 from service.errors import install_error_handlers
 from service.request.limits import InferenceLimiter
 from service.logconfig import configure_logging
@@ -86,6 +87,7 @@ def create_app(settings: ServiceSettings | None = None, *,
     app.state.metrics = service_metrics
     app.state.detector = None
     app.state.load_error = None
+    app.state.rectifier = RectificationCache(settings.rectification_cache)
     app.state.limiter = InferenceLimiter(settings.max_concurrent, settings.max_queue, settings.retry_after_s,
                                          service_metrics, stall_s=settings.stall_s)
     install_error_handlers(app)

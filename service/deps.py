@@ -11,6 +11,7 @@ from __future__ import annotations
 from fastapi import Request
 
 from service.inference.detector import Detector
+from service.inference.rectifier import RectificationCache
 from service.errors import ServiceError
 from service.request.limits import InferenceLimiter
 from service.settings import ServiceSettings
@@ -27,6 +28,10 @@ async def get_metrics(request: Request) -> ServiceMetrics:
 
 async def get_limiter(request: Request) -> InferenceLimiter:
     return request.app.state.limiter
+
+
+async def get_rectifier(request: Request) -> RectificationCache:
+    return request.app.state.rectifier
 
 
 async def get_detector(request: Request) -> Detector:

@@ -112,11 +112,23 @@ class Thresholds(BaseModel):
     score_3d_skipped: Optional[str] = Field(None, description="why the 3D threshold did not apply (no 3D confidence)")
 
 
+class Rectified(BaseModel):
+    width: int
+    height: int
+    P1: list[list[float]] = Field(description="3x4 projection matrix of the rectified left image (cv2.stereoRectify)")
+    P2: list[list[float]] = Field(description="3x4 projection matrix of the rectified right image")
+    valid_fraction: float = Field(description="share of the rectified image both cameras fully cover (alpha=1)")
+
+
 class DetectResponse(BaseModel):
     objects: list[DetectedObject] = Field(description="the 3D boxes at or above `thresholds`: likely right")
     uncertain: list[DetectedObject] = Field(default_factory=list,
                                             description="solved 3D boxes below `thresholds` (same fields)")
     thresholds: Optional[Thresholds] = None
+    frame: str = Field("rect", description="the frame of the 3D values: `rect` (the calibration's rectified frame) "
+                                           "or `raw_left` (the raw left camera of an OpenCV stereo calibration)")
+    rectified: Optional[Rectified] = Field(None, description="for a raw pair: the rectified images, in which "
+                                                             "box_left / box_right are")
     dropped: list[DroppedObject] = Field(default_factory=list,
                                          description="detections whose 3D box is not reported, with the reason")
     image: ImageSize

@@ -75,7 +75,9 @@ class ServiceSettings(BaseSettings):
     openvino_static_shapes: int = Field(2, ge=0, le=16, description="input shapes that get an OpenVINO compile "
                                         "of their own (about 100 MB each for lite; 0: dynamic only)")
     max_calib_bytes: int = Field(16 * 1024, ge=1, description="calibration text limit (413)")
-    max_calib_lines: int = Field(64, ge=1, description="non-blank lines of a calibration text (422)")
+    max_calib_lines: int = Field(64, ge=1, description="non-blank lines of a KITTI calibration text (422)")
+    rectification_cache: int = Field(4, ge=1, le=64, description="raw-rig rectifications (maps) kept in memory, "
+                                     "one per calibration and image size")
     min_upload_rate: int = Field(65_536, ge=0,
                                  description="bytes/s an upload must average after upload_grace_s, else 408")
     upload_grace_s: float = Field(10.0, gt=0, description="seconds before min_upload_rate applies")

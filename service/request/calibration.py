@@ -1,8 +1,11 @@
 """The /detect calibration: read with caps, parsed off the event loop, one rule set for both forms.
 
-A KITTI calib text (file part or text field) is capped in bytes (413), in non-blank lines, key
-length and values per line (422) before it is parsed; a UTF-8 byte order mark, CRLF line ends and
-blank lines are accepted. Whichever way the camera came (calib text or ``fx, fy, cx, cy, baseline``),
+A calibration text (file part or text field) is capped in bytes (413); a KITTI calib text also in
+non-blank lines, key length and values per line (422) before it is parsed; a UTF-8 byte order mark,
+CRLF line ends and blank lines are accepted. An OpenCV stereo calibration (YAML, XML or JSON:
+:mod:`geometry.stereo_calibration`) describes a raw rig: the pair is rectified first
+(:mod:`service.inference.rectifier`) and the rules below apply to the rectified pair.
+Whichever way the camera came (calib text or ``fx, fy, cx, cy, baseline``),
 :func:`check_camera` applies the same rules once the image size is known, so that an absurd but
 finite camera is a 422 naming the field instead of boxes a 1e305 m away:
 
@@ -23,6 +26,7 @@ import numpy as np
 
 from geometry.calib import RectifiedStereo, camera_offset, parse_calib
 from geometry.errors import CalibrationError, KittiFormatError
+from geometry.stereo_calibration import StereoCalibration, looks_like_opencv, parse_stereo_calibration
 from service.errors import ServiceError, calibration_error, too_large
 
 MAX_BASELINE_M = 10.0
@@ -42,6 +46,8 @@ def read_calib_bytes(raw: bytes, *, max_bytes: int, max_lines: int, field: str =
         text = raw.decode("utf-8-sig")  # a byte order mark is not part of the first key
     except UnicodeDecodeError:
         raise ServiceError(422, "invalid_calibration", f"{field}: not a UTF-8 text file", field) from None
+    if looks_like_opencv(text):
+        return text  # an OpenCV document: its parser is bounded by the byte cap, its lines are not KITTI's
     lines = [line for line in text.splitlines() if line.strip()]
     if len(lines) > max_lines:
         raise ServiceError(422, "invalid_calibration",
@@ -62,6 +68,17 @@ def stereo_from_text(text: str, field: str = "calib") -> RectifiedStereo:
     try:
         return parse_calib(text, field).stereo
     except (CalibrationError, KittiFormatError) as exc:
+        raise calibration_error(exc, field) from None
+
+
+def camera_from_text(text: str, field: str = "calib") -> RectifiedStereo | StereoCalibration:
+    """A calibration text's camera: a rectified pair (KITTI calib file) or a raw rig to rectify (an
+    OpenCV stereo calibration, :mod:`geometry.stereo_calibration`); 422 naming what is wrong."""
+    if not looks_like_opencv(text):
+        return stereo_from_text(text, field)
+    try:
+        return parse_stereo_calibration(text, field)
+    except CalibrationError as exc:
         raise calibration_error(exc, field) from None
 
 

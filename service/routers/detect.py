@@ -14,6 +14,7 @@ the work if its client left meanwhile), then decode + network + geometry run in 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Literal
 
 import anyio.to_thread
@@ -24,8 +25,11 @@ from fastapi.responses import PlainTextResponse, Response
 from geometry.calib import RectifiedStereo
 from geometry.errors import CalibrationError
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
-from service.request.calibration import check_camera, read_calib_bytes, stereo_from_text
-from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
+from geometry.rectification import Rectification
+from geometry.stereo_calibration import StereoCalibration
+from service.request.calibration import camera_from_text, check_camera, read_calib_bytes
+from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, get_rectifier, require_multipart
+from service.inference.rectifier import RectificationCache
 from service.inference.detector import Detector
 from service.inference.input_policy import InputSizeError
 from service.errors import ServiceError, calibration_error
@@ -52,14 +56,16 @@ def _check_part_type(upload: UploadFile, field: str) -> None:
                            f"{field}: expected image/png or image/jpeg, got {ctype!r}", field)
 
 
-def stereo_from_form(calib_text: str | None, intrinsics: dict[str, float | None]) -> RectifiedStereo:
-    """The pair's camera from a KITTI calib text, or from fx, fy, cx, cy, baseline (422 otherwise)."""
+def camera_from_form(calib_text: str | None, intrinsics: dict[str, float | None]
+                     ) -> RectifiedStereo | StereoCalibration:
+    """The pair's camera from a calib text (KITTI: rectified; OpenCV stereo calibration: raw), or from
+    fx, fy, cx, cy, baseline (422 otherwise)."""
     given = [k for k, v in intrinsics.items() if v is not None]
     if calib_text is not None:
         if given:
             raise ServiceError(422, "invalid_field",
                                f"give either calib or {', '.join(_INTRINSICS)}, not both", given[0])
-        return stereo_from_text(calib_text, "calib")
+        return camera_from_text(calib_text, "calib")
     if not given:
         raise ServiceError(422, "missing_field",
                            f"calib (a KITTI calib file with P2 and P3) or {', '.join(_INTRINSICS)} is required",
@@ -99,20 +105,29 @@ def _image_headers(left_bytes: bytes, right_bytes: bytes, settings: ServiceSetti
 
 
 def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
-              right_header: ImageHeader, stereo: RectifiedStereo, align: bool, keep_left: bool = False):
-    """Decode and detect (runs in a worker thread).
+              right_header: ImageHeader, stereo: RectifiedStereo, rectification: Rectification | None, align: bool,
+              keep_left: bool = False):
+    """Decode, rectify a raw pair, and detect (runs in a worker thread).
 
-    Returns (DetectResult, stage times in ms, the left RGB image if ``keep_left`` (format=png) else None)."""
+    Returns (DetectResult, stage times in ms, the submitted left RGB image if ``keep_left``
+    (format=png) else None)."""
     try:
         t0 = time.perf_counter()
         left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
-        decode_ms = (time.perf_counter() - t0) * 1e3
+        timing = {"decode": (time.perf_counter() - t0) * 1e3}
+        submitted_left = left
+        if rectification is not None:
+            t0 = time.perf_counter()
+            left, right = rectification.rectify_images(left, right)
+            timing["rectify"] = (time.perf_counter() - t0) * 1e3
         # every detection is solved: the thresholds only say which go to ``objects`` and which to ``uncertain``
         result = detector.detect(left, right, stereo, align=align)
-        del right
-        kept_left = left if keep_left else None
-        del left  # freed before the heap is trimmed unless the picture needs it
-        return result, {"decode": decode_ms, **result.timing_ms}, kept_left
+        del right, left
+        kept_left = submitted_left if keep_left else None
+        del submitted_left  # freed before the heap is trimmed unless the picture needs it
+        if rectification is not None:  # answers in the raw left camera's frame
+            result = replace(result, objects=rectification.to_raw_frame(result.objects))
+        return result, {**timing, **result.timing_ms}, kept_left
     finally:
         release_memory_soon()
 
@@ -129,7 +144,9 @@ async def detect(
     request: Request,
     left: UploadFile = File(..., description="left image, PNG or JPEG (8/16 bit, gray/RGB/RGBA)"),
     right: UploadFile = File(..., description="right image, same size as left"),
-    calib: UploadFile | str | None = File(None, description="KITTI calib file with P2 and P3"),
+    calib: UploadFile | str | None = File(None, description="KITTI calib file with P2 and P3 (a rectified pair), or an "
+                                          "OpenCV stereo calibration (YAML/XML/JSON with K1 D1 K2 D2 R T: a raw pair, "
+                                          "rectified here)"),
     fx: float | None = Form(None, description="focal length x, pixels (instead of calib)"),
     fy: float | None = Form(None, description="focal length y, pixels"),
     cx: float | None = Form(None, description="principal point x, pixels"),
@@ -149,6 +166,7 @@ async def detect(
     detector: Detector = Depends(get_detector),
     settings: ServiceSettings = Depends(get_app_settings),
     limiter: InferenceLimiter = Depends(get_limiter),
+    rectifier: RectificationCache = Depends(get_rectifier),
     metrics: ServiceMetrics = Depends(get_metrics),
 ):
     t_start = time.perf_counter()
@@ -156,13 +174,22 @@ async def detect(
     _check_part_type(right, "right")
     calib_text = await _read_calib(calib, settings)
     intrinsics = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
-    stereo = await anyio.to_thread.run_sync(stereo_from_form, calib_text, intrinsics)
+    camera = await anyio.to_thread.run_sync(camera_from_form, calib_text, intrinsics)
     left_bytes = await left.read()
     right_bytes = await right.read()
     lh, rh = await anyio.to_thread.run_sync(_image_headers, left_bytes, right_bytes, settings)
     if (lh.width, lh.height) != (rh.width, rh.height):
         raise ServiceError(422, "size_mismatch", f"left is {lh.width}x{lh.height} but right is "
                                                  f"{rh.width}x{rh.height}; they must be the same size", "right")
+    rectification = None
+    if isinstance(camera, StereoCalibration):  # a raw rig: rectified here, maps cached per calibration
+        try:
+            rectification = await anyio.to_thread.run_sync(rectifier.get, camera, lh.width, lh.height)
+        except CalibrationError as exc:
+            raise calibration_error(exc, "calib") from None
+        stereo = rectification.stereo
+    else:
+        stereo = camera
     try:
         detector.check_input_size(lh.width, lh.height, stereo.fx)
     except InputSizeError as exc:
@@ -179,7 +206,8 @@ async def detect(
                                    settings.min_score_3d if min_score_3d is None else min_score_3d)
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
     result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
-                                                 do_align, format == "png", client_gone=request.is_disconnected)
+                                                 rectification, do_align, format == "png",
+                                                 client_gone=request.is_disconnected)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     arrival = request.scope.get(ARRIVAL_KEY)
     if arrival is not None:  # before the handler: the upload, multipart parsing, the dependencies
@@ -189,10 +217,15 @@ async def detect(
     if format == "kitti":
         return PlainTextResponse(result_kitti_text(result, detector.info, kitti_score, thresholds),
                                  headers=_server_timing(timing))
-    document = result_document(result, detector.info, timing, stereo, thresholds)
+    # corners_left in the submitted left image: through the raw camera's distortion for a raw rig
+    projector = rectification if rectification is not None else stereo
+    document = result_document(result, detector.info, timing, projector, thresholds)
+    document["frame"] = "raw_left" if rectification is not None else "rect"
+    if rectification is not None:
+        document["rectified"] = rectification.public()
     if format == "png":
         t_render = time.perf_counter()
-        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, stereo)  # draws `objects` only
+        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, projector)  # draws `objects` only
         timing["render"] = (time.perf_counter() - t_render) * 1e3
         return Response(png, media_type="image/png", headers=_server_timing(timing))
     return document
