@@ -37,6 +37,17 @@ CalibInput = Union[str, os.PathLike, bytes, KittiCalib, RectifiedStereo]
 _INTRINSICS = ("fx", "fy", "cx", "cy", "baseline")
 
 
+def _query(fmt: str, align: bool | None, score_threshold: float | None, min_score_3d: float | None) -> dict[str, str]:
+    """The /detect query of a call (parameters left out are the server's defaults)."""
+    query = {"format": fmt}
+    if align is not None:
+        query["align"] = "true" if align else "false"
+    for name, value in (("score_threshold", score_threshold), ("min_score_3d", min_score_3d)):
+        if value is not None:
+            query[name] = repr(float(value))
+    return query
+
+
 class DetectClientError(ValueError):
     """Base of the client's errors."""
 
@@ -164,31 +175,36 @@ class DetectClient:
 
     def detect(self, left: ImageInput, right: ImageInput, *, calib: CalibInput | None = None,
                intrinsics: Mapping[str, float] | None = None, align: bool | None = None,
-               score_threshold: float | None = None) -> DetectResponse:
-        """The objects of one pair as the response schema's models."""
+               score_threshold: float | None = None, min_score_3d: float | None = None) -> DetectResponse:
+        """The objects of one pair as the response schema's models (``objects`` at or above the
+        thresholds, ``uncertain`` below them: docs/SERVICE.md)."""
         return DetectResponse.model_validate(self.detect_document(
-            left, right, calib=calib, intrinsics=intrinsics, align=align, score_threshold=score_threshold))
+            left, right, calib=calib, intrinsics=intrinsics, align=align, score_threshold=score_threshold,
+            min_score_3d=min_score_3d))
 
     def detect_document(self, left: ImageInput, right: ImageInput, *, calib: CalibInput | None = None,
                         intrinsics: Mapping[str, float] | None = None, align: bool | None = None,
-                        score_threshold: float | None = None) -> dict[str, Any]:
+                        score_threshold: float | None = None, min_score_3d: float | None = None) -> dict[str, Any]:
         """The JSON document as the server sent it."""
-        return self._post_detect("json", left, right, calib, intrinsics, align, score_threshold).json()
+        query = _query("json", align, score_threshold, min_score_3d)
+        return self._post_detect(left, right, calib, intrinsics, query).json()
 
     def detect_kitti(self, left: ImageInput, right: ImageInput, *, calib: CalibInput | None = None,
                      intrinsics: Mapping[str, float] | None = None, align: bool | None = None,
-                     score_threshold: float | None = None, kitti_score: str = DEFAULT_KITTI_SCORE) -> str:
-        """KITTI result lines (16 fields), one per object, scored by the 3D confidence
+                     score_threshold: float | None = None, min_score_3d: float | None = None,
+                     kitti_score: str = DEFAULT_KITTI_SCORE) -> str:
+        """KITTI result lines (16 fields), one per object of ``objects``, scored by the 3D confidence
         (``kitti_score="3d"``, the default; the detection score for a model without one) or by the
         detection score (``"detection"``)."""
-        return self._post_detect("kitti", left, right, calib, intrinsics, align, score_threshold,
-                                 {"kitti_score": kitti_score}).text
+        query = {**_query("kitti", align, score_threshold, min_score_3d), "kitti_score": kitti_score}
+        return self._post_detect(left, right, calib, intrinsics, query).text
 
     def detect_png(self, left: ImageInput, right: ImageInput, *, calib: CalibInput | None = None,
                    intrinsics: Mapping[str, float] | None = None, align: bool | None = None,
-                   score_threshold: float | None = None) -> bytes:
-        """The left image with the 3D boxes and a bird's-eye view beside it, PNG bytes."""
-        return self._post_detect("png", left, right, calib, intrinsics, align, score_threshold).content
+                   score_threshold: float | None = None, min_score_3d: float | None = None) -> bytes:
+        """The left image with the 3D boxes of ``objects`` and a bird's-eye view beside it, PNG bytes."""
+        query = _query("png", align, score_threshold, min_score_3d)
+        return self._post_detect(left, right, calib, intrinsics, query).content
 
     def ready(self) -> Ready:
         """``GET /readyz`` (raises :class:`DetectAPIError` with 503 while the model loads; not retried)."""
@@ -200,9 +216,8 @@ class DetectClient:
 
     # -- plumbing --------------------------------------------------------------------------------
 
-    def _post_detect(self, fmt: str, left: ImageInput, right: ImageInput, calib: CalibInput | None,
-                     intrinsics: Mapping[str, float] | None, align: bool | None,
-                     score_threshold: float | None, extra: Mapping[str, str] | None = None) -> httpx.Response:
+    def _post_detect(self, left: ImageInput, right: ImageInput, calib: CalibInput | None,
+                     intrinsics: Mapping[str, float] | None, query: Mapping[str, str]) -> httpx.Response:
         files: dict[str, tuple[str, bytes, str]] = {"left": _image_part(left, "left"),
                                                     "right": _image_part(right, "right")}
         data: dict[str, str] = {}
@@ -215,13 +230,7 @@ class DetectClient:
             if missing:
                 raise DetectClientError(f"intrinsics: missing {', '.join(missing)}")
             data = {k: repr(float(intrinsics[k])) for k in _INTRINSICS}
-        params: dict[str, str] = {"format": fmt}
-        if align is not None:
-            params["align"] = "true" if align else "false"
-        if score_threshold is not None:
-            params["score_threshold"] = repr(float(score_threshold))
-        params.update(extra or {})
-        return self._send("POST", "/detect", params=params, files=files, data=data)
+        return self._send("POST", "/detect", params=dict(query), files=files, data=data)
 
     def _send(self, method: str, path: str, *, retry: bool = True, **kwargs: Any) -> httpx.Response:
         attempts = self.retries + 1 if retry else 1

@@ -14,7 +14,6 @@ the work if its client left meanwhile), then decode + network + geometry run in 
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from typing import Literal
 
 import anyio.to_thread
@@ -25,7 +24,6 @@ from fastapi.responses import PlainTextResponse, Response
 from geometry.calib import RectifiedStereo
 from geometry.errors import CalibrationError
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
-from geometry.rectification import Rectification
 from geometry.stereo_calibration import StereoCalibration
 from service.request.calibration import camera_from_text, check_camera, read_calib_bytes
 from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, get_rectifier, require_multipart
@@ -37,7 +35,8 @@ from service.request.images import ImageHeader, check_limits, decode_pair, read_
 from service.request.limits import InferenceLimiter
 from service.request.memory import check_budget, release_memory_soon, request_bytes
 from service.request.middleware import ARRIVAL_KEY
-from service.inference.results import report_thresholds, result_document, result_kitti_text
+from service.inference.answer import PairCamera, answer_document, pair_camera, run_pair
+from service.inference.results import report_thresholds, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
 from service.telemetry import ServiceMetrics
@@ -105,29 +104,20 @@ def _image_headers(left_bytes: bytes, right_bytes: bytes, settings: ServiceSetti
 
 
 def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
-              right_header: ImageHeader, stereo: RectifiedStereo, rectification: Rectification | None, align: bool,
-              keep_left: bool = False):
-    """Decode, rectify a raw pair, and detect (runs in a worker thread).
+              right_header: ImageHeader, camera: PairCamera, align: bool, keep_left: bool = False):
+    """Decode and answer (runs in a worker thread).
 
     Returns (DetectResult, stage times in ms, the submitted left RGB image if ``keep_left``
     (format=png) else None)."""
     try:
         t0 = time.perf_counter()
         left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
-        timing = {"decode": (time.perf_counter() - t0) * 1e3}
-        submitted_left = left
-        if rectification is not None:
-            t0 = time.perf_counter()
-            left, right = rectification.rectify_images(left, right)
-            timing["rectify"] = (time.perf_counter() - t0) * 1e3
-        # every detection is solved: the thresholds only say which go to ``objects`` and which to ``uncertain``
-        result = detector.detect(left, right, stereo, align=align)
-        del right, left
-        kept_left = submitted_left if keep_left else None
-        del submitted_left  # freed before the heap is trimmed unless the picture needs it
-        if rectification is not None:  # answers in the raw left camera's frame
-            result = replace(result, objects=rectification.to_raw_frame(result.objects))
-        return result, {**timing, **result.timing_ms}, kept_left
+        decode_ms = (time.perf_counter() - t0) * 1e3
+        result, timing = run_pair(detector, left, right, camera, align=align)
+        del right
+        kept_left = left if keep_left else None
+        del left  # freed before the heap is trimmed unless the picture needs it
+        return result, {"decode": decode_ms, **timing}, kept_left
     finally:
         release_memory_soon()
 
@@ -181,15 +171,11 @@ async def detect(
     if (lh.width, lh.height) != (rh.width, rh.height):
         raise ServiceError(422, "size_mismatch", f"left is {lh.width}x{lh.height} but right is "
                                                  f"{rh.width}x{rh.height}; they must be the same size", "right")
-    rectification = None
-    if isinstance(camera, StereoCalibration):  # a raw rig: rectified here, maps cached per calibration
-        try:
-            rectification = await anyio.to_thread.run_sync(rectifier.get, camera, lh.width, lh.height)
-        except CalibrationError as exc:
-            raise calibration_error(exc, "calib") from None
-        stereo = rectification.stereo
-    else:
-        stereo = camera
+    try:  # a raw rig is rectified here, its maps cached per calibration and size
+        pair = await anyio.to_thread.run_sync(pair_camera, camera, lh.width, lh.height, rectifier)
+    except CalibrationError as exc:
+        raise calibration_error(exc, "calib") from None
+    stereo = pair.stereo
     try:
         detector.check_input_size(lh.width, lh.height, stereo.fx)
     except InputSizeError as exc:
@@ -205,9 +191,8 @@ async def detect(
     thresholds = report_thresholds(detector.info, settings.score_threshold if score_threshold is None else score_threshold,
                                    settings.min_score_3d if min_score_3d is None else min_score_3d)
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
-    result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
-                                                 rectification, do_align, format == "png",
-                                                 client_gone=request.is_disconnected)
+    result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, pair,
+                                                 do_align, format == "png", client_gone=request.is_disconnected)
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     arrival = request.scope.get(ARRIVAL_KEY)
     if arrival is not None:  # before the handler: the upload, multipart parsing, the dependencies
@@ -217,15 +202,10 @@ async def detect(
     if format == "kitti":
         return PlainTextResponse(result_kitti_text(result, detector.info, kitti_score, thresholds),
                                  headers=_server_timing(timing))
-    # corners_left in the submitted left image: through the raw camera's distortion for a raw rig
-    projector = rectification if rectification is not None else stereo
-    document = result_document(result, detector.info, timing, projector, thresholds)
-    document["frame"] = "raw_left" if rectification is not None else "rect"
-    if rectification is not None:
-        document["rectified"] = rectification.public()
+    document = answer_document(result, detector, timing, pair, thresholds)
     if format == "png":
         t_render = time.perf_counter()
-        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, projector)  # draws `objects` only
+        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, pair.projector)  # draws `objects` only
         timing["render"] = (time.perf_counter() - t_render) * 1e3
         return Response(png, media_type="image/png", headers=_server_timing(timing))
     return document

@@ -25,7 +25,9 @@ def test_detect_json_contract(client, scene) -> None:
     assert resp.status_code == 200, resp.text
     body = resp.json()
     DetectResponse.model_validate(body)  # every field of the result document (docs/SERVICE.md), with its type
-    assert set(body) == {"objects", "uncertain", "thresholds", "dropped", "image", "model", "timing_ms"}
+    assert set(body) == {"objects", "uncertain", "thresholds", "frame", "rectified", "dropped", "image", "model",
+                         "timing_ms"}
+    assert body["frame"] == "rect" and body["rectified"] is None
     assert body["dropped"] == []
     assert body["image"] == {"width": scene["left"].shape[1], "height": scene["left"].shape[0]}
     assert body["model"] == {"name": "contract", "version": "0.0.1", "preset": "contract"}
