@@ -109,5 +109,10 @@ def create_app(settings: ServiceSettings | None = None, *,
 
 
 def create_app_from_env() -> FastAPI:
-    """Factory for uvicorn worker processes: settings from the ``STEREO_RCNN_*`` environment."""
-    return create_app(get_settings())
+    """Factory for uvicorn worker processes: settings from the ``STEREO_RCNN_*`` environment (the
+    request-line and header limits of this process's HTTP protocol too)."""
+    from service.request.http_protocol import configure_protocol
+
+    settings = get_settings()
+    configure_protocol(settings)
+    return create_app(settings)

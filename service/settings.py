@@ -51,6 +51,10 @@ class ServiceSettings(BaseSettings):
                            description="requests waiting for an inference slot; beyond this 503")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with a 503")
     max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1, description="request body limit (413)")
+    max_header_bytes: int = Field(32 * 1024, ge=1024, description="request header block limit (431)")
+    max_headers: int = Field(100, ge=8, description="request header fields limit (431)")
+    max_url_bytes: int = Field(8 * 1024, ge=256, description="request target (path and query) limit (414)")
+    header_timeout_s: float = Field(10.0, gt=0, description="seconds for the request line and headers to arrive (408)")
     max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="width*height limit of each image (413)")
     max_side: int = Field(DEFAULT_MAX_SIDE, ge=1, description="limit on the width and the height of each image (413)")
     score_threshold: float | None = Field(None, ge=0.0, le=1.0,

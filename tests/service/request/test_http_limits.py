@@ -1,0 +1,103 @@
+"""The request line and headers, capped where uvicorn reads them (service.request.http_protocol): a
+JSON 414 / 431 / 408 / 400 and a closed connection, the server healthy after."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import httpx
+import pytest
+import uvicorn
+
+from service.app import create_app
+from service.request.http_protocol import GuardedHttpToolsProtocol, configure_protocol
+from service.settings import ServiceSettings
+from tests.support.service import free_port
+
+
+@pytest.fixture(scope="module")
+def server(contract_model):
+    import threading
+
+    settings = ServiceSettings(model=contract_model, header_timeout_s=1.0)
+    configure_protocol(settings)
+    port = free_port()
+    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
+                                        http=GuardedHttpToolsProtocol))
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not srv.started:
+        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
+        time.sleep(0.02)
+    yield ("127.0.0.1", port)
+    srv.should_exit = True
+    thread.join(timeout=30)
+    configure_protocol(ServiceSettings(model=contract_model))
+
+
+def _exchange(address, payload: bytes, pause_s: float = 0.0, timeout_s: float = 5.0) -> tuple[int, dict, float]:
+    """Send ``payload`` (in two halves ``pause_s`` apart), read until the server closes: (status, JSON body, s)."""
+    t0 = time.monotonic()
+    with socket.create_connection(address, timeout=timeout_s) as sock:
+        try:
+            half = len(payload) // 2
+            sock.sendall(payload[:half])
+            if pause_s:
+                time.sleep(pause_s)
+            sock.sendall(payload[half:])
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # refused mid-send: the answer is already waiting to be read
+        data = b""
+        while True:
+            try:
+                chunk = sock.recv(65536)
+            except ConnectionResetError:
+                break
+            if not chunk:
+                break
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    status = int(head.split(b" ", 2)[1])
+    assert b"content-type: application/json" in head.lower()
+    return status, json.loads(body), time.monotonic() - t0
+
+
+def test_a_huge_header_block_is_431(server) -> None:
+    headers = b"".join(b"X-Pad-%d: %s\r\n" % (i, b"a" * 4000) for i in range(300))  # 1.2 MB
+    status, body, _ = _exchange(server, b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + headers + b"\r\n")
+    assert status == 431 and body["error"]["code"] == "headers_too_large"
+
+
+def test_too_many_headers_is_431(server) -> None:
+    headers = b"".join(b"X-%d: 1\r\n" % i for i in range(150))
+    status, body, _ = _exchange(server, b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + headers + b"\r\n")
+    assert status == 431 and body["error"]["code"] == "too_many_headers"
+
+
+def test_a_huge_query_string_is_414(server) -> None:
+    status, body, _ = _exchange(server, b"GET /healthz?q=" + b"a" * 20000 + b" HTTP/1.1\r\nHost: x\r\n\r\n")
+    assert status == 414 and body["error"]["code"] == "uri_too_long"
+
+
+def test_trickled_headers_are_408_in_bounded_time(server) -> None:
+    status, body, seconds = _exchange(server, b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: 1", pause_s=0.1)
+    assert status == 408 and body["error"]["code"] == "request_timeout"
+    assert seconds < 5.0
+
+
+def test_conflicting_lengths_are_a_json_400(server) -> None:
+    payload = (b"POST /detect HTTP/1.1\r\nHost: x\r\nContent-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n"
+               b"0\r\n\r\n")
+    status, body, _ = _exchange(server, payload)
+    assert status == 400 and body["error"]["code"] == "bad_request"
+
+
+def test_the_server_answers_after_all_that(server) -> None:
+    host, port = server
+    assert httpx.get(f"http://{host}:{port}/healthz", timeout=5).status_code == 200
+    # headers within the limits pass
+    ok = httpx.get(f"http://{host}:{port}/healthz", headers={f"x-{i}": "v" * 100 for i in range(50)}, timeout=5)
+    assert ok.status_code == 200
