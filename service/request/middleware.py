@@ -152,11 +152,24 @@ ROUTE_HINT_KEY = "stereo_rcnn.route"
 ARRIVAL_KEY = "stereo_rcnn.arrival"
 
 
+def _expects_continue(scope: Scope) -> bool:
+    return any(k == b"expect" and v.lower() == b"100-continue" for k, v in scope.get("headers", ()))
+
+
+async def _discard_body(receive: Receive) -> None:
+    """Receive the rest of a request body and drop it (stops at its end or at a disconnect)."""
+    while True:
+        message = await receive()
+        if message["type"] != "http.request" or not message.get("more_body", False):
+            return
+
+
 class AdmissionMiddleware:
     """Admit a POST to an inference route into the bounded queue *before* its body is read.
 
-    A request the queue has no place for gets its 503 (``Retry-After``) at once: its multipart body
-    is never parsed or spooled, which keeps the CPU for the admitted requests under overload. An
+    A request the queue has no place for gets its 503 (``Retry-After``) as soon as its body is in:
+    the body is read and dropped, never parsed or spooled, which keeps the CPU for the admitted
+    requests under overload and lets a client that sends a whole request read a whole response. An
     admitted request keeps its place until its response is sent; the handler then waits for one
     of the ``max_concurrent`` slots (``InferenceLimiter.run``).
     """
@@ -175,6 +188,11 @@ class AdmissionMiddleware:
         try:
             limiter.try_admit()
         except ServiceError as exc:
+            if not _expects_continue(scope):
+                # read and drop the body first: a client without "Expect: 100-continue" is still sending
+                # it, and a connection closed under it resets before the client reads the answer (what
+                # nginx's lingering close avoids); BodyLimitMiddleware's size cap and read deadline bound it
+                await _discard_body(receive)
             body = json.dumps({"error": {"code": exc.code, "message": exc.message, "field": exc.field}}).encode()
             headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
             headers += [(k.lower().encode(), v.encode()) for k, v in exc.headers.items()]

@@ -101,3 +101,50 @@ def test_the_server_answers_after_all_that(server) -> None:
     # headers within the limits pass
     ok = httpx.get(f"http://{host}:{port}/healthz", headers={f"x-{i}": "v" * 100 for i in range(50)}, timeout=5)
     assert ok.status_code == 200
+
+
+CLIENTS = 16
+
+
+def test_shed_requests_get_a_whole_answer(contract_model, scene) -> None:
+    """Many clients at once, without Expect: 100-continue (urllib): every one that sends a whole request
+    reads a whole response, 200 or 503 with Retry-After, never a reset or a broken pipe."""
+    import threading
+    import urllib.error
+    import urllib.request
+
+    from tests.support.service import detect_files, live_server
+
+    import numpy as np
+
+    from tests.support.service import encode_png
+
+    settings = ServiceSettings(model=contract_model, max_concurrent=1, max_queue=0)
+    # noise compresses badly: two 12.6 MB PNGs, a body larger than the socket buffers take at once
+    noise = np.random.default_rng(0).integers(0, 256, (1125, 3726, 3), dtype=np.uint8)
+    files = detect_files(encode_png(noise), encode_png(noise[:, ::-1].copy()), scene["calib"])
+    request = httpx.Request("POST", "http://x/detect", files=files)
+    padded, content_type = request.read(), request.headers["content-type"]
+    outcomes: list = []
+
+    def client(url: str) -> None:
+        for _ in range(3):
+            req = urllib.request.Request(url + "/detect", data=padded, headers={"Content-Type": content_type})
+            try:
+                with urllib.request.urlopen(req, timeout=30) as resp:
+                    outcomes.append(resp.status)
+            except urllib.error.HTTPError as exc:
+                outcomes.append((exc.code, exc.headers.get("Retry-After")))
+            except OSError as exc:  # a reset, a broken pipe: what must not happen
+                outcomes.append(repr(exc))
+
+    with live_server(create_app(settings)) as url:
+        threads = [threading.Thread(target=client, args=(url,)) for _ in range(CLIENTS)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+    assert len(outcomes) == 3 * CLIENTS
+    broken = [o for o in outcomes if isinstance(o, str)]
+    assert not broken, broken
+    assert all(o == 200 or (o[0] == 503 and o[1]) for o in outcomes)

@@ -308,8 +308,9 @@ def test_queue_admits_up_to_its_size(contract_model, scene) -> None:
             assert list(pool.map(one, range(4))) == [200] * 4
 
 
-def test_saturated_request_is_refused_before_its_body_is_read(contract_model, scene) -> None:
-    """With the queue full, a /detect gets 503 without one byte of its body read or parsed."""
+def test_saturated_request_is_refused_without_parsing_its_body(contract_model, scene) -> None:
+    """With the queue full, a /detect gets 503 once its body is in: read and dropped (so that a client
+    still sending it reads the answer), never parsed."""
     app = create_app(ServiceSettings(model=contract_model, max_concurrent=1, max_queue=0, retry_after_s=2))
     body, content_type = _multipart(scene)
     consumed = []
@@ -332,7 +333,7 @@ def test_saturated_request_is_refused_before_its_body_is_read(contract_model, sc
     busy, metrics = asyncio.run(go())
     assert busy.status_code == 503 and busy.headers["retry-after"] == "2"
     assert busy.json()["error"]["code"] == "saturated"
-    assert consumed == []
+    assert consumed == list(range(0, len(body), 1000))  # the whole body was received, then dropped
     assert 'stereo_rcnn_requests_total{method="POST",route="/detect",status="503"} 1.0' in metrics
 
 
