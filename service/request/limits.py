@@ -106,3 +106,17 @@ class InferenceLimiter:
             finally:
                 self._running -= 1
                 self._publish()
+
+
+async def client_gone(request) -> bool:
+    """Whether the client of a request whose body is in has closed its connection.
+
+    uvicorn stops reading a connection once a request's body is complete, so a client's close is
+    only seen after reading resumes: the first ask resumes it, a few turns of the event loop let
+    the close arrive, the second ask sees it (``Request.is_disconnected`` alone answers from
+    before)."""
+    if await request.is_disconnected():
+        return True
+    for _ in range(3):
+        await anyio.sleep(0)
+    return await request.is_disconnected()

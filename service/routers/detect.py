@@ -32,7 +32,7 @@ from service.inference.detector import Detector
 from service.inference.input_policy import InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.request.images import ImageHeader, check_limits, decode_pair, read_header
-from service.request.limits import InferenceLimiter
+from service.request.limits import InferenceLimiter, client_gone
 from service.request.memory import check_budget, release_memory_soon, request_bytes
 from service.request.middleware import ARRIVAL_KEY
 from service.inference.answer import PairCamera, answer_document, pair_camera, run_pair
@@ -192,7 +192,7 @@ async def detect(
                                    settings.min_score_3d if min_score_3d is None else min_score_3d)
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
     result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, pair,
-                                                 do_align, format == "png", client_gone=request.is_disconnected)
+                                                 do_align, format == "png", client_gone=lambda: client_gone(request))
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     arrival = request.scope.get(ARRIVAL_KEY)
     if arrival is not None:  # before the handler: the upload, multipart parsing, the dependencies

@@ -148,3 +148,50 @@ def test_shed_requests_get_a_whole_answer(contract_model, scene) -> None:
     broken = [o for o in outcomes if isinstance(o, str)]
     assert not broken, broken
     assert all(o == 200 or (o[0] == 503 and o[1]) for o in outcomes)
+
+
+def test_requests_abandoned_in_the_queue_are_skipped(contract_model, scene) -> None:
+    """One slow request holds the only slot; six more send a whole request and close at once. None of
+    the six runs, /metrics counts them, and the server answers after."""
+    import threading
+
+    from service.app import load_detector
+    from tests.support.service import detect_files, live_server, wait_ready
+
+    runs = []
+
+    def slow_detector(settings):
+        detector = load_detector(settings)
+        detect = detector.detect
+
+        def counted(*args, **kwargs):
+            runs.append(1)
+            time.sleep(1.5)
+            return detect(*args, **kwargs)
+
+        detector.detect = counted
+        return detector
+
+    settings = ServiceSettings(model=contract_model, max_concurrent=1, max_queue=8)
+    request = httpx.Request("POST", "http://x/detect",
+                            files=detect_files(scene["left_png"], scene["right_png"], scene["calib"]))
+    body, content_type = request.read(), request.headers["content-type"]
+    with live_server(create_app(settings, detector_factory=slow_detector)) as url:
+        host, port = url.rsplit("//", 1)[1].split(":")
+        with httpx.Client(base_url=url, timeout=30) as client:
+            wait_ready(client)
+            first = threading.Thread(target=lambda: client.post("/detect", content=body,
+                                                                headers={"content-type": content_type}))
+            first.start()
+            time.sleep(0.3)  # the first one holds the slot
+            head = (f"POST /detect HTTP/1.1\r\nHost: x\r\nContent-Type: {content_type}\r\n"
+                    f"Content-Length: {len(body)}\r\n\r\n").encode()
+            for _ in range(6):
+                with socket.create_connection((host, int(port))) as sock:
+                    sock.sendall(head + body)
+            first.join(timeout=30)
+            time.sleep(0.5)
+            metrics = client.get("/metrics").text
+            assert client.get("/healthz").status_code == 200
+    assert len(runs) == 1, f"{len(runs)} pipelines ran"
+    assert "stereo_rcnn_abandoned_requests_total 6.0" in metrics
