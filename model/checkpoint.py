@@ -25,12 +25,21 @@ class CheckpointError(GeometryError):
 
 
 def write_checkpoint(path: str | Path, ckpt: dict) -> None:
-    """``torch.save(ckpt, path)`` atomically: a temporary file beside it, then ``os.replace``, so a
-    reader (or a resumed run after a crash) never sees half a checkpoint."""
+    """``torch.save(ckpt, path)`` atomically and durably: a temporary file beside it, flushed to the
+    disk (fsync), then ``os.replace`` and the folder fsynced, so that a reader (or a run resumed after
+    a crash, even a power loss) finds the old checkpoint or the new one, never half of one."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(ckpt, tmp)
+    with open(tmp, "wb") as fh:
+        torch.save(ckpt, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
     os.replace(tmp, path)
+    folder = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(folder)
+    finally:
+        os.close(folder)
 
 
 def training_checkpoint(model: StereoRCNN, cfg: StereoRCNNConfig, optimizer: torch.optim.Optimizer,
