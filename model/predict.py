@@ -10,6 +10,7 @@ and ``NNNNNN.json`` (the /detect result document of docs/SERVICE.md plus ``frame
 from __future__ import annotations
 
 import time
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -72,12 +73,12 @@ def predict_frame(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray
 def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, out: str | Path, *,
                    split: str | Path | None = "val", subset: str = "training", align: bool = True,
                    score_threshold: float | None = None, limit: int | None = None, kitti_score: str = "detection",
-                   identity: dict[str, Any] | None = None, device: str | torch.device = "cpu",
+                   identity: dict[str, Any] | None = None, device: str | torch.device = "cpu", skip: Collection[str] = (),
                    progress: bool = True) -> dict:
     """Run the pipeline over a split of a KITTI-layout folder's ``subset`` (``training`` or
     ``testing``), the first ``limit`` frames of it; returns ``{"frames", "objects"}``."""
     folder = KittiFolder(data, subset)
-    ids = select_frames(folder, split, limit)
+    ids = [f for f in select_frames(folder, split, limit) if f not in skip]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     was_training = model.training
@@ -98,10 +99,12 @@ def predict_folder(model: StereoRCNN, cfg: StereoRCNNConfig, data: str | Path, o
 
 def predict_checkpoint(checkpoint: str | Path, data: str | Path, out: str | Path, *, split: str | Path | None = "val",
                        subset: str = "training", align: bool = True, score_threshold: float | None = None,
-                       limit: int | None = None, kitti_score: str = "detection", progress: bool = True) -> dict:
+                       limit: int | None = None, kitti_score: str = "detection", progress: bool = True,
+                       skip: Collection[str] = ()) -> dict:
     """:func:`predict_folder` with the network of a checkpoint file, on the GPU when there is one."""
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, cfg, ckpt = load_checkpoint(checkpoint, device)
     return predict_folder(model, cfg, data, out, split=split, subset=subset, align=align,
                           score_threshold=score_threshold, limit=limit, kitti_score=kitti_score,
-                          identity=checkpoint_identity(cfg, ckpt.get("step")), device=device, progress=progress)
+                          identity=checkpoint_identity(cfg, ckpt.get("step")), device=device, progress=progress,
+                          skip=skip)

@@ -10,6 +10,7 @@ the frame) and ``OUT/NNNNNN.json`` (the document plus ``frame_id``).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -20,6 +21,7 @@ import numpy as np
 
 from geometry.calib import RectifiedStereo
 from geometry.detections import Detections
+from geometry.errors import UsageError
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, dropped_records, kitti_lines, object_records
 from geometry.pipeline.objects3d import Objects3D
 from geometry.pipeline.report_thresholds import ReportThresholds
@@ -88,3 +90,45 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+MANIFEST_NAME = "predict.json"
+
+
+def prediction_manifest(model: str | Path, options: dict[str, Any]) -> dict[str, Any]:
+    """What a predict run's output depends on: the model file (its name and SHA-256) and the options."""
+    path = Path(model)
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return {"model": {"file": path.name, "sha256": digest.hexdigest()},
+            "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in sorted(options.items())}}
+
+
+def start_prediction_folder(out_dir: str | Path, manifest: dict[str, Any], resume: bool) -> frozenset[str]:
+    """Open a predict run's output folder; returns the frames whose results are complete.
+
+    A new run writes ``predict.json`` (the manifest) and redoes every frame. ``resume`` keeps the
+    frames an interrupted run finished (``NNNNNN.json`` is written after ``NNNNNN.txt``, each
+    atomically, so a frame with its ``.json`` is whole), and refuses (:class:`UsageError`) a folder
+    written with another model or other options, or with no manifest."""
+    out_dir = Path(out_dir)
+    path = out_dir / MANIFEST_NAME
+    if not resume:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        _write_atomic(path, json.dumps(manifest, indent=1))
+        return frozenset()
+    try:
+        before = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise UsageError(f"--resume: {path} is missing or unreadable: nothing to resume (run without --resume)") from None
+    if before != manifest:
+        old, new = before.get("options") or {}, manifest["options"]
+        changes = [f"--{k.replace('_', '-')} {old.get(k)!r} -> {new.get(k)!r}"
+                   for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+        if before.get("model") != manifest["model"]:
+            changes.append("another model (file or weights)")
+        raise UsageError(f"--resume: {out_dir} was written with other settings ({'; '.join(changes)}); resume with "
+                         "the same model and flags, or start again without --resume")
+    return frozenset(p.stem for p in out_dir.glob("*.json") if p.name != MANIFEST_NAME)

@@ -11,6 +11,7 @@ exported model exactly as it is served.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -38,11 +39,12 @@ def predict_folder(model: str | Path, data: str | Path, out: str | Path, *, subs
                    split: str | Path | None = "val", limit: int | None = None, align: bool = True,
                    score_threshold: float | None = None, kitti_score: str = DEFAULT_KITTI_SCORE,
                    backend: str | None = None, threads: int | None = None, test_time_flip: bool = False,
-                   progress: bool = True) -> dict:
-    """Run ``model`` over the first ``limit`` frames of ``split`` of ``data``'s ``subset`` into ``out``;
-    returns ``{"frames", "objects"}``. ``backend`` None: the default backend; ``threads`` None: 2."""
+                   progress: bool = True, skip: Collection[str] = ()) -> dict:
+    """Run ``model`` over the first ``limit`` frames of ``split`` of ``data``'s ``subset`` into ``out``,
+    but for the frames in ``skip`` (done by an interrupted run); returns ``{"frames", "objects"}`` of
+    the frames run here. ``backend`` None: the default backend; ``threads`` None: 2."""
     folder = KittiFolder(data, subset)
-    frame_ids = select_frames(folder, split, limit)
+    frame_ids = [f for f in select_frames(folder, split, limit) if f not in skip]
     detector = Detector(model, intra_op_threads=threads or DEFAULT_THREADS, backend=backend or DEFAULT_BACKEND,
                         test_time_flip=test_time_flip)
     out = Path(out)

@@ -15,6 +15,7 @@ cluster and leaves it running.
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -67,12 +68,12 @@ def predict_folder_on_ray(model: str | Path, data: str | Path, out: str | Path, 
                           split: str | Path | None = "val", limit: int | None = None, align: bool = True,
                           score_threshold: float | None = None, kitti_score: str = DEFAULT_KITTI_SCORE,
                           backend: str | None = None, threads: int | None = None, test_time_flip: bool = False,
-                          address: str | None = None) -> dict:
+                          address: str | None = None, skip: Collection[str] = ()) -> dict:
     """:func:`service.batch.predict.predict_folder` with the frames spread over the Ray cluster at
     ``address`` (None: a local one, started and stopped here); returns ``{"frames", "objects",
-    "actors"}``. ``threads`` None: 1 per actor."""
+    "actors"}`` of the frames run (those in ``skip`` are not). ``threads`` None: 1 per actor."""
     folder = KittiFolder(data, subset)
-    frame_ids = select_frames(folder, split, limit)
+    frame_ids = [f for f in select_frames(folder, split, limit) if f not in skip]
     model = Path(model)
     if not model.is_file():
         raise FileNotFoundError(f"model file not found: {model}")

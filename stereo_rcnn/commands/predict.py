@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from geometry.kitti.predictions import prediction_manifest, start_prediction_folder
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
 
 
@@ -42,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="onnxruntime intra-op threads of a --model session (default 2; with --ray 1 per actor)")
     p.add_argument("--ray", action="store_true", help="with --model: spread the frames over a Ray cluster")
     p.add_argument("--address", help="with --ray: join this Ray cluster instead of starting a local one")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in --out: keep its finished frames (refused when the model "
+                        "or the flags differ from its predict.json)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,21 +67,29 @@ def run(args: argparse.Namespace) -> int:
         args.split = "val" if args.subset == "training" else "all"
     options = {"subset": args.subset, "split": args.split, "limit": args.limit, "align": not args.no_align,
                  "score_threshold": args.score_threshold, "kitti_score": args.kitti_score}
+    model_file = Path(args.checkpoint or args.model)
+    if not model_file.is_file():
+        raise FileNotFoundError(f"no such file: {model_file}")
+    # what the files depend on (not --threads, --ray, --address: they change the speed, not the results)
+    manifest = prediction_manifest(model_file, {**options, "data": str(Path(args.data).resolve()),
+                                                "backend": args.backend, "test_time_flip": args.test_time_flip})
+    done = start_prediction_folder(args.out, manifest, args.resume)
     if args.checkpoint:
         from model.predict import predict_checkpoint
 
-        summary = predict_checkpoint(args.checkpoint, args.data, args.out, **options)
+        summary = predict_checkpoint(args.checkpoint, args.data, args.out, **options, skip=done)
     else:
         onnx = {"backend": args.backend, "threads": args.threads, "test_time_flip": args.test_time_flip}
         if args.ray:
             from service.batch.ray_predict import predict_folder_on_ray
 
             summary = predict_folder_on_ray(args.model, args.data, args.out, **options, **onnx,
-                                            address=args.address)
+                                            address=args.address, skip=done)
         else:
             from service.batch.predict import predict_folder
 
-            summary = predict_folder(args.model, args.data, args.out, **options, **onnx)
+            summary = predict_folder(args.model, args.data, args.out, **options, **onnx, skip=done)
     where = f" on {summary['actors']} Ray actor(s)" if args.ray else ""
-    print(f"predict: {summary['frames']} frames, {summary['objects']} objects{where} -> {Path(args.out)}")
+    kept = f" ({len(done)} kept from the interrupted run)" if args.resume else ""
+    print(f"predict: {summary['frames']} frames, {summary['objects']} objects{where}{kept} -> {Path(args.out)}")
     return 0
