@@ -32,8 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     rig.add_argument("--size", metavar="WxH", help="image size, or a comma-separated list to draw from")
     rig.add_argument("--camera-height", metavar="M",
                      help="camera height above the road in metres, or a range LO:HI (default 1.65, KITTI's)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing synth dataset in --out (only one with a synth.json)")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--overwrite", action="store_true",
+                       help="replace an existing synth dataset in --out (only one with a synth.json)")
+    again.add_argument("--resume", action="store_true",
+                       help="finish an interrupted render in --out (the same flags): whole frames are kept")
     p.add_argument("--workers", type=int, default=1,
                    help="render in this many processes (default 1; at most one per CPU); "
                         "the files are the same for any number")
@@ -53,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     record = generate_dataset(args.out, args.count, args.seed, args.val_fraction,
                               progress=not args.no_progress, settings=settings, overwrite=args.overwrite,
-                              workers=args.workers, rigs=rigs)
+                              workers=args.workers, rigs=rigs, resume=args.resume)
     seconds = time.perf_counter() - start
     stats = record["stats"]
     print(f"wrote {args.count} frames ({record['train']} train, {record['val']} val) to {args.out} in "
