@@ -25,6 +25,7 @@
   const state = {result: null, image: null, active: -1};
 
   const colour = (i) => PALETTE[i % PALETTE.length];
+  const UNCERTAIN = "#8b949e"; // boxes below the thresholds, drawn dashed when shown
   const fmt = (v, digits) => (typeof v === "number" && isFinite(v) ? v.toFixed(digits) : "–");
 
   // ---- server status ------------------------------------------------------------------------------
@@ -61,6 +62,8 @@
     const q = new URLSearchParams({format: "json", align: $("align").checked ? "true" : "false"});
     const threshold = $("score-threshold").value.trim();
     if (threshold !== "") q.set("score_threshold", threshold);
+    const min3d = $("min-score-3d").value.trim();
+    if (min3d !== "") q.set("min_score_3d", min3d);
     return q.toString();
   }
 
@@ -182,7 +185,9 @@
     els.lower.hidden = false;
     const dropped = Array.isArray(res.dropped) && res.dropped.length
       ? ` · ${res.dropped.length} dropped (no plausible 3D box)` : "";
-    els.summary.textContent = `${res.objects.length} object${res.objects.length === 1 ? "" : "s"}${dropped} · ` +
+    const uncertain = (res.uncertain || []).length ? ` · ${res.uncertain.length} uncertain` : "";
+    els.summary.textContent = `${res.objects.length} object${res.objects.length === 1 ? "" : "s"}${uncertain}` +
+      `${dropped} · ` +
       `${res.image.width}×${res.image.height} px · ${res.model.name} ${res.model.version}`;
     drawCamera();
     drawBirdsEye();
@@ -202,6 +207,22 @@
     if (state.image) ctx.drawImage(state.image, 0, 0, w, h);
     const lw = Math.max(1.5, w / 600);
     const font = Math.max(11, Math.round(w / 95));
+    shownUncertain().forEach((obj) => {
+      const uv = obj.corners_left;
+      if (!uv) return;
+      ctx.save();
+      ctx.setLineDash([6, 5]);
+      ctx.strokeStyle = UNCERTAIN;
+      ctx.globalAlpha = 0.8;
+      ctx.lineWidth = lw;
+      ctx.beginPath();
+      for (const [a, b] of EDGES) {
+        ctx.moveTo(uv[a][0], uv[a][1]);
+        ctx.lineTo(uv[b][0], uv[b][1]);
+      }
+      ctx.stroke();
+      ctx.restore();
+    });
     res.objects.forEach((obj, i) => {
       const uv = obj.corners_left;
       if (!uv) return; // a corner at or behind the camera plane: nothing sensible to draw
@@ -253,7 +274,7 @@
     const canvas = els.bev;
     const size = canvas.width;
     const ctx = canvas.getContext("2d");
-    const zs = res.objects.map((o) => o.location[2]).filter((z) => isFinite(z));
+    const zs = res.objects.concat(shownUncertain()).map((o) => o.location[2]).filter((z) => isFinite(z));
     const range = Math.max(40, 1.1 * Math.max(0, ...zs));
     const scale = (size - 24) / range;
     const cx = size / 2, cy = size - 12;
@@ -284,6 +305,17 @@
     ctx.moveTo(cx, cy - 9 * k); ctx.lineTo(cx - 6 * k, cy + 3 * k); ctx.lineTo(cx + 6 * k, cy + 3 * k);
     ctx.closePath();
     ctx.fill();
+    shownUncertain().forEach((obj) => {
+      const c = obj.corners;
+      if (!c || c.some((p) => p.some((v) => v === null || !isFinite(v)))) return;
+      ctx.save();
+      ctx.setLineDash([4 * k, 4 * k]);
+      ctx.strokeStyle = UNCERTAIN;
+      ctx.lineWidth = 1.2 * k;
+      polygon(ctx, [0, 1, 2, 3].map((j) => toPx(c[j][0], c[j][2])));
+      ctx.stroke();
+      ctx.restore();
+    });
     res.objects.forEach((obj, i) => {
       const c = obj.corners;
       if (!c || c.some((p) => p.some((v) => v === null || !isFinite(v)))) return;
@@ -367,6 +399,24 @@
       tr.addEventListener("blur", () => setActive(-1));
       els.rows.append(tr);
     });
+    // uncertain boxes: listed apart, below the objects, never highlighted as one of them
+    shownUncertain().forEach((obj, i) => {
+      const tr = document.createElement("tr");
+      tr.className = "uncertain";
+      tr.dataset.uncertainIndex = String(i);
+      const d = obj.dimensions;
+      tr.append(cell(`u${i + 1}`), cell(obj.class), cell(fmt(obj.score, 3), "num"),
+                cell(obj.score_3d == null ? "–" : fmt(obj.score_3d, 2), "num score3d"),
+                cell(fmt(obj.location[2], 2), "num"),
+                cell(`${fmt(d.height, 2)} × ${fmt(d.width, 2)} × ${fmt(d.length, 2)}`, "num"),
+                cell(fmt(obj.rotation_y * 180 / Math.PI, 1), "num"), cell("uncertain", "no"));
+      els.rows.append(tr);
+    });
+  }
+
+  function shownUncertain() {
+    const res = state.result;
+    return res && $("show-uncertain").checked ? (res.uncertain || []) : [];
   }
 
   function setActive(i) {
@@ -437,6 +487,7 @@
     detect();
   });
   els.demo.addEventListener("click", useDemoPair);
+  $("show-uncertain").addEventListener("change", render); // redraws the answer at hand, no new request
   els.camera.addEventListener("mousemove", onCameraMove);
   els.camera.addEventListener("mouseleave", () => setActive(-1));
   refreshStatus();
