@@ -22,7 +22,6 @@ from geometry.calib import RectifiedStereo
 from geometry.detections import OUTPUT_NAMES, Detections
 from geometry.kitti.dataset import KittiFolder, select_frames
 from geometry.kitti.predictions import frame_document, frame_kitti_text, write_prediction
-from geometry.pipeline.duplicates import suppress_duplicates
 from geometry.pipeline.objects3d import estimate_objects
 from model.checkpoint import checkpoint_identity, load_checkpoint
 from model.config import StereoRCNNConfig
@@ -66,7 +65,6 @@ def predict_frame(model: StereoRCNN, cfg: StereoRCNNConfig, left_rgb: np.ndarray
     objs = estimate_objects(dets, stereo, left_rgb, right_rgb, align=align, image_size=(w, h),
                             dimension_priors=np.asarray(cfg.dimension_priors, dtype=np.float64),
                             silhouette=cfg.silhouette_array())
-    objs = suppress_duplicates(dets, objs)
     timing = {"network": network_ms, **(objs.timing_ms or {})}
     doc = frame_document(dets, objs, cfg.classes, (w, h), identity or checkpoint_identity(cfg), timing, stereo)
     return frame_kitti_text(dets, objs, cfg.classes, kitti_score), doc, int(objs.valid.sum())

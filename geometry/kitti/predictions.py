@@ -58,7 +58,7 @@ def frame_document(dets: Detections, objs: Objects3D, class_names: Sequence[str]
         "model": {"name": model["name"], "version": model["version"], "preset": model["preset"]},
     }
     if thresholds is not None:
-        keep, doc["thresholds"] = thresholds.split(dets, objs.score_3d, score_3d_skipped)
+        keep, doc["thresholds"] = thresholds.split(dets, objs, score_3d_skipped)
         reported = keep[np.flatnonzero(objs.valid)]
         doc["objects"] = [r for r, k in zip(records, reported) if k]
         doc["uncertain"] = [r for r, k in zip(records, reported) if not k]

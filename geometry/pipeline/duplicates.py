@@ -1,15 +1,15 @@
-"""One car, one box: solved 3D boxes that occupy the same ground are suppressed but for the best.
+"""One car, one reported box: of 3D boxes that occupy the same ground, only the best is an object.
 
-Solid cars do not interpenetrate, so two reported boxes whose footprints overlap by more than
-``DUPLICATE_OVERLAP`` of the smaller one are one car seen twice (two detections of it, or an
-occluded car's box pulled onto the one in front). Greedily by the 3D confidence (the detection
-score where there is none), each box suppresses the later ones it overlaps; a suppressed box gets
-the status ``"duplicate"`` and leaves the reported objects (the result's ``dropped`` says so).
+Solid cars do not interpenetrate, so two solved boxes whose footprints overlap by more than
+``DUPLICATE_OVERLAP`` of the smaller one cannot both be right: one car seen twice, or, most often,
+a partly hidden car whose box was pulled onto the car in front of it (its image box is right, its
+depth is not). Greedily by the 3D confidence (the detection score where there is none), each box
+marks the later ones it overlaps as duplicates; a result reports them as ``uncertain``
+(:mod:`geometry.pipeline.report_thresholds`), not as objects, and ``predict`` keeps them (the 2D
+box is often right, and KITTI's AP ranks them by their score).
 """
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import numpy as np
 
@@ -18,7 +18,6 @@ from geometry.iou3d import bev_intersection_pairs
 from geometry.pipeline.objects3d import Objects3D
 
 DUPLICATE_OVERLAP = 0.3
-STATUS_DUPLICATE = "duplicate"
 
 
 def footprint_overlap(objs: Objects3D, rows: np.ndarray) -> np.ndarray:
@@ -34,24 +33,18 @@ def footprint_overlap(objs: Objects3D, rows: np.ndarray) -> np.ndarray:
     return ratio + ratio.T
 
 
-def suppress_duplicates(dets: Detections, objs: Objects3D, overlap: float = DUPLICATE_OVERLAP) -> Objects3D:
-    """``objs`` with every reported box that duplicates a better one marked ``"duplicate"``."""
+def duplicate_rows(dets: Detections, objs: Objects3D, overlap: float = DUPLICATE_OVERLAP) -> np.ndarray:
+    """(N,) bool: the valid boxes whose footprint overlaps a better one's by more than ``overlap``."""
+    out = np.zeros(len(objs.status), dtype=bool)
     rows = np.flatnonzero(objs.valid)
     if rows.size < 2:
-        return objs
+        return out
     priority = objs.score_3d[rows] if objs.score_3d is not None else np.asarray(dets.scores)[rows]
     order = np.argsort(-np.nan_to_num(np.asarray(priority, np.float64), nan=-1.0), kind="stable")
-    ratio = footprint_overlap(objs, rows)[np.ix_(order, order)]  # rows and columns by priority
-    suppressed_ranked = np.zeros(rows.size, dtype=bool)
+    overlapping = footprint_overlap(objs, rows)[np.ix_(order, order)] > overlap  # by priority
+    marked = np.zeros(rows.size, dtype=bool)
     for p in range(rows.size):  # greedy, like NMS: a handful of boxes per frame
-        if not suppressed_ranked[p]:
-            suppressed_ranked[p + 1:] |= ratio[p, p + 1:] > overlap
-    suppressed = np.zeros(rows.size, dtype=bool)
-    suppressed[order] = suppressed_ranked
-    if not suppressed.any():
-        return objs
-    status = objs.status.astype(object).copy()
-    reason = (np.full(len(status), "", dtype=object) if objs.reason is None else objs.reason.astype(object).copy())
-    status[rows[suppressed]] = STATUS_DUPLICATE
-    reason[rows[suppressed]] = "its footprint overlaps a more confident box's: one car seen twice"
-    return replace(objs, status=status.astype(str), reason=reason.astype(str))
+        if not marked[p]:
+            marked[p + 1:] |= overlapping[p, p + 1:]
+    out[rows[order[marked]]] = True
+    return out

@@ -1,8 +1,9 @@
 """Which solved 3D boxes a result reports as ``objects`` and which as ``uncertain``.
 
-A box is reported in ``objects`` when its detection score is at least ``score`` and its 3D
-confidence (``score_3d``, :mod:`geometry.pipeline.confidence`) at least ``score_3d``; every other
-solved box goes to ``uncertain``, so nothing is hidden from a user who asks for it. Without a 3D
+A box is reported in ``objects`` when its detection score is at least ``score``, its 3D
+confidence (``score_3d``, :mod:`geometry.pipeline.confidence`) at least ``score_3d``, and no better
+box stands on the same ground (:mod:`geometry.pipeline.duplicates`); every other solved box goes to
+``uncertain``, so nothing is hidden from a user who asks for it. Without a 3D
 confidence (no dense alignment, or a model without a fitted confidence) the 3D threshold cannot
 apply: it is skipped and the result says why.
 """
@@ -15,6 +16,8 @@ from typing import Any
 import numpy as np
 
 from geometry.detections import Detections
+from geometry.pipeline.duplicates import duplicate_rows
+from geometry.pipeline.objects3d import Objects3D
 
 
 @dataclass(frozen=True)
@@ -24,12 +27,14 @@ class ReportThresholds:
     score: float | None = None
     score_3d: float | None = None
 
-    def split(self, dets: Detections, score_3d: np.ndarray | None, skip_reason: str | None = None
+    def split(self, dets: Detections, objs: Objects3D, skip_reason: str | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:
         """((N,) bool, True for the rows reported in ``objects``; the result's ``thresholds`` record).
 
-        ``score_3d``: (N,) the 3D confidences, or None when there are none (``skip_reason`` says why)."""
-        keep = np.ones(len(dets), dtype=bool)
+        Without 3D confidences (``objs.score_3d`` None) ``skip_reason`` says why the 3D threshold
+        did not apply."""
+        score_3d = objs.score_3d
+        keep = ~duplicate_rows(dets, objs)
         if self.score is not None:
             keep &= np.asarray(dets.scores) >= self.score
         record: dict[str, Any] = {"score": self.score, "score_3d": self.score_3d, "score_3d_skipped": None}

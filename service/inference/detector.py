@@ -31,7 +31,6 @@ import numpy as np
 from geometry.calib import RectifiedStereo
 from geometry.detections import INPUT_NAMES, OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
-from geometry.pipeline.duplicates import suppress_duplicates
 from geometry.pipeline.flip import flipped_pair, merge_flipped
 from geometry.pipeline.objects3d import Objects3D, estimate_objects
 from geometry.pipeline.plausibility import PlausibilityBounds
@@ -133,7 +132,6 @@ class Detector:
         if self.info.depth_interval is not None and align and len(dets):
             interval = self.info.depth_interval.interval(objects.location[:, 2], objects.score_3d, stereo)
             objects = replace(objects, depth_interval=np.where(objects.aligned[:, None], interval, np.nan))
-        objects = suppress_duplicates(dets, objects)  # by the 3D confidence, where there is one
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3
         timing["network"] = (t2 - t1) * 1e3

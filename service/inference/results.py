@@ -49,7 +49,7 @@ def reported(result: DetectResult, thresholds: ReportThresholds | None, info: Mo
     """The rows of ``result`` that ``thresholds`` report in ``objects`` (all without thresholds)."""
     if thresholds is None:
         return result
-    keep, _ = thresholds.split(result.detections, result.objects.score_3d, score_3d_skipped(result, info))
+    keep, _ = thresholds.split(result.detections, result.objects, score_3d_skipped(result, info))
     rows = np.flatnonzero(keep)
     return DetectResult(result.detections[rows], result.objects.take(rows), result.image_size, result.timing_ms)
 

@@ -1,4 +1,4 @@
-"""geometry.pipeline.duplicates: one car, one box."""
+"""geometry.pipeline.duplicates and the report split: one car, one reported box."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import numpy as np
 
 from geometry.boxes3d import corners_from_boxes
 from geometry.detections import Detections
-from geometry.pipeline.duplicates import STATUS_DUPLICATE, suppress_duplicates
+from geometry.pipeline.duplicates import duplicate_rows
+from geometry.pipeline.report_thresholds import ReportThresholds
 from geometry.pipeline.objects3d import Objects3D
 
 
@@ -29,25 +30,25 @@ def _objects(locations, score_3d=None) -> tuple[Detections, Objects3D]:
     return dets, objs
 
 
-def test_the_less_confident_of_two_overlapping_boxes_goes() -> None:
+def test_the_less_confident_of_two_overlapping_boxes_is_the_duplicate() -> None:
     # 0 and 1 share most of their footprint; 2 stands apart; 1 has the higher 3D confidence
     dets, objs = _objects([[0.0, 1.6, 20.0], [0.3, 1.6, 20.6], [4.0, 1.6, 20.0]], score_3d=[0.4, 0.8, 0.1])
-    out = suppress_duplicates(dets, objs)
-    assert list(out.status) == [STATUS_DUPLICATE, "ok", "ok"]
-    assert "one car seen twice" in out.reason[0]
+    assert list(duplicate_rows(dets, objs)) == [True, False, False]
+    keep, record = ReportThresholds(score_3d=0.0).split(dets, objs)
+    assert list(keep) == [False, True, True]  # reported as uncertain, not as an object
 
 
 def test_without_a_3d_confidence_the_detection_score_decides() -> None:
     dets, objs = _objects([[0.0, 1.6, 20.0], [0.3, 1.6, 20.6]])
-    assert list(suppress_duplicates(dets, objs).status) == ["ok", STATUS_DUPLICATE]
+    assert list(duplicate_rows(dets, objs)) == [False, True]
 
 
-def test_cars_side_by_side_or_nose_to_tail_stay() -> None:
+def test_cars_side_by_side_or_nose_to_tail_are_not_duplicates() -> None:
     dets, objs = _objects([[0.0, 1.6, 20.0], [1.75, 1.6, 20.0], [0.0, 1.6, 24.1]], score_3d=[0.5, 0.6, 0.7])
-    assert list(suppress_duplicates(dets, objs).status) == ["ok", "ok", "ok"]
+    assert not duplicate_rows(dets, objs).any()
 
 
-def test_rows_already_dropped_do_not_suppress() -> None:
+def test_rows_already_dropped_take_no_part() -> None:
     dets, objs = _objects([[0.0, 1.6, 20.0], [0.3, 1.6, 20.6]], score_3d=[0.4, 0.8])
     objs = replace(objs, status=np.array(["ok", "implausible"]))
-    assert list(suppress_duplicates(dets, objs).status) == ["ok", "implausible"]
+    assert not duplicate_rows(dets, objs).any()
