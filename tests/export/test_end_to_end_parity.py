@@ -75,7 +75,7 @@ def _fits_its_box(corners_uv: np.ndarray, box: np.ndarray, width: int, height: i
 
 
 def _docs(folder: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+    return [json.loads(p.read_text()) for p in sorted(folder.glob("*.json")) if p.name != "predict.json"]
 
 
 def test_the_frames_exercise_the_borders(both_paths, exported) -> None:

@@ -90,7 +90,8 @@ def test_parity_on_more_sizes_including_tiny_images(exported) -> None:
     for width, height in ((1242, 375), (400, 240), (200, 150)):
         left = cv2.resize(frame.left, (width, height), interpolation=cv2.INTER_AREA)
         right = cv2.resize(frame.right, (width, height), interpolation=cv2.INTER_AREA)
-        pairs.append((f"{width}x{height}", *network_inputs(left, right, cfg)))
+        # the frame's camera, resized with the image
+        pairs.append((f"{width}x{height}", *network_inputs(left, right, cfg, frame.stereo.fx * width / frame.left.shape[1])))
     assert pairs[-1][1].shape[2:] == (96, 128)
     report = check_parity(model, str(exported["fp32"]), pairs, forced_empty=False)
     assert report.ok, report.summary()

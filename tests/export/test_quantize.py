@@ -99,13 +99,15 @@ def test_int8_keeps_the_fp32_objects_on_the_check_pairs(quantized_lite) -> None:
     """The gate in the tests: on the export check's synthetic pairs and the demo pair, int8 returns
     at least 80 % of the fp32 objects with score >= 0.5, same label, left box at IoU >= 0.8."""
     from export.parity import default_check_pairs, make_session, network_inputs, run_onnx
+    from geometry.calib import read_calib
     from geometry.kitti.dataset import read_rgb
     from model.config import config_from_dict
     from service.settings import demo_dir
 
     cfg = config_from_dict(json.loads(read_metadata(quantized_lite["fp32"])["stereo_rcnn.config"]))
     pairs = [(left, right) for _, left, right in default_check_pairs(cfg, seed=5)]
-    pairs.append(network_inputs(read_rgb(demo_dir() / "left.png"), read_rgb(demo_dir() / "right.png"), cfg))
+    fx = read_calib(demo_dir() / "calib.txt").stereo.fx
+    pairs.append(network_inputs(read_rgb(demo_dir() / "left.png"), read_rgb(demo_dir() / "right.png"), cfg, fx))
     fp32, int8 = make_session(str(quantized_lite["fp32"]), 1), make_session(str(quantized_lite["int8"]), 1)
     total = kept = 0
     for left, right in pairs:

@@ -15,6 +15,7 @@ import torch
 
 from export.onnx_export import export_model
 from export.parity import check_parity, network_inputs
+from geometry.calib import KITTI_P2
 from model.config import config_to_dict, get_preset
 from model.roi_heads import StereoBoxHead, box_geometry_features
 from model.stereo_rcnn import build_model
@@ -98,7 +99,7 @@ def test_export_with_the_branch_matches_pytorch(tmp_path: Path) -> None:
     # textured noise: a random network finds "objects" anywhere, ties are improbable
     rng = np.random.default_rng(3)
     image = lambda: np.clip(128 + rng.normal(0, 40, (188, 621, 3)), 0, 255).astype(np.uint8)  # noqa: E731
-    pairs = [("noise", *network_inputs(image(), image(), cfg))]
+    pairs = [("noise", *network_inputs(image(), image(), cfg, float(KITTI_P2[0, 0])))]
     report = check_parity(model, str(path), pairs, forced_empty=False)
     assert report.ok, report
     assert report.pairs[0].num_torch > 0

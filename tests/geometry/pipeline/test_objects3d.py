@@ -22,7 +22,7 @@ from geometry.synth.render import render_scene
 from geometry.synth.scenes import Scene
 from geometry.synth.settings import SynthSettings
 
-SECTION5_KEYS = {"class", "score", "score_3d", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
+SECTION5_KEYS = {"class", "score", "score_3d", "depth_interval_m", "box_left", "box_right", "keypoints", "dimensions", "location", "rotation_y",
                  "alpha", "depth_coarse", "aligned", "corners", "estimate"}
 
 
