@@ -59,6 +59,10 @@ class DetectedObject(BaseModel):
         None, description="3D confidence: the probability that the 3D box overlaps the car with IoU >= the "
                           "model's target (0.7), from how the box was solved; null for a model without a "
                           "fitted confidence or without dense alignment")
+    depth_interval_m: Optional[list[NFloat]] = Field(
+        None, min_length=2, max_length=2,
+        description="[lo, hi] metres: a 90 % interval of the box's depth z, calibrated per distance on training "
+                    "frames; null where not aligned or for a model without fitted intervals")
     box_left: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, left-image pixels")
     box_right: list[NFloat] = Field(min_length=4, max_length=4, description="x1 y1 x2 y2, right-image pixels")
     keypoints: Keypoints
@@ -102,8 +106,29 @@ class Timing(BaseModel):
     total: float
 
 
+class Thresholds(BaseModel):
+    score: Optional[float] = Field(None, description="minimum detection score of `objects` (null: none)")
+    score_3d: Optional[float] = Field(None, description="minimum 3D confidence of `objects` (null: none applied)")
+    score_3d_skipped: Optional[str] = Field(None, description="why the 3D threshold did not apply (no 3D confidence)")
+
+
+class Rectified(BaseModel):
+    width: int
+    height: int
+    P1: list[list[float]] = Field(description="3x4 projection matrix of the rectified left image (cv2.stereoRectify)")
+    P2: list[list[float]] = Field(description="3x4 projection matrix of the rectified right image")
+    valid_fraction: float = Field(description="share of the rectified image both cameras fully cover (alpha=1)")
+
+
 class DetectResponse(BaseModel):
-    objects: list[DetectedObject]
+    objects: list[DetectedObject] = Field(description="the 3D boxes at or above `thresholds`: likely right")
+    uncertain: list[DetectedObject] = Field(default_factory=list,
+                                            description="solved 3D boxes below `thresholds` (same fields)")
+    thresholds: Optional[Thresholds] = None
+    frame: str = Field("rect", description="the frame of the 3D values: `rect` (the calibration's rectified frame) "
+                                           "or `raw_left` (the raw left camera of an OpenCV stereo calibration)")
+    rectified: Optional[Rectified] = Field(None, description="for a raw pair: the rectified images, in which "
+                                                             "box_left / box_right are")
     dropped: list[DroppedObject] = Field(default_factory=list,
                                          description="detections whose 3D box is not reported, with the reason")
     image: ImageSize

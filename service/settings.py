@@ -51,10 +51,18 @@ class ServiceSettings(BaseSettings):
                            description="requests waiting for an inference slot; beyond this 503")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with a 503")
     max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1, description="request body limit (413)")
+    max_header_bytes: int = Field(32 * 1024, ge=1024, description="request header block limit (431)")
+    max_headers: int = Field(100, ge=8, description="request header fields limit (431)")
+    max_url_bytes: int = Field(8 * 1024, ge=256, description="request target (path and query) limit (414)")
+    header_timeout_s: float = Field(10.0, gt=0, description="seconds for the request line and headers to arrive (408)")
     max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="width*height limit of each image (413)")
     max_side: int = Field(DEFAULT_MAX_SIDE, ge=1, description="limit on the width and the height of each image (413)")
     score_threshold: float | None = Field(None, ge=0.0, le=1.0,
-                                          description="default minimum score (the query overrides it)")
+                                          description="default minimum detection score of `objects` (the query "
+                                                      "overrides it)")
+    min_score_3d: float | None = Field(None, ge=0.0, le=1.0,
+                                       description="default minimum 3D confidence of `objects` (the query overrides "
+                                                   "it); None: the model's recommendation")
     align: bool = Field(True, description="default of the align query parameter")
     test_time_flip: bool = Field(False, description="also run the network on the mirrored, swapped pair and "
                                  "average the boxes (docs/GEOMETRY.md 1d): a second network pass per request")
@@ -71,7 +79,9 @@ class ServiceSettings(BaseSettings):
     openvino_static_shapes: int = Field(2, ge=0, le=16, description="input shapes that get an OpenVINO compile "
                                         "of their own (about 100 MB each for lite; 0: dynamic only)")
     max_calib_bytes: int = Field(16 * 1024, ge=1, description="calibration text limit (413)")
-    max_calib_lines: int = Field(64, ge=1, description="non-blank lines of a calibration text (422)")
+    max_calib_lines: int = Field(64, ge=1, description="non-blank lines of a KITTI calibration text (422)")
+    rectification_cache: int = Field(4, ge=1, le=64, description="raw-rig rectifications (maps) kept in memory, "
+                                     "one per calibration and image size")
     min_upload_rate: int = Field(65_536, ge=0,
                                  description="bytes/s an upload must average after upload_grace_s, else 408")
     upload_grace_s: float = Field(10.0, gt=0, description="seconds before min_upload_rate applies")

@@ -24,16 +24,19 @@ from fastapi.responses import PlainTextResponse, Response
 from geometry.calib import RectifiedStereo
 from geometry.errors import CalibrationError
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
-from service.request.calibration import check_camera, read_calib_bytes, stereo_from_text
-from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, require_multipart
+from geometry.stereo_calibration import StereoCalibration
+from service.request.calibration import camera_from_text, check_camera, read_calib_bytes
+from service.deps import get_app_settings, get_detector, get_limiter, get_metrics, get_rectifier, require_multipart
+from service.inference.rectifier import RectificationCache
 from service.inference.detector import Detector
 from service.inference.input_policy import InputSizeError
 from service.errors import ServiceError, calibration_error
 from service.request.images import ImageHeader, check_limits, decode_pair, read_header
-from service.request.limits import InferenceLimiter
+from service.request.limits import InferenceLimiter, client_gone
 from service.request.memory import check_budget, release_memory_soon, request_bytes
 from service.request.middleware import ARRIVAL_KEY
-from service.inference.results import result_document, result_kitti_text
+from service.inference.answer import PairCamera, answer_document, pair_camera, run_pair
+from service.inference.results import report_thresholds, result_kitti_text
 from service.schemas import ERROR_RESPONSES, DetectResponse
 from service.settings import ServiceSettings
 from service.telemetry import ServiceMetrics
@@ -52,14 +55,16 @@ def _check_part_type(upload: UploadFile, field: str) -> None:
                            f"{field}: expected image/png or image/jpeg, got {ctype!r}", field)
 
 
-def stereo_from_form(calib_text: str | None, intrinsics: dict[str, float | None]) -> RectifiedStereo:
-    """The pair's camera from a KITTI calib text, or from fx, fy, cx, cy, baseline (422 otherwise)."""
+def camera_from_form(calib_text: str | None, intrinsics: dict[str, float | None]
+                     ) -> RectifiedStereo | StereoCalibration:
+    """The pair's camera from a calib text (KITTI: rectified; OpenCV stereo calibration: raw), or from
+    fx, fy, cx, cy, baseline (422 otherwise)."""
     given = [k for k, v in intrinsics.items() if v is not None]
     if calib_text is not None:
         if given:
             raise ServiceError(422, "invalid_field",
                                f"give either calib or {', '.join(_INTRINSICS)}, not both", given[0])
-        return stereo_from_text(calib_text, "calib")
+        return camera_from_text(calib_text, "calib")
     if not given:
         raise ServiceError(422, "missing_field",
                            f"calib (a KITTI calib file with P2 and P3) or {', '.join(_INTRINSICS)} is required",
@@ -99,20 +104,20 @@ def _image_headers(left_bytes: bytes, right_bytes: bytes, settings: ServiceSetti
 
 
 def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, right_bytes: bytes,
-              right_header: ImageHeader, stereo: RectifiedStereo, align: bool, score_threshold: float | None,
-              keep_left: bool = False):
-    """Decode and detect (runs in a worker thread).
+              right_header: ImageHeader, camera: PairCamera, align: bool, keep_left: bool = False):
+    """Decode and answer (runs in a worker thread).
 
-    Returns (DetectResult, stage times in ms, the left RGB image if ``keep_left`` (format=png) else None)."""
+    Returns (DetectResult, stage times in ms, the submitted left RGB image if ``keep_left``
+    (format=png) else None)."""
     try:
         t0 = time.perf_counter()
         left, right = decode_pair(left_bytes, left_header, right_bytes, right_header)
         decode_ms = (time.perf_counter() - t0) * 1e3
-        result = detector.detect(left, right, stereo, align=align, score_threshold=score_threshold)
+        result, timing = run_pair(detector, left, right, camera, align=align)
         del right
         kept_left = left if keep_left else None
         del left  # freed before the heap is trimmed unless the picture needs it
-        return result, {"decode": decode_ms, **result.timing_ms}, kept_left
+        return result, {"decode": decode_ms, **timing}, kept_left
     finally:
         release_memory_soon()
 
@@ -129,13 +134,19 @@ async def detect(
     request: Request,
     left: UploadFile = File(..., description="left image, PNG or JPEG (8/16 bit, gray/RGB/RGBA)"),
     right: UploadFile = File(..., description="right image, same size as left"),
-    calib: UploadFile | str | None = File(None, description="KITTI calib file with P2 and P3"),
+    calib: UploadFile | str | None = File(None, description="KITTI calib file with P2 and P3 (a rectified pair), or an "
+                                          "OpenCV stereo calibration (YAML/XML/JSON with K1 D1 K2 D2 R T: a raw pair, "
+                                          "rectified here)"),
     fx: float | None = Form(None, description="focal length x, pixels (instead of calib)"),
     fy: float | None = Form(None, description="focal length y, pixels"),
     cx: float | None = Form(None, description="principal point x, pixels"),
     cy: float | None = Form(None, description="principal point y, pixels"),
     baseline: float | None = Form(None, description="stereo baseline, metres"),
-    score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="drop objects below this score"),
+    score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="minimum detection score of `objects`: "
+                                          "objects below it are listed in `uncertain`"),
+    min_score_3d: float | None = Query(None, ge=0.0, le=1.0, description="minimum 3D confidence (`score_3d`) of "
+                                       "`objects`: below it in `uncertain` (default: the model's recommendation; "
+                                       "skipped with align=false)"),
     align: bool | None = Query(None, description="dense alignment (default true)"),
     format: Literal["json", "kitti", "png"] = Query("json", description="json document, KITTI result lines or "
                                                                        "the rendered picture"),
@@ -145,6 +156,7 @@ async def detect(
     detector: Detector = Depends(get_detector),
     settings: ServiceSettings = Depends(get_app_settings),
     limiter: InferenceLimiter = Depends(get_limiter),
+    rectifier: RectificationCache = Depends(get_rectifier),
     metrics: ServiceMetrics = Depends(get_metrics),
 ):
     t_start = time.perf_counter()
@@ -152,30 +164,35 @@ async def detect(
     _check_part_type(right, "right")
     calib_text = await _read_calib(calib, settings)
     intrinsics = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
-    stereo = await anyio.to_thread.run_sync(stereo_from_form, calib_text, intrinsics)
+    camera = await anyio.to_thread.run_sync(camera_from_form, calib_text, intrinsics)
     left_bytes = await left.read()
     right_bytes = await right.read()
     lh, rh = await anyio.to_thread.run_sync(_image_headers, left_bytes, right_bytes, settings)
     if (lh.width, lh.height) != (rh.width, rh.height):
         raise ServiceError(422, "size_mismatch", f"left is {lh.width}x{lh.height} but right is "
                                                  f"{rh.width}x{rh.height}; they must be the same size", "right")
+    try:  # a raw rig is rectified here, its maps cached per calibration and size
+        pair = await anyio.to_thread.run_sync(pair_camera, camera, lh.width, lh.height, rectifier)
+    except CalibrationError as exc:
+        raise calibration_error(exc, "calib") from None
+    stereo = pair.stereo
     try:
-        detector.check_input_size(lh.width, lh.height)
+        detector.check_input_size(lh.width, lh.height, stereo.fx)
     except InputSizeError as exc:
         raise ServiceError(422, "image_too_small", f"left: {exc}", "left") from None
     # one rule set for calib files and intrinsics fields, now that the image size is known
     check_camera(stereo, lh.width, lh.height, from_form=calib_text is None)
-    policy = detector.info.input_policy
+    policy = detector.info.input_policy.for_camera(stereo.fx)
     resized = policy.resized_size(lh.width, lh.height)
     padded = policy.padded_size(*resized)
     check_budget(request_bytes(lh, rh, resized, padded, settings.network_bytes_per_pixel),
                  settings.max_request_bytes, padded)
     do_align = settings.align if align is None else align
-    threshold = settings.score_threshold if score_threshold is None else score_threshold
+    thresholds = report_thresholds(detector.info, settings.score_threshold if score_threshold is None else score_threshold,
+                                   settings.min_score_3d if min_score_3d is None else min_score_3d)
     # the request was admitted to the bounded queue before its body was read (AdmissionMiddleware)
-    result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, stereo,
-                                                 do_align, threshold, format == "png",
-                                                 client_gone=request.is_disconnected)
+    result, timing, left_rgb = await limiter.run(_pipeline, detector, left_bytes, lh, right_bytes, rh, pair,
+                                                 do_align, format == "png", client_gone=lambda: client_gone(request))
     timing["total"] = (time.perf_counter() - t_start) * 1e3
     arrival = request.scope.get(ARRIVAL_KEY)
     if arrival is not None:  # before the handler: the upload, multipart parsing, the dependencies
@@ -183,11 +200,12 @@ async def detect(
     metrics.observe_timing(timing)
     metrics.objects.inc(int(result.objects.valid.sum()))
     if format == "kitti":
-        return PlainTextResponse(result_kitti_text(result, detector.info, kitti_score), headers=_server_timing(timing))
-    document = result_document(result, detector.info, timing, stereo)
+        return PlainTextResponse(result_kitti_text(result, detector.info, kitti_score, thresholds),
+                                 headers=_server_timing(timing))
+    document = answer_document(result, detector, timing, pair, thresholds)
     if format == "png":
         t_render = time.perf_counter()
-        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, stereo)
+        png = await anyio.to_thread.run_sync(render_png, left_rgb, document, pair.projector)  # draws `objects` only
         timing["render"] = (time.perf_counter() - t_render) * 1e3
         return Response(png, media_type="image/png", headers=_server_timing(timing))
     return document
