@@ -277,13 +277,13 @@ class Server:
 
     def __init__(self, model: Path, *, workers: int = 1, threads: int = 2, max_queue: int | None = None,
                  max_concurrent: int | None = None, ready_timeout_s: float = 180.0,
-                 backend: str | None = None) -> None:
+                 backend: str | None = None, log_format: str = "text") -> None:
         self.model = Path(model)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.args = [sys.executable, "-m", "stereo_rcnn", "serve", "--model", str(self.model), "--host", "127.0.0.1",
                      "--port", str(self.port), "--workers", str(workers), "--threads", str(threads),
-                     "--log-level", "warning"]
+                     "--log-level", "warning", "--log-format", log_format]
         if max_queue is not None:
             self.args += ["--max-queue", str(max_queue)]
         if max_concurrent is not None:

@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
 import threading
+import time
 from dataclasses import dataclass
 from types import FrameType
 from typing import Any, Callable
@@ -207,14 +209,36 @@ def serve_on_ray(settings: ServiceSettings, options: RayServeOptions, announce: 
         _shutdown(local)
 
 
+# SIGTERM to gone: the drain of Serve gets this long, then the cluster's processes are stopped, and
+# what is still alive at SHUTDOWN_S is killed (Kubernetes and systemd wait about 10 s before SIGKILL)
+SERVE_DRAIN_S = 4.0
+SHUTDOWN_S = 8.0
+
+
 def _shutdown(local: bool) -> None:
+    """Stop what this command started, within :data:`SHUTDOWN_S`: a local cluster's Serve
+    application, proxy, controller, raylet and workers; for a joined cluster, only its application."""
     import ray
     from ray import serve
 
-    try:
-        if local:
-            serve.shutdown()  # the proxy, the controller and the replicas
-        else:
-            serve.delete(APP_NAME)  # only what this command deployed; the cluster is someone else's
-    finally:
-        ray.shutdown()  # for a local cluster: stops the GCS, raylet and worker processes it started
+    from service.process_tree import descendants, stop
+
+    deadline = time.monotonic() + SHUTDOWN_S
+    started = list(descendants(os.getpid())) if local else []
+    # Serve's drain waits for the replicas' graceful timeout: bounded here, the cluster goes anyway
+    _run_for(serve.shutdown if local else lambda: serve.delete(APP_NAME), SERVE_DRAIN_S)
+    _run_for(ray.shutdown, deadline - time.monotonic())  # a local cluster: its GCS, raylet and workers
+    stop(started, deadline)
+
+
+def _run_for(step: Callable[[], None], seconds: float) -> None:
+    """Run ``step`` in a daemon thread and wait at most ``seconds`` for it (its errors are logged)."""
+    def guarded() -> None:
+        try:
+            step()
+        except Exception as exc:  # shutting down: report and go on with the next step
+            logging.getLogger(__name__).warning("ray-serve shutdown step failed: %s", exc)
+
+    worker = threading.Thread(target=guarded, daemon=True)
+    worker.start()
+    worker.join(max(0.0, seconds))

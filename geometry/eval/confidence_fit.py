@@ -60,33 +60,45 @@ def matched_iou3d(dets: Detections, objs: Objects3D, labels: list[KittiObject], 
 def matched_labels(dets: Detections, objs: Objects3D, labels: list[KittiObject], class_names: tuple[str, ...]
                    ) -> tuple[np.ndarray, np.ndarray]:
     """((N,) 3D IoU as :func:`matched_iou3d`, (N,) depth of the matched label's box, NaN for the others)."""
-    n = len(dets)
+    names = np.array([class_names[int(k) - 1] for k in dets.labels])
+    boxes = np.c_[objs.location, objs.dimensions, objs.rotation_y]
+    return match_boxes(names, dets.boxes_left, dets.scores, boxes, objs.valid, labels)
+
+
+def match_boxes(names: np.ndarray, boxes_left: np.ndarray, scores: np.ndarray, boxes_3d: np.ndarray,
+                valid: np.ndarray, labels: list[KittiObject]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`matched_labels` on plain arrays: class names (N,), left boxes (N, 4), detection scores
+    (N,), 3D boxes (N, 7) (x, y, z, h, w, l, ry) and which rows have one (N,) bool."""
+    n = len(names)
     iou, depth = np.zeros(n), np.full(n, np.nan)
     if n == 0 or not labels:
         return iou, depth
     arr = labels_to_arrays(labels)
-    names = np.array([class_names[int(k) - 1] for k in dets.labels])
     for name in np.unique(names):
         rows = np.flatnonzero(names == name)
         gt = np.flatnonzero(arr["type"] == name)
         if not gt.size:
             continue
-        match = match_to_labels(dets.boxes_left[rows], dets.scores[rows], arr["bbox"][gt])
-        ok = (match >= 0) & objs.valid[rows]
+        match = match_to_labels(boxes_left[rows], scores[rows], arr["bbox"][gt])
+        ok = (match >= 0) & valid[rows]
         r, g = rows[ok], gt[match[ok]]
         if r.size:
-            iou[r] = iou3d_pairs(np.c_[objs.location[r], objs.dimensions[r], objs.rotation_y[r]],
-                                 np.c_[arr["location"][g], arr["dimensions"][g], arr["rotation_y"][g]])
+            iou[r] = iou3d_pairs(boxes_3d[r], np.c_[arr["location"][g], arr["dimensions"][g], arr["rotation_y"][g]])
             depth[r] = arr["location"][g][:, 2]
     return iou, depth
 
 
 def auc(score: np.ndarray, positive: np.ndarray) -> float:
-    """Area under the ROC curve: the chance that a random positive outranks a random negative."""
+    """Area under the ROC curve: the chance that a random positive outranks a random negative (a tie
+    counts half)."""
     pos, neg = score[positive], score[~positive]
     if not pos.size or not neg.size:
         return float("nan")
-    ranks = np.argsort(np.argsort(np.r_[pos, neg], kind="stable"), kind="stable") + 1.0
+    values = np.r_[pos, neg]
+    order = np.argsort(values, kind="stable")
+    _, group, count = np.unique(values[order], return_inverse=True, return_counts=True)
+    ranks = np.empty(values.size)
+    ranks[order] = (np.bincount(group, weights=np.arange(1.0, values.size + 1)) / count)[group]  # ties share their mean rank
     return float((ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
 
 

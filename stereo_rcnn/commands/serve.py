@@ -20,7 +20,7 @@ from service.settings import ServiceSettings
 
 # CLI option dest -> settings field (None values are left to the environment / defaults)
 _OPTIONS = ("model", "backend", "host", "port", "workers", "threads", "inter_op_threads", "max_concurrent", "max_queue",
-            "max_upload_bytes", "max_pixels", "max_side", "score_threshold", "log_level", "log_format",
+            "max_upload_bytes", "max_pixels", "max_side", "score_threshold", "min_score_3d", "log_level", "log_format",
             "opencv_threads", "strict_threads", "min_upload_rate", "test_time_flip")
 
 
@@ -38,7 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-upload-bytes", type=int, help="request body limit in bytes (default 32 MiB)")
     p.add_argument("--max-pixels", type=int, help=f"pixel limit per image (default {DEFAULT_MAX_PIXELS / 1e6:g}e6)")
     p.add_argument("--max-side", type=int, help=f"side limit per image in pixels (default {DEFAULT_MAX_SIDE})")
-    p.add_argument("--score-threshold", type=float, help="default minimum score")
+    p.add_argument("--score-threshold", type=float, help="default minimum detection score of `objects`")
+    p.add_argument("--min-score-3d", type=float,
+                   help="default minimum 3D confidence of `objects` (default: the model's recommendation)")
     p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"),
                    help="log level of uvicorn and the service")
     p.add_argument("--log-format", choices=("text", "json"), help="service log lines (default text)")

@@ -12,7 +12,7 @@ from geometry.calib import RectifiedStereo
 from geometry.errors import CalibrationError
 from geometry.rectification import rectify
 from geometry.stereo_calibration import looks_like_opencv, parse_stereo_calibration
-from tests.support.raw_pairs import RawRig
+from geometry.synth.raw_pairs import RawRig
 
 K = np.array([[800.0, 0.0, 639.5], [0.0, 800.0, 359.5], [0.0, 0.0, 1.0]])
 RIG = RawRig.default()

@@ -7,6 +7,8 @@ last one stops it with SIGTERM. Requests go to 127.0.0.1 only, a few at a time.
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -14,7 +16,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from tests.support.processes import alive, descendants, start_cli, stop_group, wait_for_line
+from tests.support.processes import alive, cli_env, descendants, start_cli, stop_group, wait_for_line
 from fastapi.testclient import TestClient
 
 from service.app import create_app
@@ -158,17 +160,51 @@ def test_a_killed_replica_is_replaced_under_load(cluster, demo) -> None:
     assert after_kill.count(200) >= 3, results
 
 
-def test_sigterm_shuts_everything_down(cluster) -> None:
+def test_sigterm_shuts_everything_down_within_10_s(cluster) -> None:
     proc = cluster["proc"]
     ray_processes = descendants(proc.pid)
     assert any("raylet" in cmd for cmd in ray_processes.values()), ray_processes
     assert len(_replicas(proc)) == 2
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(90) == 0, Path(cluster["log"]).read_text()[-3000:]
-    deadline = time.monotonic() + 10
-    while alive(ray_processes) and time.monotonic() < deadline:
-        time.sleep(0.5)
+    sent = time.monotonic()
+    assert proc.wait(10) == 0, Path(cluster["log"]).read_text()[-3000:]
+    while alive(ray_processes) and time.monotonic() < sent + 10:
+        time.sleep(0.2)
     left = {p: ray_processes[p] for p in alive(ray_processes)}
-    assert not left, f"Ray processes left after SIGTERM: {left}"
+    assert not left, f"Ray processes left 10 s after SIGTERM: {left}"
     with pytest.raises(httpx.ConnectError):
         httpx.get(cluster["url"] + "/healthz", timeout=5)
+
+
+def test_sigterm_leaves_a_joined_cluster_running(tmp_path) -> None:
+    """With --address the command deploys into someone else's cluster: on SIGTERM it removes its
+    application and leaves the cluster (its GCS and raylet) as it found it."""
+    ray_cli = [sys.executable, "-m", "ray.scripts.scripts"]
+    gcs_port, http_port = _free_port(), _free_port()
+    env = cli_env()
+    subprocess.run([*ray_cli, "start", "--head", "--port", str(gcs_port), "--num-cpus", "2",
+                    "--include-dashboard=false", "--disable-usage-stats"], env=env, check=True, timeout=180,
+                   capture_output=True)
+    try:
+        before = {p: cmd for p, cmd in _proc_cmds().items() if "raylet" in cmd or "gcs_server" in cmd}
+        assert before, "ray start left no raylet"
+        log = tmp_path / "joined.log"
+        proc = start_cli(["ray-serve", "--address", f"127.0.0.1:{gcs_port}", "--replicas", "1", "--host", "127.0.0.1",
+                          "--port", str(http_port), *SETTINGS], log)
+        try:
+            wait_for_line(proc, log, "ray-serve: 1 replica(s)", timeout_s=240)
+            assert httpx.get(f"http://127.0.0.1:{http_port}/healthz", timeout=30).status_code == 200
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(10) == 0, log.read_text()[-3000:]
+        finally:
+            stop_group(proc)
+        assert sorted(alive(before)) == sorted(before), "the joined cluster's GCS or raylet stopped"
+        status = subprocess.run([*ray_cli, "status", "--address", f"127.0.0.1:{gcs_port}"], env=env,
+                                capture_output=True, text=True, timeout=60)
+        assert status.returncode == 0, status.stderr[-2000:]
+    finally:
+        subprocess.run([*ray_cli, "stop", "--force"], env=env, timeout=120, capture_output=True)
+
+
+def _proc_cmds() -> dict[int, str]:
+    return descendants(1)

@@ -121,6 +121,11 @@ def test_serve_options_become_settings_and_worker_env(monkeypatch, contract_mode
     bad = parser.parse_args(["serve", "--threads", "0"])
     with pytest.raises(ValueError, match="--threads"):
         settings_from_args(bad)
+    strict = settings_from_args(parser.parse_args(["serve", "--min-score-3d", "0.5", "--score-threshold", "0.2"]))
+    assert (strict.min_score_3d, strict.score_threshold) == (0.5, 0.2)
+    assert strict.to_env()["STEREO_RCNN_MIN_SCORE_3D"] == "0.5"
+    with pytest.raises(ValueError, match="--min-score-3d"):
+        settings_from_args(parser.parse_args(["serve", "--min-score-3d", "1.5"]))
 
 
 def test_detect_local_and_url_give_the_same_objects(contract_model, pair_files, tmp_path) -> None:

@@ -13,46 +13,9 @@ import sys
 import time
 from pathlib import Path
 
+from service.process_tree import alive, descendants  # noqa: F401 - the tests' names for them
+
 ROOT = Path(__file__).resolve().parents[2]
-
-def _proc_table() -> dict[int, tuple[int, str, str]]:
-    """pid -> (ppid, state, command line) of every process now."""
-    table = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        # the command name in parentheses may hold spaces: split after its last ')'
-        fields = stat[stat.rindex(")") + 2:].split()
-        table[int(entry)] = (int(fields[1]), fields[0], cmdline.strip())
-    return table
-
-
-def descendants(pid: int) -> dict[int, str]:
-    """pid -> command line of every live (non-zombie) descendant of ``pid``."""
-    table = _proc_table()
-    children: dict[int, list[int]] = {}
-    for p, (ppid, _state, _cmd) in table.items():
-        children.setdefault(ppid, []).append(p)
-    out, stack = {}, list(children.get(pid, []))
-    while stack:
-        p = stack.pop()
-        ppid, state, cmd = table[p]
-        if state != "Z":
-            out[p] = cmd
-        stack.extend(children.get(p, []))
-    return out
-
-
-def alive(pids) -> list[int]:
-    """The pids of ``pids`` that are still running (zombies and reused pids of other programs excluded)."""
-    table = _proc_table()
-    return [p for p in pids if p in table and table[p][1] != "Z"]
-
 
 def cli_env() -> dict[str, str]:
     env = dict(os.environ)

@@ -55,6 +55,9 @@ def test_missing_image_field(client, scene, missing) -> None:
 @pytest.mark.parametrize("params, field", [
     ({"score_threshold": "2"}, "score_threshold"), ({"score_threshold": "abc"}, "score_threshold"),
     ({"score_threshold": "nan"}, "score_threshold"), ({"format": "xml"}, "format"), ({"align": "maybe"}, "align"),
+    ({"min_score_3d": "-0.1"}, "min_score_3d"), ({"min_score_3d": "1.5"}, "min_score_3d"),
+    ({"min_score_3d": "NaN"}, "min_score_3d"), ({"min_score_3d": "0.3x"}, "min_score_3d"),
+    ({"min_score_3d": "inf"}, "min_score_3d"),
 ])
 def test_bad_query(client, scene, params, field) -> None:
     assert_error(post_detect(client, scene, params=params), 422, "invalid_field", field)

@@ -14,7 +14,7 @@ from geometry.synth.render import render_frame
 from geometry.synth.rig import StereoRig
 from geometry.synth.settings import SynthSettings
 from tests.support import REPO
-from tests.support.raw_pairs import RawRig, make_raw_pair
+from geometry.synth.raw_pairs import RawRig, make_raw_pair
 from tests.support.service import app_client, calib_text, detect_files, encode_png
 
 MODEL = REPO / "service" / "models" / "default.onnx"

@@ -1,11 +1,12 @@
-"""Raw stereo pairs made from rectified ones with a known rig, for the round-trip tests.
+"""Raw stereo pairs made from rectified ones with a known rig: what a user's own camera delivers.
 
 The raw left camera is the rectified left camera rotated by ``Ql`` (``x_raw = Ql x_rect``), with
 the intrinsics ``K`` and distortion ``D1``; the raw right camera sits ``baseline`` to the right,
 rotated by ``Qr``, with ``D2``. Each raw pixel is sampled from the rectified image where its ray
 meets it (``cv2.undistortPoints`` into the rectified camera), so the raw images are what the rig
 would have seen, up to resampling. The OpenCV calibration of that rig is returned as a FileStorage
-YAML, as ``cv2.stereoCalibrate`` would give it.
+YAML, as ``cv2.stereoCalibrate`` would give it. The round-trip tests and ``bench/server_accuracy.py``
+(validation sets delivered raw through the server) use it.
 """
 
 from __future__ import annotations
@@ -28,9 +29,23 @@ class RawRig:
     @classmethod
     def default(cls) -> "RawRig":
         """About one degree between the cameras, a mild barrel distortion."""
-        rot = lambda deg: cv2.Rodrigues(np.radians(np.asarray(deg, np.float64)).reshape(3, 1))[0]  # noqa: E731
-        return cls(Ql=rot([0.4, -0.5, 0.2]), Qr=rot([-0.3, 0.45, -0.35]),
+        return cls(Ql=_rotation([0.4, -0.5, 0.2]), Qr=_rotation([-0.3, 0.45, -0.35]),
                    D1=np.array([-0.08, 0.03, 0.0008, -0.0004, 0.0]), D2=np.array([-0.07, 0.025, -0.0006, 0.0003, 0.0]))
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> "RawRig":
+        """A rig like :meth:`default` with its own small errors: each camera rotated by up to 0.6
+        degree about each axis (about a degree between them), radial distortion k1 in
+        [-0.12, -0.03], k2 in [0, 0.05], tangential terms up to 1e-3."""
+        def distortion() -> np.ndarray:
+            return np.array([rng.uniform(-0.12, -0.03), rng.uniform(0.0, 0.05), *rng.uniform(-1e-3, 1e-3, 2), 0.0])
+
+        return cls(Ql=_rotation(rng.uniform(-0.6, 0.6, 3)), Qr=_rotation(rng.uniform(-0.6, 0.6, 3)),
+                   D1=distortion(), D2=distortion())
+
+
+def _rotation(degrees) -> np.ndarray:
+    return cv2.Rodrigues(np.radians(np.asarray(degrees, np.float64)).reshape(3, 1))[0]
 
 
 def raw_view(rect_rgb: np.ndarray, K_rect: np.ndarray, K_raw: np.ndarray, D: np.ndarray, Q: np.ndarray) -> np.ndarray:
