@@ -99,7 +99,7 @@ def create_app(settings: ServiceSettings | None = None, *,
     # added last = outermost: metrics also see the 413s that the body limit sends itself and the
     # 500s of the catch-all
     app.add_middleware(CatchAllMiddleware)
-    app.add_middleware(AdmissionMiddleware, get_limiter=lambda: app.state.limiter)
+    app.add_middleware(AdmissionMiddleware, get_limiter=lambda: app.state.limiter, paths=detect.DETECT_PATHS)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes,
                        min_rate=settings.min_upload_rate, grace_s=settings.upload_grace_s,
                        max_upload_s=settings.max_upload_s)

@@ -122,14 +122,20 @@ def _pipeline(detector: Detector, left_bytes: bytes, left_header: ImageHeader, r
         release_memory_soon()
 
 
-@router.post(
-    "/detect", response_model=DetectResponse, responses={**ERROR_RESPONSES, 200: {
+# the same endpoint under both paths: /v1/detect names the API version (docs/SERVICE.md, "Versions")
+DETECT_PATHS = ("/detect", "/v1/detect")
+_DETECT_ROUTE = dict(
+    response_model=DetectResponse, responses={**ERROR_RESPONSES, 200: {
         "content": {"text/plain": {"example": "Car -1 -1 -1.57 478 180 555 252 1.5 1.6 3.9 -2 1.65 15 -1.7 0.8"},
                     "image/png": {}},
         "description": "the objects (format=json), KITTI result lines (format=kitti) or the left image "
                        "with the 3D boxes and a bird's-eye view (format=png)"}},
-    summary="3D objects in a rectified stereo pair",
+    summary="3D objects in a stereo pair (rectified, or raw with its OpenCV stereo calibration)",
     dependencies=[Depends(require_multipart)], form_limits={"max_fields": 16, "max_files": 8})
+
+
+@router.post(DETECT_PATHS[1], operation_id="detect_v1", **_DETECT_ROUTE)
+@router.post(DETECT_PATHS[0], operation_id="detect", **_DETECT_ROUTE)
 async def detect(
     request: Request,
     left: UploadFile = File(..., description="left image, PNG or JPEG (8/16 bit, gray/RGB/RGBA)"),

@@ -39,6 +39,19 @@ def test_detect_json_contract(client, scene) -> None:
     assert obj["class"] == "Car" and len(obj["corners"]) == 8 and obj["aligned"] is True
 
 
+def test_v1_detect_is_the_same_endpoint(client, scene) -> None:
+    files = detect_files(scene["left_png"], scene["right_png"], scene["calib"])
+    plain, v1 = client.post("/detect", files=files), client.post("/v1/detect", files=files)
+    assert plain.status_code == v1.status_code == 200
+    assert v1.json()["objects"] == plain.json()["objects"]
+    assert client.post("/v1/detect", files=files, params={"format": "kitti"}).text == \
+        client.post("/detect", files=files, params={"format": "kitti"}).text
+    refused = client.post("/v1/detect", content=b"x", headers={"content-type": "text/plain"})
+    assert refused.status_code == 415 and refused.json()["error"]["code"] == "unsupported_media_type"
+    paths = client.get("/openapi.json").json()["paths"]
+    assert "/detect" in paths and "/v1/detect" in paths
+
+
 def test_boxes_are_mapped_back_to_the_submitted_pixels(client, scene) -> None:
     """The network sees a 0.5x padded image; boxes come back in the submitted image's pixels."""
     objects = sorted(_post(client, scene).json()["objects"], key=lambda o: o["box_left"][0])
