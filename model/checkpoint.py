@@ -80,7 +80,12 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     ckpt = read_checkpoint(path)
     cfg = config_from_dict(ckpt["config"])
     model = build_model(cfg)
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as exc:  # missing, unexpected or mis-shaped weights: bad input, one line
+        first = str(exc).strip().splitlines()
+        raise CheckpointError(f"checkpoint {path}: its weights do not fit its config "
+                              f"({' '.join(first[:2])[:300]})") from None
     return model.to(device).eval(), cfg, ckpt
 
 

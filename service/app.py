@@ -80,7 +80,7 @@ def create_app(settings: ServiceSettings | None = None, *,
 
     app = FastAPI(
         title="stereo-rcnn", version=__version__,
-        description="3D car detection from a rectified stereo pair (Stereo R-CNN, onnxruntime on CPU). "
+        description="3D car detection from a stereo pair, rectified or raw with its OpenCV stereo calibration (Stereo R-CNN, onnxruntime on CPU). "
                     "Errors are {\"error\": {\"code\", \"message\", \"field\"}}.",
         lifespan=lifespan, docs_url=None, redoc_url=None)  # offline pages instead: service/routers/docs.py
     app.state.settings = settings

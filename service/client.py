@@ -2,7 +2,8 @@
 
 Images may be paths, encoded PNG/JPEG bytes or numpy arrays ((H, W) gray or (H, W, 3) RGB, uint8 or
 uint16; (H, W, 4) RGBA), which are sent as lossless PNG. The camera is either ``calib`` (a KITTI calib
-file's path, its bytes, a :class:`geometry.calib.KittiCalib` or a :class:`geometry.calib.RectifiedStereo`)
+file's or an OpenCV stereo calibration's path, its bytes, a :class:`geometry.calib.KittiCalib` or a
+:class:`geometry.calib.RectifiedStereo`)
 or ``intrinsics`` (a mapping with ``fx, fy, cx, cy, baseline``: pixels and metres).
 
 ``detect`` returns the response schema's models (:class:`service.schemas.DetectResponse`),

@@ -170,7 +170,13 @@ class ModelDocument(BaseModel):
     dimension_priors: dict
     box_silhouette: dict | None = None
     confidence_3d: dict | None = Field(
-        None, description="the fitted 3D confidence (target_iou, fitted_on), null for a model without one")
+        None, description="the fitted 3D confidence (target_iou, min_score_3d: the recommended minimum, "
+                          "fitted_on), null for a model without one")
+    depth_interval: dict | None = Field(
+        None, description="the fitted depth intervals (coverage, quantiles per distance bucket and "
+                          "confidence band), null for a model without them")
+    keypoint_gating: bool | None = Field(None, description="whether the keypoint score gates the keypoint")
+    outputs: list[str] | None = Field(None, description="the ONNX graph's output names, in order")
     config: dict
     training: dict
     exporter_version: str

@@ -39,7 +39,7 @@ class ServiceMetrics:
                                 "/detect requests refused with 503 because the queue was full", registry=r)
         self.abandoned = Counter("stereo_rcnn_abandoned_requests",
                                  "/detect requests skipped because the client left while queued", registry=r)
-        self.objects = Counter("stereo_rcnn_objects_detected", "objects returned by /detect", registry=r)
+        self.objects = Counter("stereo_rcnn_objects_detected", "3D boxes solved by /detect (objects, uncertain and duplicates)", registry=r)
         self.model_loaded = Gauge("stereo_rcnn_model_loaded", "1 once the model session is ready",
                                   registry=r)
         self.model_info = Info("stereo_rcnn_model", "the served model", registry=r)

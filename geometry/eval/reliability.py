@@ -5,8 +5,8 @@ frames, :func:`reliability` sorts the boxes by ``score_3d`` into equal-count bin
 bin's mean score with its share of boxes that reach the target IoU: the expected calibration error
 (ECE) is the count-weighted mean gap; the AUROC says how well the score ranks right above wrong (a
 constant score is calibrated and useless, so both are reported). The depth intervals are checked on
-the boxes matched to a labelled car: the share whose car's depth lies inside, per distance bucket of
-the estimated depth (:func:`geometry.eval.depth_interval_fit.coverage_by_bucket`).
+the boxes matched to a labelled car with some 3D overlap (those they are fitted on): the share
+whose car's depth lies inside, per distance bucket of the estimated depth (:func:`geometry.eval.depth_interval_fit.coverage_by_bucket`).
 
 Matching is the confidence fit's (:func:`geometry.eval.confidence_fit.matched_labels`: greedy by
 detection score, left-box IoU >= 0.5, among labels of the box's class).
@@ -87,7 +87,8 @@ def trust_report(gt_root: str | Path, pred_dir: str | Path, split: str | Path | 
     coverage per bucket over the matched boxes that carry one."""
     m = matched_boxes(gt_root, pred_dir, split)
     report = {"target_iou": target_iou, **reliability(m["score_3d"], m["iou"] >= target_iou)}
-    has = np.isfinite(m["z_true"]) & np.all(np.isfinite(m["interval"]), axis=1)
+    # the boxes the intervals are fitted on: matched to a car with some 3D overlap
+    has = (m["iou"] > 0) & np.isfinite(m["z_true"]) & np.all(np.isfinite(m["interval"]), axis=1)
     report["depth_interval"] = coverage_by_bucket(m["interval"][has], m["z_true"][has], m["z"][has])
     return report
 

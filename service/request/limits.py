@@ -2,7 +2,9 @@
 
 At most ``max_concurrent`` pipelines run at once (each in a worker thread, so the event loop keeps
 answering /healthz and /metrics); at most ``max_queue`` more requests wait for a slot. A request
-beyond that is refused at once with 503 and ``Retry-After`` instead of piling up memory and latency.
+beyond that is refused with 503 and ``Retry-After`` instead of piling up memory and latency (its body
+is read and discarded first, :class:`service.request.middleware.AdmissionMiddleware`, so that a
+client that sends it whole gets the answer).
 
 A request whose client went away while it waited skips the work once it gets its slot (499, which
 nobody receives). :meth:`InferenceLimiter.stalled` tells /readyz when the queue has been full with

@@ -4,7 +4,7 @@
 images decoded at their bit depth and channel count and converted to RGB8
 (:func:`service.request.images.decode_bytes`), both resized copies and float32 network inputs, and the
 network's activations (``bytes_per_pixel`` per network-input pixel; about 420-500 B for the lite
-model with onnxruntime's arena off, measured in docs/SERVICE.md). Over ``max_request_bytes`` the
+model with onnxruntime's arena off). Over ``max_request_bytes`` the
 request is a 413 before any pixel is decoded, so memory per request is bounded whatever the input
 policy makes of a large image.
 

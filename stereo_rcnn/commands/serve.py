@@ -50,7 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test-time-flip", action="store_const", const=True,
                    help="run the network on the flipped pair too and average the boxes (about 2x network time)")
     p.add_argument("--min-upload-rate", type=int,
-                   help="bytes/s an upload must average after 10 s, else 408 (default 65536; 0: off)")
+                   help="bytes/s an upload must average after its first STEREO_RCNN_UPLOAD_GRACE_S seconds (default 10), else 408 (default 65536; 0: off)")
 
 
 def settings_from_args(args: argparse.Namespace) -> ServiceSettings:

@@ -141,8 +141,15 @@ def test_cli_bad_input(tmp_path, capsys, exported) -> None:
     assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "m.txt")]) == 2
     assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "m.onnx"),
                  "--calibration-data", str(tmp_path)]) == 2
+    import torch
+
+    mismatched = torch.load(ckpt, map_location="cpu", weights_only=False)
+    mismatched["model"].pop(next(iter(mismatched["model"])))  # a weight missing
+    torch.save(mismatched, tmp_path / "mismatched.pt")
+    assert main(["export", "--checkpoint", str(tmp_path / "mismatched.pt"), "--out", str(tmp_path / "m.onnx")]) == 2
     err = capsys.readouterr().err
-    assert err.count("stereo-rcnn export: error:") == 5
+    assert err.count("stereo-rcnn export: error:") == 6 and "do not fit its config" in err
+    assert "Traceback" not in err
     assert not (tmp_path / "m.onnx").exists()
 
 

@@ -1,5 +1,5 @@
 """A /detect request with one part replaced, and the checks every refused request must pass: the
-section-5 error JSON (docs/SERVICE.md) with its status, code and field, and a server still serving."""
+error JSON (docs/SERVICE.md, "Errors") with its status, code and field, and a server still serving."""
 
 from __future__ import annotations
 
