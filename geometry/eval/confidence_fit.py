@@ -103,8 +103,9 @@ def auc(score: np.ndarray, positive: np.ndarray) -> float:
 
 
 # the report threshold keeps the share of right boxes among those it reports at least this on the
-# fitting frames: above the 90 % a user is promised, as validation frames come out a little lower
-REPORT_PRECISION = 0.93
+# fitting frames (frames the network did not train on): the 90 % a user is promised, with a margin
+# for the spread between one set of frames and another
+REPORT_PRECISION = 0.92
 REPORT_MIN_IOU = 0.5
 
 

@@ -23,7 +23,8 @@ from geometry.eval.confidence_fit import (INTERACTIONS_L2, LINEAR_L2, REPORT_MIN
 from geometry.eval.depth_interval_fit import MIN_CELL, fit_depth_intervals
 from geometry.kitti.dataset import KittiFolder, select_frames
 from geometry.pipeline.confidence import META_KEY, ConfidenceModel, confidence_features, design_matrix
-from geometry.pipeline.depth_interval import META_KEY as INTERVAL_META_KEY, DepthIntervalModel
+from geometry.pipeline.depth_interval import META_KEY as INTERVAL_META_KEY, DepthIntervalModel, network_fb
+from geometry.pipeline.duplicates import duplicates_of, footprints
 from service.inference.backends.onnx_meta import with_metadata
 from service.inference.detector import Detector
 
@@ -48,7 +49,7 @@ class ConfidenceFit:
 class Examples:
     """Every reported box of the fitting frames: (N, F) ``features``, (N,) ``iou`` with the matched
     label (0: none), ``score`` (detection), ``z`` and ``z_true`` (the matched label's, NaN: none),
-    ``aligned``, ``fb`` (the rig's focal length x baseline)."""
+    ``aligned``, ``fb`` (the rig's focal length x baseline as the network sees it)."""
 
     features: np.ndarray
     iou: np.ndarray
@@ -57,21 +58,25 @@ class Examples:
     z_true: np.ndarray
     aligned: np.ndarray
     fb: np.ndarray
+    footprint: np.ndarray  # (N, 5) bird's-eye boxes, for the duplicates a result reports as uncertain
+    frame: np.ndarray  # (N,) index of the box's frame
 
 
 def _examples(detector: Detector, folder: KittiFolder, frame_ids: list[str], progress: bool) -> Examples:
     classes = tuple(detector.class_names)
     rows: list[tuple] = []
-    for frame_id in tqdm(frame_ids, desc="fit-confidence", unit="frame", disable=not progress):
+    for index, frame_id in enumerate(tqdm(frame_ids, desc="fit-confidence", unit="frame", disable=not progress)):
         left, right = folder.read_left(frame_id), folder.read_right(frame_id)
         stereo = folder.calib(frame_id).stereo
+        resize = detector.info.input_policy.for_camera(stereo.fx).resize_factor(left.shape[1], left.shape[0])
         result = detector.detect(left, right, stereo)
         dets, objs = result.detections, result.objects
         valid = objs.valid
         iou, z_true = matched_labels(dets, objs, folder.labels(frame_id), classes)
         rows.append((confidence_features(dets, objs, stereo, result.image_size, detector.silhouette)[valid],
                      iou[valid], dets.scores[valid], objs.location[valid, 2], z_true[valid], objs.aligned[valid],
-                     np.full(int(valid.sum()), stereo.fx * stereo.baseline_m)))
+                     np.full(int(valid.sum()), network_fb(stereo, resize)), footprints(objs, np.flatnonzero(valid)),
+                     np.full(int(valid.sum()), index)))
     return Examples(*(np.concatenate(column) for column in zip(*rows)))
 
 
@@ -96,8 +101,10 @@ def fit_model_confidence(model: str | Path, data: str | Path, *, split: str | Pa
                              {"data": Path(data).name, "split": str(split), "frames": len(frame_ids),
                               "boxes": int(len(iou)), "positives": int(positive.sum())}, interactions)
     confidence = fitted.probability(x)
-    # the report threshold on the same frames: the most boxes at REPORT_PRECISION right (IoU >= 0.5)
-    threshold = choose_min_score_3d(confidence, iou)
+    # the report threshold on the same frames, among the boxes a result would report (duplicates are
+    # uncertain whatever their confidence): the most at REPORT_PRECISION right (IoU >= 0.5)
+    reportable = ~_duplicates(examples, confidence)
+    threshold = choose_min_score_3d(confidence[reportable], iou[reportable])
     fitted = replace(fitted, min_score_3d=threshold, fitted_on={
         **fitted.fitted_on, "min_score_3d_rule": f"lowest threshold with >= {REPORT_PRECISION:.0%} of the boxes "
                                                  f"above it at 3D IoU >= {REPORT_MIN_IOU}"})
@@ -107,6 +114,15 @@ def fit_model_confidence(model: str | Path, data: str | Path, *, split: str | Pa
                                      examples.fb[matched]) if matched.sum() >= MIN_CELL else None)
     return ConfidenceFit(fitted, len(frame_ids), int(len(iou)), int(positive.sum()), auc(score, positive),
                          auc(confidence, positive), intervals)
+
+
+def _duplicates(examples: Examples, confidence: np.ndarray) -> np.ndarray:
+    """(N,) bool: the boxes a result reports as duplicates when ranked by ``confidence`` (per frame)."""
+    out = np.zeros(len(confidence), dtype=bool)
+    for f in np.unique(examples.frame):
+        rows = np.flatnonzero(examples.frame == f)
+        out[rows] = duplicates_of(examples.footprint[rows], confidence[rows])
+    return out
 
 
 def write_model_with_confidence(model: str | Path, out: str | Path, confidence: ConfidenceModel,

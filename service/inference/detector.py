@@ -31,6 +31,7 @@ import numpy as np
 from geometry.calib import RectifiedStereo
 from geometry.detections import INPUT_NAMES, OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
+from geometry.pipeline.depth_interval import network_fb
 from geometry.pipeline.flip import flipped_pair, merge_flipped
 from geometry.pipeline.objects3d import Objects3D, estimate_objects
 from geometry.pipeline.plausibility import PlausibilityBounds
@@ -130,7 +131,8 @@ class Detector:
             objects = replace(objects, score_3d=confidence.predict(dets, objects, stereo, (width, height),
                                                                    self.silhouette))
         if self.info.depth_interval is not None and align and len(dets):
-            interval = self.info.depth_interval.interval(objects.location[:, 2], objects.score_3d, stereo)
+            interval = self.info.depth_interval.interval(objects.location[:, 2], objects.score_3d,
+                                                         network_fb(stereo, new_w / width))
             objects = replace(objects, depth_interval=np.where(objects.aligned[:, None], interval, np.nan))
         t3 = time.perf_counter()
         timing["preprocess"] = (t1 - t0) * 1e3

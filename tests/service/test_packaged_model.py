@@ -101,19 +101,27 @@ def _iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def test_packaged_model_finds_the_demo_cars_where_they_are(packaged_client, demo_files) -> None:
     """A real network through the whole service: the clearly visible cars of the demo's ground truth
-    are found at their 2D boxes (submitted pixels, not the 0.6x network input) and depths (rect)."""
+    are found (in ``objects`` or ``uncertain``) at their 2D boxes (submitted pixels, not the network
+    input) and depths (rect), and what ``objects`` holds is right."""
     labels = [o for o in read_labels(demo_dir() / "label.txt")
               if o.type == "Car" and o.occluded == 0 and o.truncated <= 0.15 and o.bbox[3] - o.bbox[1] >= 25]
     assert len(labels) >= 3
     files = detect_files(demo_files["left"], demo_files["right"], demo_files["calib"])
-    objects = [o for o in packaged_client.post("/detect", files=files).json()["objects"] if o["score"] >= 0.5]
-    assert objects
-    iou = _iou_2d(np.array([o.bbox for o in labels]), np.array([o["box_left"] for o in objects]))
+    answer = packaged_client.post("/detect", files=files).json()
+    found = [o for o in answer["objects"] + answer["uncertain"] if o["score"] >= 0.5]
+    assert answer["objects"] and found
+    iou = _iou_2d(np.array([o.bbox for o in labels]), np.array([o["box_left"] for o in found]))
     for i, lab in enumerate(labels):
         j = int(np.argmax(iou[i]))
-        assert iou[i, j] >= 0.5, (lab, objects[j]["box_left"])
-        z_gt, z = lab.location[2], objects[j]["location"][2]
+        assert iou[i, j] >= 0.5, (lab, found[j]["box_left"])
+        z_gt, z = lab.location[2], found[j]["location"][2]
         assert abs(z - z_gt) <= 0.1 * z_gt + 0.5, (z, z_gt)
+    # what the answer calls likely right is: every object is a labelled vehicle within 5 % of its depth
+    vehicles = [o for o in read_labels(demo_dir() / "label.txt") if o.type in ("Car", "Van")]
+    iou = _iou_2d(np.array([o["box_left"] for o in answer["objects"]]), np.array([v.bbox for v in vehicles]))
+    for obj, row in zip(answer["objects"], iou):
+        match = vehicles[int(np.argmax(row))]
+        assert row.max() >= 0.5 and abs(obj["location"][2] - match.location[2]) <= 0.05 * match.location[2], obj
 
 
 def test_test_time_flip_measures_the_demo_cars_again_and_keeps_them() -> None:

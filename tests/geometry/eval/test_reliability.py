@@ -42,14 +42,15 @@ def _record(car: KittiObject, score_3d: float, dz: float, interval: list[float] 
 
 @pytest.fixture()
 def folders(tmp_path: Path) -> tuple[Path, Path]:
-    """Two frames of 5 cars at 10-50 m: boxes 1 cm off (right at 0.7) or 3 m off (wrong), intervals of
-    +-1 m around the estimate (hold for the first, miss for the second)."""
+    """Two frames of 5 cars at 10-50 m: boxes 1 cm off (right at 0.7) or 1.5 m off (wrong at 0.7, still
+    overlapping their car), intervals of +-1 m around the estimate (hold for the first, miss for the
+    second)."""
     root, pred = tmp_path / "data", tmp_path / "pred"
     for sub in ("label_2", "image_2"):
         (root / "training" / sub).mkdir(parents=True)
     (root / "ImageSets").mkdir()
     pred.mkdir()
-    for f, dz in enumerate((0.01, 3.0)):
+    for f, dz in enumerate((0.01, 1.5)):
         fid = f"{f:06d}"
         cars = [_car(s, 10.0 + 10.0 * s) for s in range(5)]
         (root / "training" / "label_2" / f"{fid}.txt").write_text(format_labels(cars))

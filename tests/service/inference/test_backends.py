@@ -18,6 +18,7 @@ import pytest
 from tests.support.service import detect_files, wait_ready
 from fastapi.testclient import TestClient
 
+from geometry.calib import read_calib
 from service.app import create_app, load_detector
 from service.inference.backends import BACKENDS, BackendOptions, ModelError, load_backend
 from service.inference.backends.onnx_meta import parse_metadata
@@ -38,9 +39,14 @@ def demo_rgb() -> tuple[np.ndarray, np.ndarray]:
 @pytest.fixture(scope="module")
 def reference(demo_rgb):
     det = Detector(default_model_path(), intra_op_threads=1)
-    policy = det.info.input_policy
+    policy = demo_policy(det)
     inputs = policy.to_tensor(demo_rgb[0]), policy.to_tensor(demo_rgb[1])
     return inputs, det.run_network(*inputs)
+
+
+def demo_policy(det: Detector):
+    """The input policy for the demo pair's camera (the packaged model scales by focal length)."""
+    return det.info.input_policy.for_camera(read_calib(demo_dir() / "calib.txt").stereo.fx)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -94,7 +100,7 @@ def test_openvino_compiles_each_input_shape_once(reference, demo_rgb) -> None:
     assert len(out) == len(by_name["scores"]) > 0
     np.testing.assert_allclose(out.boxes_left, by_name["boxes_left"], atol=0.01)
     np.testing.assert_allclose(out.scores, by_name["scores"], atol=1e-4)
-    policy = det.info.input_policy
+    policy = demo_policy(det)
     smaller = [policy.to_tensor(np.ascontiguousarray(img[:, :900])) for img in demo_rgb]
     assert smaller[0].shape != inputs[0].shape
     assert backend._network_for({"left": smaller[0], "right": smaller[1]}) is backend._dynamic
