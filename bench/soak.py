@@ -74,6 +74,18 @@ def _opencv_calibration(kc) -> bytes:
     return _json.dumps(doc).encode()
 
 
+def _zero_focal(calib_text: str) -> str:
+    """The calib with the focal length of P2 and P3 set to 0."""
+    lines = []
+    for line in calib_text.splitlines():
+        if line.startswith(("P2:", "P3:")):
+            fields = line.split()
+            fields[1] = "0"
+            line = " ".join(fields)
+        lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
 def build_inputs() -> dict:
     """Encoded valid pairs and hostile payloads, built once."""
     import cv2
@@ -115,7 +127,7 @@ def build_inputs() -> dict:
     broken_calibs = [calib[:40] + b"\0" + calib[40:],                              # a NUL byte
                      "# é calibración\n".encode("latin-1") + calib,                 # not UTF-8
                      b"P2: 721.5 0 609.5\nP3: 721.5 0 609.5 -387.5\n",              # short rows
-                     text.replace("7.215377e+02", "0.000000e+00").encode(),         # zero focal length
+                     _zero_focal(text).encode(),                                    # zero focal length
                      b'{"K1": [[700, 0, 600], [0, 700], [0, 0, 1]], "D1": [0, 0, 0, 0, 0]}',  # a short row, K2 missing
                      "\ufeff%YAML:1.0\nK1: !!opencv-matrix\n  rows: 3\n  cols: 3\n".encode("utf-16")]
     bom_calib = b"\xef\xbb\xbf\r\n" + calib.replace(b"\n", b"\r\n\r\n")
@@ -175,7 +187,7 @@ MIX = {"valid_png": (30, True), "valid_jpeg": (8, True), "valid_intrinsics": (5,
        "client_gone": (3, False), "stalled_upload": (1, False)}
 # outcomes that are the point of a kind, not a missed answer
 EXPECTED_NOTES = {"client_gone": {"client-left"}, "stalled_upload": {"408", "reset"},
-                  "slow_headers": {"408", "reset"}, "chunked_over_limit": {"413", "reset"}}
+                  "slow_headers": {"408", "reset"}}
 
 
 def one_request(kind: str, client, url: str, d: dict, rng: random.Random):
@@ -200,9 +212,12 @@ def one_request(kind: str, client, url: str, d: dict, rng: random.Random):
     if kind == "valid_3x":
         return post(files=_files(d["big"][0], d["big"][1], d["big_calib"]))
     if kind == "valid_request_id_injection":
-        fake = rng.choice(['x"\n{"level": "CRITICAL", "message": "forged"}', "a\r\nSet-Cookie: x=1", "\x1b[31mred",
-                           "é" * 300, "{}" * 200])
-        return post(files=pair, headers={"x-request-id": fake.encode("utf-8").decode("latin-1")})
+        # what a client may put on the wire: quotes and braces, bytes over 0x7f, a long value; the
+        # header a newline would forge is sent raw (the server must refuse it, not log a forged line)
+        if rng.random() < 0.25:
+            return _raw(url, b'GET /healthz HTTP/1.1\r\nHost: soak\r\nX-Request-ID: a\n{"level": "critical"}\r\n\r\n')
+        fake = rng.choice([b'x"}, {"level": "critical", "message": "forged"', "é".encode() * 300, b"{}" * 200])
+        return post(files=pair, headers={"x-request-id": fake})
     if kind == "not_image":
         return post(files=_files(b"GIF89a" + rng.randbytes(200), d["right_png"], d["calib"]))
     if kind == "truncated_png":
@@ -257,9 +272,12 @@ def one_request(kind: str, client, url: str, d: dict, rng: random.Random):
             with socket.create_connection(_address(url), timeout=60) as s:
                 s.sendall(b"POST /detect HTTP/1.1\r\nHost: soak\r\nContent-Type: multipart/form-data; boundary=b\r\n"
                           b"Transfer-Encoding: chunked\r\n\r\n")
-                for _ in range(40):  # 40 MB, over the 32 MiB body limit
-                    s.sendall(chunk)
-                s.sendall(b"0\r\n\r\n")
+                try:
+                    for _ in range(40):  # 40 MB, over the 32 MiB body limit
+                        s.sendall(chunk)
+                    s.sendall(b"0\r\n\r\n")
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # refused mid-send: the answer may still be there to read
                 answer = s.recv(64)
         except (BrokenPipeError, ConnectionResetError):
             return "reset"
@@ -315,7 +333,7 @@ def run(duration_s: float, warmup_s: float, threads: int, seed: int) -> dict:
                         status = one_request(kind, client, server.url, data, rng)
                     except httpx.TimeoutException:
                         status = "timeout"
-                    except (httpx.HTTPError, OSError) as exc:
+                    except Exception as exc:  # noqa: BLE001 - a failed request is a result, not the end of a client
                         status = f"exception:{type(exc).__name__}"
                     ms = (time.perf_counter() - t0) * 1e3
                     with lock:

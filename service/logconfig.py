@@ -55,3 +55,17 @@ def configure_logging(level: str = "info", fmt: str = "text") -> logging.Logger:
     logger.setLevel(level.upper())
     logger.propagate = False  # one line per record, not again through the root logger
     return logger
+
+
+def uvicorn_log_config(fmt: str) -> dict | None:
+    """uvicorn's own ``log_config`` for the service's ``fmt``: in ``json`` its loggers (``uvicorn``,
+    ``uvicorn.error``: startup, invalid HTTP requests) write JSON lines too, so that every line of the
+    process parses; None keeps uvicorn's text format."""
+    if fmt != "json":
+        return None
+    handler = {"class": "logging.StreamHandler", "formatter": "json", "stream": "ext://sys.stderr"}
+    return {"version": 1, "disable_existing_loggers": False,
+            "formatters": {"json": {"()": "service.logconfig.JsonFormatter"}},
+            "handlers": {"stderr": handler},
+            "loggers": {name: {"handlers": ["stderr"], "level": "INFO", "propagate": False}
+                        for name in ("uvicorn", "uvicorn.error", "uvicorn.access")}}

@@ -30,11 +30,15 @@ def startup_warning(settings: ServiceSettings) -> str | None:
 def uvicorn_kwargs(settings: ServiceSettings) -> tuple[Any, dict[str, Any]]:
     """(app or import string, keyword arguments) for ``uvicorn.run``; exports the env for workers > 1."""
     # the service writes its own access line, with the request id (service.request.middleware)
+    from service.logconfig import uvicorn_log_config
     from service.request.http_protocol import GuardedHttpToolsProtocol, configure_protocol
 
     configure_protocol(settings)
     common = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
               "access_log": False, "http": GuardedHttpToolsProtocol}
+    log_config = uvicorn_log_config(settings.log_format)
+    if log_config is not None:
+        common["log_config"] = log_config
     if settings.workers == 1:
         from service.app import create_app
 

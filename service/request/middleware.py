@@ -95,6 +95,8 @@ class BodyLimitMiddleware:
                     declared = -1
                 if declared < 0 or declared > self.max_bytes:
                     refused = self._too_large()
+                    if 0 <= declared <= LINGER_FACTOR * self.max_bytes and not _expects_continue(scope):
+                        await _discard_body(receive, LINGER_FACTOR * self.max_bytes, LINGER_S)
                     await _send_json_error(send, refused.status, refused.code, refused.message, close=True)
                     return
         received = 0
@@ -143,6 +145,9 @@ class BodyLimitMiddleware:
             if refused is None or response_started:
                 raise
         if refused is not None and not response_started:
+            if refused.status == 413 and not body_done and not _expects_continue(scope):
+                # as nginx's lingering close: a client still sending would see a reset, not the answer
+                await _discard_body(receive, LINGER_FACTOR * self.max_bytes - received, LINGER_S)
             await _send_json_error(send, refused.status, refused.code, refused.message, close=True)
 
 
@@ -156,12 +161,22 @@ def _expects_continue(scope: Scope) -> bool:
     return any(k == b"expect" and v.lower() == b"100-continue" for k, v in scope.get("headers", ()))
 
 
-async def _discard_body(receive: Receive) -> None:
-    """Receive the rest of a request body and drop it (stops at its end or at a disconnect)."""
-    while True:
-        message = await receive()
-        if message["type"] != "http.request" or not message.get("more_body", False):
-            return
+# an over-limit body is read on and dropped, up to this many times the limit and this long, before
+# its 413 is sent, so that a client that sends it whole reads the answer instead of a reset
+LINGER_FACTOR = 2
+LINGER_S = 10.0
+
+
+async def _discard_body(receive: Receive, max_bytes: float = float("inf"), max_s: float = float("inf")) -> None:
+    """Receive the rest of a request body and drop it: stops at its end, at a disconnect, after
+    ``max_bytes`` or after ``max_s`` seconds (then the connection is closed on the sender)."""
+    dropped = 0
+    with anyio.move_on_after(max_s):
+        while dropped <= max_bytes:
+            message = await receive()
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                return
+            dropped += len(message.get("body", b""))
 
 
 class AdmissionMiddleware:

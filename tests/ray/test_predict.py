@@ -41,9 +41,11 @@ def test_ray_predict_writes_the_local_runs_files(scenes, tmp_path) -> None:
     distributed = _cli("predict", *common, "--out", str(tmp_path / "ray"), "--ray")
     assert distributed.returncode == 0, distributed.stderr
     assert "Ray actor(s)" in distributed.stdout
-    names = sorted(p.name for p in (tmp_path / "local").iterdir())
-    assert len(names) == 10  # 5 frames x (txt, json)
-    assert sorted(p.name for p in (tmp_path / "ray").iterdir()) == names
+    # 5 frames x (txt, json), and each run's manifest (predict.json: the model and flags, for --resume)
+    names = sorted(p.name for p in (tmp_path / "local").iterdir() if p.name != "predict.json")
+    assert len(names) == 10
+    assert sorted(p.name for p in (tmp_path / "ray").iterdir() if p.name != "predict.json") == names
+    assert (tmp_path / "local" / "predict.json").is_file() and (tmp_path / "ray" / "predict.json").is_file()
     n_lines = 0
     for name in names:
         a, b = tmp_path / "local" / name, tmp_path / "ray" / name

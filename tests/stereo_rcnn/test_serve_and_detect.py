@@ -97,6 +97,30 @@ def test_serve_process(contract_model, scene, client, workers) -> None:
     assert proc.returncode is not None
 
 
+def test_json_logs_are_json_lines_even_for_what_uvicorn_logs(contract_model) -> None:
+    """With --log-format json every line the server writes parses, uvicorn's own (startup, invalid
+    HTTP requests, a request id with control characters in it) included."""
+    import socket
+
+    port = free_port()
+    proc = _serve(["--model", str(contract_model), "--port", str(port), "--log-format", "json"])
+    try:
+        url = f"http://127.0.0.1:{port}"
+        _wait_ready(url, proc)
+        for junk in (b"GARBAGE\r\n\r\n", b"GET / HTTP/1.1\r\nHost: x\r\nBad Header\r\n\r\n"):
+            with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+                sock.sendall(junk)
+                assert sock.recv(64).startswith(b"HTTP/1.1 400")
+        odd = httpx.get(url + "/healthz", headers={"x-request-id": b'x"}{\xe9 \\n'}, timeout=10)
+        assert odd.status_code == 200 and odd.headers["x-request-id"] != 'x"}{\xe9 \\n'  # replaced, not echoed
+        control = httpx.get(url + "/healthz", headers={"x-request-id": b"a\x1b[31m"}, timeout=10)
+        assert control.status_code == 400 and control.json()["error"]["code"] == "bad_request"
+    finally:
+        out = _stop(proc)
+    lines = [line for line in out.splitlines() if line.strip()]
+    assert lines and all(isinstance(json.loads(line), dict) for line in lines), out[-2000:]
+
+
 def test_serve_refuses_a_missing_model(tmp_path, capsys) -> None:
     assert main(["serve", "--model", str(tmp_path / "nope.onnx"), "--port", "1"]) == 2
     assert "model file not found" in capsys.readouterr().err

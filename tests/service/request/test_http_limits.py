@@ -95,6 +95,29 @@ def test_conflicting_lengths_are_a_json_400(server) -> None:
     assert status == 400 and body["error"]["code"] == "bad_request"
 
 
+@pytest.mark.parametrize("framing", ["chunked", "content-length"])
+def test_a_body_over_the_limit_sent_whole_gets_its_413(server, framing) -> None:
+    """A client that sends an over-limit body to its end before reading (http.client, no Expect:
+    100-continue) reads the 413: the server reads on and drops up to twice the limit before
+    answering, instead of closing mid-body (the client would get a broken pipe, not the answer)."""
+    import http.client
+
+    size = 40 * 1024 * 1024  # over the 32 MiB default
+    chunk = b"z" * (1 << 20)
+    conn = http.client.HTTPConnection(*server, timeout=30)
+    headers = {"Content-Type": "multipart/form-data; boundary=b"}
+    t0 = time.monotonic()
+    if framing == "chunked":
+        conn.request("POST", "/detect", body=(chunk for _ in range(size >> 20)), headers=headers, encode_chunked=True)
+    else:
+        conn.request("POST", "/detect", body=chunk * (size >> 20), headers=headers)
+    resp = conn.getresponse()
+    body = json.loads(resp.read())
+    conn.close()
+    assert resp.status == 413 and body["error"]["code"] == "payload_too_large"
+    assert time.monotonic() - t0 < 20
+
+
 def test_the_server_answers_after_all_that(server) -> None:
     host, port = server
     assert httpx.get(f"http://{host}:{port}/healthz", timeout=5).status_code == 200
