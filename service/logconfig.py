@@ -54,6 +54,17 @@ def configure_logging(level: str = "info", fmt: str = "text") -> logging.Logger:
     logger.addHandler(handler)
     logger.setLevel(level.upper())
     logger.propagate = False  # one line per record, not again through the root logger
+    # the libraries' warnings (python-multipart, onnxruntime's Python side) in the same format: in
+    # JSON mode, every line of the process parses
+    root = logging.getLogger()
+    for h in [h for h in root.handlers if h.get_name() == _HANDLER_NAME]:
+        root.removeHandler(h)
+    if fmt == "json":
+        root_handler = logging.StreamHandler(sys.stderr)
+        root_handler.set_name(_HANDLER_NAME)
+        root_handler.addFilter(_RequestIdFilter())
+        root_handler.setFormatter(JsonFormatter())
+        root.addHandler(root_handler)
     return logger
 
 

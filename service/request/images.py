@@ -99,6 +99,7 @@ def _png_header(data: bytes, field: str) -> ImageHeader:
         length = int.from_bytes(data[pos:pos + 4], "big")
         kind = data[pos + 4:pos + 8]
         if kind == b"IDAT":
+            _png_complete(data, pos, field)
             return ImageHeader("png", width, height, bit_depth, _PNG_CHANNELS[colour_type])
         if kind == b"acTL":
             raise invalid_image(field, "animated PNG (several frames); send one frame")
@@ -106,6 +107,24 @@ def _png_header(data: bytes, field: str) -> ImageHeader:
             raise invalid_image(field, f"PNG with {kind.decode()} before the image data")
         pos += 12 + length
     raise invalid_image(field, f"PNG with more than {MAX_SEGMENTS} chunks before the image data")
+
+
+# chunks from the first IDAT to IEND: a 32 MiB image in chunks of 320 bytes; writers use 8-64 KiB
+MAX_PNG_DATA_CHUNKS = 100_000
+
+
+def _png_complete(data: bytes, pos: int, field: str) -> None:
+    """Walk the chunks from the first IDAT at ``pos`` to IEND (their headers only): a file cut short
+    is refused here, not left to the decoder (whose library writes its complaint to stderr)."""
+    n = len(data)
+    for _ in range(MAX_PNG_DATA_CHUNKS):
+        if pos + 12 > n:
+            raise invalid_image(field, "truncated PNG (the file ends inside its image data)")
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        if data[pos + 4:pos + 8] == b"IEND":
+            return
+        pos += 12 + length
+    raise invalid_image(field, f"PNG with more than {MAX_PNG_DATA_CHUNKS} chunks of image data")
 
 
 def _jpeg_header(data: bytes, field: str, max_scans: int) -> ImageHeader:

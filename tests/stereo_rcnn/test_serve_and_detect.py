@@ -113,6 +113,9 @@ def test_json_logs_are_json_lines_even_for_what_uvicorn_logs(contract_model) -> 
                 assert sock.recv(64).startswith(b"HTTP/1.1 400")
         odd = httpx.get(url + "/healthz", headers={"x-request-id": b'x"}{\xe9 \\n'}, timeout=10)
         assert odd.status_code == 200 and odd.headers["x-request-id"] != 'x"}{\xe9 \\n'  # replaced, not echoed
+        broken = httpx.post(url + "/detect", content=b"no parts here" * 40,
+                            headers={"content-type": "multipart/form-data; boundary=zz"}, timeout=10)
+        assert broken.status_code == 400  # python-multipart logs a warning of its own on the way
         control = httpx.get(url + "/healthz", headers={"x-request-id": b"a\x1b[31m"}, timeout=10)
         assert control.status_code == 400 and control.json()["error"]["code"] == "bad_request"
     finally:

@@ -154,9 +154,13 @@ def test_not_an_image(client, scene) -> None:
     assert_still_healthy(client, scene)
 
 
-def test_truncated_png(client, scene) -> None:
+def test_truncated_png(client, scene, capfd) -> None:
     data = scene["right_png"]
-    assert_error(post_detect(client, scene, right=data[: len(data) // 2]), 400, "invalid_image", "right")
+    for cut in (len(data) // 2, len(data) - 12):  # inside the image data; only IEND missing
+        assert_error(post_detect(client, scene, right=data[:cut]), 400, "invalid_image", "right")
+        assert "truncated PNG" in post_detect(client, scene, right=data[:cut]).json()["error"]["message"]
+    # refused by the structure walk, before the decoder (whose libpng writes plain text to stderr)
+    assert "libpng" not in capfd.readouterr().err
     assert_still_healthy(client, scene)
 
 
