@@ -19,7 +19,7 @@ from tests.support.service import app_client, detect_files, live_server, wait_re
 from service.app import create_app, load_detector
 from service.errors import ServiceError
 from service.request.limits import InferenceLimiter
-from service.request.middleware import BodyLimitMiddleware
+from service.request.middleware import LINGER_FACTOR, BodyLimitMiddleware
 from service.settings import ServiceSettings
 
 
@@ -32,7 +32,9 @@ def _multipart(scene) -> tuple[bytes, str]:
 # --- the body: 413 over the size limit, 408 when it comes too slowly --------------------------
 
 def test_content_length_over_the_limit_is_refused_before_reading() -> None:
-    """Content-Length is checked up front: the inner app never runs and no body is read."""
+    """Content-Length is checked up front: the inner app never runs. A body up to twice the limit is
+    read and dropped before the 413 (a client sending it whole then reads the answer, not a reset);
+    a larger one is not read at all."""
     calls = {"app": 0, "receive": 0}
 
     async def inner(scope, receive, send):
@@ -48,11 +50,15 @@ def test_content_length_over_the_limit_is_refused_before_reading() -> None:
         sent.append(message)
 
     mw = BodyLimitMiddleware(inner, max_bytes=100)
-    scope = {"type": "http", "method": "POST", "path": "/detect", "headers": [(b"content-length", b"101")]}
+    scope = {"type": "http", "method": "POST", "path": "/detect", "headers": [(b"content-length", b"201")]}
     asyncio.run(mw(scope, receive, send))
     assert calls == {"app": 0, "receive": 0}
     assert sent[0]["status"] == 413
     assert json.loads(sent[1]["body"])["error"]["code"] == "payload_too_large"
+    sent.clear()
+    scope["headers"] = [(b"content-length", b"101")]  # within twice the limit: drained first
+    asyncio.run(mw(scope, receive, send))
+    assert calls == {"app": 0, "receive": 1} and sent[0]["status"] == 413
     # at the limit exactly: passed through
     sent.clear()
     scope["headers"] = [(b"content-length", b"100")]
@@ -61,7 +67,8 @@ def test_content_length_over_the_limit_is_refused_before_reading() -> None:
 
 
 def test_streamed_body_over_the_limit_is_cut_off(contract_model, scene) -> None:
-    """A chunked upload without Content-Length: reading stops just past the limit, then 413."""
+    """A chunked upload without Content-Length: counting stops it past the limit, then 413 (read on
+    and dropped up to twice the limit first, so that a client sending it whole reads the answer)."""
     limit = 20_000
     app = create_app(ServiceSettings(model=contract_model, max_upload_bytes=limit))
     body, content_type = _multipart(scene)
@@ -88,7 +95,7 @@ def test_streamed_body_over_the_limit_is_cut_off(contract_model, scene) -> None:
     assert resp.status_code == 413, resp.text
     assert resp.json()["error"]["code"] == "payload_too_large"
     assert len(body) > 5 * limit
-    assert len(consumed) * chunk <= limit + 2 * chunk  # stopped reading right after the limit
+    assert len(consumed) * chunk <= LINGER_FACTOR * limit + 3 * chunk  # bounded: never the whole body
     assert ok.status_code == 200
 
 
