@@ -277,8 +277,9 @@ class Server:
 
     def __init__(self, model: Path, *, workers: int = 1, threads: int = 2, max_queue: int | None = None,
                  max_concurrent: int | None = None, ready_timeout_s: float = 180.0,
-                 backend: str | None = None, log_format: str = "text") -> None:
+                 backend: str | None = None, log_format: str = "text", repo: Path = REPO) -> None:
         self.model = Path(model)
+        self.repo = Path(repo)  # the code that serves: this checkout, or another revision's (bench/compare.py)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.args = [sys.executable, "-m", "stereo_rcnn", "serve", "--model", str(self.model), "--host", "127.0.0.1",
@@ -300,8 +301,8 @@ class Server:
 
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "wb")
-        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        self.proc = subprocess.Popen(self.args, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT,
+        env = dict(os.environ, PYTHONPATH=str(self.repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.proc = subprocess.Popen(self.args, cwd=self.repo, env=env, stdout=self._log, stderr=subprocess.STDOUT,
                                      start_new_session=True)
         deadline = time.monotonic() + self.ready_timeout_s
         ready_hits = 0
