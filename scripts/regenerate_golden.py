@@ -12,36 +12,20 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-from fastapi.testclient import TestClient
-
-from service.app import create_app
-from service.settings import ServiceSettings, default_model_path, demo_dir
-from tests.support.service import detect_files, wait_ready
-from tests.test_golden_outputs import GOLDEN, _sha256_listing
+from tests.test_golden_outputs import GOLDEN, _sha256_listing, demo_answers, synth_and_predict
 
 
 def main() -> int:
-    d = demo_dir()
-    files = detect_files((d / "left.png").read_bytes(), (d / "right.png").read_bytes(), (d / "calib.txt").read_text())
-    with TestClient(create_app(ServiceSettings(model=default_model_path(), threads=1))) as client:
-        wait_ready(client, timeout_s=120)
-        doc = client.post("/detect", files=files)
-        kitti = client.post("/detect", files=files, params={"format": "kitti"})
-    (GOLDEN / "demo_detect.json").write_text(json.dumps(doc.json(), indent=1) + "\n")
-    (GOLDEN / "demo_detect.kitti.txt").write_text(kitti.text)
-    cli = [sys.executable, "-m", "stereo_rcnn"]
+    doc, kitti = demo_answers()
+    (GOLDEN / "demo_detect.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (GOLDEN / "demo_detect.kitti.txt").write_text(kitti)
     with tempfile.TemporaryDirectory() as tmp:
         data, out = Path(tmp) / "synth", Path(tmp) / "pred"
-        subprocess.run([*cli, "synth", "--out", str(data), "--count", "6", "--seed", "11", "--val-fraction", "1.0",
-                        "--no-progress"], check=True, capture_output=True)
+        synth_and_predict(data, out)
         (GOLDEN / "synth.sha256").write_text(_sha256_listing(data))
-        subprocess.run([*cli, "predict", "--model", str(default_model_path()), "--data", str(data), "--split", "val",
-                        "--out", str(out), "--threads", "1"], check=True, capture_output=True)
         shutil.rmtree(GOLDEN / "predict")
         (GOLDEN / "predict").mkdir()
         for p in sorted(out.iterdir()):

@@ -16,7 +16,7 @@ _FILES = ("README.md", "Makefile", "pyproject.toml")
 _SUFFIXES = {".py", ".md", ".toml", ".txt", ".sh", ".yml", ".yaml", ".js", ".css", ".html", ".cfg", ""}
 # spelled in pieces so that this file does not match itself
 _FOREIGN = re.compile("|".join([r"DESIGN" + r"\.md", r"DEVELOPERS" + r"\.md", r"\.\./" + r"shared\b",
-                                r"/work/" + r"shared\b"]))
+                                "/" + "work" + r"/shared\b"]))
 
 
 def _text_files() -> list[Path]:

@@ -71,7 +71,8 @@ def test_the_assertions_can_fail() -> None:
     assert_same({"a": [1.0, 2.0], "timing_ms": 1}, {"a": [1.0, 2.00005], "timing_ms": 1})
 
 
-def test_detect_on_the_demo_pair_is_unchanged() -> None:
+def demo_answers() -> tuple[dict, str]:
+    """``/detect`` on the demo pair with the packaged model and one thread: (JSON document, KITTI lines)."""
     d = demo_dir()
     files = detect_files((d / "left.png").read_bytes(), (d / "right.png").read_bytes(), (d / "calib.txt").read_text())
     with TestClient(create_app(ServiceSettings(model=default_model_path(), threads=1))) as client:
@@ -79,9 +80,24 @@ def test_detect_on_the_demo_pair_is_unchanged() -> None:
         doc = client.post("/detect", files=files)
         kitti = client.post("/detect", files=files, params={"format": "kitti"})
     assert doc.status_code == 200 and kitti.status_code == 200
+    return doc.json(), kitti.text
+
+
+def synth_and_predict(data: Path, out: Path) -> None:
+    """``synth --count 6 --seed 11 --val-fraction 1.0`` into ``data``, ``predict --model`` (packaged, one
+    thread) into ``out``."""
+    cli = [sys.executable, "-m", "stereo_rcnn"]
+    subprocess.run([*cli, "synth", "--out", str(data), "--count", "6", "--seed", "11", "--val-fraction", "1.0",
+                    "--no-progress"], check=True, capture_output=True, timeout=300)
+    subprocess.run([*cli, "predict", "--model", str(default_model_path()), "--data", str(data), "--split", "val",
+                    "--out", str(out), "--threads", "1"], check=True, capture_output=True, timeout=600)
+
+
+def test_detect_on_the_demo_pair_is_unchanged() -> None:
+    doc, kitti = demo_answers()
     expected = json.loads((GOLDEN / "demo_detect.json").read_text())
-    assert_same(_without_timing(doc.json()), _without_timing(expected))
-    assert_same_kitti_lines(kitti.text, (GOLDEN / "demo_detect.kitti.txt").read_text())
+    assert_same(_without_timing(doc), _without_timing(expected))
+    assert_same_kitti_lines(kitti, (GOLDEN / "demo_detect.kitti.txt").read_text())
 
 
 def _sha256_listing(root: Path) -> str:
@@ -92,13 +108,9 @@ def _sha256_listing(root: Path) -> str:
 
 def test_synth_and_predict_write_the_same_files(tmp_path: Path) -> None:
     data, out = tmp_path / "synth", tmp_path / "pred"
-    cli = [sys.executable, "-m", "stereo_rcnn"]
-    subprocess.run([*cli, "synth", "--out", str(data), "--count", "6", "--seed", "11", "--val-fraction", "1.0",
-                    "--no-progress"], check=True, capture_output=True, timeout=300)
+    synth_and_predict(data, out)
     expected_listing = sorted((GOLDEN / "synth.sha256").read_text().splitlines(), key=lambda x: x.split("  ", 1)[1])
     assert _sha256_listing(data).splitlines() == expected_listing
-    subprocess.run([*cli, "predict", "--model", str(default_model_path()), "--data", str(data), "--split", "val",
-                    "--out", str(out), "--threads", "1"], check=True, capture_output=True, timeout=600)
     expected_dir = GOLDEN / "predict"
     written = sorted(p.name for p in out.iterdir() if p.suffix in (".json", ".txt") and p.name != "predict.json")
     assert written == sorted(p.name for p in expected_dir.iterdir())

@@ -2,7 +2,7 @@
 what ``stereo-rcnn import-official`` reads, for measuring the whole official path (import, export,
 serve) on a machine without the released file. Its detections are meaningless.
 
-    python -m bench.experiments.official_release_file --out /work/runs/official/stereo_rcnn_random.pth [--preset official] [--seed 0]
+    python -m bench.experiments.official_release_file --out /tmp/official/stereo_rcnn_random.pth [--preset official] [--seed 0]
 
 About 420 MB for the ``official`` preset: write it outside the repository.
 """
