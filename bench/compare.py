@@ -1,9 +1,10 @@
 """End to end against another revision: ``stereo-rcnn serve`` of this checkout and of REV, side by side.
 
-    python -m bench.compare [REV] [--pairs 20] [--rounds 3] [--threads 2] [--json build/bench/compare.json]
+    python -m bench.compare [REV] [--pairs 20] [--rounds 3] [--threads 2] [--backend B] [--json build/bench/compare.json]
 
 REV (default ``ee97e2e``) is checked out into ``build/bench/compare/REV`` (a git worktree) and served
-with its own packaged model and defaults; this checkout is served with its own. Requests alternate
+with its own packaged model and defaults; this checkout is served with its own (``--backend B``:
+this checkout on backend B, e.g. ``auto``). Requests alternate
 between the two servers (so that drifting load hits both alike), one at a time, over distinct
 synthetic 1242x375 pairs (``bench.common.synthetic_pairs``, never repeated within a round, no result
 caching on either side), with the same ``score_threshold`` on both. Reported per side: p50 / p90 of
@@ -44,7 +45,7 @@ def _pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def run(rev: str, pairs: int, rounds: int, threads: int) -> dict:
+def run(rev: str, pairs: int, rounds: int, threads: int, backend: str | None = None) -> dict:
     import httpx
 
     other = checkout(rev)
@@ -54,7 +55,8 @@ def run(rev: str, pairs: int, rounds: int, threads: int) -> dict:
              rev: (other, other / "service" / "models" / "default.onnx")}
     wall: dict[str, list[float]] = {name: [] for name in sides}
     stages: dict[str, dict[str, list[float]]] = {name: {} for name in sides}
-    servers = {name: common.Server(model, threads=threads, repo=repo) for name, (repo, model) in sides.items()}
+    servers = {name: common.Server(model, threads=threads, repo=repo, backend=backend if name == "this" else None)
+               for name, (repo, model) in sides.items()}
     for server in servers.values():
         server.__enter__()
     try:
@@ -81,12 +83,14 @@ def run(rev: str, pairs: int, rounds: int, threads: int) -> dict:
                         "stages_p50_ms": {k: _pct(v, 50) for k, v in sorted(stages[name].items())}}
                  for name in sides}
     return {"machine": common.machine_record(threads), "rev": rev, "pairs": pairs, "rounds": rounds,
+            "backend": backend or "default",
             "sides": sides_out, "speedup_p50": sides_out[rev]["wall_p50_ms"] / sides_out["this"]["wall_p50_ms"]}
 
 
 def format_table(result: dict) -> str:
     rev = result["rev"]
-    lines = [f"| | this checkout | {rev} |", "|---|---|---|"]
+    this = "this checkout" + ("" if result.get("backend", "default") == "default" else f", `--backend {result['backend']}`")
+    lines = [f"| | {this} | {rev} |", "|---|---|---|"]
     for key in ("wall_p50_ms", "wall_p90_ms"):
         lines.append(f"| client {key[5:8]} (ms) | {result['sides']['this'][key]:.0f} | {result['sides'][rev][key]:.0f} |")
     stages = sorted(set(result["sides"]["this"]["stages_p50_ms"]) | set(result["sides"][rev]["stages_p50_ms"]))
@@ -103,9 +107,10 @@ def main() -> int:
     p.add_argument("--pairs", type=int, default=20, help="distinct synthetic pairs (default 20)")
     p.add_argument("--rounds", type=int, default=3, help="passes over the pairs (default 3)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads of each server (default 2)")
+    p.add_argument("--backend", default=None, help="this checkout's backend (default: its default)")
     p.add_argument("--json", type=Path, default=common.CACHE / "compare.json", help="where to write the result")
     args = p.parse_args()
-    result = run(args.rev, args.pairs, args.rounds, args.threads)
+    result = run(args.rev, args.pairs, args.rounds, args.threads, args.backend)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2))
     print(format_table(result), end="")

@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "oracle": ("stereo_rcnn.commands.oracle", "geometry alone on measurements derived from ground truth"),
     "diagnose": ("stereo_rcnn.commands.diagnose", "AP with one group of network outputs replaced by ground truth"),
     "fit-confidence": ("stereo_rcnn.commands.fit_confidence", "fit a model's 3D confidence on labelled frames (into its ONNX metadata)"),
+    "gate-backends": ("stereo_rcnn.commands.gate_backends", "the accuracy gate of the inference backends (recorded for --backend auto)"),
     "export": ("stereo_rcnn.commands.export", "checkpoint to one ONNX graph (optionally int8)"),
     "import-official": ("stereo_rcnn.commands.import_official", "the authors' released KITTI weights -> a checkpoint"),
     "quantize": ("stereo_rcnn.commands.quantize", "the int8 graph of an exported ONNX model (for --backend onnxruntime-int8)"),

@@ -28,16 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
-from geometry.calib import RectifiedStereo
+from geometry.calib import RectifiedStereo, read_calib
 from geometry.detections import INPUT_NAMES, OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
+from geometry.kitti.dataset import read_rgb
 from geometry.pipeline.depth_interval import network_fb
 from geometry.pipeline.flip import flipped_pair, merge_flipped
 from geometry.pipeline.objects3d import Objects3D, estimate_objects
 from geometry.pipeline.plausibility import PlausibilityBounds
 from service.inference.backends import DEFAULT_BACKEND, BackendOptions, ModelError, load_backend
+from service.inference.backends.auto import AUTO, probe_pair, select_backend
 from service.inference.backends.onnx_meta import model_metadata
-from service.inference.model_info import model_info_from_metadata
+from service.inference.model_info import ModelInfo, model_info_from_metadata
 
 
 @dataclass
@@ -64,7 +66,11 @@ class Detector:
         data = path.read_bytes()
         meta = model_metadata(data, path)
         options = BackendOptions(intra_op_threads, inter_op_threads, max_concurrent, arena, static_shapes)
-        self.backend = load_backend(backend, path, data, meta, options)
+        if backend == AUTO:
+            self.backend = select_backend(meta, lambda name: load_backend(name, path, data, meta, options),
+                                          _probe_feeds(model_info_from_metadata(path, meta, data)))
+        else:
+            self.backend = load_backend(backend, path, data, meta, options)
         inputs, outputs = self.backend.input_names, self.backend.output_names
         if sorted(inputs) != sorted(INPUT_NAMES):
             raise ModelError(f"{path}: inputs must be {list(INPUT_NAMES)}, got {inputs}")
@@ -140,6 +146,14 @@ class Detector:
         timing.update(geo_timing if geo_timing else {"estimate": (t_geo - t2) * 1e3, "align": 0.0})
         timing["estimate"] += (t3 - t_geo) * 1e3  # the 3D confidence
         return DetectResult(dets, objects, (width, height), timing)
+
+
+def _probe_feeds(info: ModelInfo) -> dict[str, np.ndarray]:
+    """The network inputs of the demo pair shipped in the package (``--backend auto`` times the
+    backends on them)."""
+    left_path, right_path = probe_pair()
+    policy = info.input_policy.for_camera(read_calib(left_path.parent / "calib.txt").stereo.fx)
+    return {"left": policy.to_tensor(read_rgb(left_path)), "right": policy.to_tensor(read_rgb(right_path))}
 
 
 def run_geometry(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray, right_rgb: np.ndarray, *,

@@ -7,6 +7,8 @@
                      supports it, fp32 elsewhere
 ``openvino-mixed``   OpenVINO, bf16 up to the RoI pooling and fp32 heads (the graph split in two)
 ``openvino-fp32``    OpenVINO forced to fp32
+``auto``             the fastest of these on this machine that keeps the model's accuracy
+                     (:mod:`service.inference.backends.auto`)
 =================== ===================================================================
 
 :func:`load_backend` picks the class by name; the runtimes are imported only when their backend
@@ -20,7 +22,7 @@ from pathlib import Path
 from service.inference.backends.base import Backend, BackendInfo, BackendOptions, BackendUnavailable, ModelError
 
 DEFAULT_BACKEND = "onnxruntime"
-BACKENDS = ("onnxruntime", "onnxruntime-int8", "openvino", "openvino-mixed", "openvino-fp32")
+BACKENDS = ("onnxruntime", "onnxruntime-int8", "openvino", "openvino-mixed", "openvino-fp32", "auto")
 
 
 def load_backend(name: str, path: Path, data: bytes, metadata: dict[str, str],

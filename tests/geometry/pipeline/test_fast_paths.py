@@ -32,7 +32,7 @@ from tests.support import TEST_DATA
 
 REFERENCE = TEST_DATA / "geometry" / "fast_paths_reference.npz"
 SPEED_WORK_OPTIONS = AlignmentOptions(max_pixels=600, front=FrontSurfaceOptions(
-    max_pixels=300, min_pixels=5, quantile_near=0.10, quantile_far=0.25, residual_recess_m=0.0))
+    max_pixels=300, min_pixels=5, quantile_near=0.10, quantile_far=0.25, residual_recess_m=0.0, candidates=13))
 SEED, FRAMES = 41, 8
 
 

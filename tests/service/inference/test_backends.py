@@ -171,7 +171,7 @@ def test_backend_setting_from_env_and_cli(monkeypatch) -> None:
         backend = "onnxruntime-int8"
 
     assert settings_from_args(Args()).backend == "onnxruntime-int8"
-    assert set(BACKENDS) == {"onnxruntime", "onnxruntime-int8", "openvino", "openvino-mixed", "openvino-fp32"}
+    assert set(BACKENDS) == {"onnxruntime", "onnxruntime-int8", "openvino", "openvino-mixed", "openvino-fp32", "auto"}
 
 
 def test_unknown_backend_on_the_command_line_exits_2(capsys) -> None:
