@@ -219,7 +219,7 @@ def _stage_table(e2e: dict) -> list[str]:
     return out
 
 
-def _profile_table(prof: dict, top: int = 12) -> list[str]:
+def _profile_table(prof: dict, top: int = 6) -> list[str]:
     out = ["| op type (onnxruntime kernel) | ms per run | share of node time | calls per run |", "|---|---|---|---|"]
     for r in prof["by_op_type"][:top]:
         out.append(f"| {r['op']} | {r['ms']:.1f} | {100 * r['share']:.1f} % | {r['calls_per_run']:.0f} |")
@@ -236,10 +236,7 @@ def render_report(results: dict) -> str:
          f"- Machine: {m0.get('cpu', '?')}, {m0.get('cpu_count')} cores; every runtime uses "
          f"{m0.get('threads')} threads (onnxruntime intra-op, torch.set_num_threads, BLAS); onnxruntime "
          f"{m0.get('onnxruntime', '?')}, numpy {m0.get('numpy', '?')}, Python {m0.get('python', '?')}.",
-         f"- Load average (1, 5, 15 min) at the start {m0.get('load_average')}, at the end {m1.get('load_average')}; "
-         "each section also records its own (build/bench/results.json). The machine is shared with other "
-         "jobs, so absolute times are upper bounds of what the code does on an idle machine; ratios "
-         "measured in alternation (PyTorch vs onnxruntime) are less affected.",
+         f"- Load average (1, 5, 15 min) at the start {m0.get('load_average')}, at the end {m1.get('load_average')}.",
          f"- Total run time {_f(results.get('total_seconds'), '{:.0f}')} s."]
     models = results.get("models", {})
     for label, mm in models.items():
@@ -322,12 +319,6 @@ def render_report(results: dict) -> str:
                      f"{100 * r['efficiency']:.1f} % ({100 * r['efficiency_best']:.1f} %) | "
                      f"{100 * (r['conv_kernels_time_share'] or 0):.0f} %, {_f(r['conv_kernels_gflops'])}, "
                      f"{100 * (r['conv_kernels_efficiency'] or 0):.0f} % |")
-        peak_used = eff.get("peak_used_gflops", pk["peak_gflops"])
-        budget = (TARGETS["e2e_p50_ms"] / 1e3) * (1 - TARGETS["overhead_share"]) * TARGETS["efficiency"] * peak_used
-        lite_g = _get(eff, "models", "lite_fp32", "flops", "gflops")
-        L += ["", f"FLOP budget implied by the targets on this machine: 250 ms x (1 - 15 % overhead) x 60 % of "
-              f"{peak_used:.0f} GFLOP/s = **{budget:.1f} GFLOP per pair**"
-              + (f"; lite as measured needs {lite_g:.1f} GFLOP ({lite_g / budget:.2f}x the budget)." if lite_g else ".")]
         for label, r in eff["models"].items():
             L += ["", f"Profile of `{label}` (onnxruntime profiler, served session options, {r['profile']['runs']} runs, "
                   f"node time {r['profile']['node_ms_per_run']:.0f} ms per run):", ""]

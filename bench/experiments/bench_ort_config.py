@@ -7,7 +7,7 @@ inputs (the demo pair + synthetic pairs, resized and padded by the model's input
 configurations alternating input by input. Per configuration: p50 wall and p50 process CPU time
 (all threads) of the network, and the largest difference of its outputs from the served
 configuration's (an fp32 configuration that changes no output keeps the accuracy by
-construction; one that does would need the accuracy gate of bench_backend_accuracy.py).
+construction; one that does would need the accuracy gate of `stereo-rcnn gate-backends`).
 
     python -m bench.experiments.bench_ort_config [--model M.onnx] [--threads 2] [--synthetic 3] [--rounds 4] [--json OUT]
 """

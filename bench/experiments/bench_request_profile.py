@@ -27,7 +27,7 @@ code: decode via ``IMREAD_UNCHANGED`` + ``to_rgb8`` (BGR result, flip copy); "pr
 times an alternative that was tried and not kept (each channel written once from a ``cv2.split``
 plane, only the padding zeroed). CPU time is the process's (all
 threads) for the multi-threaded stages (decode, network) and the calling thread's for the
-others. HTTP itself (uvicorn, loopback, the client) is not in this process: bench_backends.py
+others. HTTP itself (uvicorn, loopback, the client) is not in this process: bench/bench_e2e.py
 measures it over a real server ("handler rest" and "transport").
 
     python -m bench.experiments.bench_request_profile [--backend openvino] [--threads 2] [--synthetic 10]

@@ -55,7 +55,7 @@ class AlignmentOptions:
     coarse_step_m: float = 0.5
     fine_count: int = 20
     fine_step_m: float = 0.05
-    max_pixels: int = 2000
+    max_pixels: int = 5000
     min_pixels: int = 30
     min_depth_m: float = 0.5
     subpixel: str = "parabola"

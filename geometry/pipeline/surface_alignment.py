@@ -9,7 +9,7 @@ i.e. too deep by the median recess. The tight box's faces touch the car's *neare
 So, starting from the SSD depth ``z0``:
 
 1. candidate box depths evenly spaced in disparity within 1 m either side of ``z0``; every pixel
-   of the region (every k-th pixel of the region's grid, k such that at most 1000 remain) scores each by the
+   of the region (every 2nd pixel of the region's grid, at most 3000) scores each by the
    zero-mean NCC of a 5 x 5 grey patch warped like the SSD's pixels (robust to the gain and
    specular differences of the views);
 2. the region is cut into 6 x 4 cells; a cell's curve is the mean NCC of its textured pixels (a
@@ -64,7 +64,7 @@ class FrontSurfaceOptions:
 
     max_forward_m: float = 1.0
     max_back_m: float = 1.0
-    candidates: int = 9
+    candidates: int = 13
     patch_radius: int = 2
     min_texture: float = 3.0
     min_ncc: float = 0.6
@@ -77,7 +77,7 @@ class FrontSurfaceOptions:
     min_pixels: int = 20
     fallback_min_pixels: int = 5
     min_cells: int = 3
-    max_pixels: int = 1000
+    max_pixels: int = 3000
     residual_recess_m: float = 0.0
     residual_recess_ramp_m: tuple[float, float] = (10.0, 20.0)
 

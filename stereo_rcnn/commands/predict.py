@@ -14,6 +14,7 @@ from pathlib import Path
 from geometry.kitti.predictions import prediction_manifest, start_prediction_folder
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
 
+from service.inference.backends import BACKENDS
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
@@ -35,9 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the score of the KITTI lines: the 3D confidence of a model fitted with `stereo-rcnn "
                         "fit-confidence` (docs/GEOMETRY.md 1e; the default with --model, the detection score for "
                         "a model without one) or the detection score (the default with --checkpoint)")
-    p.add_argument("--backend", default=None,
-                   help="with --model: inference backend (onnxruntime, onnxruntime-int8, openvino, openvino-mixed, "
-                        "openvino-fp32; default onnxruntime)")
+    p.add_argument("--backend", default=None, choices=BACKENDS,
+                   help="with --model: inference backend (default onnxruntime; docs/SERVICE.md)")
     p.add_argument("--limit", type=int, default=None, help="only the first N frames of the split")
     p.add_argument("--threads", type=int, default=None,
                    help="onnxruntime intra-op threads of a --model session (default 2; with --ray 1 per actor)")

@@ -12,7 +12,7 @@ keypoint heads, their decoding, the last NMS) in f32, and one inference runs bot
 Splitting is the only way: OpenVINO 2026.4's CPU plugin ignores the per-node
 ``disable_fp16_compression`` runtime info under a bf16 hint (its runtime model still ran the
 marked RoIAlign and FullyConnected nodes in bf16, with bit-identical outputs). The accuracy of
-each is gated like any other precision (``bench/experiments/bench_backend_accuracy.py``, docs/BENCHMARKS.md).
+each is gated like any other precision (``stereo-rcnn gate-backends``, docs/SERVICE.md "Backends").
 
 An ``InferRequest`` serves one inference at a time, so each compile keeps a pool of them: a call
 takes an idle one or creates one, and gives it back afterwards (concurrent calls are safe). Each

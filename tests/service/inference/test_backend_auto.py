@@ -122,8 +122,10 @@ def test_gate_backends_records_a_passed_fp32_backend_that_auto_then_accepts(data
     assert entry["passed"] and entry["worst_drop"] <= 0.5 and len(entry["drops"]) == 9
     assert gate_results(parse_metadata(out.read_bytes()))["openvino-fp32"]["passed"]
     # the model is otherwise the same file
-    original = parse_metadata(MODEL.read_bytes())
-    assert {k: v for k, v in parse_metadata(out.read_bytes()).items() if k != GATE_META_KEY} == original
+    def rest(path: Path) -> dict:
+        return {k: v for k, v in parse_metadata(path.read_bytes()).items() if k != GATE_META_KEY}
+
+    assert rest(out) == rest(MODEL)
 
 
 def test_gate_backends_refuses_a_missing_folder_and_an_unknown_backend(dataset, tmp_path, capsys):
@@ -142,3 +144,13 @@ def test_a_failed_gate_recorded_in_the_model_keeps_auto_off_that_backend(tmp_pat
     sel = det.info.public()["backend"]["selection"]
     assert det.info.backend.name in ("onnxruntime", "openvino-fp32")
     assert sel["not_candidates"]["openvino-mixed"].startswith("failed the accuracy gate")
+
+
+def test_the_packaged_model_records_its_gate_on_500_validation_frames():
+    meta = parse_metadata(MODEL.read_bytes())
+    gate = json.loads(meta[GATE_META_KEY])
+    assert gate["frames"] >= 500 and gate["reference"] == REFERENCE
+    entries = gate_results(meta)
+    assert {"openvino-mixed", "openvino", "openvino-fp32"} <= set(entries)
+    for entry in entries.values():  # each verdict follows from its own drops
+        assert entry["passed"] == (max(entry["drops"].values()) <= gate["tolerance_points"])

@@ -111,7 +111,7 @@ def test_openvino_compiles_each_input_shape_once(reference, demo_rgb) -> None:
 def test_openvino_default_keeps_the_confident_objects(reference) -> None:
     """bf16 where the CPU has it: every confident reference object (score >= 0.5) found again with
     its label. bf16 moves boxes: on this model one demo box lands at IoU 0.70 (the IoU >= 0.9
-    criterion is a benchmark row, bench/experiments/bench_backends.py, not a promise)."""
+    criterion was a benchmark row, not a promise; the accuracy gate is `stereo-rcnn gate-backends`)."""
     import openvino as ov
 
     inputs, ref = reference
