@@ -243,7 +243,7 @@ def demo_feed(model_path: Path) -> dict[str, np.ndarray]:
 
     det = Detector(model_path, intra_op_threads=1)
     pair = common.demo_pair()
-    policy = det.info.input_policy
+    policy = det.info.input_policy.for_camera(pair.focal_px)
     return {"left": policy.to_tensor(read_rgb(pair.left_path)), "right": policy.to_tensor(read_rgb(pair.right_path))}
 
 
@@ -272,8 +272,8 @@ def pair_feeds(model_path: Path, pairs: list[common.Pair]) -> list[dict[str, np.
     from service.inference.detector import Detector
 
     policy = Detector(model_path, intra_op_threads=1).info.input_policy
-    return [{"left": policy.to_tensor(read_rgb(p.left_path)), "right": policy.to_tensor(read_rgb(p.right_path))}
-            for p in pairs]
+    return [{"left": policy.for_camera(p.focal_px).to_tensor(read_rgb(p.left_path)),
+             "right": policy.for_camera(p.focal_px).to_tensor(read_rgb(p.right_path))} for p in pairs]
 
 
 def compare_networks(baseline: Path, other: Path, feeds: list[dict[str, np.ndarray]], threads: int,

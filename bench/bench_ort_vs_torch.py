@@ -34,7 +34,7 @@ def _inputs(cfg, pairs: list[common.Pair]) -> list[tuple[str, np.ndarray, np.nda
 
     out = []
     for pair in pairs:
-        left, right = network_inputs(read_rgb(pair.left_path), read_rgb(pair.right_path), cfg)
+        left, right = network_inputs(read_rgb(pair.left_path), read_rgb(pair.right_path), cfg, pair.focal_px)
         out.append((pair.name, left, right))
     return out
 

@@ -117,6 +117,13 @@ class Pair:
     right_path: Path
     calib_path: Path
 
+    @property
+    def focal_px(self) -> float:
+        """The left camera's focal length (pixels): the input policy scales each camera by it."""
+        from geometry.calib import read_calib
+
+        return read_calib(self.calib_path).stereo.fx
+
 
 def demo_pair() -> Pair:
     """The packaged demo pair (service/demo/) once committed, else the KITTI frame of the tests."""

@@ -125,8 +125,8 @@ def chart(results: dict, out: Path) -> Path:
     _eff(axes[1, 0], results.get("efficiency"))
     _load(axes[1, 1], results.get("load"))
     m = results.get("machine_start", {})
-    fig.suptitle(f"stereo-rcnn benchmarks, {m.get('cpu_count')} cores, {m.get('threads')} threads, "
-                 f"load average {m.get('load_average')} at start ({m.get('time_utc', '')} UTC)"
+    fig.suptitle(f"stereo-rcnn benchmarks, {m.get('cpu', '')}, {m.get('cpu_count')} cores, {m.get('threads')} threads "
+                 f"({m.get('time_utc', '')} UTC)"
                  + (" [--quick]" if results.get("quick") else ""), fontsize=10)
     fig.tight_layout()
     out = Path(out)

@@ -4,7 +4,8 @@
 #   1. the card's data sets: the calibration frames (calib_k: 200 of KITTI's camera, seed 5; calib_r: 200
 #      drawn cameras, seed 6; merged into calib) and the validation frames (val_v2: 500, seed 2);
 #   2. checkpoints/lite-synthetic-cameras-42500.pt exported (WORK_DIR/models/raw.onnx);
-#   3. the 3D confidence (pairwise) and the depth intervals fitted on calib (WORK_DIR/models/default.onnx);
+#   3. the 3D confidence (pairwise) and the depth intervals fitted on calib (WORK_DIR/models/fitted.onnx), then
+#      the backends' accuracy gate on val_v2 recorded in it (WORK_DIR/models/default.onnx);
 #   4. predict + evaluate on val_v2: the default KITTI score and --kitti-score detection, with the
 #      reliability diagram (WORK_DIR/eval/, to compare with the card's tables).
 # Every step is skipped when its output exists, so an interrupted run continues where it stopped.
@@ -30,8 +31,10 @@ mkdir -p "$W/data" "$W/models" "$W/eval"
 
 [ -f "$W/models/raw.onnx" ] || $SR export --checkpoint "$WEIGHTS" --out "$W/models/raw.onnx" \
     --name stereo-rcnn-lite-synthetic --model-version 2.3.0 --threads "$THREADS"
-[ -f "$W/models/default.onnx" ] || $SR fit-confidence --model "$W/models/raw.onnx" --data "$W/data/calib" \
-    --split train --interactions --out "$W/models/default.onnx" --model-version 2.3.0 --threads "$THREADS"
+[ -f "$W/models/fitted.onnx" ] || $SR fit-confidence --model "$W/models/raw.onnx" --data "$W/data/calib" \
+    --split train --interactions --out "$W/models/fitted.onnx" --model-version 2.3.0 --threads "$THREADS"
+[ -f "$W/models/default.onnx" ] || $SR gate-backends --model "$W/models/fitted.onnx" --data "$W/data/val_v2" \
+    --backends openvino-mixed openvino openvino-fp32 --record "$W/models/default.onnx" --threads "$THREADS"
 
 for variant in default detection; do
   flags=()

@@ -37,9 +37,10 @@ from geometry.pipeline.flip import flipped_pair, merge_flipped
 from geometry.pipeline.objects3d import Objects3D, estimate_objects
 from geometry.pipeline.plausibility import PlausibilityBounds
 from service.inference.backends import DEFAULT_BACKEND, BackendOptions, ModelError, load_backend
-from service.inference.backends.auto import AUTO, probe_pair, select_backend
+from service.inference.backends.auto import AUTO, select_backend
 from service.inference.backends.onnx_meta import model_metadata
 from service.inference.model_info import ModelInfo, model_info_from_metadata
+from service.settings import demo_dir
 
 
 @dataclass
@@ -151,9 +152,9 @@ class Detector:
 def _probe_feeds(info: ModelInfo) -> dict[str, np.ndarray]:
     """The network inputs of the demo pair shipped in the package (``--backend auto`` times the
     backends on them)."""
-    left_path, right_path = probe_pair()
-    policy = info.input_policy.for_camera(read_calib(left_path.parent / "calib.txt").stereo.fx)
-    return {"left": policy.to_tensor(read_rgb(left_path)), "right": policy.to_tensor(read_rgb(right_path))}
+    demo = demo_dir()
+    policy = info.input_policy.for_camera(read_calib(demo / "calib.txt").stereo.fx)
+    return {"left": policy.to_tensor(read_rgb(demo / "left.png")), "right": policy.to_tensor(read_rgb(demo / "right.png"))}
 
 
 def run_geometry(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray, right_rgb: np.ndarray, *,

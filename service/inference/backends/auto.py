@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
@@ -126,10 +125,4 @@ def select_backend(metadata: dict[str, str], load: Loader, feeds: dict[str, np.n
     return backend
 
 
-def probe_pair() -> tuple[Path, Path]:
-    """The demo pair shipped in the package (left, right PNG paths)."""
-    demo = Path(__file__).resolve().parents[2] / "demo"
-    return demo / "left.png", demo / "right.png"
-
-
-__all__ = ["AUTO", "GATE_META_KEY", "candidates", "gate_results", "probe_pair", "select_backend"]
+__all__ = ["AUTO", "GATE_META_KEY", "candidates", "gate_results", "select_backend"]
