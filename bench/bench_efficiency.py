@@ -272,8 +272,11 @@ def pair_feeds(model_path: Path, pairs: list[common.Pair]) -> list[dict[str, np.
     from service.inference.detector import Detector
 
     policy = Detector(model_path, intra_op_threads=1).info.input_policy
-    return [{"left": policy.for_camera(p.focal_px).to_tensor(read_rgb(p.left_path)),
-             "right": policy.for_camera(p.focal_px).to_tensor(read_rgb(p.right_path))} for p in pairs]
+    feeds = []
+    for p in pairs:
+        camera = policy.for_camera(p.focal_px)  # the pair's calib read once
+        feeds.append({"left": camera.to_tensor(read_rgb(p.left_path)), "right": camera.to_tensor(read_rgb(p.right_path))})
+    return feeds
 
 
 def compare_networks(baseline: Path, other: Path, feeds: list[dict[str, np.ndarray]], threads: int,

@@ -34,16 +34,15 @@ def gate_backends(model: str | Path, data: str | Path, backends: list[str], *, s
     """{"reference", "frames", "tolerance_points", "ap": {backend: {cell: [e, m, h]}},
     "backends": {backend: {"passed", "worst_drop", "drops"}}} for ``backends`` against the reference."""
     names = [REFERENCE] + [b for b in backends if b != REFERENCE]
-    ap, frames = {}, 0
+    ids = select_frames(KittiFolder(data), split, limit)
+    ap = {}
     with tempfile.TemporaryDirectory(prefix="backend_gate_") as tmp:
+        listing = Path(tmp) / "frames.txt"  # the frames run, as the split evaluate scores
+        listing.write_text("".join(f + "\n" for f in ids))
         for name in names:
             out = Path(tmp) / name
-            done = predict_folder(model, data, out, split=split, limit=limit, backend=name, threads=threads,
-                                  progress=progress)
-            frames = done["frames"]
-            ids = select_frames(KittiFolder(data), split, limit)
-            listing = Path(tmp) / f"{name}.frames"
-            listing.write_text("".join(f + "\n" for f in ids))
+            predict_folder(model, data, out, split=split, limit=limit, backend=name, threads=threads,
+                           progress=progress)
             car = evaluate_folders(data, out, split=str(listing))["Car"]["R40"]
             ap[name] = {cell: [round(float(v), 2) for v in car[cell]] for cell in CELLS}
     result = {}
@@ -52,7 +51,7 @@ def gate_backends(model: str | Path, data: str | Path, backends: list[str], *, s
                  for cell in CELLS for i, level in enumerate(DIFFICULTIES)}
         worst = max(drops.values())
         result[name] = {"passed": worst <= TOLERANCE_POINTS, "worst_drop": worst, "drops": drops}
-    return {"reference": REFERENCE, "frames": frames, "tolerance_points": TOLERANCE_POINTS, "ap": ap,
+    return {"reference": REFERENCE, "frames": len(ids), "tolerance_points": TOLERANCE_POINTS, "ap": ap,
             "backends": result}
 
 

@@ -67,9 +67,10 @@ class Detector:
         data = path.read_bytes()
         meta = model_metadata(data, path)
         options = BackendOptions(intra_op_threads, inter_op_threads, max_concurrent, arena, static_shapes)
+        info = model_info_from_metadata(path, meta, data)  # parsed (and the file hashed) once
         if backend == AUTO:
             self.backend = select_backend(meta, lambda name: load_backend(name, path, data, meta, options),
-                                          _probe_feeds(model_info_from_metadata(path, meta, data)))
+                                          _probe_feeds(info))
         else:
             self.backend = load_backend(backend, path, data, meta, options)
         inputs, outputs = self.backend.input_names, self.backend.output_names
@@ -79,7 +80,7 @@ class Detector:
         if missing:
             raise ModelError(f"{path}: outputs lack {missing}")
         self.output_names = tuple(n for n in OUTPUT_NAMES if n in outputs)
-        self.info = replace(model_info_from_metadata(path, meta, data, self.backend.info), outputs=self.output_names)
+        self.info = replace(info, backend=self.backend.info, outputs=self.output_names)
         self._dimension_priors = self.info.dimension_prior_array()  # parsed once, not per request
         self.silhouette = self.info.silhouette_array()  # checked once: a bad value fails at load, not per request
 
