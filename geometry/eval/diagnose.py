@@ -41,6 +41,12 @@ median absolute error of each edge of the boxes the geometry gets (the network's
 its boxes widened by the silhouette) against the projected 3D boxes, in pixels; the share of keypoints on the right corner and
 their median u error. A head whose error is no better than the constant's is where training
 should look first.
+
+And why the network variant's wrong boxes are wrong (:func:`wrong_box_causes`): of the matched
+detections whose final 3D box overlaps its car with IoU below 0.5 (and below 0.7), the share that
+one replacement of the final box's own numbers by the label's would make right (position x and z,
+depth z alone, yaw, the three dimensions, length alone), and how many of them, and of the right
+ones, are occluded cars.
 """
 
 from __future__ import annotations
@@ -80,6 +86,10 @@ VARIANTS["all"] = tuple(dict.fromkeys(f for fields in VARIANTS.values() for f in
 DIMENSION_COLUMNS = {"dimension_w": 1, "dimension_l": 2}
 VARIANTS["width"] = ("dimension_w",)
 VARIANTS["length"] = ("dimension_l",)
+# box-7 columns (x y z h w l ry) that :func:`wrong_box_causes` takes from the label, per cause
+CAUSES: dict[str, tuple[int, ...]] = {"position": (0, 2), "depth": (2,), "yaw": (6,), "dimensions": (3, 4, 5),
+                                      "length": (5,)}
+WRONG_BELOW = (0.5, 0.7)
 
 
 def match_to_labels(boxes: np.ndarray, scores: np.ndarray, gt_boxes: np.ndarray,
@@ -146,6 +156,8 @@ class DiagnoseAccumulator:
     detections: int = 0
     matched: int = 0
     pairs: list[tuple[Detections, Detections]] = field(default_factory=list)  # (network, truth), matched rows
+    # the network variant's matched boxes: (final box (K, 7), label box (K, 7), label occluded (K,))
+    final_boxes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
 
     def add_frame(self, dets: Detections, labels: list[KittiObject], stereo: RectifiedStereo,
                   left_rgb: np.ndarray, right_rgb: np.ndarray) -> None:
@@ -193,6 +205,9 @@ class DiagnoseAccumulator:
                 ok = objs.valid[rows] & np.all(np.isfinite(pred), axis=1)
                 if ok.any():
                     iou[ok] = iou3d_pairs(pred[ok], gt_box7[match[rows][ok]])
+                    if variant == "network":
+                        g = match[rows][ok]
+                        self.final_boxes.append((pred[ok], gt_box7[g], arr["occluded"][cars][g]))
             self.iou3d[variant].append(iou)
 
     def summary(self) -> dict:
@@ -208,7 +223,31 @@ class DiagnoseAccumulator:
                 "mean_iou3d_matched": float(ious.mean()) if ious.size else None}
         out["outputs"] = output_errors(*(Detections.concatenate([p[i] for p in self.pairs]) for i in (0, 1)),
                                        silhouette=self.silhouette)
+        out["wrong_boxes"] = wrong_box_causes(*(np.concatenate([f[i] for f in self.final_boxes]) if self.final_boxes
+                                                else np.zeros((0, 7) if i < 2 else 0) for i in range(3)))
         return out
+
+
+def wrong_box_causes(pred: np.ndarray, gt: np.ndarray, occluded: np.ndarray) -> dict:
+    """Why final 3D boxes ``pred`` (K, 7: x y z h w l ry) miss their labels ``gt`` (K, 7): per
+    threshold of :data:`WRONG_BELOW`, the wrong boxes (IoU below it), the share of them that each
+    :data:`CAUSES` replacement makes right, and the share of occluded cars (``occluded`` (K,) KITTI
+    occlusion level > 0) among the wrong and among the right boxes."""
+    pred, gt = np.asarray(pred, np.float64).reshape(-1, 7), np.asarray(gt, np.float64).reshape(-1, 7)
+    hidden = np.asarray(occluded).reshape(-1) > 0
+    iou = iou3d_pairs(pred, gt) if len(pred) else np.zeros(0)
+    out = {}
+    for below in WRONG_BELOW:
+        wrong = iou < below
+        causes = {}
+        for cause, columns in CAUSES.items():
+            fixed = pred[wrong].copy()
+            fixed[:, columns] = gt[wrong][:, columns]
+            causes[cause] = float(np.mean(iou3d_pairs(fixed, gt[wrong]) >= below)) if wrong.any() else None
+        out[str(below)] = {"boxes": int(len(iou)), "wrong": int(wrong.sum()), "made_right_by": causes,
+                           "occluded_wrong": float(hidden[wrong].mean()) if wrong.any() else None,
+                           "occluded_right": float(hidden[~wrong].mean()) if (~wrong).any() else None}
+    return out
 
 
 def _median(x: np.ndarray) -> float | None:
@@ -278,6 +317,8 @@ def format_summary(summary: dict) -> str:
                      f"{trio(row['ap_bev_0.5_r40'])} | {iou} |")
     if "outputs" in summary:
         lines += ["", *format_output_errors(summary["outputs"])]
+    if "wrong_boxes" in summary:
+        lines += ["", *format_wrong_boxes(summary["wrong_boxes"])]
     return "\n".join(lines) + "\n"
 
 
@@ -300,4 +341,20 @@ def format_output_errors(errors: dict) -> list[str]:
     kp = errors["keypoints"]
     lines.append(f"| keypoint u (right corner: {num(kp['corner_right'], '.0%')} of {kp['labelled']}) | "
                  f"{num(kp['median_abs_u_error_px'], '.2f')} px | - | - |")
+    return lines
+
+
+def format_wrong_boxes(causes: dict) -> list[str]:
+    """Markdown lines: the :func:`wrong_box_causes` of the network's matched boxes."""
+    def share(x):
+        return "-" if x is None else f"{x:.0%}"
+
+    rows = list(causes.items())
+    lines = ["Why the matched boxes are wrong: the share of them one replacement by the label's value makes right", "",
+             "| | " + " | ".join(f"IoU < {below}" for below, _ in rows) + " |", "|---" * (len(rows) + 1) + "|",
+             "| wrong boxes | " + " | ".join(f"{r['wrong']} of {r['boxes']}" for _, r in rows) + " |"]
+    for cause in CAUSES:
+        lines.append(f"| {cause} | " + " | ".join(share(r["made_right_by"][cause]) for _, r in rows) + " |")
+    lines.append("| occluded cars: wrong / right | "
+                 + " | ".join(f"{share(r['occluded_wrong'])} / {share(r['occluded_right'])}" for _, r in rows) + " |")
     return lines

@@ -10,7 +10,7 @@ import pytest
 from geometry.kitti.dataset import KittiFolder
 from geometry.detections import Detections
 from geometry.eval.diagnose import (VARIANTS, DiagnoseAccumulator, format_output_errors, format_summary, label_box_truth,
-                               match_to_labels, output_errors, substitute)
+                               match_to_labels, output_errors, substitute, wrong_box_causes)
 from geometry.eval.kitti_eval import evaluate
 from geometry.kitti.labels import labels_to_arrays
 from geometry.eval.oracle import truth_measurements
@@ -221,3 +221,40 @@ def test_label_boxes_variant_substitutes_the_training_targets(dataset):
                 compared += 1
     assert compared >= 5
 
+
+
+def test_wrong_box_causes_name_the_quantity_that_is_off():
+    gt = np.array([[0.0, 1.6, 20.0, 1.5, 1.6, 4.0, 0.3]] * 4)
+    pred = gt.copy()
+    pred[0, 2] += 2.5              # too deep: the depth alone (and the position) make it right
+    pred[1, [0, 2]] += [1.2, 1.2]  # off sideways and in depth: only the position does
+    pred[2, 6] += np.pi / 2        # turned across: the yaw does
+    occluded = np.array([2, 1, 0, 1])  # the last box is right
+    causes = wrong_box_causes(pred, gt, occluded)
+    at = causes["0.5"]
+    assert at["boxes"] == 4 and at["wrong"] == 3
+    assert at["made_right_by"]["position"] == pytest.approx(2 / 3)
+    assert at["made_right_by"]["depth"] == pytest.approx(1 / 3)
+    assert at["made_right_by"]["yaw"] == pytest.approx(1 / 3)
+    assert at["made_right_by"]["dimensions"] == 0 and at["made_right_by"]["length"] == 0
+    assert at["occluded_wrong"] == pytest.approx(2 / 3) and at["occluded_right"] == 1.0
+    assert causes["0.7"]["wrong"] == 3
+    empty = wrong_box_causes(np.zeros((0, 7)), np.zeros((0, 7)), np.zeros(0))
+    assert empty["0.5"]["wrong"] == 0 and empty["0.5"]["made_right_by"]["depth"] is None
+
+
+def test_the_summary_says_why_wrong_boxes_are_wrong(dataset):
+    """Boxes pushed 15 % too deep (the network's boxes shrunk about their centres): the table puts
+    the wrong ones on the depth, not on the yaw."""
+    acc = DiagnoseAccumulator(("Car",), align=False)
+    for labels, stereo, left, right, truth in _frames(dataset):
+        scale = lambda b: np.c_[(b[:, :2] + b[:, 2:]) / 2, (b[:, :2] + b[:, 2:]) / 2] + np.c_[  # noqa: E731
+            b[:, :2] - b[:, 2:], b[:, 2:] - b[:, :2]] / 2 / 1.15
+        acc.add_frame(replace(truth, boxes_left=scale(truth.boxes_left).astype(np.float32),
+                              boxes_right=scale(truth.boxes_right).astype(np.float32)), labels, stereo, left, right)
+    summary = acc.summary()
+    at = summary["wrong_boxes"]["0.5"]
+    assert at["boxes"] > 5 and at["wrong"] >= at["boxes"] // 2
+    assert at["made_right_by"]["position"] >= 0.6 and at["made_right_by"]["position"] > at["made_right_by"]["yaw"]
+    text = format_summary(summary)
+    assert "Why the matched boxes are wrong" in text and "| depth |" in text
