@@ -223,8 +223,11 @@ class DiagnoseAccumulator:
                 "mean_iou3d_matched": float(ious.mean()) if ious.size else None}
         out["outputs"] = output_errors(*(Detections.concatenate([p[i] for p in self.pairs]) for i in (0, 1)),
                                        silhouette=self.silhouette)
-        out["wrong_boxes"] = wrong_box_causes(*(np.concatenate([f[i] for f in self.final_boxes]) if self.final_boxes
-                                                else np.zeros((0, 7) if i < 2 else 0) for i in range(3)))
+        if self.final_boxes:
+            pred, gt, occluded = (np.concatenate(column) for column in zip(*self.final_boxes))
+        else:
+            pred, gt, occluded = np.zeros((0, 7)), np.zeros((0, 7)), np.zeros(0)
+        out["wrong_boxes"] = wrong_box_causes(pred, gt, occluded)
         return out
 
 
