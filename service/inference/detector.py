@@ -155,7 +155,7 @@ def _probe_feeds(info: ModelInfo) -> dict[str, np.ndarray]:
     backends on them)."""
     demo = demo_dir()
     policy = info.input_policy.for_camera(read_calib(demo / "calib.txt").stereo.fx)
-    return {"left": policy.to_tensor(read_rgb(demo / "left.png")), "right": policy.to_tensor(read_rgb(demo / "right.png"))}
+    return {side: policy.to_tensor(read_rgb(demo / f"{side}.png")) for side in ("left", "right")}
 
 
 def run_geometry(dets: Detections, stereo: RectifiedStereo, left_rgb: np.ndarray, right_rgb: np.ndarray, *,

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from geometry.kitti.predictions import prediction_manifest, start_prediction_folder
 from geometry.kitti.records import DEFAULT_KITTI_SCORE, KITTI_SCORES
+from service.inference.backends import BACKENDS, DEFAULT_BACKEND
 
-from service.inference.backends import BACKENDS
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "fit-confidence` (docs/GEOMETRY.md 1e; the default with --model, the detection score for "
                         "a model without one) or the detection score (the default with --checkpoint)")
     p.add_argument("--backend", default=None, choices=BACKENDS,
-                   help="with --model: inference backend (default onnxruntime; docs/SERVICE.md)")
+                   help=f"with --model: inference backend (default {DEFAULT_BACKEND}; docs/SERVICE.md)")
     p.add_argument("--limit", type=int, default=None, help="only the first N frames of the split")
     p.add_argument("--threads", type=int, default=None,
                    help="onnxruntime intra-op threads of a --model session (default 2; with --ray 1 per actor)")
