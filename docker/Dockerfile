@@ -32,8 +32,12 @@ COPY model/ model/
 COPY export/ export/
 COPY service/ service/
 # pip and setuptools are not needed to serve; dropping them saves ~25 MB.
+# The kernels are compiled from the installed package (-I: not from the sources in /src), whose path
+# the cache is keyed on.
 RUN /opt/venv/bin/pip install --no-cache-dir --no-deps --force-reinstall . \
     && /opt/venv/bin/python -c "import service, geometry, stereo_rcnn.cli" \
+    && NUMBA_CACHE_DIR=/opt/numba-seed NUMBA_CPU_NAME=x86-64-v3 NUMBA_CPU_FEATURES='' \
+        /opt/venv/bin/python -I -c "import geometry.pipeline.objects3d" \
     && /opt/venv/bin/pip uninstall --yes pip setuptools
 # Lets tests (legacy builder) find and delete this stage's untagged image: docker image prune --filter
 LABEL org.stereo-rcnn.stage=build
@@ -45,6 +49,9 @@ RUN groupadd --system --gid 10001 stereo \
     && useradd --system --uid 10001 --gid 10001 --no-create-home \
         --home-dir /nonexistent --shell /usr/sbin/nologin stereo
 COPY --from=build /opt/venv /opt/venv
+# the geometry's numba kernels compiled for any x86-64-v3 (AVX2, FMA) CPU: each server process copies
+# them into its writable cache under /tmp (geometry/pipeline/compiled.py) instead of compiling them
+COPY --from=build /opt/numba-seed /opt/numba-seed
 COPY docker/healthcheck.py /opt/stereo-rcnn/healthcheck.py
 # /models is the mount point for other models (STEREO_RCNN_MODEL=/models/NAME.onnx); it holds a link
 # to the packaged default, so that an empty named volume mounted there (compose.yml) serves it too.
@@ -63,6 +70,9 @@ ENV PATH=/opt/venv/bin:$PATH \
     MKL_NUM_THREADS=1 \
     MALLOC_ARENA_MAX=2 \
     STEREO_RCNN_OPENCV_THREADS=1 \
+    NUMBA_CPU_NAME=x86-64-v3 \
+    NUMBA_CPU_FEATURES="" \
+    STEREO_RCNN_NUMBA_SEED=/opt/numba-seed \
     STEREO_RCNN_PORT=8000
 WORKDIR /opt/stereo-rcnn
 USER 10001:10001

@@ -1,6 +1,6 @@
 """The dependency direction of the project (docs/CONTRACTS.md, "Dependency direction"):
 
-    geometry <- service          (numpy/OpenCV only; service adds onnxruntime + FastAPI, never torch)
+    geometry <- service          (numpy, OpenCV, numba; service adds onnxruntime + FastAPI, never torch)
     geometry <- model <- export  (torch lives only in model/ and export/)
 
 Checked two ways: statically on every import statement, and dynamically by importing each

@@ -28,7 +28,9 @@ from geometry.pipeline.cameras import camera_offsets
 from geometry.errors import ShapeError
 from geometry.shapes import check_shape
 from geometry.pipeline.surface_alignment import FrontSurfaceOptions, front_surface_depth, grey_margin, grey_of
-from geometry.pipeline.warp import compact_pixels, warp_to_right
+from geometry.pipeline.compiled import kernel_array
+from geometry.pipeline.match_kernels import ssd_sums
+from geometry.pipeline.warp import compact_pixels, warp_coefficients
 
 # Rows converted above and below the left pixels used: covers the right view's row offset.
 _ROW_MARGIN = 6
@@ -110,7 +112,6 @@ def row_image(rgb: np.ndarray, rows: tuple[int, int] | None = None) -> RowImage:
     return RowImage(pixels=np.ascontiguousarray(img[r0:r1], dtype=np.float32), row0=r0)
 
 
-_CHANNEL_SUM = np.ones((1, 3), dtype=np.float32)
 _MAP_COLS = 1024  # cv2.remap maps are 2D with sides < 32767: samples go in rows of this length
 
 
@@ -268,16 +269,10 @@ def photometric_cost(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray,
     """
     if left_values is None:
         left_values, _ = bilinear_sample(left_img, uv_px[..., 0], uv_px[..., 1])
-    u_r, v_r = warp_to_right(uv_px, dz_m, mask, z_candidates_m, stereo)
-    samples, inside = bilinear_sample(right_img, u_r, v_r)
-    diff = samples - left_values[:, None, :, :]
-    np.multiply(diff, diff, out=diff)
-    # the sum over the channels by OpenCV's per-pixel 1 x 3 transform (numpy reduces a trailing
-    # axis of 3 slowly)
-    ssd = cv2.transform(diff.reshape(-1, 1, 3), _CHANNEL_SUM).reshape(diff.shape[:-1])
-    valid = inside & mask[:, None, :]
-    count = valid.sum(axis=-1)
-    cost = np.einsum("nkp,nkp->nk", ssd, valid.astype(np.float32), dtype=np.float64) / np.maximum(count, 1)
+    total, count = ssd_sums(kernel_array(right_img.pixels, np.float32), right_img.row0,
+                            *warp_coefficients(uv_px, dz_m, mask, stereo), kernel_array(mask, np.bool_),
+                            kernel_array(z_candidates_m, np.float32), kernel_array(left_values, np.float32))
+    cost = total / np.maximum(count, 1)
     # the nearest pixel of a candidate is its depth plus the smallest offset of the object
     min_dz = np.min(np.where(mask, dz_m, np.inf), axis=1, initial=np.inf)
     too_near = z_candidates_m + np.where(np.isfinite(min_dz), min_dz, 0.0)[:, None] < min_depth_m

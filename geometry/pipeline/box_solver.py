@@ -16,6 +16,8 @@ import numpy as np
 
 from geometry.boxes3d import CORNER_SIGNS, wrap_angle
 from geometry.pipeline.cameras import NormalisedCamera
+from geometry.pipeline.compiled import kernel_array
+from geometry.pipeline.solver_kernels import _extreme_rows, _lm_rows, _residual_rows
 
 if TYPE_CHECKING:  # the options type only: estimator imports this module
     from geometry.pipeline.estimator import EstimatorOptions
@@ -52,34 +54,12 @@ def _project_norm(xyz: np.ndarray, offset: np.ndarray) -> np.ndarray:
 
 def extreme_corners(state: np.ndarray, local: np.ndarray, left: NormalisedCamera, right: NormalisedCamera
                     ) -> np.ndarray:
-    """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes).
-
-    The arithmetic of :func:`_pose_corners` and :func:`_project_norm` (the same values), without the
-    stacked arrays and the derivative: it runs at every evaluation of the exact extent model."""
-    c = np.cos(state[:, 3:4])
-    s = np.sin(state[:, 3:4])
-    a, d = local[..., 0], local[..., 2]
-    x = state[:, 0:1] + c * a + s * d
-    z = state[:, 2:3] - s * a + c * d
-    z_l = z + left.offset[2]
-    u_l = (x + left.offset[0]) / z_l
-    v_l = (state[:, 1:2] + local[..., 1] + left.offset[1]) / z_l
-    u_r = (x + right.offset[0]) / (z + right.offset[2])
-    out = np.empty((state.shape[0], 6), dtype=np.int64)
-    out[:, 0] = np.argmin(u_l, 1)
-    out[:, 1] = 4 + np.argmin(v_l[:, 4:], 1)
-    out[:, 2] = np.argmax(u_l, 1)
-    out[:, 3] = np.argmax(v_l[:, :4], 1)
-    out[:, 4] = np.argmin(u_r, 1)
-    out[:, 5] = np.argmax(u_r, 1)
-    return out
+    """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes)."""
+    return _extreme_rows(kernel_array(state, np.float64), kernel_array(local, np.float64),
+                         kernel_array(left.offset, np.float64), kernel_array(right.offset, np.float64))
 
 
-_EYE4 = np.eye(4)
 _IS_RIGHT = np.array([False, False, False, False, True, True, False])
-_IS_V = np.array([False, True, False, True, False, False, False])
-_V_F = _IS_V.astype(np.float64)
-_U_F = 1.0 - _V_F
 
 
 def residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.ndarray, dynamic: bool,
@@ -118,102 +98,30 @@ def _residuals_at(state: np.ndarray, sel: np.ndarray, meas: np.ndarray, mask: np
                   offs: np.ndarray, alpha_weight: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`residuals_and_jacobian` with the slots' object-frame corners ``sel`` (N, 7, 3), the
     slot mask (N, 8) and offsets (7, 3) given (fixed during a solve with fixed correspondences)."""
-    n = state.shape[0]
-    a, b, d = sel[..., 0], sel[..., 1], sel[..., 2]
-    c = np.cos(state[:, 3:4])
-    s = np.sin(state[:, 3:4])
-    # X = x + c a + s d, Z = z - s a + c d, so dX/dtheta = Z - z and dZ/dtheta = -(X - x).
-    x_rel = a * c + d * s
-    z_rel = d * c - a * s
-    dx_dtheta, dz_dtheta = z_rel, -x_rel
-    inv_z = 1.0 / (state[:, 2:3] + z_rel + offs[:, 2])
-    # u slots: (x + X_rel + o_x) / Z, v slots: (y + b + o_y) / Z, each slot computing only its own
-    num = np.where(_IS_V, state[:, 1:2] + b, state[:, 0:1] + x_rel)
-    pred = (num + np.where(_IS_V, offs[:, 1], offs[:, 0])) * inv_z
-    jac = np.empty((n, NUM_MEASUREMENTS + 1, 4))
-    # du/dx = 1/Z, du/dz = -u/Z, du/dtheta = (dX - u dZ)/Z; dv/dy = 1/Z, dv/dz = -v/Z, dv/dtheta = -v dZ/Z
-    jac[:, :7, 0] = inv_z * _U_F
-    jac[:, :7, 1] = inv_z * _V_F
-    jac[:, :7, 2] = -pred * inv_z
-    jac[:, :7, 3] = (dx_dtheta * _U_F - pred * dz_dtheta) * inv_z
-    res = np.empty((n, NUM_MEASUREMENTS + 1))
-    res[:, :7] = pred - meas
-    # Slot 7: the viewpoint residual alpha_pred - alpha, wrapped to [-pi, pi).
-    x, z = state[:, 0], state[:, 2]
-    r2 = x * x + z * z
-    res[:, 7] = alpha_weight * wrap_angle(state[:, 3] - np.arctan2(x, z) - alpha)
-    jac[:, 7, 0] = -alpha_weight * z / r2
-    jac[:, 7, 1] = 0.0
-    jac[:, 7, 2] = alpha_weight * x / r2
-    jac[:, 7, 3] = alpha_weight
-    return res * mask, jac * mask[..., None]
+    f64 = np.float64
+    return _residual_rows(kernel_array(state, f64), kernel_array(sel, f64),
+                          kernel_array(meas, f64), kernel_array(mask, f64),
+                          kernel_array(alpha, f64), kernel_array(offs, f64),
+                          float(alpha_weight))
 
 
 def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray, corner_idx: np.ndarray,
                          dynamic: bool, args: tuple, options: EstimatorOptions
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Batched LM. state (N, 4); active (N,) bool rows to solve; free (4,) bool state components.
+    """LM per row. state (N, 4); active (N,) bool rows to solve; free (4,) bool state components;
+    ``dynamic``: slots 0-5 re-read from the posed box's extreme corners at every evaluation.
 
     Returns the new state, converged (N,) bool and the iterations (N,) int spent.
     """
-    n = state.shape[0]
-    local, left = args[0], args[5]
-    rest = args[1:]
-    state = state.copy()
-    lam = np.full(n, 1e-5)  # near Gauss-Newton: the start is usually in the quadratic basin
-    converged = np.zeros(n, dtype=bool)
-    iters = np.zeros(n, dtype=np.int64)
-    fixed_diag = np.diag((~free).astype(np.float64))  # pins fixed components: their step is 0
-    # the slot mask and offsets are the same at every evaluation, and with fixed correspondences
-    # (not ``dynamic``) so are the slots' corners
-    meas, used, use_alpha, alpha, _, right, weight = rest
-    mask, offs = _slot_mask(used, use_alpha), _slot_offsets(left, right)
-    rows = np.arange(n)[:, None]
-    if dynamic:
-        idx = corner_idx.copy()
-
-        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            idx[:, :6] = extreme_corners(x, local, left, right)
-            return _residuals_at(x, local[rows, idx], meas, mask, alpha, offs, weight)
-    else:
-        sel = local[rows, corner_idx]
-
-        def model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return _residuals_at(x, sel, meas, mask, alpha, offs, weight)
-    res, jac = model(state)
-    cost = np.einsum("ni,ni->n", res, res)
-    running = active.copy()
-    all_free = bool(free.all())
-    for _ in range(options.max_iterations):
-        if not running.any():
-            break
-        jac_f = jac if all_free else jac * free
-        jac_t_f = jac_f.transpose(0, 2, 1)
-        jtj = jac_t_f @ jac_f
-        jtr = (jac_t_f @ res[..., None])[..., 0]
-        diag = np.einsum("nkk->nk", jtj)
-        damp = lam[:, None] * np.maximum(diag, 1e-12)
-        a = jtj + damp[:, :, None] * _EYE4 + fixed_diag
-        step = -np.linalg.solve(a, jtr[..., None])[..., 0]
-        step = np.where(running[:, None], step, 0.0)
-        trial = state + step
-        trial[:, 3] = wrap_angle(trial[:, 3])
-        res_t, jac_t = model(trial)
-        cost_t = np.einsum("ni,ni->n", res_t, res_t)
-        better = running & np.isfinite(cost_t) & (cost_t <= cost) & (trial[:, 2] + left.offset[2] > 0.1)
-        state = np.where(better[:, None], trial, state)
-        res = np.where(better[:, None], res_t, res)
-        jac = np.where(better[:, None, None], jac_t, jac)
-        small = np.max(np.abs(step), axis=1) < options.step_tolerance
-        flat = better & (cost - cost_t <= options.cost_rtol * cost)
-        converged |= running & (small | flat | (better & (cost_t < 1e-30)))
-        lam = np.where(better, lam * 0.1, lam * 10.0)
-        # A damping this large means no descent direction is left: the cost is at its minimum.
-        converged |= running & (lam > 1e10)
-        iters += running
-        cost = np.where(better, cost_t, cost)
-        running &= ~converged
-    return state, converged, iters
+    local, meas, used, use_alpha, alpha, left, right, weight = args
+    f64 = np.float64
+    return _lm_rows(np.array(state, dtype=f64, order="C"), kernel_array(active, np.bool_),
+                    kernel_array(free, np.bool_), kernel_array(local, f64),
+                    kernel_array(corner_idx, np.int64), bool(dynamic),
+                    kernel_array(meas, f64), _slot_mask(used, use_alpha),
+                    kernel_array(alpha, f64), kernel_array(_slot_offsets(left, right), f64),
+                    kernel_array(left.offset, f64), kernel_array(right.offset, f64), float(weight),
+                    int(options.max_iterations), float(options.step_tolerance), float(options.cost_rtol))
 
 
 def near_ties(state: np.ndarray, local: np.ndarray, left: NormalisedCamera, right: NormalisedCamera,

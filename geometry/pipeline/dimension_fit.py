@@ -16,7 +16,8 @@ together. This module solves that small problem per object, batched:
   much as a ``prior_px`` edge error), so that a face seen edge-on (whose extent the images do not
   measure) keeps the network's value;
 - Levenberg-Marquardt with a forward-difference Jacobian; the edge correspondences are re-read
-  from the posed box at every evaluation (the extreme corners), as in the estimator's exact model.
+  from the posed box at every evaluation (the extreme corners), as in the estimator's exact model
+  (compiled: :mod:`geometry.pipeline.solver_kernels`).
 
 Only objects with a perspective keypoint take part (without one, one face is seen and its
 neighbour's extent is not measured). The result is clipped to ``max_sigma`` relative standard
@@ -30,14 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.boxes3d import CORNER_SIGNS
 from geometry.calib import RectifiedStereo
 from geometry.pipeline.cameras import camera_offsets
+from geometry.pipeline.compiled import kernel_array
+from geometry.pipeline.solver_kernels import _fit_rows
 from geometry.shapes import check_shape
-
-# bottom corners 0-3 in the object frame are (l/2 * SX, 0, w/2 * SZ)
-_SX, _SZ = CORNER_SIGNS[:4, 0], CORNER_SIGNS[:4, 2]
-
 
 @dataclass(frozen=True)
 class DimensionFitOptions:
@@ -71,34 +69,6 @@ class DimensionFit:
 
     dimensions: np.ndarray
     fitted: np.ndarray
-
-
-def _corner_u(params: np.ndarray, corner: np.ndarray, z_corner: np.ndarray, offsets: np.ndarray,
-              fx: np.ndarray, cx: np.ndarray) -> np.ndarray:
-    """params (N, 4) -> (N, 2, 4) u pixels of the four bottom corners in the left and right image."""
-    c, s = np.cos(params[:, 1:2]), np.sin(params[:, 1:2])
-    a = 0.5 * np.exp(params[:, 3:4]) * _SX
-    d = 0.5 * np.exp(params[:, 2:3]) * _SZ
-    rows = np.arange(params.shape[0])
-    da = a - a[rows, corner][:, None]
-    dd = d - d[rows, corner][:, None]
-    x = params[:, 0:1] + c * da + s * dd
-    z = z_corner[:, None] - s * da + c * dd
-    return fx[None, :, None] * (x[:, None, :] + offsets[None, :, 0:1]) / (z[:, None, :] + offsets[None, :, 2:3]) \
-        + cx[None, :, None]
-
-
-def _residuals(params: np.ndarray, prior: np.ndarray, meas: np.ndarray, mask: np.ndarray, corner: np.ndarray,
-               z_corner: np.ndarray, offsets: np.ndarray, fx: np.ndarray, cx: np.ndarray,
-               prior_scale: np.ndarray) -> np.ndarray:
-    """(N, 7): u_l, u_r, u'_l, u'_r, keypoint u (pixels, masked), then the two prior terms."""
-    u = _corner_u(params, corner, z_corner, offsets, fx, cx)
-    pred = np.stack([u[:, 0].min(1), u[:, 0].max(1), u[:, 1].min(1), u[:, 1].max(1),
-                     u[:, 0, :][np.arange(u.shape[0]), corner]], axis=1)
-    res = np.empty((params.shape[0], 7))
-    res[:, :5] = (pred - meas) * mask
-    res[:, 5:] = prior_scale * (params[:, 2:] - prior)
-    return res
 
 
 def fit_dimensions(boxes_left: np.ndarray, boxes_right: np.ndarray, keypoint_u: np.ndarray,
@@ -155,33 +125,11 @@ _STEP = np.array([1e-4, 1e-5, 1e-5, 1e-5])  # forward-difference steps: metres, 
 
 
 def _levenberg_marquardt(params: np.ndarray, args: tuple, max_iterations: int) -> np.ndarray:
-    """Batched LM on :func:`_residuals` (N objects, 4 unknowns each)."""
-    n = params.shape[0]
-    res = _residuals(params, *args)
-    cost = np.einsum("ni,ni->n", res, res)
-    lam = np.full(n, 1e-3)
-    running = np.isfinite(cost)
-    for _ in range(max_iterations):
-        if not running.any():
-            break
-        jac = np.empty((n, res.shape[1], 4))
-        for j in range(4):
-            probe = params.copy()
-            probe[:, j] += _STEP[j]
-            jac[:, :, j] = (_residuals(probe, *args) - res) / _STEP[j]
-        jtj = jac.transpose(0, 2, 1) @ jac
-        jtr = np.einsum("nij,ni->nj", jac, res)
-        diag = np.einsum("nkk->nk", jtj)
-        a = jtj + (lam[:, None] * np.maximum(diag, 1e-9))[:, :, None] * np.eye(4)
-        step = -np.linalg.solve(a, jtr[..., None])[..., 0]
-        trial = params + np.where(running[:, None], step, 0.0)
-        res_t = _residuals(trial, *args)
-        cost_t = np.einsum("ni,ni->n", res_t, res_t)
-        better = running & np.isfinite(cost_t) & (cost_t < cost)
-        params = np.where(better[:, None], trial, params)
-        res = np.where(better[:, None], res_t, res)
-        small = np.max(np.abs(step) / _STEP, axis=1) < 1e-2
-        running &= ~((better & small) | (better & (cost - cost_t <= 1e-9 * cost)) | (lam > 1e8))
-        lam = np.where(better, lam * 0.3, lam * 10.0)
-        cost = np.where(better, cost_t, cost)
-    return params
+    """LM per row on the fit's residuals (N objects, 4 unknowns each), compiled
+    (:func:`geometry.pipeline.solver_kernels._fit_rows`)."""
+    prior, meas, mask, corner, z_corner, offsets, fx, cx, prior_scale = args
+    c = kernel_array
+    f64 = np.float64
+    return _fit_rows(np.array(params, dtype=f64, order="C"), c(prior, f64), c(meas, f64), c(mask, f64), c(corner, np.int64),
+                     c(z_corner, f64), c(offsets, f64), c(fx, f64), c(cx, f64),
+                     np.array(np.broadcast_to(prior_scale, prior.shape), dtype=f64, order="C"), _STEP, int(max_iterations))

@@ -43,7 +43,9 @@ import cv2
 import numpy as np
 
 from geometry.calib import RectifiedStereo
-from geometry.pipeline.warp import compact_pixels, warp_to_right
+from geometry.pipeline.compiled import kernel_array
+from geometry.pipeline.match_kernels import ncc_cell_means
+from geometry.pipeline.warp import compact_pixels, warp_coefficients
 
 
 _CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, dtype=np.float32)
@@ -149,33 +151,6 @@ def _sample(grey: np.ndarray, row0: int, u: np.ndarray, v: np.ndarray) -> np.nda
         out[r0:r0 + 32000] = cv2.remap(grey, map_u[r0:r0 + 32000], map_v[r0:r0 + 32000],
                                        interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(shape)
-
-
-def shifted_patches(grey: np.ndarray, u: np.ndarray, v: np.ndarray, radius: int) -> np.ndarray:
-    """Bilinear (2r+1)^2 patches of a grey band around positions (u, v) (equal shapes, band pixels),
-    as (S, *shape) float32, S in the row-major order of the patch offsets (dv, then du).
-
-    One remap per patch offset, of the band shifted by it (a view of the band padded by r pixels
-    of its border), at the positions themselves: the same samples as one remap at the positions
-    plus each offset (the fractional part is the same), without building (..., S) maps, which
-    cost as much as the sampling. Positions within the band are exact; outside it the border
-    is replicated from the shifted view."""
-    r = int(radius)
-    pad = cv2.copyMakeBorder(grey, r, r, r, r, cv2.BORDER_REPLICATE)
-    h, w = grey.shape
-    shape = np.shape(u)
-    cols = shape[-1] if len(shape) else 1
-    map_u = np.asarray(u, dtype=np.float32).reshape(-1, cols)
-    map_v = np.asarray(v, dtype=np.float32).reshape(-1, cols)
-    side = 2 * r + 1
-    out = np.empty((side * side, *map_u.shape), dtype=np.float32)
-    for s in range(side * side):
-        dv, du = divmod(s, side)
-        view = pad[dv:dv + h, du:du + w]
-        for r0 in range(0, map_u.shape[0], 32000):  # remap maps are 2D with sides < 32767
-            out[s, r0:r0 + 32000] = cv2.remap(view, map_u[r0:r0 + 32000], map_v[r0:r0 + 32000],
-                                              interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(side * side, *shape)
 
 
 def _zero_mean(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -307,21 +282,10 @@ def _cell_curves(grey_r: np.ndarray, row0: int, r: int, uv_px: np.ndarray, dz_m:
                  n_cells: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, K, C) each cell's mean NCC at the (N, K) candidate depths ``z_cand``, and (N, C) its
     textured pixels; ``lz``, ``lnorm``: the zero-mean left patches (N, P, S) and their norms."""
-    f32 = np.float32
-    u_r, v_r = warp_to_right(uv_px, dz_m, textured, z_cand, stereo)         # (N, K, P)
-    inside = (u_r >= r) & (u_r <= grey_r.shape[1] - 1 - r)
-    rpatch = shifted_patches(grey_r, u_r, v_r - f32(row0), r)                # (S, N, K, P)
-    # zero-mean NCC without a zero-mean copy of the right patches: sum(lz r) = sum(lz (r - mean r))
-    s = f32(rpatch.shape[0])
-    r_sum = rpatch.sum(axis=0)
-    r_var = np.einsum("snkp,snkp->nkp", rpatch, rpatch) - r_sum * r_sum / s
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ncc = np.einsum("snkp,nps->nkp", rpatch, lz) / (np.sqrt(np.maximum(r_var, 0)) * lnorm[:, None, :])
-    ncc = np.where(np.isfinite(ncc) & inside, ncc, -1.0)
-    onehot = (cell[..., None] == np.arange(n_cells)) & textured[..., None]   # (N, P, C)
-    count = onehot.sum(axis=1)                                               # (N, C)
-    curve = np.einsum("nkp,npc->nkc", ncc, onehot.astype(np.float32)) / np.maximum(count, 1)[:, None, :]
-    return curve, count
+    return ncc_cell_means(kernel_array(grey_r, np.float32), row0, r, *warp_coefficients(uv_px, dz_m, textured, stereo),
+                          kernel_array(textured, np.bool_), kernel_array(z_cand, np.float32),
+                          kernel_array(lz, np.float32), kernel_array(lnorm, np.float32), kernel_array(cell, np.int64),
+                          n_cells)
 
 
 def _cell_depths(curve: np.ndarray, count: np.ndarray, disp: np.ndarray, fb: float, options: FrontSurfaceOptions

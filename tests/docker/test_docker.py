@@ -11,7 +11,7 @@ index exactly as the host's pip does (its index, proxy and CA settings are passe
 and the containers listen on free loopback ports; nothing is sent to the docker bridge.
 
 What is proven:
-- the image builds from docker/Dockerfile on the local base; it is < 600 MB, runs as a non-root
+- the image builds from docker/Dockerfile on the local base; it is < 800 MB, runs as a non-root
   uid, holds no torch, and its CMD/HEALTHCHECK are the documented ones;
 - with its baked-in default model, the container becomes ``healthy`` (its own HEALTHCHECK on
   /readyz) and answers POST /detect on the committed demo pair exactly as the in-process app
@@ -45,7 +45,8 @@ DOCKERFILE = REPO / "docker" / "Dockerfile"
 BUILD_BASE = REPO / "docker" / "build_base.sh"
 LOCAL_BASE = "stereo-rcnn-base:local"
 SYSTEM_CA_BUNDLE = "/etc/ssl/certs/ca-certificates.crt"
-SIZE_LIMIT_BYTES = 600_000_000
+# 545 MB before numba (the geometry's kernels, docs/DOCKER.md "Size and start-up"): 759 MB
+SIZE_LIMIT_BYTES = 800_000_000
 HEALTHY_TIMEOUT_S = 180.0
 # The same onnxruntime thread count in the container and in-process, so that both run the same kernels.
 THREADS = 1

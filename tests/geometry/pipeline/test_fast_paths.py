@@ -5,7 +5,7 @@
   (commit 8102355), stored in ``data/fast_paths_reference.npz``;
 * the pieces, each against its plain formulation: the keypoint conflict check solved in one
   batch against the separate solves it replaced, one object at a time against the batch, the
-  shifted-band patches against one remap at the offset positions, the packed pixels, the warp
+  compiled SSD and NCC kernels against the sampled arrays they replaced, the packed pixels, the warp
   against float64 projection.
 
 The reference file holds the old implementation's inputs (the oracle measurements of that time)
@@ -145,21 +145,60 @@ def test_one_object_at_a_time_equals_the_batch() -> None:
             assert one.status[0] == batch.status[i] and one.reason[0] == batch.reason[i]
 
 
-def test_shifted_band_patches_equal_one_remap_at_the_offset_positions() -> None:
-    from geometry.pipeline.surface_alignment import _sample, shifted_patches
+def _warp_scene(rng, n=3, p=120, k=7):
+    """Pixels of n objects at k candidate depths whose warps cover the right image's borders."""
+    uv = np.stack([rng.integers(0, W, (n, p)), rng.integers(150, H - 3, (n, p))], -1).astype(np.float64)
+    dz = rng.uniform(-1.0, 1.0, (n, p))
+    mask = rng.random((n, p)) > 0.2
+    z = rng.uniform(4, 40, (n, k))
+    return uv, dz, mask, z
 
-    rng = np.random.default_rng(5)
-    grey = cv2.GaussianBlur((rng.random((60, 300)) * 255).astype(np.float32), (0, 0), 1.5)
-    r = 2
-    u = rng.uniform(r, 300 - 1 - r, (3, 4, 50)).astype(np.float32)
-    v = rng.uniform(0, 59, (3, 4, 50)).astype(np.float32)  # down to the band's first and last rows
-    u[0, 0, :5] = [r, 299 - r, 10.0, 11.5, 200.25]
+
+def test_ssd_kernel_equals_the_sampled_arrays() -> None:
+    from geometry.pipeline.alignment import bilinear_sample, photometric_cost, row_image
+    from geometry.pipeline.warp import warp_to_right
+
+    rng = np.random.default_rng(7)
+    right = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.uint8), (0, 0), 1.5)
+    img = row_image(right, (140, H))
+    uv, dz, mask, z = _warp_scene(rng)
+    left = (rng.random(uv.shape[:2] + (3,)) * 255).astype(np.float32)
+    cost, count = photometric_cost(None, img, uv, dz, mask, z, STEREO, left_values=left)
+    # the plain formulation: the (N, K, P) warps sampled by OpenCV, the SSD averaged over the inside
+    u_r, v_r = warp_to_right(uv, dz, mask, z, STEREO)
+    samples, inside = bilinear_sample(img, u_r, v_r)
+    valid = inside & mask[:, None, :]
+    ssd = ((samples - left[:, None]) ** 2).sum(-1)
+    plain = (ssd * valid).sum(-1) / np.maximum(valid.sum(-1), 1)
+    assert valid.sum() < valid.size * 0.9 and (count == valid.sum(-1)).all()
+    np.testing.assert_allclose(cost[np.isfinite(cost)], plain[np.isfinite(cost)], rtol=2e-4)
+
+
+def test_ncc_kernel_equals_the_sampled_patches() -> None:
+    from geometry.pipeline.surface_alignment import _cell_curves, _sample, _zero_mean, grey_of
+    from geometry.pipeline.warp import warp_to_right
+
+    rng = np.random.default_rng(8)
+    rgb = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.float32), (0, 0), 1.5)
+    row0 = 130
+    grey = grey_of(np.ascontiguousarray(rgb[row0:]))
+    r, n_cells = 2, 4
+    uv, dz, mask, z = _warp_scene(rng)
+    lz, lnorm = _zero_mean((rng.random(uv.shape[:2] + (25,)) * 100).astype(np.float32))
+    cell = rng.integers(0, n_cells, uv.shape[:2])
+    curve, count = _cell_curves(grey, row0, r, uv, dz, mask, z, STEREO, lz, lnorm, cell, n_cells)
+    # the plain formulation: each patch pixel sampled by OpenCV at its own offset position
+    u_r, v_r = warp_to_right(uv, dz, mask, z, STEREO)
     du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)))
-    plain = _sample(grey, 0, u[..., None] + du, v[..., None] + dv)             # (..., S)
-    fast = np.moveaxis(shifted_patches(grey, u, v, r), 0, -1)
-    # the same bilinear samples; float32 rounding of u + du may move remap's 1/32 px bin
-    assert np.abs(fast - plain).max() < 0.5
-    assert np.mean(np.abs(fast - plain) < 1e-3) > 0.95
+    patch = _sample(grey, row0, u_r[..., None] + du, v_r[..., None] + dv)        # (N, K, P, S)
+    rz, rnorm = _zero_mean(patch)
+    ncc = np.einsum("nkps,nps->nkp", rz, lz) / (rnorm * lnorm[:, None])
+    inside = (u_r >= r) & (u_r <= grey.shape[1] - 1 - r)
+    ncc = np.where(inside & np.isfinite(ncc), ncc, -1.0)
+    onehot = (cell[..., None] == np.arange(n_cells)) & mask[..., None]
+    plain = np.einsum("nkp,npc->nkc", ncc, onehot) / np.maximum(onehot.sum(1), 1)[:, None]
+    assert (~inside & mask[:, None]).any() and (count == onehot.sum(1)).all()
+    np.testing.assert_allclose(curve, plain, atol=2e-4)
 
 
 def test_packed_pixels_keep_each_objects_pixels_in_order() -> None:
@@ -193,3 +232,22 @@ def test_warp_matches_the_float64_projection() -> None:
     assert u_r.dtype == np.float32
     assert np.abs(u_r - u_true).max() < 3e-4 and np.abs(v_r - v_true).max() < 1e-4
 
+
+
+def test_compiled_kernels_take_read_only_and_strided_arrays() -> None:
+    # the kernels' signatures are fixed (C-contiguous, writable): the wrappers copy what is not
+    from geometry.pipeline.alignment import photometric_cost, row_image
+
+    rng = np.random.default_rng(9)
+    img = row_image(cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.uint8), (0, 0), 1.5), (140, H))
+    uv, dz, mask, z = _warp_scene(rng)
+    left = (rng.random(uv.shape[:2] + (3,)) * 255).astype(np.float32)
+    plain = photometric_cost(None, img, uv, dz, mask, z, STEREO, left_values=left)
+    frozen = [np.asfortranarray(a) for a in (uv, dz, mask, z, left)]
+    for a in frozen:
+        a.flags.writeable = False
+    img.pixels.flags.writeable = False
+    uv_f, dz_f, mask_f, z_f, left_f = frozen
+    odd = photometric_cost(None, img, uv_f, dz_f, mask_f, z_f, STEREO, left_values=left_f)
+    np.testing.assert_array_equal(odd[0], plain[0])
+    np.testing.assert_array_equal(odd[1], plain[1])
