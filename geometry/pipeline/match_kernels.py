@@ -40,6 +40,13 @@ def _split(x):
     return np.int64(f), x - f
 
 
+@njit(inline="always")
+def _warped(a_u, b_u, a_v, b_v, dz, i, q, z, row0):
+    """Position in the right band (rows from ``row0``) of pixel q of object i at object depth z."""
+    inv = _F32(1.0) / (z + dz[i, q])
+    return a_u[i, q] + b_u[i, q] * inv, a_v[i, q] + b_v[i, q] * inv - _F32(row0)
+
+
 @njit(_SSD, fastmath=_FAST)
 def ssd_sums(right, row0, a_u, b_u, a_v, b_v, dz, mask, z, left):
     """Sum over pixels of the RGB SSD between the left pixel and the right image at its warp, and
@@ -63,9 +70,7 @@ def ssd_sums(right, row0, a_u, b_u, a_v, b_v, dz, mask, z, left):
             for q in range(p):
                 if not mask[i, q]:
                     continue
-                inv = one / (zj + dz[i, q])
-                u = a_u[i, q] + b_u[i, q] * inv
-                v = a_v[i, q] + b_v[i, q] * inv - _F32(row0)
+                u, v = _warped(a_u, b_u, a_v, b_v, dz, i, q, zj, row0)
                 if not (u >= 0 and u <= u_max and v >= 0 and v <= v_max):
                     continue
                 x0, fx = _split(u)
@@ -116,9 +121,7 @@ def ncc_cell_means(grey, row0, radius, a_u, b_u, a_v, b_v, dz, textured, z, lz, 
             for q in range(p):
                 if not textured[i, q]:
                     continue
-                inv = one / (zj + dz[i, q])
-                u = a_u[i, q] + b_u[i, q] * inv
-                v = a_v[i, q] + b_v[i, q] * inv - _F32(row0)
+                u, v = _warped(a_u, b_u, a_v, b_v, dz, i, q, zj, row0)
                 ncc = -1.0
                 if u >= u_min and u <= u_max:
                     x0, fx = _split(u)
