@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from geometry.boxes3d import CORNER_SIGNS, wrap_angle
+from geometry.boxes3d import CORNER_SIGNS
 from geometry.pipeline.cameras import NormalisedCamera
 from geometry.pipeline.compiled import kernel_array
 from geometry.pipeline.solver_kernels import _extreme_rows, _lm_rows, _residual_rows
@@ -77,8 +77,10 @@ def residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.
         corner_idx = corner_idx.copy()
         corner_idx[:, :6] = extreme_corners(state, local, left, right)
     sel = local[np.arange(local.shape[0])[:, None], corner_idx]  # (N, 7, 3) object-frame corners
-    return _residuals_at(state, sel, meas, _slot_mask(used, use_alpha), alpha, _slot_offsets(left, right),
-                         alpha_weight)
+    f64 = np.float64
+    return _residual_rows(kernel_array(state, f64), kernel_array(sel, f64), kernel_array(meas, f64),
+                          _slot_mask(used, use_alpha), kernel_array(alpha, f64),
+                          kernel_array(_slot_offsets(left, right), f64), float(alpha_weight))
 
 
 def _slot_mask(used: np.ndarray, use_alpha: np.ndarray) -> np.ndarray:
@@ -92,17 +94,6 @@ def _slot_mask(used: np.ndarray, use_alpha: np.ndarray) -> np.ndarray:
 def _slot_offsets(left: NormalisedCamera, right: NormalisedCamera) -> np.ndarray:
     """(7, 3): the camera offset of each measurement slot."""
     return np.where(_IS_RIGHT[:, None], right.offset[None, :], left.offset[None, :])
-
-
-def _residuals_at(state: np.ndarray, sel: np.ndarray, meas: np.ndarray, mask: np.ndarray, alpha: np.ndarray,
-                  offs: np.ndarray, alpha_weight: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`residuals_and_jacobian` with the slots' object-frame corners ``sel`` (N, 7, 3), the
-    slot mask (N, 8) and offsets (7, 3) given (fixed during a solve with fixed correspondences)."""
-    f64 = np.float64
-    return _residual_rows(kernel_array(state, f64), kernel_array(sel, f64),
-                          kernel_array(meas, f64), kernel_array(mask, f64),
-                          kernel_array(alpha, f64), kernel_array(offs, f64),
-                          float(alpha_weight))
 
 
 def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray, corner_idx: np.ndarray,
