@@ -2,8 +2,9 @@
 
 The model of a posed box (x, y, z, theta) in the normalised coordinates of both cameras: which
 corner each measurement slot sees (the box's extreme corners, or the keypoint's neighbours), the
-residuals (N, 8) and their analytic Jacobian (N, 8, 4), and batched Levenberg-Marquardt with
-correspondence passes (the correspondences re-read from the solved box where they changed).
+residuals (N, 8) and their analytic Jacobian (N, 8, 4), and Levenberg-Marquardt with
+correspondence passes (the correspondences re-read from the solved box where they changed); the
+model and the LM loop run compiled, one object at a time (:mod:`geometry.pipeline.solver_kernels`).
 The slots are those of the table in :mod:`geometry.pipeline.estimator`; a mask switches off
 dropped slots.
 """
