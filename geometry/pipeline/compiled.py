@@ -51,8 +51,9 @@ if os.environ.get("STEREO_RCNN_NUMBA_SEED") and numba.config.CACHE_DIR:
 
 
 def njit(*args, **kwargs):
-    """``numba.njit`` with the on-disk cache."""
-    return numba.njit(*args, cache=True, **kwargs)
+    """``numba.njit`` with the on-disk cache, releasing the GIL (the kernels touch no Python object:
+    another request's geometry can run meanwhile)."""
+    return numba.njit(*args, cache=True, nogil=True, **kwargs)
 
 
 def kernel_array(values, dtype) -> np.ndarray:
