@@ -18,7 +18,7 @@ import numpy as np
 from geometry.boxes3d import CORNER_SIGNS
 from geometry.pipeline.cameras import NormalisedCamera
 from geometry.pipeline.compiled import kernel_array
-from geometry.pipeline.solver_kernels import _extreme_rows, _lm_rows, _residual_rows
+from geometry.pipeline.solver_kernels import extreme_rows, lm_rows, residual_rows
 
 if TYPE_CHECKING:  # the options type only: estimator imports this module
     from geometry.pipeline.estimator import EstimatorOptions
@@ -56,7 +56,7 @@ def _project_norm(xyz: np.ndarray, offset: np.ndarray) -> np.ndarray:
 def extreme_corners(state: np.ndarray, local: np.ndarray, left: NormalisedCamera, right: NormalisedCamera
                     ) -> np.ndarray:
     """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes)."""
-    return _extreme_rows(kernel_array(state, np.float64), kernel_array(local, np.float64),
+    return extreme_rows(kernel_array(state, np.float64), kernel_array(local, np.float64),
                          kernel_array(left.offset, np.float64), kernel_array(right.offset, np.float64))
 
 
@@ -79,7 +79,7 @@ def residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.
         corner_idx[:, :6] = extreme_corners(state, local, left, right)
     sel = local[np.arange(local.shape[0])[:, None], corner_idx]  # (N, 7, 3) object-frame corners
     f64 = np.float64
-    return _residual_rows(kernel_array(state, f64), kernel_array(sel, f64), kernel_array(meas, f64),
+    return residual_rows(kernel_array(state, f64), kernel_array(sel, f64), kernel_array(meas, f64),
                           _slot_mask(used, use_alpha), kernel_array(alpha, f64),
                           kernel_array(_slot_offsets(left, right), f64), float(alpha_weight))
 
@@ -107,7 +107,7 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
     """
     local, meas, used, use_alpha, alpha, left, right, weight = args
     f64 = np.float64
-    return _lm_rows(np.array(state, dtype=f64, order="C"), kernel_array(active, np.bool_),
+    return lm_rows(np.array(state, dtype=f64, order="C"), kernel_array(active, np.bool_),
                     kernel_array(free, np.bool_), kernel_array(local, f64),
                     kernel_array(corner_idx, np.int64), bool(dynamic),
                     kernel_array(meas, f64), _slot_mask(used, use_alpha),

@@ -34,7 +34,7 @@ import numpy as np
 from geometry.calib import RectifiedStereo
 from geometry.pipeline.cameras import camera_offsets
 from geometry.pipeline.compiled import kernel_array
-from geometry.pipeline.solver_kernels import _fit_rows
+from geometry.pipeline.solver_kernels import fit_rows
 from geometry.shapes import check_shape
 
 @dataclass(frozen=True)
@@ -126,10 +126,10 @@ _STEP = np.array([1e-4, 1e-5, 1e-5, 1e-5])  # forward-difference steps: metres, 
 
 def _levenberg_marquardt(params: np.ndarray, args: tuple, max_iterations: int) -> np.ndarray:
     """LM per row on the fit's residuals (N objects, 4 unknowns each), compiled
-    (:func:`geometry.pipeline.solver_kernels._fit_rows`)."""
+    (:func:`geometry.pipeline.solver_kernels.fit_rows`)."""
     prior, meas, mask, corner, z_corner, offsets, fx, cx, prior_scale = args
     c = kernel_array
     f64 = np.float64
-    return _fit_rows(np.array(params, dtype=f64, order="C"), c(prior, f64), c(meas, f64), c(mask, f64), c(corner, np.int64),
+    return fit_rows(np.array(params, dtype=f64, order="C"), c(prior, f64), c(meas, f64), c(mask, f64), c(corner, np.int64),
                      c(z_corner, f64), c(offsets, f64), c(fx, f64), c(cx, f64),
                      np.array(np.broadcast_to(prior_scale, prior.shape), dtype=f64, order="C"), _STEP, int(max_iterations))

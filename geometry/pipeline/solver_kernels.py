@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from geometry.boxes3d import CORNER_SIGNS
 from geometry.pipeline.compiled import njit
 
 _ROWS, _ROWS3 = "float64[:, ::1]", "float64[:, :, ::1]"
@@ -37,9 +38,10 @@ def _wrap(a):
 
 @njit
 def _row_extremes(state, local, lo, ro, out):
-    """Slots 0-5 of one row: the corners that are extreme in the left and right images."""
+    """Slots 0-5 of one row: the corners that are extreme in the left and right images (the first
+    one on ties, as ``argmin``)."""
     c, s = math.cos(state[3]), math.sin(state[3])
-    best = np.empty(6)
+    ul_min = ul_max = ur_min = ur_max = v_top = v_bottom = 0.0
     for k in range(8):
         a, b, d = local[k, 0], local[k, 1], local[k, 2]
         x = state[0] + c * a + s * d
@@ -48,22 +50,22 @@ def _row_extremes(state, local, lo, ro, out):
         u_l = (x + lo[0]) / z_l
         v_l = (state[1] + b + lo[1]) / z_l
         u_r = (x + ro[0]) / (z + ro[2])
-        if k == 0 or u_l < best[0]:
-            best[0], out[0] = u_l, k
-        if k == 0 or u_l > best[2]:
-            best[2], out[2] = u_l, k
-        if k == 0 or u_r < best[4]:
-            best[4], out[4] = u_r, k
-        if k == 0 or u_r > best[5]:
-            best[5], out[5] = u_r, k
-        if k < 4 and (k == 0 or v_l > best[3]):
-            best[3], out[3] = v_l, k
-        if k >= 4 and (k == 4 or v_l < best[1]):
-            best[1], out[1] = v_l, k
+        if k == 0 or u_l < ul_min:
+            ul_min, out[0] = u_l, k
+        if k == 0 or u_l > ul_max:
+            ul_max, out[2] = u_l, k
+        if k == 0 or u_r < ur_min:
+            ur_min, out[4] = u_r, k
+        if k == 0 or u_r > ur_max:
+            ur_max, out[5] = u_r, k
+        if k < 4 and (k == 0 or v_l > v_bottom):
+            v_bottom, out[3] = v_l, k
+        if k >= 4 and (k == 4 or v_l < v_top):
+            v_top, out[1] = v_l, k
 
 
 @njit(_EXTREMES)
-def _extreme_rows(state, local, lo, ro):
+def extreme_rows(state, local, lo, ro):
     out = np.zeros((state.shape[0], 6), np.int64)
     for i in range(state.shape[0]):
         _row_extremes(state[i], local[i], lo, ro, out[i])
@@ -101,7 +103,7 @@ def _row_residuals(state, sel, meas, mask, alpha, offs, weight, res, jac):
 
 
 @njit(_RESIDUALS)
-def _residual_rows(state, sel, meas, mask, alpha, offs, weight):
+def residual_rows(state, sel, meas, mask, alpha, offs, weight):
     n = state.shape[0]
     res = np.empty((n, 8))
     jac = np.empty((n, 8, 4))
@@ -155,7 +157,7 @@ def _solve4(a, rhs, out):
 
 
 @njit(_LM)
-def _lm_rows(state, active, free, local, corner_idx, dynamic, meas, mask, alpha, offs, lo, ro, weight,
+def lm_rows(state, active, free, local, corner_idx, dynamic, meas, mask, alpha, offs, lo, ro, weight,
              max_iterations, step_tolerance, cost_rtol):
     """Levenberg-Marquardt on each active row; returns state (N, 4), converged (N,), iterations (N,)."""
     n = state.shape[0]
@@ -221,8 +223,8 @@ def _lm_rows(state, active, free, local, corner_idx, dynamic, meas, mask, alpha,
 
 _FIT = (f"{_ROWS}({_ROWS}, {_ROWS}, {_ROWS}, {_ROWS}, int64[::1], float64[::1], {_ROWS}, float64[::1], float64[::1], "
         f"{_ROWS}, float64[::1], int64)")
-_SX = (1.0, 1.0, -1.0, -1.0)  # bottom corners 0-3 as multiples of (l/2, w/2): geometry.boxes3d.CORNER_SIGNS
-_SZ = (1.0, -1.0, -1.0, 1.0)
+# bottom corners 0-3 as multiples of (l/2, w/2) (numba freezes global arrays as constants)
+_SX, _SZ = np.ascontiguousarray(CORNER_SIGNS[:4, 0]), np.ascontiguousarray(CORNER_SIGNS[:4, 2])
 
 
 @njit
@@ -255,7 +257,7 @@ def _fit_residuals(p, prior, meas, mask, corner, z_corner, offsets, fx, cx, prio
 
 
 @njit(_FIT)
-def _fit_rows(params, prior, meas, mask, corner, z_corner, offsets, fx, cx, prior_scale, steps, max_iterations):
+def fit_rows(params, prior, meas, mask, corner, z_corner, offsets, fx, cx, prior_scale, steps, max_iterations):
     """Levenberg-Marquardt with a forward-difference Jacobian on each row; returns params (N, 4)."""
     res, res_t, probe_res = np.empty(7), np.empty(7), np.empty(7)
     jac = np.empty((7, 4))

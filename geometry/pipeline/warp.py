@@ -1,5 +1,6 @@
-"""Left pixels at candidate depths, projected into the right image with the full P3 (float32); the
-objects' pixels packed for that."""
+"""Left pixels at candidate depths, projected into the right image with the full P3 (float32): the
+warp's per-pixel terms, which the alignment's kernels (:mod:`geometry.pipeline.match_kernels`)
+evaluate per candidate; the objects' pixels packed for that."""
 
 from __future__ import annotations
 
@@ -12,8 +13,10 @@ from geometry.pipeline.cameras import camera_offsets
 def warp_coefficients(uv_px: np.ndarray, dz_m: np.ndarray, mask: np.ndarray, stereo: RectifiedStereo
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The per-pixel terms of the warp: (N, P) float32 ``a_u, b_u, a_v, b_v, dz`` such that pixel i
-    of object n at object depth z lands at ``u_r = a_u + b_u / (z + dz)``, ``v_r = a_v + b_v / (z + dz)``
-    (float32, as :func:`warp_to_right` evaluates it). Arguments as :func:`warp_to_right`."""
+    of object n put at object depth z (rect depth ``z + dz_m[n, i]`` on its own left ray) lands in the
+    right image at ``u_r = a_u + b_u / (z + dz)``, ``v_r = a_v + b_v / (z + dz)``, evaluated in float32
+    (1e-4 px is ample). uv_px: (N, P, 2) left pixels; dz_m: (N, P) depths relative to the object
+    (ignored where ``mask`` (N, P) is False)."""
     left, right = camera_offsets(stereo)
     f32 = np.float32
     # With zl = z + ol_z, zr = z + or_z: u_r = fx_r (un zl + dx) / zr + cx_r
@@ -28,21 +31,6 @@ def warp_coefficients(uv_px: np.ndarray, dz_m: np.ndarray, mask: np.ndarray, ste
     b_v = (right.fy * (vn * dzo + right.offset[1] - left.offset[1])).astype(f32, order="C")
     dz = (np.where(mask, dz_m, 0.0) + right.offset[2]).astype(f32, order="C")
     return a_u, b_u, a_v, b_v, dz
-
-
-def warp_to_right(uv_px: np.ndarray, dz_m: np.ndarray, mask: np.ndarray, z_candidates_m: np.ndarray,
-                  stereo: RectifiedStereo) -> tuple[np.ndarray, np.ndarray]:
-    """Right-image positions of N x P left pixels put at K candidate object depths.
-
-    uv_px: (N, P, 2) left pixels; dz_m: (N, P) each pixel's depth relative to its object (ignored
-    where ``mask`` (N, P) is False); z_candidates_m: (N, K). Pixel i of object n at candidate k
-    lies at rect depth ``z[n, k] + dz[n, i]`` on its own left ray. Returns u_r, v_r (N, K, P)
-    float32 (1e-4 px is ample for the warp, and the (N, K, P) arrays dominate). The alignment's
-    kernels (:mod:`geometry.pipeline.match_kernels`) evaluate the same expression per sample.
-    """
-    a_u, b_u, a_v, b_v, dz = (c[:, None, :] for c in warp_coefficients(uv_px, dz_m, mask, stereo))
-    inv_zr = np.float32(1.0) / (np.asarray(z_candidates_m).astype(np.float32)[:, :, None] + dz)
-    return a_u + b_u * inv_zr, a_v + b_v * inv_zr
 
 
 def compact_pixels(mask: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:

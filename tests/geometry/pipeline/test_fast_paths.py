@@ -145,6 +145,16 @@ def test_one_object_at_a_time_equals_the_batch() -> None:
             assert one.status[0] == batch.status[i] and one.reason[0] == batch.reason[i]
 
 
+def warp_to_right(uv, dz, mask, z, stereo):
+    """The (N, K, P) right-image positions of the pixels at every candidate, as arrays (the numpy
+    formulation of the kernels' warp)."""
+    from geometry.pipeline.warp import warp_coefficients
+
+    a_u, b_u, a_v, b_v, dz32 = (c[:, None, :] for c in warp_coefficients(uv, dz, mask, stereo))
+    inv = np.float32(1.0) / (np.asarray(z, np.float32)[:, :, None] + dz32)
+    return a_u + b_u * inv, a_v + b_v * inv
+
+
 def _warp_scene(rng, n=3, p=120, k=7):
     """Pixels of n objects at k candidate depths whose warps cover the right image's borders."""
     uv = np.stack([rng.integers(0, W, (n, p)), rng.integers(150, H - 3, (n, p))], -1).astype(np.float64)
@@ -156,7 +166,6 @@ def _warp_scene(rng, n=3, p=120, k=7):
 
 def test_ssd_kernel_equals_the_sampled_arrays() -> None:
     from geometry.pipeline.alignment import bilinear_sample, photometric_cost, row_image
-    from geometry.pipeline.warp import warp_to_right
 
     rng = np.random.default_rng(7)
     right = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.uint8), (0, 0), 1.5)
@@ -176,7 +185,6 @@ def test_ssd_kernel_equals_the_sampled_arrays() -> None:
 
 def test_ncc_kernel_equals_the_sampled_patches() -> None:
     from geometry.pipeline.surface_alignment import _cell_curves, _sample, _zero_mean, grey_of
-    from geometry.pipeline.warp import warp_to_right
 
     rng = np.random.default_rng(8)
     rgb = cv2.GaussianBlur((rng.random((H, W, 3)) * 255).astype(np.float32), (0, 0), 1.5)
@@ -215,7 +223,6 @@ def test_packed_pixels_keep_each_objects_pixels_in_order() -> None:
 
 
 def test_warp_matches_the_float64_projection() -> None:
-    from geometry.pipeline.warp import warp_to_right
 
     rng = np.random.default_rng(6)
     uv = np.stack([rng.uniform(0, W, (4, 200)), rng.uniform(150, H, (4, 200))], -1)
