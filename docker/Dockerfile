@@ -37,7 +37,7 @@ COPY service/ service/
 RUN /opt/venv/bin/pip install --no-cache-dir --no-deps --force-reinstall . \
     && /opt/venv/bin/python -c "import service, geometry, stereo_rcnn.cli" \
     && NUMBA_CACHE_DIR=/opt/numba-seed NUMBA_CPU_NAME=x86-64-v3 NUMBA_CPU_FEATURES='' \
-        /opt/venv/bin/python -I -c "import geometry.pipeline.objects3d" \
+        /opt/venv/bin/python -I -c "from geometry.pipeline.compiled import compile_all; compile_all()" \
     && /opt/venv/bin/pip uninstall --yes pip setuptools
 # Lets tests (legacy builder) find and delete this stage's untagged image: docker image prune --filter
 LABEL org.stereo-rcnn.stage=build

@@ -23,13 +23,13 @@ import cv2
 import numpy as np
 
 from geometry.calib import RectifiedStereo
-from geometry.boxes3d import matrix_from_ry
 from geometry.pipeline.cameras import camera_offsets
 from geometry.errors import ShapeError
 from geometry.shapes import check_shape
 from geometry.pipeline.surface_alignment import FrontSurfaceOptions, front_surface_depth, grey_margin, grey_of
 from geometry.pipeline.compiled import kernel_array
 from geometry.pipeline.match_kernels import ssd_sums
+from geometry.pipeline.region_kernels import ray_box_entry
 from geometry.pipeline.warp import compact_pixels, warp_coefficients
 
 # Rows converted above and below the left pixels used: covers the right view's row offset.
@@ -192,18 +192,6 @@ def valid_region_pixels(boxes_left: np.ndarray, boundary_u: np.ndarray, image_si
     return uv, mask
 
 
-def left_rays(uv_px: np.ndarray, stereo: RectifiedStereo) -> tuple[np.ndarray, np.ndarray]:
-    """Left-camera rays of pixels: (..., 2) pixels -> origin (3,) and directions (..., 3) in ``rect``.
-
-    A point at ``rect`` depth Z on the ray is ``origin + direction * (Z - origin_z)``; the
-    direction has z = 1.
-    """
-    left, _ = camera_offsets(stereo)
-    un = (uv_px[..., 0] - left.cx) / left.fx
-    vn = (uv_px[..., 1] - left.cy) / left.fy
-    return -left.offset, np.stack([un, vn, np.ones_like(un)], axis=-1)
-
-
 def ray_box_depth(uv_px: np.ndarray, mask: np.ndarray, stereo: RectifiedStereo, location: np.ndarray,
                   dimensions_hwl: np.ndarray, rotation_y: np.ndarray, edge_margin_px: float = 0.0,
                   min_incidence_cos: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -215,44 +203,13 @@ def ray_box_depth(uv_px: np.ndarray, mask: np.ndarray, stereo: RectifiedStereo, 
     ``edge_margin_px`` (image pixels) from the edges of its face, on a face whose normal makes a
     cosine of at least ``min_incidence_cos`` with the ray.
     """
-    origin, direction = left_rays(uv_px, stereo)
-    loc = np.asarray(location, dtype=np.float64)
-    hwl = np.asarray(dimensions_hwl, dtype=np.float64)
-    rot = matrix_from_ry(np.asarray(rotation_y, dtype=np.float64))  # object -> rect
-    # Object frame: x along the heading, y down (0 at the bottom, -h at the top), z lateral.
-    o_obj = np.einsum("nji,nj->ni", rot, origin[None, :] - loc)  # (N, 3)
-    d_obj = np.einsum("nji,npj->npi", rot, direction)  # (N, P, 3)
-    lo = np.stack([-hwl[:, 2] / 2, -hwl[:, 0], -hwl[:, 1] / 2], axis=1)  # (N, 3) slab bounds
-    hi = np.stack([hwl[:, 2] / 2, np.zeros(len(hwl)), hwl[:, 1] / 2], axis=1)
-    # Per axis as (N, P) arrays: reductions over a trailing axis of 3 are slow in numpy.
-    entry, leave = [], []
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(3):
-            inv = 1.0 / d_obj[..., k]
-            t1 = (lo[:, k:k + 1] - o_obj[:, k:k + 1]) * inv
-            t2 = (hi[:, k:k + 1] - o_obj[:, k:k + 1]) * inv
-            entry.append(np.fmin(t1, t2))
-            leave.append(np.fmax(t1, t2))
-    t_near = np.fmax(np.fmax(entry[0], entry[1]), entry[2])
-    t_far = np.fmin(np.fmin(leave[0], leave[1]), leave[2])
-    face_axis = np.where(entry[0] == t_near, 0, np.where(entry[1] == t_near, 1, 2))  # (N, P) face hit
-    hit = mask & (t_near <= t_far) & (t_near > 0)
-    p_obj = [o_obj[:, k:k + 1] + t_near * d_obj[..., k] for k in range(3)]  # entry point, object frame
-    hit &= p_obj[1] >= -hwl[:, 0:1] / 2
-    # The direction has z = 1 in rect, so the ray parameter is the depth offset from the origin.
-    depth = origin[2] + t_near
-    if edge_margin_px > 0 or min_incidence_cos > 0:
-        left, _ = camera_offsets(stereo)
-        # distance to the face's border: over the two axes in the face's plane
-        to_border = [np.where(face_axis == k, np.inf, np.minimum(p_obj[k] - lo[:, k:k + 1], hi[:, k:k + 1] - p_obj[k]))
-                     for k in range(3)]
-        border_m = np.minimum(np.minimum(to_border[0], to_border[1]), to_border[2])
-        border_px = border_m * left.fx / np.maximum(depth + left.offset[2], 1e-6)
-        d_norm = np.sqrt(d_obj[..., 0] ** 2 + d_obj[..., 1] ** 2 + d_obj[..., 2] ** 2)
-        normal_part = np.where(face_axis == 0, d_obj[..., 0], np.where(face_axis == 1, d_obj[..., 1], d_obj[..., 2]))
-        incidence = np.abs(normal_part) / d_norm
-        hit &= (border_px >= edge_margin_px) & (incidence >= min_incidence_cos)
-    return np.where(hit, depth, np.nan), hit
+    left, _ = camera_offsets(stereo)
+    n = np.shape(location)[0]
+    check_shape(np.asarray(uv_px), (n, "P", 2), "uv_px")
+    return ray_box_entry(kernel_array(uv_px, np.float64), kernel_array(mask, np.bool_),
+                         np.array([left.fx, left.fy, left.cx, left.cy]), kernel_array(-left.offset, np.float64),
+                         kernel_array(location, np.float64), kernel_array(dimensions_hwl, np.float64),
+                         kernel_array(rotation_y, np.float64), float(edge_margin_px), float(min_incidence_cos))
 
 
 def photometric_cost(left_img: RowImage, right_img: RowImage, uv_px: np.ndarray, dz_m: np.ndarray,

@@ -1,19 +1,24 @@
 """How the geometry's compiled kernels are built (:mod:`geometry.pipeline.match_kernels`,
-:mod:`geometry.pipeline.solver_kernels`): numba, one thread, cached on disk.
+:mod:`geometry.pipeline.region_kernels`, :mod:`geometry.pipeline.solver_kernels`): numba, one
+thread, cached on disk.
 
-A function with an explicit signature is compiled when its module is imported (about 11 s for all
-of them on 2 cores), or loaded from numba's cache (about 0.5 s): next to the package where its
-folder is writable, else in ``NUMBA_CACHE_DIR``, else in the temporary folder (a read-only install).
-An install may ship the compiled kernels: ``STEREO_RCNN_NUMBA_SEED`` names a cache folder made with
-the same ``NUMBA_CPU_NAME`` (the serving image's, for any x86-64-v3 CPU), whose files are copied
-into the writable cache folder before numba looks there. No ``parallel``: a server runs requests in several threads, and numba's default
-thread pool may not be entered from two at once.
+A kernel has an explicit signature and is compiled on its first call, or by :func:`compile_all`
+(the server and the pipeline's commands call it before the first pair: no first-request stall),
+about 15 s for all of them on 2 cores, or loaded from numba's cache (about 1 s): next to the
+package where its folder is writable, else in ``NUMBA_CACHE_DIR``, else in the temporary folder (a
+read-only install). Importing the geometry compiles nothing (``stereo-rcnn evaluate --help`` stays
+instant). An install may ship the compiled kernels: ``STEREO_RCNN_NUMBA_SEED`` names a cache folder
+made with the same ``NUMBA_CPU_NAME`` (the serving image's, for any x86-64-v3 CPU), whose files are
+copied into the writable cache folder before numba looks there. No ``parallel``: a server runs
+requests in several threads, and numba's default thread pool may not be entered from two at once.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import tempfile
+import threading
 from pathlib import Path
 
 import numba
@@ -50,10 +55,54 @@ if os.environ.get("STEREO_RCNN_NUMBA_SEED") and numba.config.CACHE_DIR:
         pass
 
 
+_KERNEL_MODULES = ("geometry.pipeline.match_kernels", "geometry.pipeline.region_kernels",
+                   "geometry.pipeline.solver_kernels")
+_KERNELS: list["Kernel"] = []
+_COMPILE_LOCK = threading.Lock()
+
+
+class Kernel:
+    """A numba function with an explicit signature, compiled (or loaded from the cache) when it is
+    first called or by :func:`compile_all`; called like the function."""
+
+    def __init__(self, function, signature: str, options: dict) -> None:
+        self.function, self.signature, self.options = function, signature, options
+        self._dispatcher = None
+        self.__doc__, self.__name__ = function.__doc__, function.__name__
+        _KERNELS.append(self)
+
+    @property
+    def dispatcher(self):
+        if self._dispatcher is None:
+            with _COMPILE_LOCK:
+                if self._dispatcher is None:
+                    self._dispatcher = numba.njit(self.signature, cache=True, nogil=True,
+                                                  **self.options)(self.function)
+        return self._dispatcher
+
+    @property
+    def compiled(self) -> bool:
+        return self._dispatcher is not None
+
+    def __call__(self, *args):
+        return self.dispatcher(*args)
+
+
 def njit(*args, **kwargs):
-    """``numba.njit`` with the on-disk cache, releasing the GIL (the kernels touch no Python object:
-    another request's geometry can run meanwhile)."""
+    """``@njit(signature, **options)``: a :class:`Kernel`; ``@njit`` or ``@njit(**options)``: a helper
+    the kernels call (compiled into them). Both use the on-disk cache and release the GIL (the kernels
+    touch no Python object: another request's geometry can run meanwhile)."""
+    if args and isinstance(args[0], str):
+        return lambda function: Kernel(function, args[0], kwargs)
     return numba.njit(*args, cache=True, nogil=True, **kwargs)
+
+
+def compile_all() -> None:
+    """Compile (or load from the cache) every kernel now."""
+    for name in _KERNEL_MODULES:
+        importlib.import_module(name)
+    for kernel in _KERNELS:
+        kernel.dispatcher
 
 
 def kernel_array(values, dtype) -> np.ndarray:

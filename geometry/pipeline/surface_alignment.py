@@ -45,6 +45,7 @@ import numpy as np
 from geometry.calib import RectifiedStereo
 from geometry.pipeline.compiled import kernel_array
 from geometry.pipeline.match_kernels import ncc_cell_means
+from geometry.pipeline.region_kernels import left_patches
 from geometry.pipeline.warp import compact_pixels, warp_coefficients
 
 
@@ -183,7 +184,6 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
         return _unrefined(z0, n, ncols * nrows)
     fb = stereo.fx * stereo.baseline_m
     r = int(options.patch_radius)
-    du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)))
     if grey is None:
         v_used = uv_px[..., 1][mask]
         m = grey_margin(options)
@@ -196,9 +196,8 @@ def front_surface_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, uv_px: np.n
 
     u = uv_px[..., 0].astype(np.float32)
     v = uv_px[..., 1].astype(np.float32)
-    lpatch = _left_patches(left_rgb, grey_l, grey_r.shape[0], row0, uv_px, u, v, du, dv)
-    lz, lnorm = _zero_mean(lpatch)
-    texture = lnorm / np.sqrt(np.float32(du.size))
+    lz, lnorm = _left_patches(left_rgb, grey_l, grey_r.shape[0], row0, uv_px, mask, r)
+    texture = lnorm / np.sqrt(np.float32(lz.shape[-1]))
     textured = mask & (texture >= options.min_texture)
     cell = _cell_of_pixels(u, v, mask, ncols, nrows)
     if not textured.any():
@@ -238,27 +237,26 @@ def _candidate_disparities(z0: np.ndarray, fb: float, options: FrontSurfaceOptio
 
 
 def _left_patches(left_rgb: np.ndarray, grey_l: np.ndarray | None, band_rows: int, row0: int, uv_px: np.ndarray,
-                  u: np.ndarray, v: np.ndarray, du: np.ndarray, dv: np.ndarray) -> np.ndarray:
-    """(N, P, S) float32 grey patches of the left image around the pixels (``u``, ``v``: float32).
+                  mask: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, P, S) float32 zero-mean grey patches of the left image around the pixels, and (N, P)
+    their norms; the patches' rows are those of the band from ``row0`` (``band_rows`` rows, the
+    right band's).
 
-    ``grey_l``: the left grey band from ``row0`` (``band_rows`` rows, those of the right band), or
-    None: then integer pixels take their patches' grey straight from ``left_rgb``.
+    The valid region's grid is integer pixels: their patches are read straight from ``left_rgb``.
+    Other positions are sampled bilinearly from ``grey_l``, the left grey band (converted here when
+    None).
     """
-    integer = np.array_equal(uv_px, np.rint(uv_px))
-    if grey_l is None and not integer:
+    h = left_rgb.shape[0]
+    if np.array_equal(uv_px, np.rint(uv_px)):
+        return left_patches(kernel_array(left_rgb, np.uint8), kernel_array(uv_px, np.float64),
+                            kernel_array(mask, np.bool_), int(radius), max(row0, 0), min(row0 + band_rows, h))
+    if grey_l is None:
         grey_l, _ = grey_rows(left_rgb, (row0, row0 + band_rows))
-    if not integer:
-        return _sample(grey_l, row0, u[..., None] + du, v[..., None] + dv)
-    # the valid region's grid is integer pixels: their patches are plain gathers
-    ui = uv_px[..., 0].astype(np.int64)[..., None] + du.astype(np.int64)
-    vi = uv_px[..., 1].astype(np.int64)[..., None] + dv.astype(np.int64)
-    if grey_l is not None:
-        return grey_l[np.clip(vi - row0, 0, grey_l.shape[0] - 1), np.clip(ui, 0, grey_l.shape[1] - 1)]
-    # the grey of the patches' pixels only (the mean per pixel, as grey_rows)
-    h, w = left_rgb.shape[:2]
-    flat = np.clip(vi, max(row0, 0), min(row0 + band_rows, h) - 1) * w + np.clip(ui, 0, w - 1)
-    rgb = np.take(np.ascontiguousarray(left_rgb).reshape(-1, 3), flat.ravel(), axis=0)
-    return grey_of(rgb.reshape(-1, du.size, 3).astype(np.float32)).reshape(ui.shape)
+    du, dv = (g.ravel().astype(np.float32) for g in np.meshgrid(np.arange(-radius, radius + 1),
+                                                                 np.arange(-radius, radius + 1)))
+    u = uv_px[..., 0].astype(np.float32)[..., None]
+    v = uv_px[..., 1].astype(np.float32)[..., None]
+    return _zero_mean(_sample(grey_l, row0, u + du, v + dv))
 
 
 def _cell_of_pixels(u: np.ndarray, v: np.ndarray, mask: np.ndarray, ncols: int, nrows: int) -> np.ndarray:

@@ -32,6 +32,7 @@ from geometry.calib import RectifiedStereo, read_calib
 from geometry.detections import INPUT_NAMES, OUTPUT_NAMES, REQUIRED_OUTPUT_NAMES, Detections
 from geometry.errors import GeometryError
 from geometry.kitti.dataset import read_rgb
+from geometry.pipeline.compiled import compile_all
 from geometry.pipeline.depth_interval import network_fb
 from geometry.pipeline.flip import flipped_pair, merge_flipped
 from geometry.pipeline.objects3d import Objects3D, estimate_objects
@@ -83,6 +84,7 @@ class Detector:
         self.info = replace(info, backend=self.backend.info, outputs=self.output_names)
         self._dimension_priors = self.info.dimension_prior_array()  # parsed once, not per request
         self.silhouette = self.info.silhouette_array()  # checked once: a bad value fails at load, not per request
+        compile_all()  # the geometry's kernels ready before the first pair
 
     @property
     def class_names(self) -> list[str]:

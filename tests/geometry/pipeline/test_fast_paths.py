@@ -5,8 +5,8 @@
   (commit 8102355), stored in ``data/fast_paths_reference.npz``;
 * the pieces, each against its plain formulation: the keypoint conflict check solved in one
   batch against the separate solves it replaced, one object at a time against the batch, the
-  compiled SSD and NCC kernels against the sampled arrays they replaced, the packed pixels, the warp
-  against float64 projection.
+  compiled SSD, NCC, ray-box and left-patch kernels against the array formulations they replaced,
+  the packed pixels, the warp against float64 projection.
 
 The reference file holds the old implementation's inputs (the oracle measurements of that time)
 and outputs, and the rendered frames' checksums, so a changed renderer is told apart from a changed
@@ -239,6 +239,77 @@ def test_warp_matches_the_float64_projection() -> None:
     assert u_r.dtype == np.float32
     assert np.abs(u_r - u_true).max() < 3e-4 and np.abs(v_r - v_true).max() < 1e-4
 
+
+
+def ray_box_arrays(uv, mask, stereo, loc, hwl, ry, edge_margin_px, min_incidence_cos):
+    """The slab test as (N, P) arrays in float64 (the numpy formulation of the ray kernel)."""
+    from geometry.boxes3d import matrix_from_ry
+
+    left, _ = camera_offsets(stereo)
+    origin = -left.offset
+    direction = np.stack([(uv[..., 0] - left.cx) / left.fx, (uv[..., 1] - left.cy) / left.fy,
+                          np.ones(uv.shape[:2])], -1)
+    rot = matrix_from_ry(ry)
+    o = np.einsum("nji,nj->ni", rot, origin[None] - loc)[:, None, :]
+    d = np.einsum("nji,npj->npi", rot, direction)
+    lo = np.stack([-hwl[:, 2] / 2, -hwl[:, 0], -hwl[:, 1] / 2], 1)[:, None, :]
+    hi = np.stack([hwl[:, 2] / 2, np.zeros(len(hwl)), hwl[:, 1] / 2], 1)[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - o) / d, (hi - o) / d
+    entry, leave = np.fmin(t1, t2), np.fmax(t1, t2)
+    t_near, t_far = np.fmax.reduce(entry, -1), np.fmin.reduce(leave, -1)
+    face = np.argmax(entry == t_near[..., None], -1)
+    point = o + t_near[..., None] * d
+    depth = origin[2] + t_near
+    to_border = np.minimum(point - lo, hi - point)
+    to_border[np.arange(3) == face[..., None]] = np.inf
+    border_px = to_border.min(-1) * left.fx / np.maximum(depth + left.offset[2], 1e-6)
+    incidence = np.abs(np.take_along_axis(d, face[..., None], -1)[..., 0]) / np.linalg.norm(d, axis=-1)
+    hit = (mask & (t_near <= t_far) & (t_near > 0) & (point[..., 1] >= -hwl[:, 0:1] / 2)
+           & (border_px >= edge_margin_px) & (incidence >= min_incidence_cos))
+    return np.where(hit, depth, np.nan), hit
+
+
+def test_ray_kernel_equals_the_slab_arrays() -> None:
+    from geometry.pipeline.alignment import ray_box_depth
+
+    rng = np.random.default_rng(10)
+    n, p = 6, 400
+    loc = np.stack([rng.uniform(-8, 8, n), rng.uniform(1.4, 1.8, n), rng.uniform(5, 40, n)], 1)
+    hwl = np.stack([rng.uniform(1.4, 1.7, n), rng.uniform(1.5, 1.9, n), rng.uniform(3.5, 4.8, n)], 1)
+    ry = rng.uniform(-np.pi, np.pi, n)
+    # pixels around each box's projection: many hit it, some miss or fall in its top half
+    cx = STEREO.P2[0, 2] + STEREO.P2[0, 0] * loc[:, 0] / loc[:, 2]
+    cy = STEREO.P2[1, 2] + STEREO.P2[1, 1] * (loc[:, 1] - 0.5) / loc[:, 2]
+    metre = STEREO.P2[0, 0] / loc[:, 2]
+    uv = np.rint(np.stack([cx[:, None] + rng.uniform(-3, 3, (n, p)) * metre[:, None],
+                           cy[:, None] + rng.uniform(-0.8, 0.8, (n, p)) * metre[:, None]], -1))
+    mask = rng.random((n, p)) > 0.1
+    for margin, cosine in ((0.0, 0.0), (1.5, 0.2)):
+        depth, hit = ray_box_depth(uv, mask, STEREO, loc, hwl, ry, margin, cosine)
+        ref_depth, ref_hit = ray_box_arrays(uv, mask, STEREO, loc, hwl, ry, margin, cosine)
+        assert 0.2 < hit.mean() < 0.8
+        np.testing.assert_array_equal(hit, ref_hit)
+        np.testing.assert_allclose(depth[hit], ref_depth[hit], rtol=0, atol=1e-9)
+        assert np.isnan(depth[~hit]).all()
+
+
+def test_left_patch_kernel_equals_the_gathered_grey() -> None:
+    from geometry.pipeline.surface_alignment import _left_patches, _zero_mean, grey_of
+
+    rng = np.random.default_rng(11)
+    rgb = (rng.random((H, W, 3)) * 255).astype(np.uint8)
+    uv, _, mask, _ = _warp_scene(rng)
+    uv[0, :5] = [[0, 150], [W - 1, H - 3], [1, 151], [W - 2, 200], [600, H - 1]]  # patches past the borders
+    row0, rows, r = 148, H - 150, 2
+    lz, lnorm = _left_patches(rgb, None, rows, row0, uv, mask, r)
+    du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+    ui = np.clip(uv[..., 0, None].astype(int) + du.ravel(), 0, W - 1)
+    vi = np.clip(uv[..., 1, None].astype(int) + dv.ravel(), row0, row0 + rows - 1)
+    ref_z, ref_norm = _zero_mean(grey_of(rgb[vi, ui].astype(np.float32).reshape(-1, 25, 3)).reshape(ui.shape))
+    np.testing.assert_allclose(lz[mask], ref_z[mask], rtol=0, atol=2e-3)
+    np.testing.assert_allclose(lnorm[mask], ref_norm[mask], rtol=1e-5, atol=1e-3)
+    assert (lz[~mask] == 0).all()
 
 
 def test_compiled_kernels_take_read_only_and_strided_arrays() -> None:
