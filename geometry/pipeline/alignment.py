@@ -204,8 +204,11 @@ def ray_box_depth(uv_px: np.ndarray, mask: np.ndarray, stereo: RectifiedStereo, 
     cosine of at least ``min_incidence_cos`` with the ray.
     """
     left, _ = camera_offsets(stereo)
-    n = np.shape(location)[0]
-    check_shape(np.asarray(uv_px), (n, "P", 2), "uv_px")
+    n, p = np.shape(mask)
+    # the kernel indexes without bounds checks: the shapes are checked here
+    for name, values, shape in (("uv_px", uv_px, (n, p, 2)), ("location", location, (n, 3)),
+                                ("dimensions_hwl", dimensions_hwl, (n, 3)), ("rotation_y", rotation_y, (n,))):
+        check_shape(np.asarray(values), shape, name)
     return ray_box_entry(kernel_array(uv_px, np.float64), kernel_array(mask, np.bool_),
                          np.array([left.fx, left.fy, left.cx, left.cy]), kernel_array(-left.offset, np.float64),
                          kernel_array(location, np.float64), kernel_array(dimensions_hwl, np.float64),

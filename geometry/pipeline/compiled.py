@@ -3,7 +3,7 @@
 thread, cached on disk.
 
 A kernel has an explicit signature and is compiled on its first call, or by :func:`compile_all`
-(the server and the pipeline's commands call it before the first pair: no first-request stall),
+(a :class:`service.inference.detector.Detector` calls it when created: no first-request stall),
 about 15 s for all of them on 2 cores, or loaded from numba's cache (about 1 s): next to the
 package where its folder is writable, else in ``NUMBA_CACHE_DIR``, else in the temporary folder (a
 read-only install). Importing the geometry compiles nothing (``stereo-rcnn evaluate --help`` stays

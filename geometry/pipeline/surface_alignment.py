@@ -47,6 +47,7 @@ from geometry.pipeline.compiled import kernel_array
 from geometry.pipeline.match_kernels import ncc_cell_means
 from geometry.pipeline.region_kernels import left_patches
 from geometry.pipeline.warp import compact_pixels, warp_coefficients
+from geometry.shapes import check_shape
 
 
 _CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, dtype=np.float32)
@@ -247,6 +248,7 @@ def _left_patches(left_rgb: np.ndarray, grey_l: np.ndarray | None, band_rows: in
     None).
     """
     h = left_rgb.shape[0]
+    check_shape(uv_px, (*np.shape(mask), 2), "uv_px")  # the kernel indexes without bounds checks
     if np.array_equal(uv_px, np.rint(uv_px)):
         return left_patches(kernel_array(left_rgb, np.uint8), kernel_array(uv_px, np.float64),
                             kernel_array(mask, np.bool_), int(radius), max(row0, 0), min(row0 + band_rows, h))
