@@ -15,7 +15,9 @@ requests in several threads, and numba's default thread pool may not be entered 
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import json
 import os
 import tempfile
 import threading
@@ -58,6 +60,7 @@ if os.environ.get("STEREO_RCNN_NUMBA_SEED") and numba.config.CACHE_DIR:
 _KERNEL_MODULES = ("geometry.pipeline.match_kernels", "geometry.pipeline.region_kernels",
                    "geometry.pipeline.solver_kernels")
 _KERNELS: list["Kernel"] = []
+_POLICY = {"cache": True, "nogil": True}
 _COMPILE_LOCK = threading.Lock()
 
 
@@ -66,9 +69,10 @@ class Kernel:
     first called or by :func:`compile_all`; called like the function."""
 
     def __init__(self, function, signature: str, options: dict) -> None:
-        self.function, self.signature, self.options = function, signature, options
+        self.function, self.signature, self.options = function, signature, {**_POLICY, **options}
         self._dispatcher = None
         self.__doc__, self.__name__ = function.__doc__, function.__name__
+        function.__qualname__ = cache_name(function.__qualname__, self.options)
         _KERNELS.append(self)
 
     @property
@@ -76,8 +80,7 @@ class Kernel:
         if self._dispatcher is None:
             with _COMPILE_LOCK:
                 if self._dispatcher is None:
-                    self._dispatcher = numba.njit(self.signature, cache=True, nogil=True,
-                                                  **self.options)(self.function)
+                    self._dispatcher = numba.njit(self.signature, **self.options)(self.function)
         return self._dispatcher
 
     @property
@@ -88,13 +91,21 @@ class Kernel:
         return self.dispatcher(*args)
 
 
+def cache_name(name: str, options: dict) -> str:
+    """``name`` with a fingerprint of the compile options. numba keys its cache files on a function's
+    module, name and source, not on its options: in the name, the fingerprint keeps a build made with
+    other options (say, one holding the GIL) from being loaded after they change."""
+    canonical = json.dumps({k: sorted(v) if isinstance(v, (set, frozenset)) else v for k, v in sorted(options.items())})
+    return f"{name}_{hashlib.sha1(canonical.encode()).hexdigest()[:8]}"
+
+
 def njit(*args, **kwargs):
     """``@njit(signature, **options)``: a :class:`Kernel`; ``@njit`` or ``@njit(**options)``: a helper
     the kernels call (compiled into them). Both use the on-disk cache and release the GIL (the kernels
     touch no Python object: another request's geometry can run meanwhile)."""
     if args and isinstance(args[0], str):
         return lambda function: Kernel(function, args[0], kwargs)
-    return numba.njit(*args, cache=True, nogil=True, **kwargs)
+    return numba.njit(*args, **_POLICY, **kwargs)
 
 
 def compile_all() -> None:

@@ -49,3 +49,12 @@ def test_compile_all_compiles_every_kernel() -> None:
 
     compiled.compile_all()
     assert len(compiled._KERNELS) >= 8 and all(k.compiled for k in compiled._KERNELS)
+
+
+def test_the_cache_name_follows_the_compile_options() -> None:
+    from geometry.pipeline.compiled import cache_name
+
+    base = cache_name("ssd_sums", {"cache": True, "nogil": True, "fastmath": {"reassoc", "nsz"}})
+    assert base == cache_name("ssd_sums", {"fastmath": {"nsz", "reassoc"}, "nogil": True, "cache": True})
+    assert base != cache_name("ssd_sums", {"cache": True, "nogil": False, "fastmath": {"reassoc", "nsz"}})
+    assert base != cache_name("ssd_sums", {"cache": True, "nogil": True})
