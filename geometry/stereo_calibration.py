@@ -27,6 +27,7 @@ from geometry.errors import CalibrationError
 MIN_BASELINE_M = 0.01
 MAX_BASELINE_M = 5.0
 MAX_ROTATION_DEG = 15.0
+MAX_SKEW = 0.1  # |K[0, 1]| / fx
 DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
 # names a matrix may go by, first the one cv2.stereoCalibrate's outputs are called by
 _NAMES = {"K1": ("K1", "M1"), "D1": ("D1",), "K2": ("K2", "M2"), "D2": ("D2",), "R": ("R",), "T": ("T",)}
@@ -191,6 +192,10 @@ def _checked(values: dict, field: str) -> StereoCalibration:
                                    f"(fx={k[0, 0]:.6g}, fy={k[1, 1]:.6g})")
         if np.any(np.abs(k[2] - [0, 0, 1]) > 1e-9) or abs(k[1, 0]) > 1e-9:
             raise CalibrationError(f"{field}: {name} is not a camera matrix (last row (0, 0, 1), no [1, 0] entry)")
+        if abs(k[0, 1]) > MAX_SKEW * k[0, 0]:
+            # OpenCV's model has no skew; a tenth of fx is pixel axes 84 degrees apart, which no sensor has
+            raise CalibrationError(f"{field}: {name} has a skew [0, 1] of {k[0, 1]:.6g} px, more than "
+                                   f"{MAX_SKEW:g} x fx: not a camera matrix")
         K[name] = k
     D = {}
     for name in ("D1", "D2"):
@@ -202,6 +207,8 @@ def _checked(values: dict, field: str) -> StereoCalibration:
     R = _matrix(values, "R", field)
     if R.size == 3:  # a Rodrigues vector, as cv2.stereoCalibrate's callers sometimes save it
         R = cv2.Rodrigues(R.reshape(3, 1))[0]
+        if not np.all(np.isfinite(R)):  # a vector of ~1e308 radians gives NaN, which the checks below let by
+            raise CalibrationError(f"{field}: R: the Rodrigues vector does not give a rotation (its angle is too large)")
     if R.shape != (3, 3):
         raise CalibrationError(f"{field}: R must be a 3x3 rotation matrix (or a Rodrigues 3-vector), got shape {R.shape}")
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0.99:

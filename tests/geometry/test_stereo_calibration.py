@@ -76,6 +76,8 @@ def test_kitti_text_is_not_opencv() -> None:
     (_json(T=[0.0, -0.2, 0]), "side-by-side"),
     (_json(R=(cv2.Rodrigues(np.radians([0.0, 20.0, 0.0]).reshape(3, 1))[0]).tolist()), "rotated 20.0 degrees"),
     (_json(R=(2 * np.eye(3)).tolist()), "not a rotation"),
+    (_json(R=[1e308, 0.0, 0.0]), "Rodrigues vector does not give a rotation"),
+    (_json(K1=[[800.0, 1e6, 639.5], [0, 800.0, 359.5], [0, 0, 1]]), "K1 has a skew"),
     (_json(distortion_model="fisheye"), "fisheye"),
     ("%YAML:1.0\nK1: [1, 2\n", "not a KITTI calib file nor a readable OpenCV"),
     ("%YAML:1.0\nK1: !!opencv-matrix\n   rows: 30000\n   cols: 30000\n   dt: d\n   data: [ 1. ]\n", "at most 16"),
