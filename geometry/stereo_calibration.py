@@ -9,7 +9,7 @@ the first camera's frame is ``R X1 + T`` in the second's), and optionally ``imag
 (4, 5, 8, 12 or 14 coefficients) is read; a ``distortion_model`` other than that is refused.
 
 :func:`parse_stereo_calibration` checks what can be checked without the images (shapes, finite
-values, positive focal lengths, a baseline of 1 cm to 5 m, cameras rotated at most 15 degrees
+values, positive focal lengths, a skew under 0.1 fx, a baseline of 1 cm to 5 m, cameras rotated at most 15 degrees
 against each other); :mod:`geometry.rectification` the rest.
 """
 
