@@ -9,8 +9,8 @@ the first camera's frame is ``R X1 + T`` in the second's), and optionally ``imag
 (4, 5, 8, 12 or 14 coefficients) is read; a ``distortion_model`` other than that is refused.
 
 :func:`parse_stereo_calibration` checks what can be checked without the images (shapes, finite
-values, positive focal lengths, a skew under 0.1 fx, a baseline of 1 cm to 5 m, cameras rotated at most 15 degrees
-against each other); :mod:`geometry.rectification` the rest.
+values, positive focal lengths, a skew under 0.1 fx, a baseline of 1 cm to 5 m, cameras rotated at
+most 15 degrees against each other); :mod:`geometry.rectification` the rest.
 """
 
 from __future__ import annotations
@@ -208,7 +208,8 @@ def _checked(values: dict, field: str) -> StereoCalibration:
     if R.size == 3:  # a Rodrigues vector, as cv2.stereoCalibrate's callers sometimes save it
         R = cv2.Rodrigues(R.reshape(3, 1))[0]
         if not np.all(np.isfinite(R)):  # a vector of ~1e308 radians gives NaN, which the checks below let by
-            raise CalibrationError(f"{field}: R: the Rodrigues vector does not give a rotation (its angle is too large)")
+            raise CalibrationError(f"{field}: R: the Rodrigues vector does not give a rotation "
+                                   "(its angle is too large)")
     if R.shape != (3, 3):
         raise CalibrationError(f"{field}: R must be a 3x3 rotation matrix (or a Rodrigues 3-vector), got shape {R.shape}")
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0.99:
