@@ -57,7 +57,7 @@ def extreme_corners(state: np.ndarray, local: np.ndarray, left: NormalisedCamera
                     ) -> np.ndarray:
     """(N, 6) int corner index of slots 0-5 for the box posed at ``state`` (its true extremes)."""
     return extreme_rows(kernel_array(state, np.float64), kernel_array(local, np.float64),
-                         kernel_array(left.offset, np.float64), kernel_array(right.offset, np.float64))
+                        kernel_array(left.offset, np.float64), kernel_array(right.offset, np.float64))
 
 
 _IS_RIGHT = np.array([False, False, False, False, True, True, False])
@@ -80,8 +80,8 @@ def residuals_and_jacobian(state: np.ndarray, local: np.ndarray, corner_idx: np.
     sel = local[np.arange(local.shape[0])[:, None], corner_idx]  # (N, 7, 3) object-frame corners
     f64 = np.float64
     return residual_rows(kernel_array(state, f64), kernel_array(sel, f64), kernel_array(meas, f64),
-                          _slot_mask(used, use_alpha), kernel_array(alpha, f64),
-                          kernel_array(_slot_offsets(left, right), f64), float(alpha_weight))
+                         _slot_mask(used, use_alpha), kernel_array(alpha, f64),
+                         kernel_array(_slot_offsets(left, right), f64), float(alpha_weight))
 
 
 def _slot_mask(used: np.ndarray, use_alpha: np.ndarray) -> np.ndarray:
@@ -108,12 +108,12 @@ def _levenberg_marquardt(state: np.ndarray, active: np.ndarray, free: np.ndarray
     local, meas, used, use_alpha, alpha, left, right, weight = args
     f64 = np.float64
     return lm_rows(np.array(state, dtype=f64, order="C"), kernel_array(active, np.bool_),
-                    kernel_array(free, np.bool_), kernel_array(local, f64),
-                    kernel_array(corner_idx, np.int64), bool(dynamic),
-                    kernel_array(meas, f64), _slot_mask(used, use_alpha),
-                    kernel_array(alpha, f64), kernel_array(_slot_offsets(left, right), f64),
-                    kernel_array(left.offset, f64), kernel_array(right.offset, f64), float(weight),
-                    int(options.max_iterations), float(options.step_tolerance), float(options.cost_rtol))
+                   kernel_array(free, np.bool_), kernel_array(local, f64),
+                   kernel_array(corner_idx, np.int64), bool(dynamic),
+                   kernel_array(meas, f64), _slot_mask(used, use_alpha),
+                   kernel_array(alpha, f64), kernel_array(_slot_offsets(left, right), f64),
+                   kernel_array(left.offset, f64), kernel_array(right.offset, f64), float(weight),
+                   int(options.max_iterations), float(options.step_tolerance), float(options.cost_rtol))
 
 
 def near_ties(state: np.ndarray, local: np.ndarray, left: NormalisedCamera, right: NormalisedCamera,

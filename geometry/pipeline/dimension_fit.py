@@ -131,5 +131,5 @@ def _levenberg_marquardt(params: np.ndarray, args: tuple, max_iterations: int) -
     c = kernel_array
     f64 = np.float64
     return fit_rows(np.array(params, dtype=f64, order="C"), c(prior, f64), c(meas, f64), c(mask, f64), c(corner, np.int64),
-                     c(z_corner, f64), c(offsets, f64), c(fx, f64), c(cx, f64),
-                     np.array(np.broadcast_to(prior_scale, prior.shape), dtype=f64, order="C"), _STEP, int(max_iterations))
+                    c(z_corner, f64), c(offsets, f64), c(fx, f64), c(cx, f64),
+                    np.array(np.broadcast_to(prior_scale, prior.shape), dtype=f64, order="C"), _STEP, int(max_iterations))

@@ -158,7 +158,7 @@ def _solve4(a, rhs, out):
 
 @njit(_LM)
 def lm_rows(state, active, free, local, corner_idx, dynamic, meas, mask, alpha, offs, lo, ro, weight,
-             max_iterations, step_tolerance, cost_rtol):
+            max_iterations, step_tolerance, cost_rtol):
     """Levenberg-Marquardt on each active row; returns state (N, 4), converged (N,), iterations (N,)."""
     n = state.shape[0]
     converged = np.zeros(n, np.bool_)
